@@ -1,0 +1,214 @@
+"""Clarabel adapter: the log bargaining problem as a conic program (SPEC §3).
+
+    max_z  sum_k lam_k log(beta_k - kappa_k(z))   s.t.  G z <= h
+
+with `kappa_k(z) = |R_k z + d_k|^2 + c_k + mu_k |E_k z + e_k|_1` (see `costs.LsqCost`).
+Epigraph form over `x = [z, s, t, l]`:
+
+    max sum_k lam_k s_k
+    (s_k, 1, t_k) in K_exp                       i.e. s_k <= log t_k
+    |R_k z + d_k|^2 <= beta_k - c_k - t_k - mu_k sum l_k    (as a second-order cone)
+    -l_k <= E_k z + e_k <= l_k,  G z <= h
+
+The quadratic constraint `|a|^2 <= q` is the cone `|((q-1)/2, a)| <= (q+1)/2`.
+
+Scaling: near convergence every cost tends to zero, and the betas of one problem can
+differ by orders of magnitude. Each term k is divided by its own `S_k = beta_k` (this adds
+`log S_k` to the objective and changes nothing else), and the decision is posed in
+`z' = z / sigma` with `sigma = sqrt(max_k S_k)`, so the solver sees numbers of order one
+however small the costs become. The structure (sparsity, cones) is built once per set of
+terms; each step rescales the values in place and replaces the right-hand side.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import clarabel
+import numpy as np
+import scipy.sparse as sp
+
+from .costs import Bounds, LsqCost
+
+
+class SolverError(RuntimeError):
+    """The conic solver failed (a panic, a numerical error); never a crash upstream."""
+
+
+@dataclass(frozen=True)
+class BargainResult:
+    """Outcome of one bargaining solve. `status` is `solved`, `infeasible` (the log's
+    domain is empty: some beta_k <= min kappa_k) or `failed`."""
+
+    status: str
+    z: np.ndarray | None
+    objective: float
+    solve_s: float
+    iterations: int
+    detail: str = ""
+
+    @property
+    def found(self) -> bool:
+        return self.status == "solved"
+
+
+_SOLVED = {clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved}
+_INFEASIBLE = {clarabel.SolverStatus.PrimalInfeasible, clarabel.SolverStatus.AlmostPrimalInfeasible}
+
+
+class BargainProgram:
+    """A bargaining conic program whose structure is fixed by the terms' `R`, `E` and
+    the bound matrix `G`; `solve` takes the step's numbers."""
+
+    def __init__(self, terms: list[LsqCost], weights: np.ndarray, bounds: Bounds):
+        self.n = terms[0].R.shape[1]
+        self.K = len(terms)
+        self.weights = np.asarray(weights, dtype=float)
+        self._G = bounds.G
+        self._l_sizes = [t.E.shape[0] if t.lam > 0 else 0 for t in terms]
+        self._build(terms)
+        self._solver: clarabel.DefaultSolver | None = None
+
+    # layout of x = [z, s, t, l]
+    def _s(self, k: int) -> int:
+        return self.n + k
+
+    def _t(self, k: int) -> int:
+        return self.n + self.K + k
+
+    def _l(self, k: int) -> slice:
+        start = self.n + 2 * self.K + sum(self._l_sizes[:k])
+        return slice(start, start + self._l_sizes[k])
+
+    def _build(self, terms: list[LsqCost]) -> None:
+        n, K = self.n, self.K
+        nx = n + 2 * K + sum(self._l_sizes)
+        # dense row blocks with, per entry, how it scales: 0 constant, 1 the residual
+        # R_k (x sigma / sqrt(S_k)), 2 the L1 weight of term k (x sigma / S_k)
+        blocks, kinds, owners = [], [], []
+
+        def add(blk, kind=None, owner=None):
+            blocks.append(blk)
+            kinds.append(np.zeros_like(blk, dtype=int) if kind is None else kind)
+            owners.append(np.zeros_like(blk, dtype=int) if owner is None else owner)
+
+        Gb = np.zeros((self._G.shape[0], nx))
+        Gb[:, :n] = self._G
+        add(Gb)
+        n_nonneg = self._G.shape[0]
+        for k, t in enumerate(terms):
+            p = self._l_sizes[k]
+            if not p:
+                continue
+            blk = np.zeros((2 * p, nx))
+            blk[:p, :n] = t.E
+            blk[p:, :n] = -t.E
+            blk[:p, self._l(k)] = -np.eye(p)
+            blk[p:, self._l(k)] = -np.eye(p)
+            add(blk)
+            n_nonneg += 2 * p
+        cones: list = [clarabel.NonnegativeConeT(n_nonneg)]
+        for k in range(K):
+            blk = np.zeros((3, nx))
+            blk[0, self._s(k)] = -1.0
+            blk[2, self._t(k)] = -1.0
+            add(blk)
+            cones.append(clarabel.ExponentialConeT())
+        for k, t in enumerate(terms):
+            m = t.R.shape[0]
+            blk = np.zeros((2 + m, nx))
+            kind = np.zeros((2 + m, nx), dtype=int)
+            blk[0:2, self._t(k)] = 0.5
+            blk[2:, :n] = -t.R
+            kind[2:, :n] = 1
+            if self._l_sizes[k]:
+                blk[0:2, self._l(k)] = 0.5 * t.lam
+                kind[0:2, self._l(k)] = 2
+            add(blk, kind, np.full((2 + m, nx), k))
+            cones.append(clarabel.SecondOrderConeT(2 + m))
+        F, Kd, Ow = np.vstack(blocks), np.vstack(kinds), np.vstack(owners)
+        rows, cols = np.nonzero(F)
+        A = sp.csc_matrix((np.ones(rows.size), (rows, cols)), shape=F.shape)
+        A.sort_indices()
+        r_idx, c_idx = _csc_positions(A)
+        self._base = F[r_idx, c_idx]
+        self._kind = Kd[r_idx, c_idx]
+        self._owner = Ow[r_idx, c_idx]
+        self._A_pattern = A
+        self._cones = cones
+        self._m = F.shape[0]
+        self._nx = nx
+        self._q = np.zeros(nx)
+        self._q[n : n + K] = -self.weights
+
+    def _values(self, sigma: float, S: np.ndarray) -> np.ndarray:
+        factor = np.stack([np.ones(self.K), sigma / np.sqrt(S), sigma / S])
+        return self._base * factor[self._kind, self._owner]
+
+    def _rhs(self, terms: list[LsqCost], betas: np.ndarray, bounds: Bounds, sigma: float, S: np.ndarray) -> np.ndarray:
+        b = np.zeros(self._m)
+        b[: self._G.shape[0]] = bounds.h / sigma
+        row = self._G.shape[0]
+        for k, t in enumerate(terms):
+            p = self._l_sizes[k]
+            if p:
+                b[row : row + p] = -t.e / sigma
+                b[row + p : row + 2 * p] = t.e / sigma
+                row += 2 * p
+        for k in range(self.K):
+            b[row + 1] = 1.0
+            row += 3
+        for k, t in enumerate(terms):
+            slack = (betas[k] - t.c) / S[k]
+            b[row] = (slack + 1.0) / 2.0
+            b[row + 1] = (slack - 1.0) / 2.0
+            b[row + 2 : row + 2 + t.R.shape[0]] = t.d / np.sqrt(S[k])
+            row += 2 + t.R.shape[0]
+        return b
+
+    def solve(self, terms: list[LsqCost], betas: np.ndarray, bounds: Bounds) -> BargainResult:
+        betas = np.asarray(betas, dtype=float)
+        S = np.maximum(np.abs(betas), 1e-300)
+        sigma = float(np.sqrt(np.max(S)))
+        b = self._rhs(terms, betas, bounds, sigma, S)
+        values = self._values(sigma, S)
+        t0 = time.perf_counter()
+        try:
+            if self._solver is None:
+                A = self._A_pattern.copy()
+                A.data = values
+                settings = clarabel.DefaultSettings()
+                settings.verbose = False
+                settings.presolve_enable = False
+                P = sp.csc_matrix((self._nx, self._nx))
+                self._solver = clarabel.DefaultSolver(P, self._q, A, b, self._cones, settings)
+            else:
+                self._solver.update(A=values, b=b)
+            sol = self._solver.solve()
+        except (KeyboardInterrupt, SystemExit):
+            raise
+        except BaseException as exn:  # a Rust panic surfaces as BaseException
+            self._solver = None
+            return BargainResult("failed", None, float("nan"), time.perf_counter() - t0, 0, repr(exn))
+        elapsed = time.perf_counter() - t0
+        status = sol.status
+        if status in _INFEASIBLE:
+            return BargainResult("infeasible", None, float("nan"), elapsed, sol.iterations, str(status))
+        z = np.asarray(sol.x[: self.n]) * sigma
+        kappas = np.array([t.value(z) for t in terms]) if np.all(np.isfinite(z)) else None
+        inside = kappas is not None and bool(np.all(kappas < betas))
+        if inside:
+            # Solved, or a stalled solve (InsufficientProgress near the round-off floor)
+            # whose iterate is strictly inside the log's domain: a valid bargain.
+            obj = float(self.weights @ np.log(betas - kappas))
+            detail = "" if status in _SOLVED else f"stalled: {status}"
+            return BargainResult("solved", z, obj, elapsed, sol.iterations, detail)
+        if status in _SOLVED:
+            return BargainResult("infeasible", z, float("nan"), elapsed, sol.iterations, "boundary")
+        return BargainResult("failed", None, float("nan"), elapsed, sol.iterations, str(status))
+
+
+def _csc_positions(A: sp.csc_matrix) -> tuple[np.ndarray, np.ndarray]:
+    cols = np.repeat(np.arange(A.shape[1]), np.diff(A.indptr))
+    return A.indices.copy(), cols

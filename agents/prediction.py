@@ -1,0 +1,71 @@
+"""Stacked prediction over the horizon (SPEC §2).
+
+`X = Phi x(k) + G U`, `U = M u`: X stacks `x(k+1) .. x(k+Np)` as `[s1, v1, s2, v2, ...]`
+(length 2 Np), U stacks the inputs `u(k) .. u(k+Np-1)`, and `M` (Np x Nu) holds the last
+of the `Nu` free moves for the rest of the horizon. Built once per vehicle.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..plant.dynamics import Discrete
+
+
+@dataclass(frozen=True)
+class Predictor:
+    Phi: np.ndarray  # (2Np, 2)
+    G: np.ndarray  # (2Np, Np): response to the full input sequence
+    M: np.ndarray  # (Np, Nu): free moves -> full input sequence
+    Gu: np.ndarray  # (2Np, Nu) = G M
+    Ad: np.ndarray
+    Bd: np.ndarray
+
+    @property
+    def Np(self) -> int:
+        return self.M.shape[0]
+
+    @property
+    def Nu(self) -> int:
+        return self.M.shape[1]
+
+    def trajectory(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Predicted states `(Np, 2)` for free moves `u` (length Nu) from state x."""
+        return (self.Phi @ x + self.Gu @ u).reshape(-1, 2)
+
+    def inputs(self, u: np.ndarray) -> np.ndarray:
+        """Full input sequence `(Np,)` for free moves u."""
+        return self.M @ u
+
+
+def build_predictor(d: Discrete, Np: int, Nu: int) -> Predictor:
+    powers = [np.eye(2)]
+    for _ in range(Np):
+        powers.append(d.Ad @ powers[-1])
+    Phi = np.vstack(powers[1:])
+    G = np.zeros((2 * Np, Np))
+    for t in range(Np):  # x(k+t+1) = sum_j Ad^(t-j) Bd u(k+j)
+        for j in range(t + 1):
+            G[2 * t : 2 * t + 2, j] = powers[t - j] @ d.Bd
+    M = np.zeros((Np, Nu))
+    for t in range(Np):
+        M[t, min(t, Nu - 1)] = 1.0
+    return Predictor(Phi=Phi, G=G, M=M, Gu=G @ M, Ad=d.Ad, Bd=d.Bd)
+
+
+def shift_plan(plan_x: np.ndarray, plan_u: np.ndarray, age: int) -> tuple[np.ndarray, np.ndarray]:
+    """A plan made `age` steps ago, re-indexed to predict from now (SPEC §2).
+
+    `plan_x[m] = x(k'+1+m)`, `plan_u[m] = u(k'+m)`; the result predicts `x(k+1..k+Np)` and
+    `u(k..k+Np-1)` with `k = k' + age`, the last entry held to fill the horizon.
+    """
+    Np = plan_x.shape[0]
+    idx = np.minimum(np.arange(Np) + age, Np - 1)
+    return plan_x[idx], plan_u[idx]
+
+
+def state_now(plan_x: np.ndarray, age: int) -> np.ndarray:
+    """What a plan made `age >= 1` steps ago predicts for the current state."""
+    return plan_x[min(age - 1, plan_x.shape[0] - 1)]

@@ -1,0 +1,108 @@
+"""Every message that crosses the bus (SPEC §6), as frozen pydantic models.
+
+Each is recorded as JSON with a JSON-schema channel generated from its model, under the
+topic named in `bus.topics`. Who publishes / who reads:
+
+| model       | topic                    | from              | read by                          |
+| ----------- | ------------------------ | ----------------- | -------------------------------- |
+| RunMeta     | run/meta                 | launcher, first   | recorder, replay                 |
+| PlantState  | plant/<i>/state          | plant, each tick  | agent i (all agents: centralized)|
+| Command     | vehicle/<i>/command      | agent i           | plant                            |
+| Plan        | vehicle/<i>/plan         | agent i           | agents that read i (v2v)         |
+| Tick        | plant/tick               | plant, each tick  | metrics (deadline misses)        |
+| NetEvent    | net/events               | network model     | metrics, replay (what the network did) |
+| RunEnd      | run/end                  | plant, last       | launcher, metrics                |
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class _Msg(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class Header(_Msg):
+    run_id: str
+    sender: str = Field(description="node name: plant, agent/<i>, launcher, network")
+    seq: int = Field(description="per-sender, per-topic sequence number, from 0")
+    step: int = Field(description="control step k the message belongs to")
+    t: float = Field(description="send time, virtual or wall seconds since the run start")
+
+
+class MsgRef(_Msg):
+    """Names one message a decision was computed from."""
+
+    topic: str
+    sender: str
+    seq: int
+
+
+class RunMeta(_Msg):
+    header: Header
+    scenario: dict = Field(description="the fully resolved scenario")
+    seed: int
+    engine: Literal["simulate", "emulate"]
+    clock: Literal["virtual", "realtime", "lockstep"]
+    version: str
+    nodes: list[str] = Field(default_factory=list, description="node names taking part")
+    pids: dict[str, int] = Field(default_factory=dict, description="process id of each node")
+
+
+class PlantState(_Msg):
+    header: Header
+    vehicle: int
+    x: tuple[float, float] = Field(description="[s, v] deviation from the cruise slot")
+    u_applied: float = Field(description="input in force at the end of the last period")
+    speed: float = Field(description="absolute speed (m/s)")
+    gap: float | None = Field(description="distance to the vehicle ahead (m); null for vehicle 0")
+
+
+class Command(_Msg):
+    header: Header
+    vehicle: int
+    u: float
+
+
+class Plan(_Msg):
+    header: Header
+    vehicle: int
+    x_measured: tuple[float, float]
+    plan_u: list[float] = Field(description="inputs u(k) .. u(k+Np-1)")
+    plan_x: list[tuple[float, float]] = Field(description="states x(k+1) .. x(k+Np)")
+    beta: float | None = Field(description="disagreement point after this step's update")
+    psi: float = Field(description="realised local cost psi_i(u(k))")
+    status: Literal["agreed", "disagreement", "fallback", "baseline"]
+    solve_ms: float
+    used: list[MsgRef]
+    controller: str
+
+
+class Tick(_Msg):
+    header: Header
+    late: list[int] = Field(description="vehicles whose command for this period had not arrived")
+    tick_error_ms: float = Field(0.0, description="wall-clock lateness of the tick (realtime)")
+
+
+class NetEvent(_Msg):
+    header: Header
+    topic: str
+    msg_sender: str
+    msg_seq: int
+    receiver: str
+    link: Literal["sensor", "actuation", "v2v"]
+    delay_ms: float | None
+    dropped: bool
+
+
+class RunEnd(_Msg):
+    header: Header
+    reason: Literal["completed", "diverged", "interrupted", "failed"]
+    steps: int
+    detail: str = ""
+
+
+MESSAGE_TYPES = (RunMeta, PlantState, Command, Plan, Tick, NetEvent, RunEnd)

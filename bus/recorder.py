@@ -1,0 +1,109 @@
+"""MCAP recorder and reader (SPEC §6).
+
+Messages are JSON, channels carry the JSON schema of their pydantic model (schema
+encoding `jsonschema`), so Foxglove opens a log as is. The writer caches topic ->
+channel, registers a schema on first use, refuses a second message type on one topic,
+and finishes the file in `__exit__` (also on an exception, so an interrupted run leaves a
+readable file).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Iterator
+
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+from pydantic import BaseModel
+
+from .topics import model_for, schema_name
+
+
+class RecorderError(RuntimeError):
+    pass
+
+
+class McapRecorder:
+    def __init__(self, stream: IO[bytes]):
+        self._stream = stream
+        self._writer = Writer(stream, compression=CompressionType.NONE)
+        self._writer.start(profile="", library="coopcruise")
+        self._schemas: dict[type, int] = {}
+        self._channels: dict[str, tuple[int, type]] = {}
+        self._seq = 0
+        self._open = True
+        self.count = 0
+
+    @classmethod
+    def to_path(cls, path: str | Path) -> "McapRecorder":
+        p = Path(path)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        rec = cls(p.open("wb"))
+        rec._owns = True
+        return rec
+
+    def _channel(self, topic: str, model: type) -> int:
+        hit = self._channels.get(topic)
+        if hit is not None:
+            if hit[1] is not model:
+                raise RecorderError(f"{topic}: already carries {hit[1].__name__}, not {model.__name__}")
+            return hit[0]
+        sid = self._schemas.get(model)
+        if sid is None:
+            schema = json.dumps(model.model_json_schema()).encode()
+            sid = self._writer.register_schema(name=schema_name(model), encoding="jsonschema", data=schema)
+            self._schemas[model] = sid
+        cid = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+        self._channels[topic] = (cid, model)
+        return cid
+
+    def write(self, topic: str, msg: BaseModel, log_time_s: float | None = None) -> None:
+        """Record one message; its log time is its header's send time unless given."""
+        cid = self._channel(topic, type(msg))
+        t = msg.header.t if log_time_s is None else log_time_s
+        ns = max(0, int(round(t * 1e9)))
+        self._writer.add_message(cid, log_time=ns, data=msg.model_dump_json().encode(), publish_time=ns, sequence=self._seq)
+        self._seq += 1
+        self.count += 1
+
+    def write_raw(self, topic: str, data: bytes, log_time_ns: int) -> None:
+        """Record a message already serialised as JSON (the Zenoh recorder's path)."""
+        cid = self._channel(topic, model_for(topic))
+        self._writer.add_message(cid, log_time=log_time_ns, data=data, publish_time=log_time_ns, sequence=self._seq)
+        self._seq += 1
+        self.count += 1
+
+    def close(self) -> None:
+        if self._open:
+            self._open = False
+            self._writer.finish()
+            if getattr(self, "_owns", False):
+                self._stream.close()
+
+    def __enter__(self) -> "McapRecorder":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+@dataclass(frozen=True)
+class LoggedMessage:
+    topic: str
+    log_time_ns: int
+    msg: BaseModel
+
+
+def read_log(source: str | Path | IO[bytes], topics: list[str] | None = None) -> Iterator[LoggedMessage]:
+    """Every message of a log, parsed back into its model, in log-time order."""
+    stream = open(source, "rb") if isinstance(source, (str, Path)) else source
+    try:
+        reader = make_reader(stream)
+        for _schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
+            model = model_for(channel.topic)
+            yield LoggedMessage(channel.topic, message.log_time, model.model_validate_json(message.data))
+    finally:
+        if isinstance(source, (str, Path)):
+            stream.close()

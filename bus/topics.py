@@ -1,0 +1,65 @@
+"""Topic names: Zenoh key expressions and MCAP topics are the same strings (SPEC §6),
+all under `coopcruise/<run_id>/`, so two runs never see each other's messages."""
+
+from __future__ import annotations
+
+import re
+
+from . import messages as m
+
+PREFIX = "coopcruise"
+
+
+def root(run_id: str) -> str:
+    return f"{PREFIX}/{run_id}"
+
+
+def meta(run_id: str) -> str:
+    return f"{root(run_id)}/run/meta"
+
+
+def end(run_id: str) -> str:
+    return f"{root(run_id)}/run/end"
+
+
+def state(run_id: str, i: int) -> str:
+    return f"{root(run_id)}/plant/{i}/state"
+
+
+def tick(run_id: str) -> str:
+    return f"{root(run_id)}/plant/tick"
+
+
+def command(run_id: str, i: int) -> str:
+    return f"{root(run_id)}/vehicle/{i}/command"
+
+
+def plan(run_id: str, i: int) -> str:
+    return f"{root(run_id)}/vehicle/{i}/plan"
+
+
+def net_events(run_id: str) -> str:
+    return f"{root(run_id)}/net/events"
+
+
+_KINDS = [
+    (re.compile(r"/run/meta$"), m.RunMeta),
+    (re.compile(r"/run/end$"), m.RunEnd),
+    (re.compile(r"/plant/\d+/state$"), m.PlantState),
+    (re.compile(r"/plant/tick$"), m.Tick),
+    (re.compile(r"/vehicle/\d+/command$"), m.Command),
+    (re.compile(r"/vehicle/\d+/plan$"), m.Plan),
+    (re.compile(r"/net/events$"), m.NetEvent),
+]
+
+
+def model_for(topic: str) -> type:
+    """The message model recorded on a topic (raises KeyError for an unknown topic)."""
+    for pattern, model in _KINDS:
+        if pattern.search(topic):
+            return model
+    raise KeyError(topic)
+
+
+def schema_name(model: type) -> str:
+    return f"coopcruise.{model.__name__}"

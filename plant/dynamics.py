@@ -1,0 +1,140 @@
+"""Vehicle dynamics and their discretisations (SPEC §1).
+
+State `x = [s, v]` (m, m/s): deviation from the vehicle's slot in the formation moving at
+the cruise speed. Continuous model `dx/dt = A x + b (u + f(x))` with
+`A = [[0, 1], [a1, a2]]`, `b = [0, b1]`, `u` in m/s^2 (per unit of b1).
+
+Two discretisations at the period T:
+
+* `zoh`: what the controllers predict with, from the matrix exponential of the augmented
+  matrix `[[A, b], [0, 0]] T` (no inverse of A needed; the paper's `A^-1 (A_k - I) b`
+  fails for singular A).
+* `tustin_step`: what the plant integrates, the trapezoidal rule, implicit where `f != 0`.
+
+Pure functions over numpy arrays: no clock, no I/O.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+from scipy.linalg import expm
+
+Uncertainty = Callable[[np.ndarray], float]
+
+
+@dataclass(frozen=True)
+class VehicleModel:
+    """Linear part of one vehicle's longitudinal model, `A = [[0, 1], [a1, a2]]`, `b = [0, b1]`."""
+
+    a1: float
+    a2: float
+    b1: float
+
+    @property
+    def A(self) -> np.ndarray:
+        return np.array([[0.0, 1.0], [self.a1, self.a2]])
+
+    @property
+    def b(self) -> np.ndarray:
+        return np.array([0.0, self.b1])
+
+
+@dataclass(frozen=True)
+class Discrete:
+    """`x+ = Ad x + Bd u` (Bd has shape (2,): one scalar input)."""
+
+    Ad: np.ndarray
+    Bd: np.ndarray
+
+
+def zoh(model: VehicleModel, T: float) -> Discrete:
+    """Zero-order-hold discretisation: `expm([[A, b], [0, 0]] T) = [[Ad, Bd], [0, 1]]`."""
+    M = np.zeros((3, 3))
+    M[:2, :2] = model.A
+    M[:2, 2] = model.b
+    E = expm(M * T)
+    return Discrete(Ad=E[:2, :2], Bd=E[:2, 2].copy())
+
+
+def tustin(model: VehicleModel, T: float) -> Discrete:
+    """Trapezoidal (bilinear) state update for an input held over the period:
+    `x+ = (I - AT/2)^-1 ((I + AT/2) x + b T u)`."""
+    I = np.eye(2)
+    left = np.linalg.inv(I - model.A * T / 2.0)
+    return Discrete(Ad=left @ (I + model.A * T / 2.0), Bd=left @ model.b * T)
+
+
+def trapezoid_step(
+    model: VehicleModel,
+    x: np.ndarray,
+    u: float,
+    h: float,
+    f: Uncertainty | None = None,
+    tol: float = 1e-12,
+    max_iter: int = 50,
+) -> np.ndarray:
+    """One trapezoidal step of length h with input u held: solves
+    `x+ = x + h/2 (F(x) + F(x+))`, `F(x) = A x + b (u + f(x))`.
+
+    Closed form for f = None; Newton's method on the 2x2 residual otherwise (finite-
+    difference Jacobian of f, exact for the linear part). Raises `ArithmeticError` when
+    Newton does not converge (a diverging run, reported by the caller).
+    """
+    A, b = model.A, model.b
+    I = np.eye(2)
+    if f is None:
+        rhs = (I + A * h / 2.0) @ x + b * (h * u)
+        return np.linalg.solve(I - A * h / 2.0, rhs)
+    Fx = A @ x + b * (u + f(x))
+    y = x + h * Fx  # explicit Euler as the first guess
+    for _ in range(max_iter):
+        Fy = A @ y + b * (u + f(y))
+        res = y - x - h / 2.0 * (Fx + Fy)
+        J = I - h / 2.0 * (A + np.outer(b, _grad(f, y)))
+        dy = np.linalg.solve(J, res)
+        y = y - dy
+        if np.max(np.abs(dy)) <= tol * (1.0 + np.max(np.abs(y))):
+            return y
+    raise ArithmeticError("implicit trapezoidal step did not converge")
+
+
+def _grad(f: Uncertainty, x: np.ndarray) -> np.ndarray:
+    eps = 1e-7 * (1.0 + np.abs(x))
+    g = np.empty(2)
+    for k in range(2):
+        e = np.zeros(2)
+        e[k] = eps[k]
+        g[k] = (f(x + e) - f(x - e)) / (2.0 * eps[k])
+    return g
+
+
+def integrate_period(
+    model: VehicleModel,
+    x: np.ndarray,
+    pieces: list[tuple[float, float]],
+    f: Uncertainty | None = None,
+) -> np.ndarray:
+    """Integrate one sampling period made of consecutive pieces `(duration, u)`.
+
+    A command that arrives inside the period splits it: the old input up to the arrival
+    instant, the new one after it (SPEC §1). Pieces of zero length are skipped.
+    """
+    for h, u in pieces:
+        if h > 0.0:
+            x = trapezoid_step(model, x, u, h, f)
+    return x
+
+
+def make_uncertainty(kind: str, gain: float) -> Uncertainty | None:
+    """Matched uncertainty `f(x)` by name: `none`, `sin` (`gain sin(s)`) or `drag`
+    (`gain v |v|`)."""
+    if kind == "none" or gain == 0.0:
+        return None
+    if kind == "sin":
+        return lambda x: gain * float(np.sin(x[0]))
+    if kind == "drag":
+        return lambda x: gain * float(x[1] * abs(x[1]))
+    raise ValueError(f"unknown uncertainty kind {kind!r}")

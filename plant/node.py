@@ -1,0 +1,116 @@
+"""The plant node: every vehicle's true dynamics, the clock master (SPEC §5).
+
+A step function over explicit inputs. The shell calls `start()` once, `on_command` for
+every command as it arrives (with its arrival time), and `end_period(k)` at `t_{k+1}`;
+each returns the messages to publish. Inside a period the plant integrates piecewise: the
+input in force until a command's arrival instant, the new one after it (SPEC §1). A
+vehicle whose command for period k has not arrived by `t_{k+1}` is late (a deadline
+miss); it keeps the last input.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..bus import topics
+from ..bus.messages import Command, Header, PlantState, RunEnd, Tick
+from ..scenarios.schema import Scenario
+from .dynamics import VehicleModel, integrate_period, make_uncertainty
+
+NAME = "plant"
+
+
+@dataclass(frozen=True)
+class _Pending:
+    arrival: float
+    step: int
+    u: float
+
+
+class PlantNode:
+    def __init__(self, scenario: Scenario, run_id: str):
+        self.sc = scenario
+        self.run_id = run_id
+        self.models = [VehicleModel(v.a1, v.a2, v.b1) for v in scenario.vehicles]
+        self.f = [make_uncertainty(v.uncertainty.kind, v.uncertainty.gain) for v in scenario.vehicles]
+        self.x = np.array([v.x0 for v in scenario.vehicles], dtype=float)
+        n = scenario.n_vehicles
+        self.u = np.zeros(n)
+        self.u_step = np.full(n, -1)  # step of the command in force
+        self.pending: list[list[_Pending]] = [[] for _ in range(n)]
+        self.k = 0
+        self.done = False
+        self._tick_seq = 0
+
+    def _header(self, seq: int, step: int, t: float) -> Header:
+        return Header(run_id=self.run_id, sender=NAME, seq=seq, step=step, t=t)
+
+    def _states(self, t: float) -> list[tuple[str, PlantState]]:
+        out = []
+        vc, sp = self.sc.cruise_speed, self.sc.spacing_m
+        for i in range(self.sc.n_vehicles):
+            s, v = self.x[i]
+            gap = None if i == 0 else float(self.x[i - 1, 0] - s + sp)
+            msg = PlantState(
+                header=self._header(self.k, self.k, t), vehicle=i, x=(float(s), float(v)),
+                u_applied=float(self.u[i]), speed=float(vc + v), gap=gap,
+            )
+            out.append((topics.state(self.run_id, i), msg))
+        return out
+
+    def start(self) -> list[tuple[str, object]]:
+        return self._states(0.0)
+
+    def on_command(self, cmd: Command, arrival: float) -> None:
+        self.pending[cmd.vehicle].append(_Pending(arrival, cmd.header.step, cmd.u))
+
+    def end_period(self) -> list[tuple[str, object]]:
+        """Integrate period k over `[t_k, t_{k+1})` and publish the states of step k+1."""
+        dt, k = self.sc.dt, self.k
+        t0, t1 = k * dt, (k + 1) * dt
+        late = []
+        diverged = ""
+        new_x = self.x.copy()
+        for i in range(self.sc.n_vehicles):
+            now = sorted(
+                (p for p in self.pending[i] if p.arrival < t1 - 1e-12), key=lambda p: (p.arrival, p.step)
+            )
+            self.pending[i] = [p for p in self.pending[i] if p.arrival >= t1 - 1e-12]
+            pieces, cursor = [], t0
+            for p in now:
+                if p.step <= self.u_step[i]:
+                    continue  # an older command overtaken by a newer one
+                at = max(p.arrival, t0)
+                pieces.append((at - cursor, self.u[i]))
+                cursor = at
+                self.u[i], self.u_step[i] = p.u, p.step
+            pieces.append((t1 - cursor, self.u[i]))
+            if self.u_step[i] < k:
+                late.append(i)
+            try:
+                new_x[i] = integrate_period(self.models[i], self.x[i], pieces, self.f[i])
+            except (ArithmeticError, np.linalg.LinAlgError) as exn:
+                diverged = f"vehicle {i}: {exn}"
+        self.k += 1
+        out: list[tuple[str, object]] = [
+            (topics.tick(self.run_id), Tick(header=self._header(self._tick_seq, k, t1), late=late))
+        ]
+        self._tick_seq += 1
+        if not diverged and not (
+            np.all(np.isfinite(new_x)) and np.max(np.abs(new_x)) <= self.sc.divergence_bound
+        ):
+            worst = int(np.argmax(np.max(np.abs(np.nan_to_num(new_x, nan=np.inf)), axis=1)))
+            diverged = f"vehicle {worst} left |x| <= {self.sc.divergence_bound:g}"
+        if diverged:
+            self.done = True
+            end = RunEnd(header=self._header(0, self.k, t1), reason="diverged", steps=self.k, detail=diverged)
+            return out + [(topics.end(self.run_id), end)]
+        self.x = new_x
+        out += self._states(t1)
+        if self.k >= self.sc.n_steps:
+            self.done = True
+            end = RunEnd(header=self._header(0, self.k, t1), reason="completed", steps=self.k)
+            out.append((topics.end(self.run_id), end))
+        return out

@@ -1,0 +1,106 @@
+"""Load a scenario by preset name or path, apply `--set dotted.path=value` overrides,
+validate once. Errors become one `ScenarioError` line naming the file and the field."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from pydantic import ValidationError
+
+from .schema import Scenario
+
+PRESET_DIR = "presets"
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be used; the message is one line: `source: field: why`."""
+
+
+def preset_names() -> list[str]:
+    folder = resources.files(__package__) / PRESET_DIR
+    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
+
+
+def _read(ref: str) -> tuple[str, dict[str, Any]]:
+    path = Path(ref)
+    if path.suffix == ".toml" or path.exists():
+        source = str(path)
+        try:
+            text = path.read_text()
+        except OSError as exn:
+            raise ScenarioError(f"{source}: cannot read: {exn.strerror}") from exn
+    else:
+        res = resources.files(__package__) / PRESET_DIR / f"{ref}.toml"
+        if not res.is_file():
+            raise ScenarioError(
+                f"{ref}: no such scenario file or preset (presets: {', '.join(preset_names())})"
+            )
+        source, text = f"preset:{ref}", res.read_text()
+    try:
+        return source, tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exn:
+        raise ScenarioError(f"{source}: not valid TOML: {exn}") from exn
+
+
+def parse_value(text: str) -> Any:
+    """A `--set` value: JSON where it parses (numbers, lists, booleans), else a string."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def apply_override(data: dict[str, Any], assignment: str, source: str = "--set") -> None:
+    """Apply `dotted.path=value` in place; list items are addressed by index."""
+    if "=" not in assignment:
+        raise ScenarioError(f"{source}: expected dotted.path=value, got {assignment!r}")
+    path, _, raw = assignment.partition("=")
+    keys = path.strip().split(".")
+    node: Any = data
+    for depth, key in enumerate(keys):
+        last = depth == len(keys) - 1
+        where = ".".join(keys[: depth + 1])
+        if isinstance(node, list):
+            if not key.isdigit() or int(key) >= len(node):
+                raise ScenarioError(f"{source}: {where}: no list item {key!r} (length {len(node)})")
+            if last:
+                node[int(key)] = parse_value(raw)
+            else:
+                node = node[int(key)]
+        elif isinstance(node, dict):
+            if last:
+                node[key] = parse_value(raw)
+            else:
+                node = node.setdefault(key, {})
+        else:
+            raise ScenarioError(f"{source}: {where}: cannot descend into a {type(node).__name__}")
+
+
+def load_scenario(
+    ref: str, overrides: list[str] | tuple[str, ...] = (), seed: int | None = None
+) -> Scenario:
+    """Resolve a preset name or TOML path into a validated `Scenario`."""
+    source, data = _read(ref)
+    data.setdefault("name", Path(ref).stem)
+    for assignment in overrides:
+        apply_override(data, assignment)
+    if seed is not None:
+        data["seed"] = seed
+    return validate(data, source)
+
+
+def validate(data: dict[str, Any], source: str) -> Scenario:
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as exn:
+        err = exn.errors()[0]
+        field = ".".join(str(p) for p in err["loc"]) or "(scenario)"
+        msg = err["msg"].removeprefix("Value error, ")
+        if err["type"] == "extra_forbidden":
+            msg = "unknown field"
+        more = f" (and {exn.error_count() - 1} more)" if exn.error_count() > 1 else ""
+        raise ScenarioError(f"{source}: {field}: {msg}{more}") from exn

@@ -1,0 +1,206 @@
+"""Scenario schema: frozen, strict pydantic models validated once at the edge.
+
+Field names `dt`, `duration_s`, `seed`, `controller.kind`, `vehicles[*].{a1,a2,b1,x0}`
+and `network.<sensor|actuation|v2v>.{delay_ms,jitter_ms,loss}` are a public contract.
+Units: seconds, metres, m/s, milliseconds where the name says `_ms`.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+ControllerKind = Literal[
+    "bargaining", "centralized-bargaining", "centralized", "decentralized", "linear-consensus"
+]
+CONTROLLER_KINDS: tuple[str, ...] = ControllerKind.__args__  # type: ignore[attr-defined]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class Uncertainty(_Strict):
+    """Matched uncertainty `f(x)` added to the input in the plant (the controllers do
+    not model it): `sin` is `gain sin(s)`, `drag` is `gain v|v|`."""
+
+    kind: Literal["none", "sin", "drag"] = "none"
+    gain: float = 0.0
+
+
+class Vehicle(_Strict):
+    a1: float
+    a2: float
+    b1: float
+    x0: tuple[float, float] = Field(description="initial [s, v] deviation (m, m/s)")
+    uncertainty: Uncertainty = Uncertainty()
+
+    @field_validator("b1")
+    @classmethod
+    def _b1_nonzero(cls, v: float) -> float:
+        if v == 0.0:
+            raise ValueError("b1 must be non-zero (the input must act on the vehicle)")
+        return v
+
+
+class Graph(_Strict):
+    """Communication digraph. `edges` are `[sender, receiver]` pairs: the receiver hears
+    the sender, so the sender is one of the receiver's in-neighbours `N_i` (SPEC §2).
+    `weights` (default all 1) are `w_ij`, one per edge. Vehicle 0 is the leader."""
+
+    edges: tuple[tuple[int, int], ...]
+    weights: tuple[float, ...] | None = None
+
+    @model_validator(mode="after")
+    def _weights_match(self) -> "Graph":
+        if self.weights is not None:
+            if len(self.weights) != len(self.edges):
+                raise ValueError("weights: need one weight per edge")
+            if any(w <= 0 for w in self.weights):
+                raise ValueError("weights: every weight must be positive")
+        for j, i in self.edges:
+            if i == j:
+                raise ValueError(f"edges: self-loop on vehicle {i}")
+        return self
+
+
+class Controller(_Strict):
+    kind: ControllerKind = "bargaining"
+    Np: int = Field(20, description="prediction horizon (steps)")
+    Nu: int = Field(5, description="control horizon (steps); inputs after Nu are held")
+    Q: tuple[float, float] = Field((1.0, 1.0), description="diagonal of the state weight")
+    r: float = Field(0.1, description="input weight")
+    lam: float = Field(0.0, description="weight of the L1 speed-tracking term")
+    mu: float = Field(0.5, description="disagreement-point step, 0 <= mu <= 1")
+    rho: float = Field(0.5, description="initial beta = (1 + rho) psi(u_dec) + eps_abs")
+    eps_rel: float = 1e-3
+    eps_abs: float = Field(1e-9, description="absolute floor of the beta margin")
+    beta0: tuple[float, ...] | None = Field(None, description="initial beta per vehicle")
+    bargain_weights: tuple[float, ...] | None = Field(
+        None, description="lam_i of centralized-bargaining (default 1/N each)"
+    )
+    kp: float = Field(1.0, description="linear-consensus position gain")
+    kd: float = Field(2.0, description="linear-consensus speed gain")
+    agreement_delta: float = Field(0.05, description="Delta of the agreement test")
+    bargain_tol: float = Field(1e-3, description="relative beta change of a reached bargain")
+    feasibility_tol: float = Field(
+        1e-7, description="infeasibility below this, relative to the run's initial cost, counts as agreed"
+    )
+
+    @model_validator(mode="after")
+    def _check(self) -> "Controller":
+        if self.Np < 1:
+            raise ValueError("Np: must be at least 1")
+        if not 1 <= self.Nu <= self.Np:
+            raise ValueError("Nu: must satisfy 1 <= Nu <= Np")
+        if not 0.0 <= self.mu <= 1.0:
+            raise ValueError("mu: must lie in [0, 1]")
+        if self.r <= 0 or min(self.Q) < 0 or self.lam < 0:
+            raise ValueError("r must be positive, Q and lam non-negative")
+        return self
+
+
+class Link(_Strict):
+    """One link class of the network model. `distribution` shapes the jitter around
+    `delay_ms`: `uniform` on `[delay - jitter, delay + jitter]`, `normal` with standard
+    deviation `jitter`, `pareto` (heavy tail, shape 2.5, scale `jitter`, added to
+    `delay`), `constant` ignores jitter. Delays are clipped at zero."""
+
+    delay_ms: float = 0.0
+    jitter_ms: float = 0.0
+    loss: float = Field(0.0, description="drop probability")
+    distribution: Literal["constant", "uniform", "normal", "pareto"] = "uniform"
+
+    @model_validator(mode="after")
+    def _check(self) -> "Link":
+        if self.delay_ms < 0 or self.jitter_ms < 0:
+            raise ValueError("delay_ms and jitter_ms must be non-negative")
+        if not 0.0 <= self.loss < 1.0:
+            raise ValueError("loss: must lie in [0, 1)")
+        return self
+
+
+class Network(_Strict):
+    sensor: Link = Link()
+    actuation: Link = Link()
+    v2v: Link = Link()
+
+
+class Leader(_Strict):
+    """Reference for the pinned leader: piecewise-constant speed deviation
+    `[[t_s, dv_mps], ...]` from the cruise speed; position reference is its integral.
+    Empty: hold the cruise slot (x_ref = 0)."""
+
+    profile: tuple[tuple[float, float], ...] = ()
+
+
+class Scenario(_Strict):
+    name: str = "custom"
+    dt: float = Field(0.1, description="sampling period (s)")
+    duration_s: float = Field(60.0, description="length of the run (s)")
+    seed: int = 0
+    cruise_speed: float = Field(25.0, description="v_c (m/s)")
+    spacing_m: float = Field(20.0, description="desired gap between consecutive vehicles (m)")
+    speed_max: float = Field(32.6, description="absolute speed bound (m/s), the paper's comfort limit")
+    speed_min: float = 0.0
+    u_max: float = Field(30.0, description="input bound |u| <= u_max")
+    divergence_bound: float = Field(1e4, description="|x| beyond this stops the run as diverged")
+    controller: Controller = Controller()
+    vehicles: tuple[Vehicle, ...]
+    graph: Graph
+    network: Network = Network()
+    leader: Leader = Leader()
+
+    @model_validator(mode="after")
+    def _check(self) -> "Scenario":
+        if self.dt <= 0:
+            raise ValueError("dt: must be positive")
+        if self.duration_s < self.dt:
+            raise ValueError("duration_s: must be at least one period dt")
+        if self.u_max <= 0:
+            raise ValueError("u_max: must be positive")
+        if not self.speed_min < self.cruise_speed < self.speed_max:
+            raise ValueError("cruise_speed: must lie strictly between speed_min and speed_max")
+        n = len(self.vehicles)
+        if n < 1:
+            raise ValueError("vehicles: need at least one vehicle")
+        for k, (j, i) in enumerate(self.graph.edges):
+            for v in (j, i):
+                if not 0 <= v < n:
+                    raise ValueError(f"graph.edges.{k}: vehicle {v} does not exist ({n} vehicles)")
+        if len(set(self.graph.edges)) != len(self.graph.edges):
+            raise ValueError("graph.edges: duplicate edge")
+        reached = _reachable_from_leader(n, self.graph.edges)
+        if n > 1 and len(reached) == 1:
+            raise ValueError("graph.edges: the leader (vehicle 0) reaches nobody")
+        missing = sorted(set(range(n)) - reached)
+        if missing:
+            raise ValueError(f"graph.edges: vehicles {missing} are not reached from the leader")
+        c = self.controller
+        if c.beta0 is not None and len(c.beta0) != n:
+            raise ValueError("controller.beta0: need one value per vehicle")
+        if c.bargain_weights is not None and len(c.bargain_weights) != n:
+            raise ValueError("controller.bargain_weights: need one value per vehicle")
+        return self
+
+    @property
+    def n_vehicles(self) -> int:
+        return len(self.vehicles)
+
+    @property
+    def n_steps(self) -> int:
+        return int(round(self.duration_s / self.dt))
+
+
+def _reachable_from_leader(n: int, edges: tuple[tuple[int, int], ...]) -> set[int]:
+    out: dict[int, list[int]] = {k: [] for k in range(n)}
+    for j, i in edges:
+        out[j].append(i)
+    seen, todo = {0}, [0]
+    while todo:
+        for i in out[todo.pop()]:
+            if i not in seen:
+                seen.add(i)
+                todo.append(i)
+    return seen

@@ -1,0 +1,103 @@
+"""`coopcruise simulate`: plant, agents and recorder as nodes in one process over the
+in-memory bus, in virtual time (SPEC §5). Fast and deterministic."""
+
+from __future__ import annotations
+
+import time
+import uuid
+from dataclasses import dataclass
+from typing import Callable
+
+from .. import __version__
+from ..agents.node import AgentNode
+from ..agents.platoon import build_platoon
+from ..bus import topics
+from ..bus.memory import PRIORITY_TIMER, MemoryBus, VirtualClock
+from ..bus.messages import Command, Header, RunEnd, RunMeta
+from ..bus.network import NetworkModel
+from ..plant.node import PlantNode
+from ..scenarios.schema import Scenario
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    run_id: str
+    steps: int
+    reason: str
+    detail: str
+    messages: int
+    wall_s: float
+
+
+def new_run_id() -> str:
+    return uuid.uuid4().hex[:12]
+
+
+def run_meta(scenario: Scenario, run_id: str, engine: str, clock: str, nodes: list[str], pids=None) -> RunMeta:
+    return RunMeta(
+        header=Header(run_id=run_id, sender="launcher", seq=0, step=0, t=0.0),
+        scenario=scenario.model_dump(mode="json"), seed=scenario.seed, engine=engine,
+        clock=clock, version=__version__, nodes=nodes, pids=pids or {},
+    )
+
+
+def simulate(
+    scenario: Scenario,
+    record: Callable[[str, object], None],
+    run_id: str | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    agent_hook: Callable[[AgentNode], None] | None = None,
+) -> RunSummary:
+    """Run a scenario to its end (or divergence); every message goes to `record`."""
+    run_id = run_id or new_run_id()
+    wall0 = time.perf_counter()
+    clock = VirtualClock()
+    count = [0]
+
+    def rec(topic: str, msg) -> None:
+        count[0] += 1
+        record(topic, msg)
+
+    bus = MemoryBus(run_id, clock, NetworkModel(scenario.network, scenario.seed), rec)
+    platoon = build_platoon(scenario)
+    plant = PlantNode(scenario, run_id)
+    agents = [AgentNode(scenario, i, run_id, platoon) for i in range(scenario.n_vehicles)]
+    names = ["plant"] + [a.name for a in agents]
+    rec(topics.meta(run_id), run_meta(scenario, run_id, "simulate", "virtual", names))
+    ended: list[RunEnd] = []
+
+    def publish_all(outs) -> None:
+        for topic, msg in outs:
+            bus.publish(topic, msg)
+            if isinstance(msg, RunEnd):
+                ended.append(msg)
+
+    for a in agents:
+        if agent_hook:
+            agent_hook(a)
+        for topic in a.subscriptions():
+            bus.subscribe(topic, a.name, lambda tp, m, t, a=a: publish_all(a.on_message(tp, m, t)))
+
+    def on_command(topic: str, msg: Command, arrival: float) -> None:
+        plant.on_command(msg, arrival)
+
+    for i in range(scenario.n_vehicles):
+        bus.subscribe(topics.command(run_id, i), "plant", on_command)
+
+    n = scenario.n_steps
+
+    def period_end() -> None:
+        publish_all(plant.end_period())
+        if progress:
+            progress(plant.k, n)
+        if not plant.done:
+            clock.at((plant.k + 1) * scenario.dt, PRIORITY_TIMER, period_end)
+
+    publish_all(plant.start())
+    clock.at(scenario.dt, PRIORITY_TIMER, period_end)
+    clock.run(until=lambda: plant.done)
+    end = ended[-1] if ended else None
+    return RunSummary(
+        run_id=run_id, steps=plant.k, reason=end.reason if end else "interrupted",
+        detail=end.detail if end else "", messages=count[0], wall_s=time.perf_counter() - wall0,
+    )
