@@ -1,10 +1,10 @@
 """The agent node: one vehicle's controller (SPEC §5).
 
 A step function over explicit inputs: the shell hands in every message with its arrival
-time (`on_message`), and gets back the messages to publish. Arrival of the vehicle's own
-state for step k triggers the step: the controller runs on the plans that are visible
-then, and the node returns the command (to the plant) and the plan (to everyone who
-reads this vehicle).
+time (`on_message`). Arrival of the vehicle's own state for step k makes a step due at
+that instant; the shell calls `step()` once every message arriving at the same instant
+is in, and gets back the command (to the plant) and the plan (to everyone who reads this
+vehicle).
 
 Visibility, the one rule that makes the in-process engine and the lockstep emulator
 agree: at a trigger time T of step k, a plan is usable if it arrived by T, was computed
@@ -64,6 +64,7 @@ class AgentNode:
         self.states: dict[int, _Heard] = {}
         self.seq = 0
         self.last_step = -1
+        self.pending: _Heard | None = None
 
     def subscriptions(self) -> list[str]:
         subs = [topics.state(self.run_id, self.i)]
@@ -72,18 +73,33 @@ class AgentNode:
         subs += [topics.plan(self.run_id, j) for j in self.reads]
         return subs
 
-    def on_message(self, topic: str, msg: object, arrival: float) -> list[tuple[str, object]]:
+    def on_message(self, topic: str, msg: object, arrival: float) -> float | None:
+        """Store a message. Returns the time at which `step()` is due when this is a new
+        measurement of the agent's own vehicle: the shell runs the step once every message
+        arriving at that same instant has been handed in."""
         if isinstance(msg, Plan):
             self.plans[msg.vehicle].append(_Heard(arrival, topic, msg))
-            return []
+            return None
         if isinstance(msg, PlantState):
+            k = msg.header.step
             if msg.vehicle != self.i:
                 prev = self.states.get(msg.vehicle)
-                if prev is None or prev.msg.header.step < msg.header.step:
+                if prev is None or prev.msg.header.step < k:
                     self.states[msg.vehicle] = _Heard(arrival, topic, msg)
-                return []
-            return self._step(topic, msg, arrival)
-        return []
+                return None
+            if k <= self.last_step or k >= self.sc.n_steps:
+                return None  # overtaken by a newer measurement, or the final state
+            if self.pending is None or self.pending.msg.header.step < k:
+                self.pending = _Heard(arrival, topic, msg)
+            return arrival
+        return None
+
+    def step(self) -> list[tuple[str, object]]:
+        """Run the step for the newest pending measurement (nothing if there is none)."""
+        h, self.pending = self.pending, None
+        if h is None or h.msg.header.step <= self.last_step:
+            return []
+        return self._step(h.topic, h.msg, h.arrival)
 
     # -- the step -----------------------------------------------------------------
     def _visible_plan(self, j: int, k: int, T: float) -> _Heard | None:
@@ -111,8 +127,6 @@ class AgentNode:
 
     def _step(self, topic: str, st: PlantState, T: float) -> list[tuple[str, object]]:
         k = st.header.step
-        if k <= self.last_step or k >= self.sc.n_steps:
-            return []  # an older measurement overtaken by a newer one, or the final state
         self.last_step = k
         used = [MsgRef(topic=topic, sender=st.header.sender, seq=st.header.seq)]
         views: dict[int, PlanView] = {}

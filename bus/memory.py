@@ -21,9 +21,11 @@ from .network import PLANT_ID, NetworkModel
 
 Handler = Callable[[str, BaseModel, float], None]
 
-# at one instant: plans are stored before commands, commands before states trigger agents
+# At one instant: deliveries first (plans, commands, states), then the plant's period
+# timer, then the agents' steps, so a step sees every message that arrived by its time.
 _PRIORITY = {"plan": 0, "command": 1, "state": 2}
 PRIORITY_TIMER = 3
+PRIORITY_COMPUTE = 4
 NETWORK = "network"
 
 

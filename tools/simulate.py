@@ -12,7 +12,7 @@ from .. import __version__
 from ..agents.node import AgentNode
 from ..agents.platoon import build_platoon
 from ..bus import topics
-from ..bus.memory import PRIORITY_TIMER, MemoryBus, VirtualClock
+from ..bus.memory import PRIORITY_COMPUTE, PRIORITY_TIMER, MemoryBus, VirtualClock
 from ..bus.messages import Command, Header, RunEnd, RunMeta
 from ..bus.network import NetworkModel
 from ..plant.node import PlantNode
@@ -75,8 +75,13 @@ def simulate(
     for a in agents:
         if agent_hook:
             agent_hook(a)
+        def deliver(tp, m, t, a=a) -> None:
+            due = a.on_message(tp, m, t)
+            if due is not None:
+                clock.at(due, PRIORITY_COMPUTE, lambda: publish_all(a.step()))
+
         for topic in a.subscriptions():
-            bus.subscribe(topic, a.name, lambda tp, m, t, a=a: publish_all(a.on_message(tp, m, t)))
+            bus.subscribe(topic, a.name, deliver)
 
     def on_command(topic: str, msg: Command, arrival: float) -> None:
         plant.on_command(msg, arrival)

@@ -1,0 +1,156 @@
+"""`coopcruise bench solver`: the per-vehicle, per-step bargaining solve, timed on the
+real problem instances of a run, against scipy's SLSQP (the stand-in for the paper's
+fmincon) on the same instances in the same process.
+
+The instances are captured while the scenario is simulated under `bargaining`; then each
+is solved again by a fresh `BargainProgram` per vehicle (structure built once, as in a
+run; the build is not timed) and by SLSQP with analytic gradients from the decentralized
+solution and from zero, keeping the better. `max_objective_gap` is the largest amount
+(in the log objective, i.e. relative in the Nash product) by which SLSQP beat the conic
+solution; negative or ~0 means the conic solve is at least as good.
+"""
+
+from __future__ import annotations
+
+import platform
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import minimize
+
+from ..agents.conic import BargainProgram
+from ..agents.costs import Bounds, LsqCost
+from ..agents.qp import QuadProgram
+from ..scenarios.schema import Scenario
+from .simulate import simulate
+
+
+@dataclass(frozen=True)
+class Instance:
+    key: tuple
+    terms: list[LsqCost]
+    weights: np.ndarray
+    betas: np.ndarray
+    bounds: Bounds
+
+
+def capture_instances(scenario: Scenario) -> list[Instance]:
+    """Simulate under `bargaining` and keep every bargaining problem an agent posed."""
+    sc = scenario.model_copy(update={"controller": scenario.controller.model_copy(update={"kind": "bargaining"})})
+    found: list[Instance] = []
+
+    def hook(agent) -> None:
+        ctrl = agent.controller
+        inner = ctrl._solve_bargain
+
+        def spy(key, terms, weights, betas, bounds, vid=agent.i):
+            found.append(Instance((vid, key), terms, np.asarray(weights), np.asarray(betas), bounds))
+            return inner(key, terms, weights, betas, bounds)
+
+        ctrl._solve_bargain = spy
+
+    simulate(sc, lambda topic, msg: None, agent_hook=hook)
+    return found
+
+
+def nash_objective(terms, weights, betas, z) -> float:
+    k = np.array([t.value(z) for t in terms])
+    return float(weights @ np.log(betas - k)) if np.all(k < betas) else -np.inf
+
+
+def slsqp_solve(inst: Instance, z0: np.ndarray) -> tuple[np.ndarray, float]:
+    """SLSQP on `max sum w log(beta - kappa)` with the bounds as linear constraints; the log
+    is continued below a small slack by its second-order Taylor expansion so an
+    infeasible start has a finite, smooth objective."""
+    terms, w, beta, b = inst.terms, inst.weights, inst.betas, inst.bounds
+    eps = 1e-9 * beta
+
+    def f_and_g(z):
+        val, grad = 0.0, np.zeros_like(z)
+        for t, wk, bk, ek in zip(terms, w, beta, eps):
+            r = t.R @ z + t.d
+            g_k = 2.0 * t.R.T @ r
+            kap = float(r @ r) + t.c
+            if t.lam > 0:
+                a = t.E @ z + t.e
+                kap += t.lam * float(np.abs(a).sum())
+                g_k = g_k + t.lam * t.E.T @ np.sign(a)
+            s = bk - kap
+            if s >= ek:
+                val -= wk * np.log(s)
+                grad += wk * g_k / s
+            else:
+                dv = (s - ek) / ek
+                val -= wk * (np.log(ek) + dv - 0.5 * dv * dv)
+                grad += wk * (1.0 - dv) / ek * g_k
+        return val, grad
+
+    cons = [{"type": "ineq", "fun": lambda z: b.h - b.G @ z, "jac": lambda z: -b.G}]
+    t0 = time.perf_counter()
+    res = minimize(f_and_g, z0, jac=True, method="SLSQP", constraints=cons,
+                   options={"maxiter": 500, "ftol": 1e-12})
+    return res.x, time.perf_counter() - t0
+
+
+def bench_solver(scenario: Scenario, max_instances: int = 2000, slsqp_instances: int = 200, progress=None) -> dict:
+    if progress:
+        progress(f"capturing bargaining instances from {scenario.name} ...")
+    instances = capture_instances(scenario)
+    picked = instances[:: max(1, len(instances) // max_instances)][:max_instances]
+    progress and progress(f"timing {len(picked)} conic solves ...")
+    programs: dict[tuple, BargainProgram] = {}
+    times, results = [], []
+    for inst in picked:
+        prog = programs.get(inst.key)
+        if prog is None:
+            prog = programs[inst.key] = BargainProgram(inst.terms, inst.weights, inst.bounds)
+        t0 = time.perf_counter()
+        res = prog.solve(inst.terms, inst.betas, inst.bounds)
+        times.append(time.perf_counter() - t0)
+        results.append(res)
+    solved = [k for k, r in enumerate(results) if r.found]
+    sub = solved[:: max(1, len(solved) // max(1, slsqp_instances))][:slsqp_instances]
+    progress and progress(f"solving {len(sub)} of them with SLSQP ...")
+    sl_times, gaps = [], []
+    for k in sub:
+        inst, res = picked[k], results[k]
+        dec = QuadProgram([inst.terms[0]], inst.bounds).solve([inst.terms[0]], inst.bounds)
+        starts = [np.zeros(res.z.size)] + ([dec.z] if dec.found else [])
+        best, spent = -np.inf, []
+        for z0 in starts:
+            z, dt_s = slsqp_solve(inst, z0)
+            spent.append(dt_s)
+            best = max(best, nash_objective(inst.terms, inst.weights, inst.betas, z))
+        sl_times.append(spent[-1])  # the warm start from u_dec, as a practitioner would run it
+        gaps.append(best - res.objective)
+    ms = np.array(times) * 1e3
+    sl = np.array(sl_times) * 1e3
+    conic_sub = ms[sub] if sub else ms
+    return {
+        "scenario": scenario.name,
+        "n_vehicles": scenario.n_vehicles,
+        "Np": scenario.controller.Np,
+        "Nu": scenario.controller.Nu,
+        "instances": len(picked),
+        "solved": len(solved),
+        "p50_ms": float(np.percentile(ms, 50)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "mean_ms": float(ms.mean()),
+        "slsqp_instances": len(sub),
+        "slsqp_p50_ms": float(np.percentile(sl, 50)) if sub else None,
+        "slsqp_p99_ms": float(np.percentile(sl, 99)) if sub else None,
+        "speedup": float(np.percentile(sl, 50) / np.percentile(conic_sub, 50)) if sub else None,
+        "max_objective_gap": float(max(gaps)) if gaps else None,
+        "machine": f"{platform.machine()}, {_cores()} cores, Python {platform.python_version()}",
+    }
+
+
+def _cores() -> int:
+    import os
+
+    return os.cpu_count() or 1
+
+
+def format_bench(r: dict) -> str:
+    return "\n".join(f"{k:<18} {v:.4g}" if isinstance(v, float) else f"{k:<18} {v}" for k, v in r.items())

@@ -1,0 +1,196 @@
+"""The `coopcruise` command line. Argument parsing only: each command calls a typed
+function. Bad input (a scenario, a log, an option) is one line on stderr and exit 2."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from ..scenarios.load import ScenarioError, load_scenario, preset_names
+
+EXIT_USAGE = 2
+
+
+class UsageError(ValueError):
+    pass
+
+
+class Progress:
+    """Step / total and the real-time factor on stderr; silent with --quiet."""
+
+    def __init__(self, total_s: float, dt: float, quiet: bool):
+        self.quiet = quiet
+        self.dt = dt
+        self.total_s = total_s
+        self.t0 = time.perf_counter()
+        self.tty = sys.stderr.isatty()
+        self._last = -1
+
+    def __call__(self, k: int, n: int) -> None:
+        if self.quiet:
+            return
+        tenth = (10 * k) // max(n, 1)
+        if not self.tty and tenth == self._last:
+            return
+        self._last = tenth
+        wall = time.perf_counter() - self.t0
+        rtf = (k * self.dt) / wall if wall > 0 else float("inf")
+        line = f"step {k}/{n}  t={k * self.dt:.1f}s  {rtf:.1f}x real time"
+        sys.stderr.write(("\r" + line) if self.tty else line + "\n")
+        if self.tty and k >= n:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def _add_scenario_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", help="preset name or path to a scenario TOML file")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE",
+                   help="override a field, e.g. --set controller.kind=centralized (repeatable)")
+    p.add_argument("--seed", type=int, default=None, help="seed of the network model (default: the scenario's)")
+
+
+def _default_out(scenario, run_id: str) -> Path:
+    return Path("runs") / f"{scenario.name}-{scenario.controller.kind}-{run_id}.mcap"
+
+
+def cmd_simulate(args) -> int:
+    from ..bus.recorder import McapRecorder
+    from .metrics import compute_metrics
+    from .runlog import load_run
+    from .simulate import new_run_id, simulate
+
+    sc = load_scenario(args.scenario, args.overrides, args.seed)
+    run_id = new_run_id()
+    out = Path(args.out) if args.out else _default_out(sc, run_id)
+    progress = Progress(sc.duration_s, sc.dt, args.quiet)
+    with McapRecorder.to_path(out) as rec:
+        summary = simulate(sc, rec.write, run_id=run_id, progress=progress)
+    m = compute_metrics(load_run(out))
+    if args.json:
+        print(json.dumps({"log": str(out), "wall_s": summary.wall_s, **m}, indent=2))
+    else:
+        print(f"{sc.name}: {sc.controller.kind}, {sc.n_vehicles} vehicles, {summary.steps} steps "
+              f"({summary.reason}{': ' + summary.detail if summary.detail else ''}) in {summary.wall_s:.2f} s wall")
+        sync = "synchronized" if m["synchronized"] else "NOT synchronized"
+        agree = m["agreement_time_s"]
+        print(f"  {sync}: final sync error {m['sync_error_final']:.3g} (initial {m['sync_error_initial']:.3g}), "
+              f"agreement at {agree if agree is not None else 'never'} s")
+        if m["bargain_reached"] is not None:
+            print(f"  bargain {'reached' if m['bargain_reached'] else 'NOT reached'}; steps agreed "
+                  f"{m['agreed_steps']}, disagreement {m['disagreement_steps']}, fallback {m['fallback_steps']}")
+        print(f"  solve p50 {m['solve_ms_p50']:.3f} ms, p99 {m['solve_ms_p99']:.3f} ms; "
+              f"min gap {m['min_gap_m']:.2f} m; max speed {m['speed_max']:.2f} m/s" if m["min_gap_m"] is not None
+              else f"  solve p50 {m['solve_ms_p50']:.3f} ms, p99 {m['solve_ms_p99']:.3f} ms")
+        print(f"  log: {out}  ({summary.messages} messages)")
+    return 0
+
+
+def cmd_metrics(args) -> int:
+    from .metrics import compute_metrics, format_metrics
+    from .runlog import load_run
+
+    m = compute_metrics(load_run(args.log))
+    print(json.dumps(m, indent=2) if args.json else format_metrics(m))
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from .plots import plot_compare, plot_run
+    from .runlog import load_run
+
+    runs = [load_run(p) for p in args.logs]
+    if args.compare:
+        written = plot_compare(runs, args.out)
+    else:
+        if len(runs) > 1:
+            raise UsageError("plot: several logs need --compare (or plot them one at a time)")
+        written = plot_run(runs[0], args.out)
+    for p in written:
+        print(p)
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from .bench import bench_solver, format_bench
+
+    if args.what != "solver":
+        raise UsageError(f"bench: unknown benchmark {args.what!r} (available: solver)")
+    sc = load_scenario(args.scenario, args.overrides, None)
+    res = bench_solver(sc, max_instances=args.instances, slsqp_instances=args.slsqp_instances,
+                       progress=None if args.quiet else lambda s: print(s, file=sys.stderr))
+    print(json.dumps(res, indent=2) if args.json else format_bench(res))
+    return 0
+
+
+def cmd_presets(args) -> int:
+    for name in preset_names():
+        print(name)
+    return 0
+
+
+def cmd_scenario(args) -> int:
+    sc = load_scenario(args.scenario, args.overrides, args.seed)
+    print(json.dumps(sc.model_dump(mode="json"), indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="coopcruise", description="Cooperative cruise control by Nash-bargaining MPC")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("simulate", help="run a scenario in one process, in virtual time")
+    _add_scenario_args(p)
+    p.add_argument("--out", help="MCAP log to write (default runs/<scenario>-<controller>-<run id>.mcap)")
+    p.add_argument("--quiet", action="store_true", help="no progress")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(fn=cmd_simulate)
+
+    p = sub.add_parser("metrics", help="figures of merit of a recorded run")
+    p.add_argument("log")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(fn=cmd_metrics)
+
+    p = sub.add_parser("plot", help="the paper's figures of one or several runs, as PNG")
+    p.add_argument("logs", nargs="+")
+    p.add_argument("--out", required=True, help="folder for the PNG files")
+    p.add_argument("--compare", action="store_true", help="several runs side by side")
+    p.set_defaults(fn=cmd_plot)
+
+    p = sub.add_parser("bench", help="benchmarks that print figures")
+    p.add_argument("what", choices=["solver"])
+    p.add_argument("--scenario", default="paper-sim-nonsymmetric")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE")
+    p.add_argument("--instances", type=int, default=2000, help="bargaining instances to time")
+    p.add_argument("--slsqp-instances", type=int, default=200, help="of which also solved by SLSQP")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(fn=cmd_bench)
+
+    p = sub.add_parser("presets", help="list the built-in scenarios")
+    p.set_defaults(fn=cmd_presets)
+
+    p = sub.add_parser("scenario", help="print a scenario fully resolved (after --set)")
+    _add_scenario_args(p)
+    p.set_defaults(fn=cmd_scenario)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .runlog import LogError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return args.fn(args)
+    except (ScenarioError, LogError, UsageError) as exn:
+        print(f"coopcruise: {exn}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("coopcruise: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,127 @@
+"""`coopcruise metrics`: figures of merit computed from a run's log alone (SPEC §4).
+
+Edges are the graph's edges plus the leader's pinning to its reference, so the platoon is
+synchronized only if it also holds the reference. The error on an edge is the Euclidean
+norm `|x_i - x_j|` of the state difference.
+
+* `sync_error_final`: max over edges and over the last 10% of the run.
+* `synchronized`: the run completed and `sync_error_final < 5%` of the initial spread
+  (the largest edge error at t = 0).
+* `agreement_time_s`: the first time from which the largest edge error stays below
+  `controller.agreement_delta` to the end (the paper's Algorithm 1 test), else null.
+* `bargain_reached`: every beta's step-to-step change over the last 10% of the run stays
+  below `controller.bargain_tol` times the largest initial beta (relative to the initial
+  scale: beta itself tends to zero); null for controllers without a disagreement point.
+* `string_stability_gain`: the largest ratio `||e_ij||_2 / ||e_jm||_2` of position errors
+  on consecutive edges `m -> j -> i` (the empirical L2 gain along the string), null when
+  the graph has no two consecutive edges.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..scenarios.reference import reference
+from .runlog import RunData
+
+
+def _edges(run: RunData) -> list[tuple[int, int]]:
+    return [(j, i) for j, i in run.scenario.graph.edges]
+
+
+def edge_errors(run: RunData) -> np.ndarray:
+    """`(T, E+1)` state-error norms: the leader vs its reference, then every edge."""
+    xref = reference(run.scenario, run.t)
+    cols = [np.linalg.norm(run.x[:, 0] - xref, axis=1)]
+    cols += [np.linalg.norm(run.x[:, i] - run.x[:, j], axis=1) for j, i in _edges(run)]
+    return np.stack(cols, axis=1)
+
+
+def _string_gain(run: RunData) -> float | None:
+    edges = _edges(run)
+    xref = reference(run.scenario, run.t)
+    def err(j, i):
+        return run.x[:, j, 0] - run.x[:, i, 0]
+    upstream = {i: j for j, i in edges}
+    gains = []
+    for j, i in edges:
+        if j == 0:
+            prev = xref[:, 0] - run.x[:, 0, 0]
+        elif j in upstream:
+            prev = err(upstream[j], j)
+        else:
+            continue
+        den = float(np.linalg.norm(prev))
+        if den > 0:
+            gains.append(float(np.linalg.norm(err(j, i))) / den)
+    return max(gains) if gains else None
+
+
+def _pct(a: np.ndarray, q: float) -> float | None:
+    a = a[np.isfinite(a)]
+    return float(np.percentile(a, q)) if a.size else None
+
+
+def compute_metrics(run: RunData) -> dict:
+    c = run.scenario.controller
+    T = len(run.t)
+    diverged = run.end is not None and run.end.reason == "diverged"
+    completed = run.end is not None and run.end.reason == "completed"
+    err = edge_errors(run)
+    worst = np.nanmax(err, axis=1)
+    tail = max(1, int(np.ceil(0.1 * T)))
+    spread0 = float(worst[0])
+    final = float(np.nanmax(worst[-tail:]))
+    below = worst < c.agreement_delta
+    agreement = None
+    if completed and below[-1]:
+        k = T - 1
+        while k > 0 and below[k - 1]:
+            k -= 1
+        agreement = float(run.t[k])
+    betas = run.beta
+    bargain = None
+    if np.isfinite(betas).any():
+        b = betas[np.all(np.isfinite(betas), axis=1)]
+        if completed and len(b) > 2:
+            btail = b[-max(2, int(np.ceil(0.1 * len(b)))):]
+            scale = float(np.max(np.abs(b[0])))
+            bargain = bool(np.max(np.abs(np.diff(btail, axis=0))) <= c.bargain_tol * scale)
+        else:
+            bargain = False
+    status = run.status
+    gaps = run.gap[np.isfinite(run.gap)]
+    return {
+        "scenario": run.scenario.name,
+        "controller": run.kind,
+        "n_vehicles": run.scenario.n_vehicles,
+        "duration_s": float(run.t[-1]),
+        "completed": completed,
+        "diverged": diverged,
+        "end_reason": run.end.reason if run.end else "missing",
+        "synchronized": bool(completed and final < 0.05 * spread0),
+        "agreement_time_s": agreement,
+        "sync_error_initial": spread0,
+        "sync_error_final": final,
+        "sync_error_rms": float(np.sqrt(np.nanmean(err**2))),
+        "bargain_reached": bargain,
+        "string_stability_gain": _string_gain(run),
+        "min_gap_m": float(gaps.min()) if gaps.size else None,
+        "speed_max": float(np.nanmax(run.speed)),
+        "deadline_misses": int(run.late),
+        "solve_ms_p50": _pct(run.solve_ms, 50),
+        "solve_ms_p99": _pct(run.solve_ms, 99),
+        "fallback_steps": int((status == "fallback").sum()),
+        "disagreement_steps": int((status == "disagreement").sum()),
+        "agreed_steps": int((status == "agreed").sum()),
+    }
+
+
+def format_metrics(m: dict) -> str:
+    width = max(len(k) for k in m)
+    lines = []
+    for k, v in m.items():
+        if isinstance(v, float):
+            v = f"{v:.6g}"
+        lines.append(f"{k:<{width}}  {v}")
+    return "\n".join(lines)

@@ -1,0 +1,94 @@
+"""A recorded run as arrays: everything metrics and plots need, read from the MCAP log
+alone."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..bus.messages import Plan, PlantState, RunEnd, RunMeta, Tick
+from ..bus.recorder import read_log
+from ..scenarios.load import validate
+from ..scenarios.schema import Scenario
+
+
+class LogError(ValueError):
+    """A log that cannot be read as a coopcruise run; the message is one line."""
+
+
+@dataclass(frozen=True)
+class RunData:
+    path: str
+    meta: RunMeta
+    scenario: Scenario
+    t: np.ndarray  # (T,) state times (s)
+    x: np.ndarray  # (T, N, 2) plant states
+    speed: np.ndarray  # (T, N)
+    gap: np.ndarray  # (T, N), nan for vehicle 0
+    plan_t: np.ndarray  # (K,) step times of the plans
+    u: np.ndarray  # (K, N) commanded inputs (nan where no plan)
+    psi: np.ndarray  # (K, N)
+    beta: np.ndarray  # (K, N), nan for controllers without one
+    status: np.ndarray  # (K, N) of str ('' where no plan)
+    solve_ms: np.ndarray  # (K, N)
+    late: int  # deadline misses (vehicle-periods)
+    end: RunEnd | None
+
+    @property
+    def kind(self) -> str:
+        return self.scenario.controller.kind
+
+    @property
+    def label(self) -> str:
+        return f"{self.scenario.name} / {self.kind}"
+
+
+def load_run(path: str | Path) -> RunData:
+    path = str(path)
+    try:
+        msgs = list(read_log(path))
+    except FileNotFoundError as exn:
+        raise LogError(f"{path}: no such file") from exn
+    except Exception as exn:  # noqa: BLE001 - any unreadable file becomes one line
+        raise LogError(f"{path}: not a readable coopcruise MCAP log ({type(exn).__name__}: {exn})") from exn
+    metas = [m.msg for m in msgs if isinstance(m.msg, RunMeta)]
+    if not metas:
+        raise LogError(f"{path}: run/meta: missing (not a coopcruise run log)")
+    meta = metas[0]
+    scenario = validate(meta.scenario, f"{path}:run/meta.scenario")
+    n, steps = scenario.n_vehicles, scenario.n_steps
+    x = np.full((steps + 1, n, 2), np.nan)
+    speed = np.full((steps + 1, n), np.nan)
+    gap = np.full((steps + 1, n), np.nan)
+    u = np.full((steps, n), np.nan)
+    psi, beta, solve = (np.full((steps, n), np.nan) for _ in range(3))
+    status = np.full((steps, n), "", dtype=object)
+    late, end, last = 0, None, 0
+    for lm in msgs:
+        m = lm.msg
+        if isinstance(m, PlantState):
+            k = m.header.step
+            x[k, m.vehicle] = m.x
+            speed[k, m.vehicle] = m.speed
+            gap[k, m.vehicle] = np.nan if m.gap is None else m.gap
+            last = max(last, k)
+        elif isinstance(m, Plan):
+            k, i = m.header.step, m.vehicle
+            u[k, i] = m.plan_u[0]
+            psi[k, i] = m.psi
+            beta[k, i] = np.nan if m.beta is None else m.beta
+            status[k, i] = m.status
+            solve[k, i] = m.solve_ms
+        elif isinstance(m, Tick):
+            late += len(m.late)
+        elif isinstance(m, RunEnd):
+            end = m
+    T = last + 1
+    return RunData(
+        path=path, meta=meta, scenario=scenario, t=np.arange(T) * scenario.dt, x=x[:T],
+        speed=speed[:T], gap=gap[:T], plan_t=np.arange(min(T, steps)) * scenario.dt,
+        u=u[:T], psi=psi[:T], beta=beta[:T], status=status[:T], solve_ms=solve[:T],
+        late=late, end=end,
+    )
