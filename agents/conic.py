@@ -7,7 +7,8 @@ Epigraph form over `x = [z, s, t, l]`:
 
     max sum_k lam_k s_k
     (s_k, 1, t_k) in K_exp                       i.e. s_k <= log t_k
-    |R_k z + d_k|^2 <= beta_k - c_k - t_k - mu_k sum l_k    (as a second-order cone)
+    |R_k z + d_k|^2 <= beta_k - c_k - t_k - mu_k sum l_k    (as a second-order cone,
+                                                             R_k reduced to its thin QR)
     -l_k <= E_k z + e_k <= l_k,  G z <= h
 
 The quadratic constraint `|a|^2 <= q` is the cone `|((q-1)/2, a)| <= (q+1)/2`.
@@ -22,7 +23,6 @@ terms; each step rescales the values in place and replaces the right-hand side.
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import clarabel
@@ -44,7 +44,7 @@ class BargainResult:
     status: str
     z: np.ndarray | None
     objective: float
-    solve_s: float
+    solve_s: float  # the solver's own time (Clarabel's report), no Python overhead
     iterations: int
     detail: str = ""
 
@@ -67,6 +67,9 @@ class BargainProgram:
         self.weights = np.asarray(weights, dtype=float)
         self._G = bounds.G
         self._l_sizes = [t.E.shape[0] if t.lam > 0 else 0 for t in terms]
+        # |R z + d|^2 = |T z + Q'd|^2 + |d - Q Q'd|^2 with R = Q T (thin QR): the cone of a
+        # term needs rank(R) + 2 rows, not one per predicted state (62 -> 7 at Np = 20)
+        self._qr = [np.linalg.qr(t.R, mode="reduced") if t.R.shape[0] > t.R.shape[1] else None for t in terms]
         self._build(terms)
         self._solver: clarabel.DefaultSolver | None = None
 
@@ -116,11 +119,12 @@ class BargainProgram:
             add(blk)
             cones.append(clarabel.ExponentialConeT())
         for k, t in enumerate(terms):
-            m = t.R.shape[0]
+            Rk = t.R if self._qr[k] is None else self._qr[k][1]
+            m = Rk.shape[0]
             blk = np.zeros((2 + m, nx))
             kind = np.zeros((2 + m, nx), dtype=int)
             blk[0:2, self._t(k)] = 0.5
-            blk[2:, :n] = -t.R
+            blk[2:, :n] = -Rk
             kind[2:, :n] = 1
             if self._l_sizes[k]:
                 blk[0:2, self._l(k)] = 0.5 * t.lam
@@ -160,11 +164,16 @@ class BargainProgram:
             b[row + 1] = 1.0
             row += 3
         for k, t in enumerate(terms):
-            slack = (betas[k] - t.c) / S[k]
+            d, c = t.d, t.c
+            if self._qr[k] is not None:
+                Q = self._qr[k][0]
+                d = Q.T @ t.d
+                c = t.c + float(np.sum((t.d - Q @ d) ** 2))  # the part of d no z can reach
+            slack = (betas[k] - c) / S[k]
             b[row] = (slack + 1.0) / 2.0
             b[row + 1] = (slack - 1.0) / 2.0
-            b[row + 2 : row + 2 + t.R.shape[0]] = t.d / np.sqrt(S[k])
-            row += 2 + t.R.shape[0]
+            b[row + 2 : row + 2 + d.size] = d / np.sqrt(S[k])
+            row += 2 + d.size
         return b
 
     def solve(self, terms: list[LsqCost], betas: np.ndarray, bounds: Bounds) -> BargainResult:
@@ -173,7 +182,6 @@ class BargainProgram:
         sigma = float(np.sqrt(np.max(S)))
         b = self._rhs(terms, betas, bounds, sigma, S)
         values = self._values(sigma, S)
-        t0 = time.perf_counter()
         try:
             if self._solver is None:
                 A = self._A_pattern.copy()
@@ -190,8 +198,8 @@ class BargainProgram:
             raise
         except BaseException as exn:  # a Rust panic surfaces as BaseException
             self._solver = None
-            return BargainResult("failed", None, float("nan"), time.perf_counter() - t0, 0, repr(exn))
-        elapsed = time.perf_counter() - t0
+            return BargainResult("failed", None, float("nan"), 0.0, 0, repr(exn))
+        elapsed = float(sol.solve_time)
         status = sol.status
         if status in _INFEASIBLE:
             return BargainResult("infeasible", None, float("nan"), elapsed, sol.iterations, str(status))

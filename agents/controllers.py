@@ -5,7 +5,8 @@ the latest plans of the vehicles it reads, already shifted to this step, the sta
 estimates of every vehicle for the centralized kinds, the leader's reference) and the
 `Memory` it returned last time, and returns a `Decision`: the input to apply, the plan
 (inputs and states over the horizon), its disagreement point after the update, its
-realised cost psi_i, a status and the solve time. The decision is what goes on the bus.
+realised cost psi_i and a status. With the solve time the node measures around it, the
+decision is what goes on the bus.
 
 Choices the paper leaves open, made here and in docs/design.md:
 * Before a vehicle's first plan arrives, others assume its initial state held
@@ -22,7 +23,6 @@ Choices the paper leaves open, made here and in docs/design.md:
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field, replace
 from typing import Mapping
 
@@ -150,9 +150,8 @@ class BaseController:
         return prog.solve(terms, betas, bounds)
 
     def decentralized(self, inp: StepInputs):
-        """`min psi_i(u_i)` given the neighbours' plans: (free moves or None, solve s)."""
-        res = self._solve_qp(("dec",), [self.own(inp)], self.bounds(self.i, inp.x))
-        return res.z, res.solve_s
+        """`min psi_i(u_i)` given the neighbours' plans: the free moves, or None."""
+        return self._solve_qp(("dec",), [self.own(inp)], self.bounds(self.i, inp.x)).z
 
     def _fallback(self, inp: StepInputs, memory: Memory) -> tuple[np.ndarray, np.ndarray]:
         """The previous plan shifted to now, or no input at all if there is none."""
@@ -163,7 +162,7 @@ class BaseController:
         X = (self.pred.Phi @ inp.x + self.pred.G @ U).reshape(-1, 2)
         return U, X
 
-    def _finish(self, inp, memory, U, X, status, solve_s, beta=None, betas=None, psi=None):
+    def _finish(self, inp, memory, U, X, status, beta=None, betas=None, psi=None):
         if psi is None:
             psi = psi_value(
                 X, U, self._neighbours(self.i, inp.plans), self.platoon.pinned[self.i],
@@ -172,7 +171,7 @@ class BaseController:
         mem = replace(memory, plan_u=U, plan_x=X, plan_step=inp.step, beta=beta, betas=betas)
         return Decision(
             u=float(U[0]), plan_u=U, plan_x=X, beta=beta, psi=float(psi), status=status,
-            solve_ms=1e3 * solve_s, memory=mem,
+            solve_ms=0.0, memory=mem,
         )
 
     def _from_moves(self, x: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -192,12 +191,12 @@ class Decentralized(BaseController):
     kind = "decentralized"
 
     def decide(self, inp: StepInputs, memory: Memory) -> Decision:
-        z, solve_s = self.decentralized(inp)
+        z = self.decentralized(inp)
         if z is None:
             U, X = self._fallback(inp, memory)
-            return self._finish(inp, memory, U, X, "fallback", solve_s)
+            return self._finish(inp, memory, U, X, "fallback")
         U, X = self._from_moves(inp.x, z)
-        return self._finish(inp, memory, U, X, "baseline", solve_s)
+        return self._finish(inp, memory, U, X, "baseline")
 
 
 class Bargaining(BaseController):
@@ -218,10 +217,9 @@ class Bargaining(BaseController):
         pl, c = self.platoon, self.cfg
         own = self.own(inp)
         bounds = self.bounds(self.i, inp.x)
-        spent = 0.0
         z_dec = None
         if memory.beta is None:
-            z_dec, spent = self.decentralized(inp)
+            z_dec = self.decentralized(inp)
             psi_dec = own.value(z_dec) if z_dec is not None else own.value(np.zeros(self.pred.Nu))
             beta = c.beta0[self.i] if c.beta0 else initial_beta(psi_dec, c.rho, c.eps_abs)
             memory = replace(memory, beta=beta, cost_scale=max(psi_dec, c.eps_abs))
@@ -236,13 +234,11 @@ class Bargaining(BaseController):
             key.append(r)
         betas_arr = np.array(betas)
         res = self._solve_bargain(tuple(key), terms, np.ones(len(terms)), betas_arr, bounds)
-        spent += res.solve_s
         if res.found:
             status, z = "agreed", res.z
         elif res.status == "infeasible":
             if z_dec is None:
-                z_dec, s = self.decentralized(inp)
-                spent += s
+                z_dec = self.decentralized(inp)
             if z_dec is None:
                 status, z = "fallback", None
             else:
@@ -257,7 +253,7 @@ class Bargaining(BaseController):
         else:
             U, X = self._from_moves(inp.x, z)
             psi = own.value(z)
-        d = self._finish(inp, memory, U, X, status, spent, psi=psi)
+        d = self._finish(inp, memory, U, X, status, psi=psi)
         beta = self._update(memory.beta, d.psi)
         return replace(d, beta=beta, memory=replace(d.memory, beta=beta))
 
@@ -287,9 +283,9 @@ class Centralized(BaseController):
         res = self._solve_qp(("central",), terms, bounds)
         if not res.found:
             U, X = self._fallback(inp, memory)
-            return self._finish(inp, memory, U, X, "fallback", res.solve_s)
+            return self._finish(inp, memory, U, X, "fallback")
         U, X = self._from_moves(inp.x, self._own_moves(res.z))
-        return self._finish(inp, memory, U, X, "baseline", res.solve_s, psi=terms[self.i].value(res.z))
+        return self._finish(inp, memory, U, X, "baseline", psi=terms[self.i].value(res.z))
 
 
 class CentralizedBargaining(Centralized):
@@ -298,26 +294,25 @@ class CentralizedBargaining(Centralized):
 
     kind = "centralized-bargaining"
 
-    def _decentralized_all(self, inp: StepInputs) -> tuple[np.ndarray | None, float]:
+    def _decentralized_all(self, inp: StepInputs) -> np.ndarray | None:
         """Each vehicle's decentralized solution, stacked (the disagreement fallback)."""
-        pl, spent, parts = self.platoon, 0.0, []
+        pl, parts = self.platoon, []
         for j in range(pl.n):
             xj = inp.x if j == self.i else np.asarray(inp.states[j])
             neigh = [(w, inp.plans[m].X) for m, w in pl.in_edges[j]]
             cost = own_cost(pl.predictors[j], xj, neigh, pl.pinned[j], inp.Xref, pl.weights)
             res = self._solve_qp(("dec", j), [cost], self.bounds(j, xj))
-            spent += res.solve_s
             if res.z is None:
-                return None, spent
+                return None
             parts.append(res.z)
-        return np.concatenate(parts), spent
+        return np.concatenate(parts)
 
     def decide(self, inp: StepInputs, memory: Memory) -> Decision:
         c, pl = self.cfg, self.platoon
         terms, bounds, _ = self._central_terms(inp)
-        spent, z_dec = 0.0, None
+        z_dec = None
         if memory.betas is None:
-            z_dec, spent = self._decentralized_all(inp)
+            z_dec = self._decentralized_all(inp)
             zz = z_dec if z_dec is not None else np.zeros(pl.n * self.pred.Nu)
             psis = [t.value(zz) for t in terms]
             betas0 = c.beta0 or tuple(initial_beta(p, c.rho, c.eps_abs) for p in psis)
@@ -325,13 +320,11 @@ class CentralizedBargaining(Centralized):
         lam = np.array(c.bargain_weights) if c.bargain_weights else np.full(pl.n, 1.0 / pl.n)
         betas = np.array(memory.betas)
         res = self._solve_bargain(("central",), terms, lam, betas, bounds)
-        spent += res.solve_s
         if res.found:
             status, z = "agreed", res.z
         elif res.status == "infeasible":
             if z_dec is None:
-                z_dec, s = self._decentralized_all(inp)
-                spent += s
+                z_dec = self._decentralized_all(inp)
             if z_dec is None:
                 status, z = "fallback", None
             else:
@@ -342,13 +335,13 @@ class CentralizedBargaining(Centralized):
             status, z = "fallback", None
         if z is None:
             U, X = self._fallback(inp, memory)
-            d = self._finish(inp, memory, U, X, status, spent)
+            d = self._finish(inp, memory, U, X, status)
             new = list(betas)
             new[self.i] = self._update(betas[self.i], d.psi)
         else:
             U, X = self._from_moves(inp.x, self._own_moves(z))
             psis = [t.value(z) for t in terms]
-            d = self._finish(inp, memory, U, X, status, spent, psi=psis[self.i])
+            d = self._finish(inp, memory, U, X, status, psi=psis[self.i])
             new = [self._update(b, p) for b, p in zip(betas, psis)]
         beta = new[self.i]
         return replace(d, beta=beta, memory=replace(d.memory, beta=beta, betas=tuple(new)))
@@ -371,7 +364,6 @@ class LinearConsensus(BaseController):
         self.model = model
 
     def decide(self, inp: StepInputs, memory: Memory) -> Decision:
-        t0 = time.perf_counter()
         c, pl = self.cfg, self.platoon
         x = inp.x
         nu = 0.0
@@ -385,7 +377,7 @@ class LinearConsensus(BaseController):
         u = float(np.clip(u, -pl.u_max, pl.u_max))
         U = np.full(self.pred.Np, u)
         X = (self.pred.Phi @ x + self.pred.G @ U).reshape(-1, 2)
-        return self._finish(inp, memory, U, X, "baseline", time.perf_counter() - t0)
+        return self._finish(inp, memory, U, X, "baseline")
 
 
 def make_controller(kind: str, platoon: Platoon, i: int, config: ControllerConfig, model=None):

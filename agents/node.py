@@ -15,7 +15,8 @@ earlier sampling window than T (so a lockstep barrier per window has delivered i
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import Callable
 
 import numpy as np
 
@@ -47,7 +48,16 @@ class _Heard:
 
 
 class AgentNode:
-    def __init__(self, scenario: Scenario, i: int, run_id: str, platoon: Platoon | None = None):
+    def __init__(
+        self,
+        scenario: Scenario,
+        i: int,
+        run_id: str,
+        platoon: Platoon | None = None,
+        stopwatch: Callable[[], float] | None = None,
+    ):
+        """`stopwatch` (monotonic seconds) times each decision for `solve_ms`; without one
+        the solve time is reported as 0."""
         self.sc = scenario
         self.i = i
         self.run_id = run_id
@@ -65,6 +75,7 @@ class AgentNode:
         self.seq = 0
         self.last_step = -1
         self.pending: _Heard | None = None
+        self.stopwatch = stopwatch
 
     def subscriptions(self) -> list[str]:
         subs = [topics.state(self.run_id, self.i)]
@@ -155,7 +166,10 @@ class AgentNode:
             step=k, x=x, plans=views, Xref=horizon_reference(self.sc, k, Np),
             xref_now=reference(self.sc, k * self.sc.dt), states=states,
         )
+        t0 = self.stopwatch() if self.stopwatch else 0.0
         d = self.controller.decide(inputs, mem)
+        if self.stopwatch:
+            d = replace(d, solve_ms=1e3 * (self.stopwatch() - t0))
         self.memory = d.memory
         header = Header(run_id=self.run_id, sender=self.name, seq=self.seq, step=k, t=T)
         self.seq += 1

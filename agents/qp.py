@@ -8,7 +8,6 @@ with the L1 terms in epigraph form (slacks `l`, `-l <= E z + e <= l`). The Hessi
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,7 +24,6 @@ class QPResult:
     found: bool
     z: np.ndarray | None
     objective: float
-    solve_s: float
     detail: str = ""
 
 
@@ -64,16 +62,14 @@ class QuadProgram:
                 h_parts += [-t.e, t.e]
                 off += p
         h = np.concatenate(h_parts)
-        t0 = time.perf_counter()
         try:
             problem = qpsolvers.Problem(self._P, q, self._Gfull, h)
             sol = qpsolvers.solve_problem(problem, solver=self.solver)
         except (KeyboardInterrupt, SystemExit):
             raise
         except BaseException as exn:  # backend errors and panics become a result
-            return QPResult(False, None, float("nan"), time.perf_counter() - t0, repr(exn))
-        elapsed = time.perf_counter() - t0
+            return QPResult(False, None, float("nan"), repr(exn))
         if not sol.found or sol.x is None:
-            return QPResult(False, None, float("nan"), elapsed, "not found")
+            return QPResult(False, None, float("nan"), "not found")
         z = np.asarray(sol.x[: self.n])
-        return QPResult(True, z, float(sum(t.value(z) for t in terms)), elapsed)
+        return QPResult(True, z, float(sum(t.value(z) for t in terms)))

@@ -4,6 +4,7 @@ validate once. Errors become one `ScenarioError` line naming the file and the fi
 from __future__ import annotations
 
 import json
+import re
 import tomllib
 from importlib import resources
 from pathlib import Path
@@ -98,9 +99,15 @@ def validate(data: dict[str, Any], source: str) -> Scenario:
         return Scenario.model_validate(data)
     except ValidationError as exn:
         err = exn.errors()[0]
-        field = ".".join(str(p) for p in err["loc"]) or "(scenario)"
+        loc = [str(p) for p in err["loc"]]
         msg = err["msg"].removeprefix("Value error, ")
         if err["type"] == "extra_forbidden":
             msg = "unknown field"
+        # a model-level check says which of its fields it means: "edges: why"
+        head, sep, rest = msg.partition(": ")
+        if sep and re.fullmatch(r"[A-Za-z_][\w.]*", head):
+            loc.append(head)
+            msg = rest
+        field = ".".join(loc) or "(scenario)"
         more = f" (and {exn.error_count() - 1} more)" if exn.error_count() > 1 else ""
         raise ScenarioError(f"{source}: {field}: {msg}{more}") from exn

@@ -4,21 +4,28 @@ fmincon) on the same instances in the same process.
 
 The instances are captured while the scenario is simulated under `bargaining`; then each
 is solved again by a fresh `BargainProgram` per vehicle (structure built once, as in a
-run; the build is not timed) and by SLSQP with analytic gradients from the decentralized
-solution and from zero, keeping the better. `max_objective_gap` is the largest amount
-(in the log objective, i.e. relative in the Nash product) by which SLSQP beat the conic
-solution; negative or ~0 means the conic solve is at least as good.
+run; the build is not timed). SLSQP runs twice on a subset:
+
+* `slsqp_*`: as fmincon is used in the paper's setting, objective only (finite-difference
+  gradients), started from zero inputs. `speedup` is against this.
+* `slsqp_grad_*`: the strongest SLSQP we could set up, analytic gradients and a warm start
+  from the decentralized solution (whose QP is not counted). `speedup_vs_grad` is
+  against this.
+
+`max_objective_gap` is the largest amount (in the log objective, i.e. relative in the
+Nash product) by which either SLSQP run beat the conic solution; <= 0 means the conic
+solve is at least as good everywhere.
 """
 
 from __future__ import annotations
 
 import platform
-import time
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import minimize
 
+from ..bus.clock import stopwatch
 from ..agents.conic import BargainProgram
 from ..agents.costs import Bounds, LsqCost
 from ..agents.qp import QuadProgram
@@ -59,7 +66,7 @@ def nash_objective(terms, weights, betas, z) -> float:
     return float(weights @ np.log(betas - k)) if np.all(k < betas) else -np.inf
 
 
-def slsqp_solve(inst: Instance, z0: np.ndarray) -> tuple[np.ndarray, float]:
+def slsqp_solve(inst: Instance, z0: np.ndarray, gradients: bool = True) -> tuple[np.ndarray, float]:
     """SLSQP on `max sum w log(beta - kappa)` with the bounds as linear constraints; the log
     is continued below a small slack by its second-order Taylor expansion so an
     infeasible start has a finite, smooth objective."""
@@ -86,11 +93,15 @@ def slsqp_solve(inst: Instance, z0: np.ndarray) -> tuple[np.ndarray, float]:
                 grad += wk * (1.0 - dv) / ek * g_k
         return val, grad
 
-    cons = [{"type": "ineq", "fun": lambda z: b.h - b.G @ z, "jac": lambda z: -b.G}]
-    t0 = time.perf_counter()
-    res = minimize(f_and_g, z0, jac=True, method="SLSQP", constraints=cons,
-                   options={"maxiter": 500, "ftol": 1e-12})
-    return res.x, time.perf_counter() - t0
+    if gradients:
+        fun, jac = f_and_g, True
+        cons = [{"type": "ineq", "fun": lambda z: b.h - b.G @ z, "jac": lambda z: -b.G}]
+    else:
+        fun, jac = (lambda z: f_and_g(z)[0]), None
+        cons = [{"type": "ineq", "fun": lambda z: b.h - b.G @ z}]
+    t0 = stopwatch()
+    res = minimize(fun, z0, jac=jac, method="SLSQP", constraints=cons, options={"maxiter": 500, "ftol": 1e-12})
+    return res.x, stopwatch() - t0
 
 
 def bench_solver(scenario: Scenario, max_instances: int = 2000, slsqp_instances: int = 200, progress=None) -> dict:
@@ -105,28 +116,30 @@ def bench_solver(scenario: Scenario, max_instances: int = 2000, slsqp_instances:
         prog = programs.get(inst.key)
         if prog is None:
             prog = programs[inst.key] = BargainProgram(inst.terms, inst.weights, inst.bounds)
-        t0 = time.perf_counter()
+        t0 = stopwatch()
         res = prog.solve(inst.terms, inst.betas, inst.bounds)
-        times.append(time.perf_counter() - t0)
+        times.append(stopwatch() - t0)
         results.append(res)
     solved = [k for k, r in enumerate(results) if r.found]
     sub = solved[:: max(1, len(solved) // max(1, slsqp_instances))][:slsqp_instances]
     progress and progress(f"solving {len(sub)} of them with SLSQP ...")
-    sl_times, gaps = [], []
+    sl_times, gr_times, gaps = [], [], []
     for k in sub:
         inst, res = picked[k], results[k]
+        z_cold, t_cold = slsqp_solve(inst, np.zeros(res.z.size), gradients=False)
+        sl_times.append(t_cold)
+        best = nash_objective(inst.terms, inst.weights, inst.betas, z_cold)
         dec = QuadProgram([inst.terms[0]], inst.bounds).solve([inst.terms[0]], inst.bounds)
-        starts = [np.zeros(res.z.size)] + ([dec.z] if dec.found else [])
-        best, spent = -np.inf, []
-        for z0 in starts:
-            z, dt_s = slsqp_solve(inst, z0)
-            spent.append(dt_s)
-            best = max(best, nash_objective(inst.terms, inst.weights, inst.betas, z))
-        sl_times.append(spent[-1])  # the warm start from u_dec, as a practitioner would run it
+        if dec.found:
+            z_warm, t_warm = slsqp_solve(inst, dec.z, gradients=True)
+            gr_times.append(t_warm)
+            best = max(best, nash_objective(inst.terms, inst.weights, inst.betas, z_warm))
         gaps.append(best - res.objective)
     ms = np.array(times) * 1e3
     sl = np.array(sl_times) * 1e3
+    gr = np.array(gr_times) * 1e3
     conic_sub = ms[sub] if sub else ms
+    p50 = lambda a: float(np.percentile(a, 50)) if a.size else None  # noqa: E731
     return {
         "scenario": scenario.name,
         "n_vehicles": scenario.n_vehicles,
@@ -138,9 +151,11 @@ def bench_solver(scenario: Scenario, max_instances: int = 2000, slsqp_instances:
         "p99_ms": float(np.percentile(ms, 99)),
         "mean_ms": float(ms.mean()),
         "slsqp_instances": len(sub),
-        "slsqp_p50_ms": float(np.percentile(sl, 50)) if sub else None,
-        "slsqp_p99_ms": float(np.percentile(sl, 99)) if sub else None,
-        "speedup": float(np.percentile(sl, 50) / np.percentile(conic_sub, 50)) if sub else None,
+        "slsqp_p50_ms": p50(sl),
+        "slsqp_p99_ms": float(np.percentile(sl, 99)) if sl.size else None,
+        "speedup": p50(sl) / p50(conic_sub) if sl.size else None,
+        "slsqp_grad_p50_ms": p50(gr),
+        "speedup_vs_grad": p50(gr) / p50(conic_sub) if gr.size else None,
         "max_objective_gap": float(max(gaps)) if gaps else None,
         "machine": f"{platform.machine()}, {_cores()} cores, Python {platform.python_version()}",
     }

@@ -6,9 +6,9 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
+from ..bus.clock import stopwatch
 from ..scenarios.load import ScenarioError, load_scenario, preset_names
 
 EXIT_USAGE = 2
@@ -25,7 +25,7 @@ class Progress:
         self.quiet = quiet
         self.dt = dt
         self.total_s = total_s
-        self.t0 = time.perf_counter()
+        self.t0 = stopwatch()
         self.tty = sys.stderr.isatty()
         self._last = -1
 
@@ -36,7 +36,7 @@ class Progress:
         if not self.tty and tenth == self._last:
             return
         self._last = tenth
-        wall = time.perf_counter() - self.t0
+        wall = stopwatch() - self.t0
         rtf = (k * self.dt) / wall if wall > 0 else float("inf")
         line = f"step {k}/{n}  t={k * self.dt:.1f}s  {rtf:.1f}x real time"
         sys.stderr.write(("\r" + line) if self.tty else line + "\n")
@@ -77,7 +77,7 @@ def cmd_simulate(args) -> int:
         sync = "synchronized" if m["synchronized"] else "NOT synchronized"
         agree = m["agreement_time_s"]
         print(f"  {sync}: final sync error {m['sync_error_final']:.3g} (initial {m['sync_error_initial']:.3g}), "
-              f"agreement at {agree if agree is not None else 'never'} s")
+              f"agreement {f'at {agree:.1f} s' if agree is not None else 'never reached'}")
         if m["bargain_reached"] is not None:
             print(f"  bargain {'reached' if m['bargain_reached'] else 'NOT reached'}; steps agreed "
                   f"{m['agreed_steps']}, disagreement {m['disagreement_steps']}, fallback {m['fallback_steps']}")
@@ -118,7 +118,8 @@ def cmd_bench(args) -> int:
 
     if args.what != "solver":
         raise UsageError(f"bench: unknown benchmark {args.what!r} (available: solver)")
-    sc = load_scenario(args.scenario, args.overrides, None)
+    # the issue's figure is for Np = 20; a --set of its own still wins
+    sc = load_scenario(args.scenario, ["controller.Np=20", *args.overrides], None)
     res = bench_solver(sc, max_instances=args.instances, slsqp_instances=args.slsqp_instances,
                        progress=None if args.quiet else lambda s: print(s, file=sys.stderr))
     print(json.dumps(res, indent=2) if args.json else format_bench(res))

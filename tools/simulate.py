@@ -3,7 +3,6 @@ in-memory bus, in virtual time (SPEC §5). Fast and deterministic."""
 
 from __future__ import annotations
 
-import time
 import uuid
 from dataclasses import dataclass
 from typing import Callable
@@ -12,6 +11,7 @@ from .. import __version__
 from ..agents.node import AgentNode
 from ..agents.platoon import build_platoon
 from ..bus import topics
+from ..bus.clock import stopwatch
 from ..bus.memory import PRIORITY_COMPUTE, PRIORITY_TIMER, MemoryBus, VirtualClock
 from ..bus.messages import Command, Header, RunEnd, RunMeta
 from ..bus.network import NetworkModel
@@ -50,7 +50,7 @@ def simulate(
 ) -> RunSummary:
     """Run a scenario to its end (or divergence); every message goes to `record`."""
     run_id = run_id or new_run_id()
-    wall0 = time.perf_counter()
+    wall0 = stopwatch()
     clock = VirtualClock()
     count = [0]
 
@@ -61,7 +61,7 @@ def simulate(
     bus = MemoryBus(run_id, clock, NetworkModel(scenario.network, scenario.seed), rec)
     platoon = build_platoon(scenario)
     plant = PlantNode(scenario, run_id)
-    agents = [AgentNode(scenario, i, run_id, platoon) for i in range(scenario.n_vehicles)]
+    agents = [AgentNode(scenario, i, run_id, platoon, stopwatch) for i in range(scenario.n_vehicles)]
     names = ["plant"] + [a.name for a in agents]
     rec(topics.meta(run_id), run_meta(scenario, run_id, "simulate", "virtual", names))
     ended: list[RunEnd] = []
@@ -104,5 +104,5 @@ def simulate(
     end = ended[-1] if ended else None
     return RunSummary(
         run_id=run_id, steps=plant.k, reason=end.reason if end else "interrupted",
-        detail=end.detail if end else "", messages=count[0], wall_s=time.perf_counter() - wall0,
+        detail=end.detail if end else "", messages=count[0], wall_s=stopwatch() - wall0,
     )

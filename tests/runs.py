@@ -1,0 +1,30 @@
+"""Whole runs shared by several tests: each (scenario, overrides) is simulated once per
+session into a real MCAP file and read back through the log reader."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+import tempfile
+
+from coopcruise.bus.recorder import McapRecorder
+from coopcruise.scenarios.load import load_scenario
+from coopcruise.tools.metrics import compute_metrics
+from coopcruise.tools.runlog import load_run
+from coopcruise.tools.simulate import simulate
+
+_DIR = Path(tempfile.mkdtemp(prefix="coopcruise-test-runs-"))
+
+
+@lru_cache(maxsize=None)
+def run_log(preset: str, *overrides: str) -> Path:
+    sc = load_scenario(preset, list(overrides))
+    path = _DIR / f"{preset}-{abs(hash(overrides))}.mcap"
+    with McapRecorder.to_path(path) as rec:
+        simulate(sc, rec.write)
+    return path
+
+
+@lru_cache(maxsize=None)
+def run_metrics(preset: str, *overrides: str) -> dict:
+    return compute_metrics(load_run(run_log(preset, *overrides)))

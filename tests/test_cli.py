@@ -1,0 +1,52 @@
+"""End-to-end runs of the command line, as a user runs it."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+def cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "coopcruise.tools.cli", *args], capture_output=True, text=True, cwd=cwd)
+
+
+def test_simulate_metrics_plot(tmp_path):
+    log = tmp_path / "run.mcap"
+    r = cli("simulate", "paper-emu-nonsymmetric", "--set", "duration_s=3", "--out", str(log), "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "paper-emu-nonsymmetric: bargaining, 4 vehicles, 30 steps (completed)" in r.stdout
+    r = cli("metrics", str(log), "--json")
+    m = json.loads(r.stdout)
+    need = {"synchronized", "agreement_time_s", "sync_error_final", "sync_error_rms", "bargain_reached",
+            "string_stability_gain", "min_gap_m", "speed_max", "deadline_misses", "solve_ms_p50",
+            "solve_ms_p99", "fallback_steps", "disagreement_steps"}
+    assert need <= set(m) and m["deadline_misses"] == 0 and m["duration_s"] == pytest.approx(3.0)
+    r = cli("plot", str(log), "--out", str(tmp_path / "png"))
+    assert r.returncode == 0, r.stderr
+    for name in ("sync", "cost", "control", "disagreement"):
+        assert (tmp_path / "png" / f"{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_default_log_path_and_compare(tmp_path):
+    logs = []
+    for kind in ("bargaining", "centralized", "decentralized"):
+        r = cli("simulate", "paper-emu-symmetric", "--set", "duration_s=2", "--set", f"controller.kind={kind}", "--quiet",
+                cwd=tmp_path)
+        assert r.returncode == 0, r.stderr
+        logs += sorted((tmp_path / "runs").glob(f"paper-emu-symmetric-{kind}-*.mcap"))
+    assert len(logs) == 3
+    r = cli("plot", *map(str, logs), "--compare", "--out", str(tmp_path / "cmp"))
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "cmp" / "compare.png").stat().st_size > 10_000
+    r = cli("plot", *map(str, logs), "--out", str(tmp_path / "x"))
+    assert r.returncode == 2 and "--compare" in r.stderr
+
+
+def test_bench_solver_on_real_instances():
+    r = cli("bench", "solver", "--set", "duration_s=1.5", "--instances", "60", "--slsqp-instances", "10", "--json", "--quiet")
+    assert r.returncode == 0, r.stderr
+    b = json.loads(r.stdout)
+    assert {"p50_ms", "p99_ms", "slsqp_p50_ms", "speedup", "max_objective_gap"} <= set(b)
+    assert b["n_vehicles"] == 7 and b["Np"] == 20 and b["slsqp_instances"] == 10
+    assert b["max_objective_gap"] <= 1e-6  # SLSQP never finds a better bargain

@@ -1,0 +1,55 @@
+"""The network model (seeded, order-independent, shaped as configured) and the
+disagreement-point update (SPEC §4, §5)."""
+
+import numpy as np
+from hypothesis import given
+from hypothesis import strategies as st
+
+from coopcruise.agents.disagreement import update_beta
+from coopcruise.bus.network import NetworkModel
+from coopcruise.scenarios.schema import Link, Network
+
+
+def test_delivery_is_a_function_of_the_message_not_of_call_order():
+    net = NetworkModel(Network(v2v=Link(delay_ms=20, jitter_ms=10, loss=0.2)), seed=7)
+    keys = [(s, r, 1, q) for s in range(3) for r in range(3) for q in range(30)]
+    first = {k: net.deliver("v2v", *k) for k in keys}
+    again = {k: net.deliver("v2v", *k) for k in reversed(keys)}
+    assert first == again
+    other = NetworkModel(net.network, seed=8)
+    assert any(other.deliver("v2v", *k) != first[k] for k in keys)
+
+
+def test_uniform_jitter_stays_in_its_band_and_loss_rate_is_met():
+    net = NetworkModel(Network(sensor=Link(delay_ms=30, jitter_ms=5, loss=0.1)), seed=1)
+    fates = [net.deliver("sensor", 10_000, 2, 3, q) for q in range(4000)]
+    kept = [f.delay_s for f in fates if not f.dropped]
+    assert 0.08 < 1 - len(kept) / len(fates) < 0.12
+    assert min(kept) >= 0.025 - 1e-12 and max(kept) <= 0.035 + 1e-12
+    assert abs(np.mean(kept) - 0.030) < 5e-4
+
+
+def test_pareto_tail_is_heavier_than_normal():
+    p = NetworkModel(Network(v2v=Link(delay_ms=10, jitter_ms=5, distribution="pareto")), seed=2)
+    n = NetworkModel(Network(v2v=Link(delay_ms=10, jitter_ms=5, distribution="normal")), seed=2)
+    dp = np.array([p.deliver("v2v", 0, 1, 0, q).delay_s for q in range(5000)])
+    dn = np.array([n.deliver("v2v", 0, 1, 0, q).delay_s for q in range(5000)])
+    assert dp.min() >= 0.010 - 1e-12  # the heavy tail only adds to the base delay
+    assert np.percentile(dp, 99.9) - 0.010 > np.percentile(dn, 99.9) - 0.010
+
+
+def test_ideal_link_delivers_at_once():
+    net = NetworkModel(Network(), seed=0)
+    f = net.deliver("actuation", 1, 10_000, 5, 9)
+    assert not f.dropped and f.delay_s == 0.0
+
+
+@given(st.floats(1e-9, 1e3), st.floats(0, 1e3), st.floats(0, 1))
+def test_beta_moves_toward_psi_from_above_and_jumps_above_it_from_below(beta, psi, mu):
+    new = update_beta(beta, psi, mu, 1e-3, 1e-9)
+    if beta >= psi:
+        assert psi <= new <= beta
+        assert np.isclose(new - psi, (1 - mu) * (beta - psi))
+    else:
+        assert new > psi  # the interior of the next bargain is never empty
+        assert np.isclose(new, psi + max(1e-9, 1e-3 * psi))
