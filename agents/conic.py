@@ -53,6 +53,11 @@ class BargainResult:
         return self.status == "solved"
 
 
+# Bounds far outside the scaled problem (|u| <= 30 when the costs are 1e-11) are capped at
+# this distance in scaled units: the interior-point method stalls on such ranges. A
+# solution that comes near a capped bound is solved again without the cap.
+BOUND_CAP = 1e4
+
 _SOLVED = {clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved}
 _INFEASIBLE = {clarabel.SolverStatus.PrimalInfeasible, clarabel.SolverStatus.AlmostPrimalInfeasible}
 
@@ -150,9 +155,9 @@ class BargainProgram:
         factor = np.stack([np.ones(self.K), sigma / np.sqrt(S), sigma / S])
         return self._base * factor[self._kind, self._owner]
 
-    def _rhs(self, terms: list[LsqCost], betas: np.ndarray, bounds: Bounds, sigma: float, S: np.ndarray) -> np.ndarray:
+    def _rhs(self, terms, betas, bounds: Bounds, sigma: float, S: np.ndarray, cap: float) -> np.ndarray:
         b = np.zeros(self._m)
-        b[: self._G.shape[0]] = bounds.h / sigma
+        b[: self._G.shape[0]] = np.minimum(bounds.h / sigma, cap)
         row = self._G.shape[0]
         for k, t in enumerate(terms):
             p = self._l_sizes[k]
@@ -180,8 +185,15 @@ class BargainProgram:
         betas = np.asarray(betas, dtype=float)
         S = np.maximum(np.abs(betas), 1e-300)
         sigma = float(np.sqrt(np.max(S)))
-        b = self._rhs(terms, betas, bounds, sigma, S)
         values = self._values(sigma, S)
+        res = self._solve(terms, betas, bounds, sigma, S, values, BOUND_CAP)
+        near_cap = res.z is not None and np.any(bounds.G @ res.z / sigma > 0.5 * BOUND_CAP)
+        if (near_cap or not res.found) and np.any(bounds.h / sigma > BOUND_CAP):
+            res = self._solve(terms, betas, bounds, sigma, S, values, np.inf)  # the cap may matter
+        return res
+
+    def _solve(self, terms, betas, bounds, sigma, S, values, cap) -> BargainResult:
+        b = self._rhs(terms, betas, bounds, sigma, S, cap)
         try:
             if self._solver is None:
                 A = self._A_pattern.copy()
