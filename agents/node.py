@@ -105,12 +105,14 @@ class AgentNode:
             return arrival
         return None
 
-    def step(self) -> list[tuple[str, object]]:
-        """Run the step for the newest pending measurement (nothing if there is none)."""
+    def step(self, send_time: Callable[[], float] | None = None) -> list[tuple[str, object]]:
+        """Run the step for the newest pending measurement (nothing if there is none).
+        Messages are stamped with the trigger time, or with `send_time()` read after the
+        decision (real time: the instant they actually leave)."""
         h, self.pending = self.pending, None
         if h is None or h.msg.header.step <= self.last_step:
             return []
-        return self._step(h.topic, h.msg, h.arrival)
+        return self._step(h.topic, h.msg, h.arrival, send_time)
 
     # -- the step -----------------------------------------------------------------
     def _visible_plan(self, j: int, k: int, T: float) -> _Heard | None:
@@ -136,7 +138,7 @@ class AgentNode:
             x = p.Ad @ x + p.Bd * h.msg.u_applied
         return x, MsgRef(topic=h.topic, sender=h.msg.header.sender, seq=h.msg.header.seq)
 
-    def _step(self, topic: str, st: PlantState, T: float) -> list[tuple[str, object]]:
+    def _step(self, topic: str, st: PlantState, T: float, send_time=None) -> list[tuple[str, object]]:
         k = st.header.step
         self.last_step = k
         used = [MsgRef(topic=topic, sender=st.header.sender, seq=st.header.seq)]
@@ -171,7 +173,7 @@ class AgentNode:
         if self.stopwatch:
             d = replace(d, solve_ms=1e3 * (self.stopwatch() - t0))
         self.memory = d.memory
-        header = Header(run_id=self.run_id, sender=self.name, seq=self.seq, step=k, t=T)
+        header = Header(run_id=self.run_id, sender=self.name, seq=self.seq, step=k, t=send_time() if send_time else T)
         self.seq += 1
         cmd = Command(header=header, vehicle=self.i, u=d.u)
         plan = Plan(

@@ -13,3 +13,36 @@ import time
 def stopwatch() -> float:
     """Monotonic seconds (arbitrary origin), for durations only."""
     return time.perf_counter()
+
+
+class RunClock:
+    """Real time of a run: seconds since its origin (a Unix time every node shares, from
+    run/meta), advanced by the monotonic clock so it never jumps. `sleep_until` reports how
+    late it woke (the tick error)."""
+
+    def __init__(self, origin_unix: float | None = None):
+        self._mono0 = time.monotonic()
+        self._wall0 = time.time()
+        self.origin = self._wall0 if origin_unix is None else origin_unix
+
+    def set_origin(self, origin_unix: float) -> None:
+        self.origin = origin_unix
+
+    def now(self) -> float:
+        return (self._wall0 - self.origin) + (time.monotonic() - self._mono0)
+
+    def sleep_until(self, t: float) -> float:
+        """Sleep until run time t; returns the lateness in seconds (>= 0)."""
+        while True:
+            left = t - self.now()
+            if left <= 0:
+                return -left
+            time.sleep(min(left, 0.05) if left > 0.002 else left)
+
+
+def sleep(seconds: float) -> None:
+    time.sleep(seconds)
+
+
+def unix_now() -> float:
+    return time.time()

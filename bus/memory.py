@@ -1,23 +1,23 @@
 """In-process transport in virtual time: a discrete-event bus for `coopcruise simulate`.
 
 Events are ordered by `(time, priority, sequence)` (simpy's rule: ties broken by
-insertion order), so a run is deterministic. Publishing records the message, then hands a
-copy to each subscriber after the network model's delay for that link (or drops it),
-recording every applied delay and drop on `net/events`.
+insertion order), so a run is deterministic. Publishing records the message, then hands it to
+each subscriber after the network model's delay for that link (or drops it), through the
+same `bus.delivery.Receiver` the Zenoh transport uses, recording every applied delay and
+drop on `net/<receiver>/events`.
 """
 
 from __future__ import annotations
 
 import heapq
-import zlib
 from dataclasses import dataclass
 from typing import Callable
 
 from pydantic import BaseModel
 
 from . import topics
-from .messages import Header, NetEvent
-from .network import PLANT_ID, NetworkModel
+from .delivery import Receiver
+from .network import NetworkModel
 
 Handler = Callable[[str, BaseModel, float], None]
 
@@ -26,25 +26,6 @@ Handler = Callable[[str, BaseModel, float], None]
 _PRIORITY = {"plan": 0, "command": 1, "state": 2}
 PRIORITY_TIMER = 3
 PRIORITY_COMPUTE = 4
-NETWORK = "network"
-
-
-def node_id(name: str) -> int:
-    """Numeric id of a node in the network model's seed."""
-    return PLANT_ID if name == "plant" else int(name.rsplit("/", 1)[-1])
-
-
-def link_class(sender: str, receiver: str) -> str:
-    if sender == "plant":
-        return "sensor"
-    if receiver == "plant":
-        return "actuation"
-    return "v2v"
-
-
-def topic_kind(topic: str) -> int:
-    """Stable number for a topic (without its run prefix), part of the delivery seed."""
-    return zlib.crc32(topic.split("/", 2)[-1].encode())
 
 
 class VirtualClock:
@@ -77,32 +58,18 @@ class MemoryBus:
         self.network = network
         self.record = record
         self._subs: dict[str, list[_Sub]] = {}
-        self._net_seq = 0
+        self._receivers: dict[str, Receiver] = {}
 
     def subscribe(self, topic: str, name: str, handler: Handler) -> None:
         self._subs.setdefault(topic, []).append(_Sub(name, handler))
+        self._receivers.setdefault(name, Receiver(self.run_id, name, self.network))
 
     def publish(self, topic: str, msg: BaseModel) -> None:
         self.record(topic, msg)
-        sender = msg.header.sender
-        kind = topic.rsplit("/", 1)[-1]
-        prio = _PRIORITY.get(kind, 1)
+        prio = _PRIORITY.get(topic.rsplit("/", 1)[-1], 1)
         for sub in self._subs.get(topic, ()):
-            link = link_class(sender, sub.name)
-            fate = self.network.deliver(link, node_id(sender), node_id(sub.name), topic_kind(topic), msg.header.seq)
-            if not self.network.is_ideal(link):
-                self._net_event(topic, msg, sub.name, link, fate.delay_s, fate.dropped)
-            if fate.dropped:
-                continue
-            arrival = self.clock.now + fate.delay_s
-            self.clock.at(arrival, prio, lambda s=sub, a=arrival: s.handler(topic, msg, a))
-
-    def _net_event(self, topic: str, msg: BaseModel, receiver: str, link: str, delay_s: float, dropped: bool) -> None:
-        h = msg.header
-        ev = NetEvent(
-            header=Header(run_id=self.run_id, sender=NETWORK, seq=self._net_seq, step=h.step, t=self.clock.now),
-            topic=topic, msg_sender=h.sender, msg_seq=h.seq, receiver=receiver, link=link,
-            delay_ms=None if dropped else delay_s * 1e3, dropped=dropped,
-        )
-        self._net_seq += 1
-        self.record(topics.net_events(self.run_id), ev)
+            got = self._receivers[sub.name].receive(topic, msg, self.clock.now)
+            if got.event is not None:
+                self.record(topics.net_events(self.run_id, sub.name), got.event)
+            if got.arrival is not None:
+                self.clock.at(got.arrival, prio, lambda s=sub, a=got.arrival: s.handler(topic, msg, a))

@@ -10,8 +10,12 @@ topic named in `bus.topics`. Who publishes / who reads:
 | Command     | vehicle/<i>/command      | agent i           | plant                            |
 | Plan        | vehicle/<i>/plan         | agent i           | agents that read i (v2v)         |
 | Tick        | plant/tick               | plant, each tick  | metrics (deadline misses)        |
-| NetEvent    | net/events               | network model     | metrics, replay (what the network did) |
+| NetEvent    | net/<node>/events        | each receiver     | metrics, replay (what the network did) |
 | RunEnd      | run/end                  | plant, last       | launcher, metrics                |
+| Hello       | node/<name>/hello        | every Zenoh node  | every Zenoh node (start handshake) |
+| ClockGo     | clock/go                 | plant (lockstep)  | agents: window k may run         |
+| ClockDone   | clock/done/<name>        | agent (lockstep)  | plant: the agent finished window k |
+| Bye         | node/<name>/bye          | every Zenoh node  | recorder, launcher: what it sent |
 """
 
 from __future__ import annotations
@@ -50,6 +54,7 @@ class RunMeta(_Msg):
     version: str
     nodes: list[str] = Field(default_factory=list, description="node names taking part")
     pids: dict[str, int] = Field(default_factory=dict, description="process id of each node")
+    t0_unix: float = Field(0.0, description="wall-clock origin of header times (Unix s); 0 in virtual time")
 
 
 class PlantState(_Msg):
@@ -105,4 +110,35 @@ class RunEnd(_Msg):
     detail: str = ""
 
 
-MESSAGE_TYPES = (RunMeta, PlantState, Command, Plan, Tick, NetEvent, RunEnd)
+
+
+class Hello(_Msg):
+    """Start handshake: sent until every node has heard every other one."""
+
+    header: Header
+    heard: list[str] = Field(description="nodes this one has heard from so far")
+    pid: int
+
+
+class ClockGo(_Msg):
+    """Lockstep barrier: window `header.step` may run once the listed messages are in."""
+
+    header: Header
+    expect: dict[str, int] = Field(description="topic -> last seq published before this window")
+    final: bool = False
+
+
+class ClockDone(_Msg):
+    header: Header
+    sent: dict[str, int] = Field(description="topic -> last seq this node has published")
+
+
+class Bye(_Msg):
+    """A node's last word: everything it published, so the recorder knows when it has all."""
+
+    header: Header
+    sent: dict[str, int]
+    reason: str = "done"
+
+
+MESSAGE_TYPES = (RunMeta, PlantState, Command, Plan, Tick, NetEvent, RunEnd, Hello, ClockGo, ClockDone, Bye)

@@ -38,8 +38,31 @@ def plan(run_id: str, i: int) -> str:
     return f"{root(run_id)}/vehicle/{i}/plan"
 
 
-def net_events(run_id: str) -> str:
-    return f"{root(run_id)}/net/events"
+def net_events(run_id: str, receiver: str) -> str:
+    """What the network model did to the messages one node received (one sender per topic,
+    like every topic, so a sequence number names a message)."""
+    return f"{root(run_id)}/net/{receiver}/events"
+
+
+def hello(run_id: str, name: str) -> str:
+    return f"{root(run_id)}/node/{name}/hello"
+
+
+def bye(run_id: str, name: str) -> str:
+    return f"{root(run_id)}/node/{name}/bye"
+
+
+def go(run_id: str) -> str:
+    return f"{root(run_id)}/clock/go"
+
+
+def done(run_id: str, name: str) -> str:
+    return f"{root(run_id)}/clock/done/{name}"
+
+
+def everything(run_id: str) -> str:
+    """Key expression matching every topic of one run."""
+    return f"{root(run_id)}/**"
 
 
 _KINDS = [
@@ -49,7 +72,11 @@ _KINDS = [
     (re.compile(r"/plant/tick$"), m.Tick),
     (re.compile(r"/vehicle/\d+/command$"), m.Command),
     (re.compile(r"/vehicle/\d+/plan$"), m.Plan),
-    (re.compile(r"/net/events$"), m.NetEvent),
+    (re.compile(r"/net/.+/events$"), m.NetEvent),
+    (re.compile(r"/node/.+/hello$"), m.Hello),
+    (re.compile(r"/node/.+/bye$"), m.Bye),
+    (re.compile(r"/clock/go$"), m.ClockGo),
+    (re.compile(r"/clock/done/.+$"), m.ClockDone),
 ]
 
 

@@ -28,7 +28,7 @@ def preset_names() -> list[str]:
 
 def _read(ref: str) -> tuple[str, dict[str, Any]]:
     path = Path(ref)
-    if path.suffix == ".toml" or path.exists():
+    if path.suffix in (".toml", ".json") or path.exists():
         source = str(path)
         try:
             text = path.read_text()
@@ -41,6 +41,11 @@ def _read(ref: str) -> tuple[str, dict[str, Any]]:
                 f"{ref}: no such scenario file or preset (presets: {', '.join(preset_names())})"
             )
         source, text = f"preset:{ref}", res.read_text()
+    if source.endswith(".json"):  # a resolved scenario, as the launcher hands it to its nodes
+        try:
+            return source, json.loads(text)
+        except json.JSONDecodeError as exn:
+            raise ScenarioError(f"{source}: not valid JSON: {exn}") from exn
     try:
         return source, tomllib.loads(text)
     except tomllib.TOMLDecodeError as exn:

@@ -79,7 +79,7 @@ def test_network_delay_changes_the_run_and_is_logged():
     clean = _trajectory(run_log("paper-emu-nonsymmetric", "duration_s=3"))[0]
     late = run_log("paper-emu-nonsymmetric", "duration_s=3", "network.actuation.delay_ms=150")
     assert _trajectory(late)[0] != clean
-    events = [lm.msg for lm in read_log(late) if lm.topic.endswith("net/events")]
+    events = [lm.msg for lm in read_log(late) if lm.topic.endswith("/events")]
     assert events and all(abs(e.delay_ms - 150) < 1e-9 for e in events if e.link == "actuation")
     ticks = [lm.msg for lm in read_log(late) if lm.topic.endswith("plant/tick")]
     assert sum(len(t.late) for t in ticks) == 4 * 30  # every command misses its own tick
@@ -143,4 +143,4 @@ def test_log_follows_the_contract():
         assert {"topic": f"{prefix}plant/{i}/state", "sender": "plant", "seq": 0} in plan[0]["used"]
         if i > 0:
             assert any(u["topic"] == f"{prefix}vehicle/{i - 1}/plan" for u in plan[5]["used"])
-    assert prefix + "net/events" in by_topic
+    assert any(t.startswith(prefix + "net/") and t.endswith("/events") for t in by_topic)

@@ -69,23 +69,69 @@ def cmd_simulate(args) -> int:
     with McapRecorder.to_path(out) as rec:
         summary = simulate(sc, rec.write, run_id=run_id, progress=progress)
     m = compute_metrics(load_run(out))
-    if args.json:
-        print(json.dumps({"log": str(out), "wall_s": summary.wall_s, **m}, indent=2))
-    else:
-        print(f"{sc.name}: {sc.controller.kind}, {sc.n_vehicles} vehicles, {summary.steps} steps "
-              f"({summary.reason}{': ' + summary.detail if summary.detail else ''}) in {summary.wall_s:.2f} s wall")
-        sync = "synchronized" if m["synchronized"] else "NOT synchronized"
-        agree = m["agreement_time_s"]
-        print(f"  {sync}: final sync error {m['sync_error_final']:.3g} (initial {m['sync_error_initial']:.3g}), "
-              f"agreement {f'at {agree:.1f} s' if agree is not None else 'never reached'}")
-        if m["bargain_reached"] is not None:
-            print(f"  bargain {'reached' if m['bargain_reached'] else 'NOT reached'}; steps agreed "
-                  f"{m['agreed_steps']}, disagreement {m['disagreement_steps']}, fallback {m['fallback_steps']}")
-        print(f"  solve p50 {m['solve_ms_p50']:.3f} ms, p99 {m['solve_ms_p99']:.3f} ms; "
-              f"min gap {m['min_gap_m']:.2f} m; max speed {m['speed_max']:.2f} m/s" if m["min_gap_m"] is not None
-              else f"  solve p50 {m['solve_ms_p50']:.3f} ms, p99 {m['solve_ms_p99']:.3f} ms")
-        print(f"  log: {out}  ({summary.messages} messages)")
+    _print_summary(sc, summary, m, out, args.json, {"messages": summary.messages})
     return 0
+
+
+def _print_summary(sc, summary, m, out, as_json: bool, extra: dict | None = None) -> None:
+    if as_json:
+        print(json.dumps({"log": str(out), "wall_s": summary.wall_s, **(extra or {}), **m}, indent=2))
+        return
+    print(f"{sc.name}: {sc.controller.kind}, {sc.n_vehicles} vehicles, {summary.steps} steps "
+          f"({summary.reason}{': ' + summary.detail if summary.detail else ''}) in {summary.wall_s:.2f} s wall")
+    sync = "synchronized" if m["synchronized"] else "NOT synchronized"
+    agree = m["agreement_time_s"]
+    print(f"  {sync}: final sync error {m['sync_error_final']:.3g} (initial {m['sync_error_initial']:.3g}), "
+          f"agreement {f'at {agree:.1f} s' if agree is not None else 'never reached'}")
+    if m["bargain_reached"] is not None:
+        print(f"  bargain {'reached' if m['bargain_reached'] else 'NOT reached'}; steps agreed "
+              f"{m['agreed_steps']}, disagreement {m['disagreement_steps']}, fallback {m['fallback_steps']}")
+    line = f"  solve p50 {m['solve_ms_p50']:.3f} ms, p99 {m['solve_ms_p99']:.3f} ms; deadline misses {m['deadline_misses']}"
+    if m["min_gap_m"] is not None:
+        line += f"; min gap {m['min_gap_m']:.2f} m; max speed {m['speed_max']:.2f} m/s"
+    print(line)
+    for k, v in (extra or {}).items():
+        print(f"  {k}: {v}")
+    print(f"  log: {out}")
+
+
+def cmd_emulate(args) -> int:
+    from .emulate import EmulationError, emulate
+    from .metrics import compute_metrics
+    from .runlog import load_run
+
+    sc = load_scenario(args.scenario, args.overrides, args.seed)
+    progress = Progress(sc.duration_s, sc.dt, args.quiet)
+    try:
+        summary = emulate(sc, clock=args.clock, out=args.out, progress=progress, timeout=args.timeout)
+    except EmulationError as exn:
+        print(f"coopcruise: emulate: {exn}", file=sys.stderr)
+        return 1
+    m = compute_metrics(load_run(summary.out))
+    extra = {"clock": args.clock, "startup_s": round(summary.startup_s, 3),
+             "real_time_factor": round(summary.steps * sc.dt / max(summary.wall_s - summary.startup_s, 1e-9), 2)}
+    _print_summary(sc, summary, m, summary.out, args.json, extra)
+    return 0
+
+
+def cmd_node(args) -> int:
+    from ..bus.zenoh_bus import endpoints_from_env
+    from .emulate import node_names
+
+    sc = load_scenario(args.scenario, args.overrides, args.seed)
+    ep = endpoints_from_env(args.mode, args.connect, args.listen, args.zenoh_config)
+    nodes = args.nodes.split(",") if args.nodes else node_names(sc.n_vehicles)
+    if args.role == "plant":
+        from ..plant.main import main as plant_main
+        return plant_main(sc, args.run_id, args.clock, ep, nodes, args.timeout)
+    if args.role == "agent":
+        if args.vehicle is None or not 0 <= args.vehicle < sc.n_vehicles:
+            raise UsageError(f"node agent: --vehicle must be one of 0..{sc.n_vehicles - 1}")
+        from ..agents.main import main as agent_main
+        return agent_main(sc, args.run_id, args.vehicle, args.clock, ep, nodes, args.timeout)
+    from ..bus.recorder_node import main as recorder_main
+    out = args.out or f"runs/{sc.name}-{args.run_id}.mcap"
+    return recorder_main(args.run_id, out, ep, nodes, args.timeout, args.ready_file)
 
 
 def cmd_metrics(args) -> int:
@@ -148,6 +194,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(fn=cmd_simulate)
+
+    p = sub.add_parser("emulate", help="every node its own process on Zenoh, in real time or lockstep")
+    _add_scenario_args(p)
+    p.add_argument("--clock", choices=["realtime", "lockstep"], default="realtime")
+    p.add_argument("--out", help="MCAP log to write (default runs/<scenario>-<controller>-<run id>.mcap)")
+    p.add_argument("--timeout", type=float, default=60.0, help="seconds any node may wait for a peer")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(fn=cmd_emulate)
+
+    p = sub.add_parser("node", help="one node of an emulation (what containers and other hosts run)")
+    p.add_argument("role", choices=["plant", "agent", "recorder"])
+    _add_scenario_args(p)
+    p.add_argument("--run-id", required=True, help="the run's id: its key expressions are coopcruise/<run id>/**")
+    p.add_argument("--vehicle", type=int, help="agent: the vehicle it controls")
+    p.add_argument("--clock", choices=["realtime", "lockstep"], default="realtime")
+    p.add_argument("--nodes", help="comma-separated node names of the run (default: recorder, plant, agents, launcher)")
+    p.add_argument("--mode", choices=["peer", "client"], help="Zenoh mode (env COOPCRUISE_ZENOH_MODE, default peer)")
+    p.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (env COOPCRUISE_ZENOH_CONNECT)")
+    p.add_argument("--listen", action="append", help="Zenoh endpoint to listen on (env COOPCRUISE_ZENOH_LISTEN)")
+    p.add_argument("--zenoh-config", help="Zenoh JSON5 config file (env COOPCRUISE_ZENOH_CONFIG)")
+    p.add_argument("--out", help="recorder: the MCAP file")
+    p.add_argument("--ready-file", help="recorder: file written once it listens")
+    p.add_argument("--timeout", type=float, default=60.0)
+    p.set_defaults(fn=cmd_node)
 
     p = sub.add_parser("metrics", help="figures of merit of a recorded run")
     p.add_argument("log")

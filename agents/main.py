@@ -1,0 +1,123 @@
+"""`coopcruise node agent --vehicle I`: one vehicle's controller on Zenoh.
+
+Messages are queued by Zenoh's callbacks and handed to the `AgentNode` in arrival order
+(the network model's delay included) by this loop, never inside a callback. A step runs
+once every message arriving at its instant is in, exactly as in `simulate`:
+
+* lockstep: on `clock/go` for window k (and once the messages it lists are in), every
+  event of the window is processed in virtual-time order; then `clock/done`.
+* realtime: events are processed when their (run-clock) time comes.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import os
+
+import zenoh
+
+from ..bus import topics
+from ..bus.clock import RunClock, stopwatch
+from ..bus.messages import ClockDone, ClockGo, Header, Plan, PlantState, RunEnd
+from ..bus.network import NetworkModel
+from ..bus.runtime import NodeRuntime
+from ..bus.zenoh_bus import ZenohBus, ZenohEndpoints, zenoh_config
+from ..plant.main import wait_meta
+from ..scenarios.schema import Scenario
+from .node import AgentNode, agent_name, window
+
+_PRIO = {"plan": 0, "command": 1, "state": 2}
+_STEP = 4  # after every delivery of the same instant
+
+
+class _Events:
+    """The agent's own event queue, ordered as the in-memory bus orders it."""
+
+    def __init__(self) -> None:
+        self.heap: list = []
+        self.count = itertools.count()
+
+    def push(self, t: float, prio: int, item) -> None:
+        heapq.heappush(self.heap, (t, prio, next(self.count), item))
+
+    def pop_until(self, ok):
+        while self.heap and ok(self.heap[0][0]):
+            yield heapq.heappop(self.heap)
+
+
+def main(scenario: Scenario, run_id: str, vehicle: int, clock: str, endpoints: ZenohEndpoints,
+         nodes: list[str], timeout: float = 60.0) -> int:
+    name = agent_name(vehicle)
+    with zenoh.open(zenoh_config(endpoints)) as session:
+        rc = RunClock()
+        bus = ZenohBus(session, rc.now)
+        node = AgentNode(scenario, vehicle, run_id, stopwatch=stopwatch)
+        my_topics = set(node.subscriptions())
+        for t in sorted(my_topics):
+            bus.subscribe(t)
+        root = topics.root(run_id)
+        bus.subscribe(topics.go(run_id))
+        bus.subscribe(topics.end(run_id))
+        bus.subscribe(topics.meta(run_id))
+        bus.subscribe(f"{root}/node/**")
+        rt = NodeRuntime(bus, run_id, name, NetworkModel(scenario.network, scenario.seed), os.getpid())
+        rt.handshake(set(nodes), rc.now, timeout)
+        meta = wait_meta(rt, timeout)
+        try:
+            if clock == "lockstep":
+                _lockstep(node, rt, scenario, run_id, my_topics, timeout)
+            else:
+                rc.set_origin(meta.t0_unix)
+                _realtime(node, rt, rc)
+        finally:
+            rt.bye(rc.now() if clock == "realtime" else 0.0)
+        bus.close()
+    return 0
+
+
+def _ingest(ev: _Events, rt: NodeRuntime, inc, now: float) -> None:
+    if isinstance(inc.msg, (Plan, PlantState)):
+        at = rt.arrival(inc, now)
+        if at is not None:
+            ev.push(at, _PRIO[inc.topic.rsplit("/", 1)[-1]], inc)
+
+
+def _run_events(node: AgentNode, ev: _Events, rt: NodeRuntime, ok, send_time=None) -> None:
+    for t, _prio, _n, item in ev.pop_until(ok):
+        if item == "step":
+            for topic, msg in node.step(send_time):
+                rt.bus.publish(topic, msg)
+        else:
+            due = node.on_message(item.topic, item.msg, t)
+            if due is not None:
+                ev.push(due, _STEP, "step")
+
+
+def _lockstep(node: AgentNode, rt: NodeRuntime, sc: Scenario, run_id: str, my_topics: set[str], timeout: float) -> None:
+    ev = _Events()
+    dt = sc.dt
+    while True:
+        go = rt.next_of((ClockGo,), timeout, sink=lambda m: _ingest(ev, rt, m, m.msg.header.t)).msg
+        need = {t: s for t, s in go.expect.items() if t in my_topics}
+        rt.wait_for(need, timeout, lambda inc: _ingest(ev, rt, inc, inc.msg.header.t))
+        if go.final:
+            return
+        k = go.header.step
+        _run_events(node, ev, rt, lambda t: window(t, dt) <= k)
+        done = ClockDone(header=Header(run_id=run_id, sender=node.name, seq=k, step=k, t=k * dt), sent=dict(rt.bus.sent))
+        rt.bus.publish(topics.done(run_id, node.name), done)
+
+
+def _realtime(node: AgentNode, rt: NodeRuntime, rc: RunClock) -> None:
+    ev = _Events()
+    while True:
+        now = rc.now()
+        _run_events(node, ev, rt, lambda t: t <= now, send_time=rc.now)
+        wait = (ev.heap[0][0] - rc.now()) if ev.heap else 0.2
+        inc = rt.get(timeout=max(0.0, min(wait, 0.2)))
+        if inc is None:
+            continue
+        if isinstance(inc.msg, RunEnd):
+            return
+        _ingest(ev, rt, inc, inc.wall)

@@ -1,0 +1,68 @@
+"""The network model as applied by a receiving node, one code path for every transport.
+
+A message physically reaches a node at `now` (virtual time in `simulate` and lockstep,
+run wall time in realtime); the network model then decides, from the message's identity
+alone, whether it is dropped and how much later it counts as arrived. Every decision on a
+non-ideal link becomes a `NetEvent`, so a log shows what the network did to each message.
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass
+
+from .messages import Header, NetEvent
+from .network import PLANT_ID, NetworkModel
+
+
+def node_id(name: str) -> int:
+    """Numeric id of a node in the network model's seed: the plant, or the vehicle id."""
+    return PLANT_ID if name == "plant" else int(name.rsplit("/", 1)[-1])
+
+
+def link_class(sender: str, receiver: str) -> str:
+    if sender == "plant":
+        return "sensor"
+    if receiver == "plant":
+        return "actuation"
+    return "v2v"
+
+
+def topic_kind(topic: str) -> int:
+    """Stable number for a topic (without its run prefix), part of the delivery seed."""
+    return zlib.crc32(topic.split("/", 2)[-1].encode())
+
+
+# only these cross a network link; everything else (meta, ticks, clocks) is ideal
+NETWORKED = ("state", "command", "plan")
+
+
+@dataclass(frozen=True)
+class Arrival:
+    arrival: float | None  # None: dropped
+    event: NetEvent | None  # what to log, for a non-ideal link
+
+
+class Receiver:
+    def __init__(self, run_id: str, name: str, network: NetworkModel):
+        self.run_id = run_id
+        self.name = name
+        self.network = network
+        self._seq = 0
+
+    def receive(self, topic: str, msg, now: float) -> Arrival:
+        kind = topic.rsplit("/", 1)[-1]
+        h = msg.header
+        if kind not in NETWORKED or h.sender in ("launcher", "recorder"):
+            return Arrival(now, None)
+        link = link_class(h.sender, self.name)
+        if self.network.is_ideal(link):
+            return Arrival(now, None)
+        fate = self.network.deliver(link, node_id(h.sender), node_id(self.name), topic_kind(topic), h.seq)
+        event = NetEvent(
+            header=Header(run_id=self.run_id, sender=f"{self.name}/net", seq=self._seq, step=h.step, t=now),
+            topic=topic, msg_sender=h.sender, msg_seq=h.seq, receiver=self.name, link=link,
+            delay_ms=None if fate.dropped else fate.delay_s * 1e3, dropped=fate.dropped,
+        )
+        self._seq += 1
+        return Arrival(None if fate.dropped else now + fate.delay_s, event)

@@ -1,0 +1,171 @@
+"""What every Zenoh node shell shares: the start handshake, decoding, the network model at
+the receiving end, and the accounting that lets a node wait until a known set of
+messages is in (the lockstep barrier and the recorder's last flush).
+
+A node's main owns a `NodeRuntime`; the node itself (plant, agent) stays a step function.
+"""
+
+from __future__ import annotations
+
+import queue
+from dataclasses import dataclass
+
+from pydantic import BaseModel
+
+from . import topics
+from .delivery import Receiver
+from .messages import Bye, Header, Hello
+from .network import NetworkModel
+from .zenoh_bus import ZenohBus
+
+
+class NodeTimeout(RuntimeError):
+    """Something a node waited for did not come (a peer died or never connected)."""
+
+
+@dataclass(frozen=True)
+class Incoming:
+    topic: str
+    msg: BaseModel
+    wall: float  # run time at which the callback saw it
+    payload: bytes  # exactly what crossed the bus
+
+
+class NodeRuntime:
+    def __init__(self, bus: ZenohBus, run_id: str, name: str, network: NetworkModel | None, pid: int):
+        self.bus = bus
+        self.run_id = run_id
+        self.name = name
+        self.pid = pid
+        self.receiver = Receiver(run_id, name, network) if network is not None else None
+        self.seen: dict[str, int] = {}  # topic -> highest seq received
+        self._backlog: list[Incoming] = []
+        self._hello_seq = 0
+        self._net_topic = topics.net_events(run_id, name)
+        self.peers_pids: dict[str, int] = {}
+        self._heard: dict[str, set[str]] = {}
+
+    # -- receiving -------------------------------------------------------------------
+    def _decode(self, raw) -> Incoming | None:
+        try:
+            msg = self.bus.decode(raw.topic, raw.payload)
+        except (KeyError, ValueError):
+            return None  # not a coopcruise message: ignore
+        seq = msg.header.seq
+        if seq > self.seen.get(raw.topic, -1):
+            self.seen[raw.topic] = seq
+        return Incoming(raw.topic, msg, raw.wall, raw.payload)
+
+    def get(self, timeout: float | None) -> Incoming | None:
+        """Next message (hellos included), or None after `timeout` seconds."""
+        if self._backlog:
+            return self._backlog.pop(0)
+        try:
+            raw = self.bus.inbox.get(timeout=timeout)
+        except queue.Empty:
+            return None
+        return self._decode(raw)
+
+    def keep(self, inc: Incoming) -> None:
+        """Put a message back, to be read again by the next `get`."""
+        self._backlog.append(inc)
+
+    def drain(self) -> list[Incoming]:
+        out = self._backlog
+        self._backlog = []
+        while True:
+            try:
+                raw = self.bus.inbox.get_nowait()
+            except queue.Empty:
+                return out
+            inc = self._decode(raw)
+            if inc is not None:
+                out.append(inc)
+
+    def has_all(self, expect: dict[str, int]) -> bool:
+        return all(self.seen.get(t, -1) >= s for t, s in expect.items())
+
+    def wait_for(self, expect: dict[str, int], timeout: float, sink) -> None:
+        """Hand every message to `sink` until all of `expect` (topic -> seq) has arrived.
+        Times out after `timeout` seconds without any message other than hellos."""
+        deadline = self.bus.now() + timeout
+        while not self.has_all(expect):
+            inc = self.get(timeout=0.05)
+            if inc is not None and not isinstance(inc.msg, Hello):
+                deadline = self.bus.now() + timeout
+                sink(inc)
+            elif self.bus.now() > deadline:
+                missing = {t: s for t, s in expect.items() if self.seen.get(t, -1) < s}
+                raise NodeTimeout(f"{self.name}: still missing {sorted(missing)[:4]} after {timeout:.0f} s")
+
+    def next_of(self, kinds: tuple[type, ...], timeout: float, sink=None):
+        """Wait for the next message of one of `kinds`; every other message goes to `sink`
+        (or is dropped when there is none: hellos after the handshake)."""
+        deadline = self.bus.now() + timeout
+        while True:
+            inc = self.get(timeout=0.05)
+            if inc is not None:
+                if isinstance(inc.msg, kinds):
+                    return inc
+                if not isinstance(inc.msg, Hello):
+                    deadline = self.bus.now() + timeout
+                    if sink is not None:
+                        sink(inc)
+            elif self.bus.now() > deadline:
+                raise NodeTimeout(f"{self.name}: nothing of {[k.__name__ for k in kinds]} after {timeout:.0f} s")
+
+    # -- the network model at this end --------------------------------------------------
+    def arrival(self, inc: Incoming, now: float) -> float | None:
+        """When the message counts as arrived (None: dropped); logs the network's verdict."""
+        if self.receiver is None:
+            return now
+        got = self.receiver.receive(inc.topic, inc.msg, now)
+        if got.event is not None:
+            self.bus.publish(self._net_topic, got.event)
+        return got.arrival
+
+    # -- start and end ------------------------------------------------------------------
+    def handshake(self, expected: set[str], now, timeout: float = 30.0, tap=None) -> None:
+        """Publish hellos until this node has heard every expected node and each of them has
+        said it heard this one; other messages that come meanwhile are kept. `tap` sees
+        every message read here (the recorder's way of keeping the hellos too)."""
+        expected = set(expected) - {self.name}
+        heard = self._heard  # kept across calls, so a caller may wait in slices
+        deadline, last_sent = now() + timeout, -1.0
+        while True:
+            done = expected <= set(heard) and all(self.name in heard[n] for n in expected)
+            t = now()
+            if done or t - last_sent >= 0.05:
+                self._send_hello(sorted(heard), t)
+                last_sent = t
+            if done:
+                return
+            inc = self.get(timeout=0.02)
+            if inc is None:
+                if now() > deadline:
+                    missing = sorted(n for n in expected if n not in heard or self.name not in heard[n])
+                    raise NodeTimeout(f"{self.name}: no handshake with {missing} after {timeout:.0f} s")
+                continue
+            if tap is not None:
+                tap(inc)
+            if isinstance(inc.msg, Hello):
+                if inc.msg.header.sender == self.name:
+                    continue
+                heard[inc.msg.header.sender] = set(inc.msg.heard)
+                self.peers_pids[inc.msg.header.sender] = inc.msg.pid
+            elif tap is None:
+                self._backlog.append(inc)
+            if now() > deadline:
+                missing = sorted(n for n in expected if n not in heard or self.name not in heard[n])
+                raise NodeTimeout(f"{self.name}: no handshake with {missing} after {timeout:.0f} s")
+
+    def _send_hello(self, heard: list[str], t: float) -> None:
+        h = Header(run_id=self.run_id, sender=self.name, seq=self._hello_seq, step=0, t=max(t, 0.0))
+        self._hello_seq += 1
+        self.bus.publish(topics.hello(self.run_id, self.name), Hello(header=h, heard=heard, pid=self.pid))
+
+    def bye(self, t: float, reason: str = "done") -> None:
+        topic = topics.bye(self.run_id, self.name)
+        sent = dict(self.bus.sent)
+        h = Header(run_id=self.run_id, sender=self.name, seq=0, step=0, t=max(t, 0.0))
+        self.bus.publish(topic, Bye(header=h, sent=sent, reason=reason))

@@ -1,0 +1,129 @@
+"""The Zenoh transport: configuration, and a session wrapper whose callbacks only enqueue.
+
+Embedded default: peer mode on loopback, explicit endpoints, multicast scouting off (the
+launcher's recorder listens on one port, every other node connects to it and listens on
+an ephemeral one; Zenoh's gossip completes the mesh). For containers and several hosts
+the mode and endpoints come from a Zenoh config file or the environment:
+
+* `COOPCRUISE_ZENOH_CONFIG`: a Zenoh JSON5 config file (then nothing else is changed),
+* `COOPCRUISE_ZENOH_MODE` (`peer` or `client`), `COOPCRUISE_ZENOH_CONNECT` and
+  `COOPCRUISE_ZENOH_LISTEN` (comma-separated endpoints such as `tcp/router:7447`).
+
+Command-line options of `coopcruise node ...` take precedence over the environment.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import socket
+from dataclasses import dataclass
+
+import zenoh
+from pydantic import BaseModel
+
+from . import topics
+from .topics import model_for
+
+
+@dataclass(frozen=True)
+class ZenohEndpoints:
+    mode: str = "peer"
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    config_file: str | None = None
+
+
+def endpoints_from_env(
+    mode: str | None = None, connect: list[str] | None = None, listen: list[str] | None = None,
+    config_file: str | None = None,
+) -> ZenohEndpoints:
+    env = os.environ
+
+    def split(v: str | None) -> tuple[str, ...]:
+        return tuple(e.strip() for e in v.split(",") if e.strip()) if v else ()
+
+    return ZenohEndpoints(
+        mode=mode or env.get("COOPCRUISE_ZENOH_MODE", "peer"),
+        connect=tuple(connect) if connect else split(env.get("COOPCRUISE_ZENOH_CONNECT")),
+        listen=tuple(listen) if listen else split(env.get("COOPCRUISE_ZENOH_LISTEN")),
+        config_file=config_file or env.get("COOPCRUISE_ZENOH_CONFIG"),
+    )
+
+
+def zenoh_config(ep: ZenohEndpoints) -> zenoh.Config:
+    if ep.config_file:
+        return zenoh.Config.from_file(ep.config_file)
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(ep.mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if ep.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(ep.connect)))
+    if ep.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(ep.listen)))
+    elif ep.mode == "peer":
+        conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
+    return conf
+
+
+def free_ports(n: int) -> list[int]:
+    """n distinct free loopback ports (all held open while choosing, so none repeats)."""
+    socks = []
+    try:
+        for _ in range(n):
+            s = socket.socket()
+            s.bind(("127.0.0.1", 0))
+            socks.append(s)
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+@dataclass(frozen=True)
+class Received:
+    topic: str
+    payload: bytes
+    wall: float  # run-clock reading when the callback ran
+
+
+class ZenohBus:
+    """Publishes pydantic messages as JSON; every subscription feeds one FIFO inbox (the
+    callback only enqueues: nothing is solved or written on Zenoh's threads, nothing is
+    dropped). `sent` tracks the last seq published per topic, for the lockstep accounting
+    and the final `Bye`."""
+
+    def __init__(self, session: zenoh.Session, now):
+        self.session = session
+        self.now = now
+        self.inbox: queue.Queue[Received] = queue.Queue()
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._subs: list = []
+        self.sent: dict[str, int] = {}
+
+    def subscribe(self, key_expr: str) -> None:
+        def on_sample(sample: zenoh.Sample) -> None:
+            self.inbox.put(Received(str(sample.key_expr), sample.payload.to_bytes(), self.now()))
+
+        self._subs.append(self.session.declare_subscriber(key_expr, on_sample))
+
+    def publish(self, topic: str, msg: BaseModel) -> None:
+        pub = self._pubs.get(topic)
+        if pub is None:
+            pub = self._pubs[topic] = self.session.declare_publisher(topic, congestion_control=zenoh.CongestionControl.BLOCK)
+        pub.put(msg.model_dump_json().encode())
+        self.sent[topic] = max(self.sent.get(topic, -1), msg.header.seq)
+
+    @staticmethod
+    def decode(topic: str, payload: bytes) -> BaseModel:
+        return model_for(topic).model_validate_json(payload)
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        for p in self._pubs.values():
+            p.undeclare()
+
+
+__all__ = ["ZenohBus", "ZenohEndpoints", "endpoints_from_env", "zenoh_config", "free_ports", "topics"]

@@ -1,0 +1,126 @@
+"""`coopcruise node plant`: the plant node on Zenoh, the clock master of the run.
+
+* lockstep: for each window k it publishes the states, then `clock/go` (with the messages
+  every agent must have before it runs), waits for every agent's `clock/done`, waits for
+  the commands they report, integrates the period and moves on. Virtual time.
+* realtime: it ticks every dt of run time on a monotonic clock, takes commands as they
+  arrive (each effective from its arrival instant, the network model's delay included),
+  logs how late each tick woke and which vehicles' commands missed it.
+"""
+
+from __future__ import annotations
+
+import os
+
+import zenoh
+
+from ..agents.node import agent_name
+from ..bus import topics
+from ..bus.clock import RunClock
+from ..bus.messages import ClockDone, ClockGo, Command, Header, RunMeta, Tick
+from ..bus.network import NetworkModel
+from ..bus.runtime import NodeRuntime
+from ..bus.zenoh_bus import ZenohBus, ZenohEndpoints, zenoh_config
+from ..scenarios.schema import Scenario
+from .node import PlantNode
+
+NAME = "plant"
+
+
+def wait_meta(rt: NodeRuntime, timeout: float) -> RunMeta:
+    """The launcher's run/meta is every node's start signal (and the realtime origin)."""
+    early: list = []
+    meta = rt.next_of((RunMeta,), timeout, sink=early.append).msg
+    for inc in early:  # what came before it is read again afterwards
+        rt.keep(inc)
+    return meta
+
+
+def main(scenario: Scenario, run_id: str, clock: str, endpoints: ZenohEndpoints, nodes: list[str],
+         timeout: float = 60.0) -> int:
+    with zenoh.open(zenoh_config(endpoints)) as session:
+        rc = RunClock()
+        bus = ZenohBus(session, rc.now)
+        root = topics.root(run_id)
+        for i in range(scenario.n_vehicles):
+            bus.subscribe(topics.command(run_id, i))
+        bus.subscribe(f"{root}/clock/done/**")
+        bus.subscribe(f"{root}/node/**")
+        bus.subscribe(topics.meta(run_id))
+        rt = NodeRuntime(bus, run_id, NAME, NetworkModel(scenario.network, scenario.seed), os.getpid())
+        rt.handshake(set(nodes), rc.now, timeout)
+        meta = wait_meta(rt, timeout)
+        plant = PlantNode(scenario, run_id)
+        try:
+            if clock == "lockstep":
+                _lockstep(plant, rt, scenario, run_id, timeout)
+            else:
+                rc.set_origin(meta.t0_unix)
+                _realtime(plant, rt, rc, scenario)
+        finally:
+            rt.bye(rc.now() if clock == "realtime" else plant.k * scenario.dt)
+        bus.close()
+    return 0
+
+
+def _handle_command(plant: PlantNode, rt: NodeRuntime, inc, now: float) -> None:
+    if isinstance(inc.msg, Command):
+        at = rt.arrival(inc, now)
+        if at is not None:
+            plant.on_command(inc.msg, at)
+
+
+def _lockstep(plant: PlantNode, rt: NodeRuntime, sc: Scenario, run_id: str, timeout: float) -> None:
+    agents = [agent_name(i) for i in range(sc.n_vehicles)]
+    plan_topics = {topics.plan(run_id, i) for i in range(sc.n_vehicles)}
+    for topic, msg in plant.start():
+        rt.bus.publish(topic, msg)
+    expect: dict[str, int] = {}
+    k = 0
+    while True:
+        expect.update({t: s for t, s in rt.bus.sent.items() if "/plant/" in t and t.endswith("/state")})
+        go = ClockGo(header=Header(run_id=run_id, sender=NAME, seq=k, step=k, t=k * sc.dt), expect=dict(expect))
+        rt.bus.publish(topics.go(run_id), go)
+        reported: dict[str, int] = {}
+        waiting = set(agents)
+        while waiting:
+            inc = rt.next_of((ClockDone,), timeout, sink=lambda m: _handle_command(plant, rt, m, m.msg.header.t))
+            if inc.msg.header.step == k:
+                waiting.discard(inc.msg.header.sender)
+                reported.update(inc.msg.sent)
+        commands = {t: s for t, s in reported.items() if t.endswith("/command")}
+        rt.wait_for(commands, timeout, lambda inc: _handle_command(plant, rt, inc, inc.msg.header.t))
+        expect.update({t: s for t, s in reported.items() if t in plan_topics})
+        for topic, msg in plant.end_period():
+            rt.bus.publish(topic, msg)
+        k += 1
+        if plant.done:
+            expect.update({t: s for t, s in rt.bus.sent.items() if t.endswith("/state")})
+            final = ClockGo(header=Header(run_id=run_id, sender=NAME, seq=k, step=k, t=k * sc.dt),
+                            expect=dict(expect), final=True)
+            rt.bus.publish(topics.go(run_id), final)
+            return
+
+
+def _realtime(plant: PlantNode, rt: NodeRuntime, rc: RunClock, sc: Scenario) -> None:
+    rc.sleep_until(0.0)
+    for topic, msg in plant.start():
+        rt.bus.publish(topic, msg)
+    k = 0
+    while not plant.done:
+        target = (k + 1) * sc.dt
+        while True:
+            left = target - rc.now()
+            if left <= 0:
+                break
+            inc = rt.get(timeout=left)
+            if inc is not None:
+                _handle_command(plant, rt, inc, inc.wall)
+        for inc in rt.drain():  # whatever came in the last instant
+            _handle_command(plant, rt, inc, inc.wall)
+        late_s = max(0.0, rc.now() - target)
+        for topic, msg in plant.end_period():
+            if isinstance(msg, Tick):
+                msg = msg.model_copy(update={"tick_error_ms": late_s * 1e3})
+            rt.bus.publish(topic, msg)
+        k += 1

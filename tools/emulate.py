@@ -1,0 +1,229 @@
+"""`coopcruise emulate`: the launcher. Starts a recorder, a plant and one agent per
+vehicle, each its own process on Zenoh, runs the scenario, supervises them, and stops
+every process it started.
+
+* No router or other service: every node (the launcher too) listens on its own free
+  loopback port and connects to all the others, in peer mode, multicast scouting off.
+* Supervision: a child that dies is reported by name with its exit status and the others
+  are stopped; Ctrl-C or SIGTERM stops them all cleanly (the recorder finishes the MCAP
+  file); every child gets SIGTERM from the kernel if the launcher itself dies.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from ..agents.node import agent_name
+from ..bus import topics
+from ..bus.clock import RunClock, sleep, stopwatch, unix_now
+from ..bus.messages import RunEnd, Tick
+from ..bus.runtime import NodeRuntime, NodeTimeout
+from ..bus.zenoh_bus import ZenohBus, ZenohEndpoints, free_ports, zenoh_config
+from ..scenarios.schema import Scenario
+from .simulate import new_run_id, run_meta
+
+NAME = "launcher"
+
+
+class EmulationError(RuntimeError):
+    """A child failed or the run could not complete; the message is one line."""
+
+
+@dataclass
+class EmulateSummary:
+    run_id: str
+    steps: int
+    reason: str
+    detail: str
+    wall_s: float
+    startup_s: float
+    out: str
+    pids: dict[str, int] = field(default_factory=dict)
+
+
+def node_names(n: int) -> list[str]:
+    return ["recorder", "plant", *[agent_name(i) for i in range(n)], NAME]
+
+
+def _die_with_parent() -> None:
+    """In the child: SIGTERM when the launcher dies, whatever kills it (Linux prctl)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+class _Children:
+    def __init__(self, logdir: Path):
+        self.logdir = logdir
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def start(self, name: str, argv: list[str]) -> None:
+        log = (self.logdir / (name.replace("/", "-") + ".log")).open("wb")
+        self.procs[name] = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                            preexec_fn=_die_with_parent)
+
+    def failed(self) -> tuple[str, int] | None:
+        for name, p in self.procs.items():
+            rc = p.poll()
+            if rc is not None and rc != 0:
+                return name, rc
+        return None
+
+    def tail(self, name: str, lines: int = 3) -> str:
+        text = (self.logdir / (name.replace("/", "-") + ".log")).read_text(errors="replace").strip().splitlines()
+        return " | ".join(text[-lines:])
+
+    def wait_all(self, timeout: float) -> None:
+        t0 = stopwatch()
+        for p in self.procs.values():
+            left = max(0.1, timeout - (stopwatch() - t0))
+            try:
+                p.wait(timeout=left)
+            except subprocess.TimeoutExpired:
+                pass
+
+    def stop_all(self, grace: float = 10.0) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        t0 = stopwatch()
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=max(0.1, grace - (stopwatch() - t0)))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None = None, run_id: str | None = None,
+            progress=None, timeout: float = 60.0) -> EmulateSummary:
+    run_id = run_id or new_run_id()
+    out = Path(out or Path("runs") / f"{scenario.name}-{scenario.controller.kind}-{run_id}.mcap").resolve()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    t_start = stopwatch()
+    with tempfile.TemporaryDirectory(prefix="coopcruise-") as tmp:
+        tmpd = Path(tmp)
+        scen_file = tmpd / "scenario.json"
+        scen_file.write_text(json.dumps(scenario.model_dump(mode="json")))
+        names = node_names(scenario.n_vehicles)
+        # an explicit full mesh on loopback: every node listens on its own port and
+        # connects to every other one (no reliance on gossip to find each other)
+        ports = dict(zip(names, free_ports(len(names))))
+        ep = {n: f"tcp/127.0.0.1:{p}" for n, p in ports.items()}
+
+        def links(me: str) -> list[str]:
+            out = ["--listen", ep[me]]
+            for other in names:
+                if other != me:
+                    out += ["--connect", ep[other]]
+            return out
+
+        common = [str(scen_file), "--run-id", run_id, "--clock", clock, "--nodes", ",".join(names),
+                  "--timeout", str(timeout)]
+        cli = [sys.executable, "-m", "coopcruise.tools.cli", "node"]
+        kids = _Children(tmpd)
+        ready = tmpd / "recorder.ready"
+        interrupted: list[int] = []
+
+        def on_signal(signum, frame):
+            interrupted.append(signum)
+
+        old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            kids.start("recorder", cli + ["recorder", *common, *links("recorder"), "--out", str(out),
+                                          "--ready-file", str(ready)])
+            _wait_file(ready, kids, timeout)
+            kids.start("plant", cli + ["plant", *common, *links("plant")])
+            for i in range(scenario.n_vehicles):
+                a = agent_name(i)
+                kids.start(a, cli + ["agent", *common, "--vehicle", str(i), *links(a)])
+            mine = ZenohEndpoints(mode="peer", listen=(ep[NAME],), connect=tuple(v for k, v in ep.items() if k != NAME))
+            summary = _supervise(scenario, run_id, clock, mine, names, kids, progress, timeout, interrupted, out)
+            summary.startup_s = summary.startup_s - t_start
+            summary.wall_s = stopwatch() - t_start
+            return summary
+        finally:
+            kids.stop_all()
+            for s, h in old.items():
+                signal.signal(s, h)
+
+
+def _wait_file(path: Path, kids: _Children, timeout: float) -> None:
+    t0 = stopwatch()
+    while not path.exists():
+        bad = kids.failed()
+        if bad:
+            raise EmulationError(f"{bad[0]} exited with status {bad[1]}: {kids.tail(bad[0])}")
+        if stopwatch() - t0 > timeout:
+            raise EmulationError("recorder did not start")
+        sleep(0.02)
+
+
+def _supervise(sc: Scenario, run_id: str, clock: str, ep: ZenohEndpoints, names: list[str], kids: _Children,
+               progress, timeout: float, interrupted: list[int], out: Path) -> EmulateSummary:
+    with zenoh.open(zenoh_config(ep)) as session:
+        rc = RunClock()
+        bus = ZenohBus(session, rc.now)
+        bus.subscribe(topics.tick(run_id))
+        bus.subscribe(topics.end(run_id))
+        bus.subscribe(f"{topics.root(run_id)}/node/**")
+        rt = NodeRuntime(bus, run_id, NAME, None, os.getpid())
+        _handshake_supervised(rt, names, rc, kids, timeout, interrupted)
+        pids = {**rt.peers_pids, NAME: os.getpid()}
+        pids = {n: p for n, p in pids.items() if n in names}
+        t0 = unix_now() + 0.2 if clock == "realtime" else 0.0
+        meta = run_meta(sc, run_id, "emulate", clock, names, pids).model_copy(update={"t0_unix": t0})
+        bus.publish(topics.meta(run_id), meta)
+        started = stopwatch()
+        end: RunEnd | None = None
+        n = sc.n_steps
+        while end is None:
+            if interrupted:
+                raise KeyboardInterrupt
+            bad = kids.failed()
+            if bad:
+                raise EmulationError(f"{bad[0]} exited with status {bad[1]}: {kids.tail(bad[0])}")
+            inc = rt.get(timeout=0.2)
+            if inc is None:
+                continue
+            if isinstance(inc.msg, Tick) and progress:
+                progress(inc.msg.header.step + 1, n)
+            elif isinstance(inc.msg, RunEnd):
+                end = inc.msg
+        rt.bye(rc.now() if clock == "realtime" else end.header.t)
+        kids.wait_all(timeout)
+        bad = kids.failed()
+        if bad:
+            raise EmulationError(f"{bad[0]} exited with status {bad[1]}: {kids.tail(bad[0])}")
+        bus.close()
+    return EmulateSummary(run_id=run_id, steps=end.steps, reason=end.reason, detail=end.detail, wall_s=0.0,
+                          startup_s=started, out=str(out), pids=pids)
+
+
+def _handshake_supervised(rt, names, rc, kids, timeout, interrupted) -> None:
+    """The launcher's handshake, watching its children while it waits."""
+    t0 = stopwatch()
+    while True:
+        try:
+            rt.handshake(set(names), rc.now, timeout=1.0)
+            return
+        except NodeTimeout:
+            if interrupted:
+                raise KeyboardInterrupt
+            bad = kids.failed()
+            if bad:
+                raise EmulationError(f"{bad[0]} exited with status {bad[1]}: {kids.tail(bad[0])}")
+            if stopwatch() - t0 > timeout:
+                raise EmulationError(f"nodes did not all connect within {timeout:.0f} s")
