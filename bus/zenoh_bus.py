@@ -1,13 +1,14 @@
 """The Zenoh transport: configuration, and a session wrapper whose callbacks only enqueue.
 
 Embedded default: peer mode on loopback, explicit endpoints, multicast scouting off (the
-launcher's recorder listens on one port, every other node connects to it and listens on
-an ephemeral one; Zenoh's gossip completes the mesh). For containers and several hosts
+launcher gives every node its own port and each node connects to the ones started before
+it: one link per pair, gossip off). For containers and several hosts
 the mode and endpoints come from a Zenoh config file or the environment:
 
 * `COOPCRUISE_ZENOH_CONFIG`: a Zenoh JSON5 config file (then nothing else is changed),
 * `COOPCRUISE_ZENOH_MODE` (`peer` or `client`), `COOPCRUISE_ZENOH_CONNECT` and
-  `COOPCRUISE_ZENOH_LISTEN` (comma-separated endpoints such as `tcp/router:7447`).
+  `COOPCRUISE_ZENOH_LISTEN` (comma-separated endpoints such as `tcp/router:7447`),
+  `COOPCRUISE_ZENOH_GOSSIP=0` to turn gossip scouting off (the launcher's explicit mesh).
 
 Command-line options of `coopcruise node ...` take precedence over the environment.
 """
@@ -33,6 +34,7 @@ class ZenohEndpoints:
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
     config_file: str | None = None
+    gossip: bool = True
 
 
 def endpoints_from_env(
@@ -49,6 +51,7 @@ def endpoints_from_env(
         connect=tuple(connect) if connect else split(env.get("COOPCRUISE_ZENOH_CONNECT")),
         listen=tuple(listen) if listen else split(env.get("COOPCRUISE_ZENOH_LISTEN")),
         config_file=config_file or env.get("COOPCRUISE_ZENOH_CONFIG"),
+        gossip=env.get("COOPCRUISE_ZENOH_GOSSIP", "1") != "0",
     )
 
 
@@ -58,6 +61,8 @@ def zenoh_config(ep: ZenohEndpoints) -> zenoh.Config:
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(ep.mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    if not ep.gossip:
+        conf.insert_json5("scouting/gossip/enabled", "false")
     if ep.connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(ep.connect)))
     if ep.listen:
@@ -111,7 +116,8 @@ class ZenohBus:
     def publish(self, topic: str, msg: BaseModel) -> None:
         pub = self._pubs.get(topic)
         if pub is None:
-            pub = self._pubs[topic] = self.session.declare_publisher(topic, congestion_control=zenoh.CongestionControl.BLOCK)
+            pub = self._pubs[topic] = self.session.declare_publisher(
+                topic, congestion_control=zenoh.CongestionControl.BLOCK, express=True)  # no batching delay
         pub.put(msg.model_dump_json().encode())
         self.sent[topic] = max(self.sent.get(topic, -1), msg.header.seq)
 

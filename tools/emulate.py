@@ -71,8 +71,9 @@ class _Children:
 
     def start(self, name: str, argv: list[str]) -> None:
         log = (self.logdir / (name.replace("/", "-") + ".log")).open("wb")
+        env = {**os.environ, "COOPCRUISE_ZENOH_GOSSIP": "0"}
         self.procs[name] = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                            preexec_fn=_die_with_parent)
+                                            preexec_fn=_die_with_parent, env=env)
 
     def failed(self) -> tuple[str, int] | None:
         for name, p in self.procs.items():
@@ -124,10 +125,11 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
         ep = {n: f"tcp/127.0.0.1:{p}" for n, p in ports.items()}
 
         def links(me: str) -> list[str]:
+            """Listen on its own port, connect to every node started before it: exactly one
+            link per pair (two nodes dialling each other at once can lose both links)."""
             out = ["--listen", ep[me]]
-            for other in names:
-                if other != me:
-                    out += ["--connect", ep[other]]
+            for other in names[: names.index(me)]:
+                out += ["--connect", ep[other]]
             return out
 
         common = [str(scen_file), "--run-id", run_id, "--clock", clock, "--nodes", ",".join(names),
@@ -149,7 +151,8 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
             for i in range(scenario.n_vehicles):
                 a = agent_name(i)
                 kids.start(a, cli + ["agent", *common, "--vehicle", str(i), *links(a)])
-            mine = ZenohEndpoints(mode="peer", listen=(ep[NAME],), connect=tuple(v for k, v in ep.items() if k != NAME))
+            mine = ZenohEndpoints(mode="peer", listen=(ep[NAME],), gossip=False,
+                                  connect=tuple(v for k, v in ep.items() if k != NAME))
             summary = _supervise(scenario, run_id, clock, mine, names, kids, progress, timeout, interrupted, out)
             summary.startup_s = summary.startup_s - t_start
             summary.wall_s = stopwatch() - t_start
