@@ -19,6 +19,7 @@ import json
 import os
 import queue
 import socket
+import sys
 from dataclasses import dataclass
 
 import zenoh
@@ -65,6 +66,8 @@ def zenoh_config(ep: ZenohEndpoints) -> zenoh.Config:
         conf.insert_json5("scouting/gossip/enabled", "false")
     if ep.connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(ep.connect)))
+        # peers start in any order: retry a refused connection soon, and keep at it
+        conf.insert_json5("connect/retry", '{"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}')
     if ep.listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(ep.listen)))
     elif ep.mode == "peer":
@@ -100,6 +103,9 @@ class ZenohBus:
     and the final `Bye`."""
 
     def __init__(self, session: zenoh.Session, now):
+        # Zenoh's callback threads need the GIL to enqueue; at the default 5 ms switch
+        # interval a busy main thread would hold every message back by up to 5 ms
+        sys.setswitchinterval(2e-4)
         self.session = session
         self.now = now
         self.inbox: queue.Queue[Received] = queue.Queue()

@@ -52,7 +52,8 @@ class EmulateSummary:
 
 
 def node_names(n: int) -> list[str]:
-    return ["recorder", "plant", *[agent_name(i) for i in range(n)], NAME]
+    """Every node of a run, in start order (the launcher first: it listens before any child)."""
+    return [NAME, "recorder", "plant", *[agent_name(i) for i in range(n)]]
 
 
 def _die_with_parent() -> None:
@@ -143,17 +144,24 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
             interrupted.append(signum)
 
         old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        mine = ZenohEndpoints(mode="peer", listen=(ep[NAME],), gossip=False)
         try:
-            kids.start("recorder", cli + ["recorder", *common, *links("recorder"), "--out", str(out),
-                                          "--ready-file", str(ready)])
-            _wait_file(ready, kids, timeout)
-            kids.start("plant", cli + ["plant", *common, *links("plant")])
-            for i in range(scenario.n_vehicles):
-                a = agent_name(i)
-                kids.start(a, cli + ["agent", *common, "--vehicle", str(i), *links(a)])
-            mine = ZenohEndpoints(mode="peer", listen=(ep[NAME],), gossip=False,
-                                  connect=tuple(v for k, v in ep.items() if k != NAME))
-            summary = _supervise(scenario, run_id, clock, mine, names, kids, progress, timeout, interrupted, out)
+            with zenoh.open(zenoh_config(mine)) as session:  # listening before any child starts
+                rc = RunClock()
+                bus = ZenohBus(session, rc.now)
+                bus.subscribe(topics.tick(run_id))
+                bus.subscribe(topics.end(run_id))
+                bus.subscribe(f"{topics.root(run_id)}/node/**")
+                rt = NodeRuntime(bus, run_id, NAME, None, os.getpid())
+                kids.start("recorder", cli + ["recorder", *common, *links("recorder"), "--out", str(out),
+                                              "--ready-file", str(ready)])
+                _wait_file(ready, kids, timeout)
+                kids.start("plant", cli + ["plant", *common, *links("plant")])
+                for i in range(scenario.n_vehicles):
+                    a = agent_name(i)
+                    kids.start(a, cli + ["agent", *common, "--vehicle", str(i), *links(a)])
+                summary = _supervise(scenario, run_id, clock, rt, rc, names, kids, progress, timeout, interrupted, out)
+                bus.close()
             summary.startup_s = summary.startup_s - t_start
             summary.wall_s = stopwatch() - t_start
             return summary
@@ -174,43 +182,36 @@ def _wait_file(path: Path, kids: _Children, timeout: float) -> None:
         sleep(0.02)
 
 
-def _supervise(sc: Scenario, run_id: str, clock: str, ep: ZenohEndpoints, names: list[str], kids: _Children,
-               progress, timeout: float, interrupted: list[int], out: Path) -> EmulateSummary:
-    with zenoh.open(zenoh_config(ep)) as session:
-        rc = RunClock()
-        bus = ZenohBus(session, rc.now)
-        bus.subscribe(topics.tick(run_id))
-        bus.subscribe(topics.end(run_id))
-        bus.subscribe(f"{topics.root(run_id)}/node/**")
-        rt = NodeRuntime(bus, run_id, NAME, None, os.getpid())
-        _handshake_supervised(rt, names, rc, kids, timeout, interrupted)
-        pids = {**rt.peers_pids, NAME: os.getpid()}
-        pids = {n: p for n, p in pids.items() if n in names}
-        t0 = unix_now() + 0.2 if clock == "realtime" else 0.0
-        meta = run_meta(sc, run_id, "emulate", clock, names, pids).model_copy(update={"t0_unix": t0})
-        bus.publish(topics.meta(run_id), meta)
-        started = stopwatch()
-        end: RunEnd | None = None
-        n = sc.n_steps
-        while end is None:
-            if interrupted:
-                raise KeyboardInterrupt
-            bad = kids.failed()
-            if bad:
-                raise EmulationError(f"{bad[0]} exited with status {bad[1]}: {kids.tail(bad[0])}")
-            inc = rt.get(timeout=0.2)
-            if inc is None:
-                continue
-            if isinstance(inc.msg, Tick) and progress:
-                progress(inc.msg.header.step + 1, n)
-            elif isinstance(inc.msg, RunEnd):
-                end = inc.msg
-        rt.bye(rc.now() if clock == "realtime" else end.header.t)
-        kids.wait_all(timeout)
+def _supervise(sc: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc: RunClock, names: list[str],
+               kids: _Children, progress, timeout: float, interrupted: list[int], out: Path) -> EmulateSummary:
+    bus = rt.bus
+    _handshake_supervised(rt, names, rc, kids, timeout, interrupted)
+    pids = {**rt.peers_pids, NAME: os.getpid()}
+    pids = {n: p for n, p in pids.items() if n in names}
+    t0 = unix_now() + 0.2 if clock == "realtime" else 0.0
+    meta = run_meta(sc, run_id, "emulate", clock, names, pids).model_copy(update={"t0_unix": t0})
+    bus.publish(topics.meta(run_id), meta)
+    started = stopwatch()
+    end: RunEnd | None = None
+    n = sc.n_steps
+    while end is None:
+        if interrupted:
+            raise KeyboardInterrupt
         bad = kids.failed()
         if bad:
             raise EmulationError(f"{bad[0]} exited with status {bad[1]}: {kids.tail(bad[0])}")
-        bus.close()
+        inc = rt.get(timeout=0.2)
+        if inc is None:
+            continue
+        if isinstance(inc.msg, Tick) and progress:
+            progress(inc.msg.header.step + 1, n)
+        elif isinstance(inc.msg, RunEnd):
+            end = inc.msg
+    rt.bye(rc.now() if clock == "realtime" else end.header.t)
+    kids.wait_all(timeout)
+    bad = kids.failed()
+    if bad:
+        raise EmulationError(f"{bad[0]} exited with status {bad[1]}: {kids.tail(bad[0])}")
     return EmulateSummary(run_id=run_id, steps=end.steps, reason=end.reason, detail=end.detail, wall_s=0.0,
                           startup_s=started, out=str(out), pids=pids)
 
