@@ -51,7 +51,7 @@ def main(scenario: Scenario, run_id: str, vehicle: int, clock: str, endpoints: Z
     name = agent_name(vehicle)
     with zenoh.open(zenoh_config(endpoints)) as session:
         rc = RunClock()
-        bus = ZenohBus(session, rc.now)
+        bus = ZenohBus(session, rc.now, run_id)
         node = AgentNode(scenario, vehicle, run_id, stopwatch=stopwatch)
         my_topics = set(node.subscriptions())
         for t in sorted(my_topics):
@@ -62,6 +62,8 @@ def main(scenario: Scenario, run_id: str, vehicle: int, clock: str, endpoints: Z
         bus.subscribe(topics.meta(run_id))
         bus.subscribe(f"{root}/node/**")
         rt = NodeRuntime(bus, run_id, name, NetworkModel(scenario.network, scenario.seed), os.getpid())
+        bus.declare(topics.command(run_id, vehicle), topics.plan(run_id, vehicle), topics.done(run_id, name),
+                    topics.net_events(run_id, name), topics.bye(run_id, name), topics.hello(run_id, name))
         rt.handshake(set(nodes), rc.now, timeout)
         meta = wait_meta(rt, timeout)
         try:

@@ -118,6 +118,7 @@ class Hello(_Msg):
     header: Header
     heard: list[str] = Field(description="nodes this one has heard from so far")
     pid: int
+    started: bool = Field(False, description="this node has the launcher's run/meta (its acknowledgement)")
 
 
 class ClockGo(_Msg):

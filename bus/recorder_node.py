@@ -36,9 +36,10 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, nodes: list[st
     signal.signal(signal.SIGTERM, on_term)
     with zenoh.open(zenoh_config(endpoints)) as session, McapRecorder.to_path(out) as rec:
         rc = RunClock()
-        bus = ZenohBus(session, rc.now)
+        bus = ZenohBus(session, rc.now, run_id)
         bus.subscribe(topics.everything(run_id))
         rt = NodeRuntime(bus, run_id, NAME, None, os.getpid())
+        bus.declare(topics.hello(run_id, NAME))
         if ready_file:
             Path(ready_file).write_text("ready\n")
         others = set(nodes) - {NAME}
@@ -57,7 +58,7 @@ def _write(rec: McapRecorder, inc) -> None:
 
 
 def _record(rt: NodeRuntime, rec: McapRecorder, others: set[str], byes: dict, handshake) -> None:
-    handshake()  # writes what it reads as it goes
+    handshake()  # writes what it reads as it goes, run/meta included
     while True:
         inc = rt.get(timeout=0.2)
         if inc is None:

@@ -14,7 +14,7 @@ from pydantic import BaseModel
 
 from . import topics
 from .delivery import Receiver
-from .messages import Bye, Header, Hello
+from .messages import Bye, Header, Hello, RunMeta
 from .network import NetworkModel
 from .zenoh_bus import ZenohBus
 
@@ -44,6 +44,8 @@ class NodeRuntime:
         self._net_topic = topics.net_events(run_id, name)
         self.peers_pids: dict[str, int] = {}
         self._heard: dict[str, set[str]] = {}
+        self.meta_seen = False
+        self._started: set[str] = set()
 
     # -- receiving -------------------------------------------------------------------
     def _decode(self, raw) -> Incoming | None:
@@ -51,6 +53,13 @@ class NodeRuntime:
             msg = self.bus.decode(raw.topic, raw.payload)
         except (KeyError, ValueError):
             return None  # not a coopcruise message: ignore
+        if isinstance(msg, RunMeta):
+            # the launcher repeats run/meta until every node has acknowledged it
+            first = not self.meta_seen
+            self.meta_seen = True
+            self._send_hello(sorted(self._heard), max(raw.wall, 0.0), started=True)
+            if not first:
+                return None
         seq = msg.header.seq
         if seq > self.seen.get(raw.topic, -1):
             self.seen[raw.topic] = seq
@@ -125,44 +134,54 @@ class NodeRuntime:
         return got.arrival
 
     # -- start and end ------------------------------------------------------------------
-    def handshake(self, expected: set[str], now, timeout: float = 30.0, tap=None) -> None:
-        """Publish hellos until this node has heard every expected node and each of them has
-        said it heard this one; other messages that come meanwhile are kept. `tap` sees
-        every message read here (the recorder's way of keeping the hellos too)."""
-        expected = set(expected) - {self.name}
+    def handshake(self, expected: set[str], now, timeout: float = 30.0, tap=None, until=None) -> None:
+        """Publish a hello every 50 ms (listing whom this node has heard) until `until()` is
+        true. Hellos are periodic, so one that is lost early in a link's life costs
+        nothing. Without `until`, a node waits for the launcher's run/meta (kept for the
+        caller); the launcher itself passes `mesh_complete`. `tap` sees every message read
+        here (the recorder keeps the hellos too)."""
         heard = self._heard  # kept across calls, so a caller may wait in slices
+        done = until or (lambda: self.meta_seen)
         deadline, last_sent = now() + timeout, -1.0
-        while True:
-            done = expected <= set(heard) and all(self.name in heard[n] for n in expected)
+        while not done():
             t = now()
-            if done or t - last_sent >= 0.05:
+            if t - last_sent >= 0.05:
                 self._send_hello(sorted(heard), t)
                 last_sent = t
-            if done:
-                return
             inc = self.get(timeout=0.02)
-            if inc is None:
-                if now() > deadline:
-                    missing = sorted(n for n in expected if n not in heard or self.name not in heard[n])
-                    raise NodeTimeout(f"{self.name}: no handshake with {missing} after {timeout:.0f} s")
-                continue
-            if tap is not None:
-                tap(inc)
-            if isinstance(inc.msg, Hello):
-                if inc.msg.header.sender == self.name:
-                    continue
-                heard[inc.msg.header.sender] = set(inc.msg.heard)
-                self.peers_pids[inc.msg.header.sender] = inc.msg.pid
-            elif tap is None:
-                self._backlog.append(inc)
+            if inc is not None:
+                if tap is not None:
+                    tap(inc)
+                if isinstance(inc.msg, Hello):
+                    self.note_hello(inc.msg)
+                elif tap is None:
+                    self._backlog.append(inc)
             if now() > deadline:
-                missing = sorted(n for n in expected if n not in heard or self.name not in heard[n])
-                raise NodeTimeout(f"{self.name}: no handshake with {missing} after {timeout:.0f} s")
+                missing = sorted(set(expected) - set(heard) - {self.name})
+                raise NodeTimeout(f"{self.name}: no start after {timeout:.0f} s (not heard: {missing or 'none'})")
+        self._send_hello(sorted(heard), now())
 
-    def _send_hello(self, heard: list[str], t: float) -> None:
+    def note_hello(self, hello: Hello) -> None:
+        if hello.header.sender != self.name:
+            self._heard[hello.header.sender] = set(hello.heard)
+            self.peers_pids[hello.header.sender] = hello.pid
+            if hello.started:
+                self._started.add(hello.header.sender)
+
+    def mesh_complete(self, expected: set[str]) -> bool:
+        """Every expected node has said it hears every other one (the launcher's test)."""
+        others = set(expected) - {self.name}
+        return others <= set(self._heard) and all(set(expected) - {n} <= self._heard[n] for n in others)
+
+    def _send_hello(self, heard: list[str], t: float, started: bool = False) -> None:
         h = Header(run_id=self.run_id, sender=self.name, seq=self._hello_seq, step=0, t=max(t, 0.0))
         self._hello_seq += 1
-        self.bus.publish(topics.hello(self.run_id, self.name), Hello(header=h, heard=heard, pid=self.pid))
+        msg = Hello(header=h, heard=heard, pid=self.pid, started=started or self.meta_seen)
+        self.bus.publish(topics.hello(self.run_id, self.name), msg)
+
+    def started_nodes(self) -> set[str]:
+        """Nodes whose latest hello says they have run/meta."""
+        return set(self._started)
 
     def bye(self, t: float, reason: str = "done") -> None:
         topic = topics.bye(self.run_id, self.name)

@@ -57,6 +57,7 @@ def endpoints_from_env(
 
 
 def zenoh_config(ep: ZenohEndpoints) -> zenoh.Config:
+    zenoh.init_log_from_env_or("error")  # Zenoh's own warnings go to the node's stderr
     if ep.config_file:
         return zenoh.Config.from_file(ep.config_file)
     conf = zenoh.Config()
@@ -97,12 +98,16 @@ class Received:
 
 
 class ZenohBus:
-    """Publishes pydantic messages as JSON; every subscription feeds one FIFO inbox (the
-    callback only enqueues: nothing is solved or written on Zenoh's threads, nothing is
-    dropped). `sent` tracks the last seq published per topic, for the lockstep accounting
-    and the final `Bye`."""
+    """Publishes pydantic messages as JSON; receives into one FIFO inbox (the callback
+    only enqueues: nothing is solved or written on Zenoh's threads, nothing is dropped).
+    `sent` tracks the last seq published per topic, for the lockstep accounting and the
+    final `Bye`.
 
-    def __init__(self, session: zenoh.Session, now):
+    One Zenoh subscriber per node covers the run's whole key space and `subscribe` only
+    adds a filter: with one subscriber per topic, a peer now and then never received one
+    of them in our runs (Zenoh 1.x, peer mode); one wildcard subscriber has not failed."""
+
+    def __init__(self, session: zenoh.Session, now, run_id: str):
         # Zenoh's callback threads need the GIL to enqueue; at the default 5 ms switch
         # interval a busy main thread would hold every message back by up to 5 ms
         sys.setswitchinterval(2e-4)
@@ -110,21 +115,41 @@ class ZenohBus:
         self.now = now
         self.inbox: queue.Queue[Received] = queue.Queue()
         self._pubs: dict[str, zenoh.Publisher] = {}
-        self._subs: list = []
+        self._exact: set[str] = set()
+        self._prefixes: list[str] = []
         self.sent: dict[str, int] = {}
 
-    def subscribe(self, key_expr: str) -> None:
         def on_sample(sample: zenoh.Sample) -> None:
-            self.inbox.put(Received(str(sample.key_expr), sample.payload.to_bytes(), self.now()))
+            topic = str(sample.key_expr)
+            if topic in self._exact or any(topic.startswith(p) for p in self._prefixes):
+                self.inbox.put(Received(topic, sample.payload.to_bytes(), self.now()))
 
-        self._subs.append(self.session.declare_subscriber(key_expr, on_sample))
+        self._sub = session.declare_subscriber(topics.everything(run_id), on_sample)
 
-    def publish(self, topic: str, msg: BaseModel) -> None:
+    def subscribe(self, key_expr: str) -> None:
+        """Receive a topic, or every topic under a prefix (`.../**`)."""
+        if key_expr.endswith("/**"):
+            self._prefixes.append(key_expr[:-2])
+        else:
+            self._exact.add(key_expr)
+
+    def declare(self, *topics_: str) -> None:
+        """Declare publishers ahead of use. A publisher learns of remote subscribers shortly
+        after it is declared, and what it puts before then can miss them: every node
+        declares all it will publish before the start handshake, which outlasts that."""
+        for t in topics_:
+            self._publisher(t)
+
+    def _publisher(self, topic: str) -> zenoh.Publisher:
         pub = self._pubs.get(topic)
         if pub is None:
             pub = self._pubs[topic] = self.session.declare_publisher(
                 topic, congestion_control=zenoh.CongestionControl.BLOCK, express=True)  # no batching delay
-        pub.put(msg.model_dump_json().encode())
+        return pub
+
+    def publish(self, topic: str, msg: BaseModel) -> None:
+        self.session.put(topic, msg.model_dump_json().encode(),
+                         congestion_control=zenoh.CongestionControl.BLOCK, express=True)
         self.sent[topic] = max(self.sent.get(topic, -1), msg.header.seq)
 
     @staticmethod
@@ -132,8 +157,7 @@ class ZenohBus:
         return model_for(topic).model_validate_json(payload)
 
     def close(self) -> None:
-        for s in self._subs:
-            s.undeclare()
+        self._sub.undeclare()
         for p in self._pubs.values():
             p.undeclare()
 

@@ -40,7 +40,7 @@ def main(scenario: Scenario, run_id: str, clock: str, endpoints: ZenohEndpoints,
          timeout: float = 60.0) -> int:
     with zenoh.open(zenoh_config(endpoints)) as session:
         rc = RunClock()
-        bus = ZenohBus(session, rc.now)
+        bus = ZenohBus(session, rc.now, run_id)
         root = topics.root(run_id)
         for i in range(scenario.n_vehicles):
             bus.subscribe(topics.command(run_id, i))
@@ -48,6 +48,9 @@ def main(scenario: Scenario, run_id: str, clock: str, endpoints: ZenohEndpoints,
         bus.subscribe(f"{root}/node/**")
         bus.subscribe(topics.meta(run_id))
         rt = NodeRuntime(bus, run_id, NAME, NetworkModel(scenario.network, scenario.seed), os.getpid())
+        bus.declare(*[topics.state(run_id, i) for i in range(scenario.n_vehicles)], topics.tick(run_id),
+                    topics.end(run_id), topics.go(run_id), topics.net_events(run_id, NAME), topics.bye(run_id, NAME),
+                    topics.hello(run_id, NAME))
         rt.handshake(set(nodes), rc.now, timeout)
         meta = wait_meta(rt, timeout)
         plant = PlantNode(scenario, run_id)

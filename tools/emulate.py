@@ -14,6 +14,7 @@ from __future__ import annotations
 import ctypes
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -26,7 +27,7 @@ import zenoh
 from ..agents.node import agent_name
 from ..bus import topics
 from ..bus.clock import RunClock, sleep, stopwatch, unix_now
-from ..bus.messages import RunEnd, Tick
+from ..bus.messages import Hello, RunEnd, Tick
 from ..bus.runtime import NodeRuntime, NodeTimeout
 from ..bus.zenoh_bus import ZenohBus, ZenohEndpoints, free_ports, zenoh_config
 from ..scenarios.schema import Scenario
@@ -148,11 +149,12 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
         try:
             with zenoh.open(zenoh_config(mine)) as session:  # listening before any child starts
                 rc = RunClock()
-                bus = ZenohBus(session, rc.now)
+                bus = ZenohBus(session, rc.now, run_id)
                 bus.subscribe(topics.tick(run_id))
                 bus.subscribe(topics.end(run_id))
                 bus.subscribe(f"{topics.root(run_id)}/node/**")
                 rt = NodeRuntime(bus, run_id, NAME, None, os.getpid())
+                bus.declare(topics.meta(run_id), topics.bye(run_id, NAME), topics.hello(run_id, NAME))
                 kids.start("recorder", cli + ["recorder", *common, *links("recorder"), "--out", str(out),
                                               "--ready-file", str(ready)])
                 _wait_file(ready, kids, timeout)
@@ -165,6 +167,11 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
             summary.startup_s = summary.startup_s - t_start
             summary.wall_s = stopwatch() - t_start
             return summary
+        except BaseException:
+            kids.stop_all()
+            keep = out.with_suffix(".logs")  # the children's output, for whoever looks into it
+            shutil.copytree(tmpd, keep, dirs_exist_ok=True, ignore=shutil.ignore_patterns("*.json", "*.ready"))
+            raise
         finally:
             kids.stop_all()
             for s, h in old.items():
@@ -176,7 +183,7 @@ def _wait_file(path: Path, kids: _Children, timeout: float) -> None:
     while not path.exists():
         bad = kids.failed()
         if bad:
-            raise EmulationError(f"{bad[0]} exited with status {bad[1]}: {kids.tail(bad[0])}")
+            raise EmulationError(f"{bad[0]} exited with status {bad[1]}: {kids.tail(bad[0], 1)}")
         if stopwatch() - t0 > timeout:
             raise EmulationError("recorder did not start")
         sleep(0.02)
@@ -194,16 +201,23 @@ def _supervise(sc: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc: RunCl
     started = stopwatch()
     end: RunEnd | None = None
     n = sc.n_steps
+    others = set(names) - {NAME}
+    last_meta = started
     while end is None:
+        if not others <= rt.started_nodes() and stopwatch() - last_meta > 0.2:
+            bus.publish(topics.meta(run_id), meta)  # a node has not acknowledged it yet
+            last_meta = stopwatch()
         if interrupted:
             raise KeyboardInterrupt
         bad = kids.failed()
         if bad:
-            raise EmulationError(f"{bad[0]} exited with status {bad[1]}: {kids.tail(bad[0])}")
+            raise EmulationError(f"{bad[0]} exited with status {bad[1]}: {kids.tail(bad[0], 1)}")
         inc = rt.get(timeout=0.2)
         if inc is None:
             continue
-        if isinstance(inc.msg, Tick) and progress:
+        if isinstance(inc.msg, Hello):
+            rt.note_hello(inc.msg)
+        elif isinstance(inc.msg, Tick) and progress:
             progress(inc.msg.header.step + 1, n)
         elif isinstance(inc.msg, RunEnd):
             end = inc.msg
@@ -221,13 +235,13 @@ def _handshake_supervised(rt, names, rc, kids, timeout, interrupted) -> None:
     t0 = stopwatch()
     while True:
         try:
-            rt.handshake(set(names), rc.now, timeout=1.0)
+            rt.handshake(set(names), rc.now, timeout=1.0, until=lambda: rt.mesh_complete(set(names)))
             return
         except NodeTimeout:
             if interrupted:
                 raise KeyboardInterrupt
             bad = kids.failed()
             if bad:
-                raise EmulationError(f"{bad[0]} exited with status {bad[1]}: {kids.tail(bad[0])}")
+                raise EmulationError(f"{bad[0]} exited with status {bad[1]}: {kids.tail(bad[0], 1)}")
             if stopwatch() - t0 > timeout:
                 raise EmulationError(f"nodes did not all connect within {timeout:.0f} s")

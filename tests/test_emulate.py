@@ -1,0 +1,122 @@
+"""The distributed emulator: every node its own process on a real Zenoh bus (loopback,
+explicit endpoints, no scouting), against the in-process engine."""
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from coopcruise.bus.messages import Plan, PlantState, RunMeta
+from coopcruise.bus.recorder import read_log
+from coopcruise.scenarios.load import load_scenario
+from coopcruise.tools.emulate import emulate
+from coopcruise.tools.metrics import compute_metrics
+from coopcruise.tools.runlog import load_run
+
+from runs import run_log
+
+pytestmark = pytest.mark.slow
+
+NET = ["network.v2v.delay_ms=130", "network.v2v.jitter_ms=60", "network.v2v.loss=0.1",
+       "network.sensor.delay_ms=40", "network.sensor.jitter_ms=30", "network.actuation.delay_ms=50",
+       "network.actuation.jitter_ms=20", "network.actuation.distribution=pareto", "seed=5"]
+
+
+def _same_run(sim_path, emu_path):
+    a, b = load_run(sim_path), load_run(emu_path)
+    assert a.x.shape == b.x.shape
+    assert np.nanmax(np.abs(a.x - b.x)) <= 1e-9
+    assert np.array_equal(np.nan_to_num(a.u), np.nan_to_num(b.u)) and (a.status == b.status).all()
+    assert a.late == b.late
+
+
+@pytest.mark.parametrize("overrides", [[], NET], ids=["ideal-network", "delay-jitter-loss"])
+def test_lockstep_equals_simulate(tmp_path, overrides):
+    over = ["duration_s=60"] if not overrides else ["duration_s=8", *overrides]
+    sc = load_scenario("paper-emu-nonsymmetric", over)
+    out = tmp_path / "lockstep.mcap"
+    s = emulate(sc, clock="lockstep", out=out, timeout=30)
+    assert s.reason == "completed" and s.steps == sc.n_steps
+    _same_run(run_log("paper-emu-nonsymmetric", *over), out)
+
+
+def test_two_concurrent_emulations_do_not_interfere(tmp_path):
+    overs = [["duration_s=4"], ["duration_s=4", "controller.kind=decentralized", "vehicles.1.x0=[0,-1]"]]
+    outs = [tmp_path / "a.mcap", tmp_path / "b.mcap"]
+    errors = []
+
+    def go(k):
+        try:
+            emulate(load_scenario("paper-emu-nonsymmetric", overs[k]), clock="lockstep", out=outs[k], timeout=30)
+        except Exception as exn:  # noqa: BLE001 - reported below
+            errors.append(exn)
+
+    threads = [threading.Thread(target=go, args=(k,)) for k in range(2)]
+    [t.start() for t in threads]
+    [t.join() for t in threads]
+    assert not errors
+    for k in range(2):
+        _same_run(run_log("paper-emu-nonsymmetric", *overs[k]), outs[k])
+        run_ids = {lm.msg.header.run_id for lm in read_log(outs[k])}
+        assert len(run_ids) == 1  # nothing of the other run was recorded
+
+
+def test_realtime_run_each_vehicle_its_own_process(tmp_path):
+    sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=20"])
+    out = tmp_path / "rt.mcap"
+    s = emulate(sc, clock="realtime", out=out, timeout=30)
+    assert s.reason == "completed"
+    msgs = list(read_log(out))
+    meta = next(m.msg for m in msgs if isinstance(m.msg, RunMeta))
+    assert meta.engine == "emulate" and meta.clock == "realtime"
+    agents = [f"agent/{i}" for i in range(4)]
+    pids = [meta.pids[a] for a in agents] + [meta.pids["plant"], meta.pids["recorder"]]
+    assert len(set(pids)) == len(pids) and os.getpid() not in pids
+    for i, a in enumerate(agents):
+        plans = [m.msg for m in msgs if isinstance(m.msg, Plan) and m.msg.vehicle == i]
+        assert {p.header.sender for p in plans} == {a}
+        assert sorted(p.header.step for p in plans) == list(range(200))
+        states = [m.msg for m in msgs if isinstance(m.msg, PlantState) and m.msg.vehicle == i]
+        assert sorted(st.header.step for st in states) == list(range(201))
+        assert sum(1 for m in msgs if m.topic.endswith(f"vehicle/{i}/command")) == 200
+    m = compute_metrics(load_run(out))
+    assert m["synchronized"]
+
+
+def _procs_with(tag: str) -> list[int]:
+    found = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if tag in (d / "cmdline").read_bytes().decode(errors="replace"):
+                    found.append(int(d.name))
+            except OSError:
+                pass
+    return found
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL], ids=["sigterm", "sigkill"])
+def test_killing_the_launcher_leaves_nothing_behind(tmp_path, sig):
+    out = tmp_path / f"killed-{sig.name}.mcap"
+    p = subprocess.Popen([sys.executable, "-m", "coopcruise.tools.cli", "emulate", "paper-emu-nonsymmetric",
+                          "--out", str(out), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 60:  # until the run is under way: states are being recorded
+        if out.exists() and out.stat().st_size > 50_000:
+            break
+        time.sleep(0.2)
+    assert p.poll() is None
+    p.send_signal(sig)
+    p.wait(timeout=30)
+    deadline = time.monotonic() + 15
+    while _procs_with(str(out)) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert _procs_with(str(out)) == []
+    states = [m for m in read_log(out) if isinstance(m.msg, PlantState)]
+    assert len(states) > 4
