@@ -23,7 +23,7 @@ from ..bus.messages import ClockDone, ClockGo, Header, Plan, PlantState, RunEnd
 from ..bus.network import NetworkModel
 from ..bus.runtime import NodeRuntime
 from ..bus.zenoh_bus import ZenohBus, ZenohEndpoints, zenoh_config
-from ..plant.main import wait_meta
+from ..plant.main import wait_start
 from ..scenarios.schema import Scenario
 from .node import AgentNode, agent_name, window
 
@@ -62,15 +62,13 @@ def main(scenario: Scenario, run_id: str, vehicle: int, clock: str, endpoints: Z
         bus.subscribe(topics.meta(run_id))
         bus.subscribe(f"{root}/node/**")
         rt = NodeRuntime(bus, run_id, name, NetworkModel(scenario.network, scenario.seed), os.getpid())
-        bus.declare(topics.command(run_id, vehicle), topics.plan(run_id, vehicle), topics.done(run_id, name),
-                    topics.net_events(run_id, name), topics.bye(run_id, name), topics.hello(run_id, name))
         rt.handshake(set(nodes), rc.now, timeout)
-        meta = wait_meta(rt, timeout)
+        t0 = wait_start(rt, timeout)
         try:
             if clock == "lockstep":
                 _lockstep(node, rt, scenario, run_id, my_topics, timeout)
             else:
-                rc.set_origin(meta.t0_unix)
+                rc.set_origin(t0)
                 _realtime(node, rt, rc)
         finally:
             rt.bye(rc.now() if clock == "realtime" else 0.0)

@@ -118,7 +118,8 @@ class Hello(_Msg):
     header: Header
     heard: list[str] = Field(description="nodes this one has heard from so far")
     pid: int
-    started: bool = Field(False, description="this node has the launcher's run/meta (its acknowledgement)")
+    started: bool = Field(False, description="this node has the launcher's start (its acknowledgement)")
+    start_t0: float | None = Field(None, description="launcher only: the run starts, header times count from this Unix time")
 
 
 class ClockGo(_Msg):

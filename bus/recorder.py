@@ -68,10 +68,13 @@ class McapRecorder:
         self._seq += 1
         self.count += 1
 
-    def write_raw(self, topic: str, data: bytes, log_time_ns: int) -> None:
-        """Record a message already serialised as JSON (the Zenoh recorder's path)."""
+    def write_raw(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> None:
+        """Record a message already serialised as JSON (the Zenoh recorder's path). In real
+        time the log time is when the recorder received it and the publish time is the
+        header's send time, so their difference is the bus latency."""
         cid = self._channel(topic, model_for(topic))
-        self._writer.add_message(cid, log_time=log_time_ns, data=data, publish_time=log_time_ns, sequence=self._seq)
+        pub = log_time_ns if publish_time_ns is None else publish_time_ns
+        self._writer.add_message(cid, log_time=log_time_ns, data=data, publish_time=pub, sequence=self._seq)
         self._seq += 1
         self.count += 1
 
@@ -94,6 +97,7 @@ class LoggedMessage:
     topic: str
     log_time_ns: int
     msg: BaseModel
+    publish_time_ns: int = 0
 
 
 def read_log(source: str | Path | IO[bytes], topics: list[str] | None = None) -> Iterator[LoggedMessage]:
@@ -103,7 +107,8 @@ def read_log(source: str | Path | IO[bytes], topics: list[str] | None = None) ->
         reader = make_reader(stream)
         for _schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
             model = model_for(channel.topic)
-            yield LoggedMessage(channel.topic, message.log_time, model.model_validate_json(message.data))
+            yield LoggedMessage(channel.topic, message.log_time, model.model_validate_json(message.data),
+                                message.publish_time)
     finally:
         if isinstance(source, (str, Path)):
             stream.close()

@@ -44,7 +44,10 @@ class NodeRuntime:
         self._net_topic = topics.net_events(run_id, name)
         self.peers_pids: dict[str, int] = {}
         self._heard: dict[str, set[str]] = {}
-        self.meta_seen = False
+        self.meta_seen = False  # the launcher's start has come (run/meta or its hello)
+        self.t0_unix = 0.0
+        self._last_ack = -1.0
+        self.start_t0: float | None = None  # launcher: the start it announces in its hellos
         self._started: set[str] = set()
 
     # -- receiving -------------------------------------------------------------------
@@ -53,12 +56,17 @@ class NodeRuntime:
             msg = self.bus.decode(raw.topic, raw.payload)
         except (KeyError, ValueError):
             return None  # not a coopcruise message: ignore
-        if isinstance(msg, RunMeta):
-            # the launcher repeats run/meta until every node has acknowledged it
+        start = msg.t0_unix if isinstance(msg, RunMeta) else (
+            msg.start_t0 if isinstance(msg, Hello) and msg.header.sender == "launcher" else None)
+        if start is not None and self.name != "launcher":
+            # the launcher repeats its start (in its hellos) until every node acknowledges it
             first = not self.meta_seen
             self.meta_seen = True
-            self._send_hello(sorted(self._heard), max(raw.wall, 0.0), started=True)
-            if not first:
+            self.t0_unix = start
+            if first or raw.wall - self._last_ack > 0.05:
+                self._last_ack = raw.wall
+                self._send_hello(sorted(self._heard), max(raw.wall, 0.0), started=True)
+            if not first and isinstance(msg, RunMeta):
                 return None
         seq = msg.header.seq
         if seq > self.seen.get(raw.topic, -1):
@@ -176,8 +184,13 @@ class NodeRuntime:
     def _send_hello(self, heard: list[str], t: float, started: bool = False) -> None:
         h = Header(run_id=self.run_id, sender=self.name, seq=self._hello_seq, step=0, t=max(t, 0.0))
         self._hello_seq += 1
-        msg = Hello(header=h, heard=heard, pid=self.pid, started=started or self.meta_seen)
+        msg = Hello(header=h, heard=heard, pid=self.pid, started=started or self.meta_seen, start_t0=self.start_t0)
         self.bus.publish(topics.hello(self.run_id, self.name), msg)
+
+    def announce_start(self, t0_unix: float, t: float) -> None:
+        """Launcher: say (again) that the run starts; nodes acknowledge with started hellos."""
+        self.start_t0 = t0_unix
+        self._send_hello(sorted(self._heard), t)
 
     def started_nodes(self) -> set[str]:
         """Nodes whose latest hello says they have run/meta."""

@@ -57,7 +57,6 @@ def endpoints_from_env(
 
 
 def zenoh_config(ep: ZenohEndpoints) -> zenoh.Config:
-    zenoh.init_log_from_env_or("error")  # Zenoh's own warnings go to the node's stderr
     if ep.config_file:
         return zenoh.Config.from_file(ep.config_file)
     conf = zenoh.Config()
@@ -104,8 +103,8 @@ class ZenohBus:
     final `Bye`.
 
     One Zenoh subscriber per node covers the run's whole key space and `subscribe` only
-    adds a filter: with one subscriber per topic, a peer now and then never received one
-    of them in our runs (Zenoh 1.x, peer mode); one wildcard subscriber has not failed."""
+    adds a filter: with a subscriber per topic, a peer now and then never received one of
+    them in our runs (Zenoh 1.x, peer mode); one wildcard subscriber has held up."""
 
     def __init__(self, session: zenoh.Session, now, run_id: str):
         # Zenoh's callback threads need the GIL to enqueue; at the default 5 ms switch
@@ -133,23 +132,12 @@ class ZenohBus:
         else:
             self._exact.add(key_expr)
 
-    def declare(self, *topics_: str) -> None:
-        """Declare publishers ahead of use. A publisher learns of remote subscribers shortly
-        after it is declared, and what it puts before then can miss them: every node
-        declares all it will publish before the start handshake, which outlasts that."""
-        for t in topics_:
-            self._publisher(t)
-
-    def _publisher(self, topic: str) -> zenoh.Publisher:
+    def publish(self, topic: str, msg: BaseModel) -> None:
         pub = self._pubs.get(topic)
         if pub is None:
             pub = self._pubs[topic] = self.session.declare_publisher(
                 topic, congestion_control=zenoh.CongestionControl.BLOCK, express=True)  # no batching delay
-        return pub
-
-    def publish(self, topic: str, msg: BaseModel) -> None:
-        self.session.put(topic, msg.model_dump_json().encode(),
-                         congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+        pub.put(msg.model_dump_json().encode())
         self.sent[topic] = max(self.sent.get(topic, -1), msg.header.seq)
 
     @staticmethod

@@ -17,7 +17,7 @@ import zenoh
 from ..agents.node import agent_name
 from ..bus import topics
 from ..bus.clock import RunClock
-from ..bus.messages import ClockDone, ClockGo, Command, Header, RunMeta, Tick
+from ..bus.messages import ClockDone, ClockGo, Command, Header, Hello, RunMeta, Tick
 from ..bus.network import NetworkModel
 from ..bus.runtime import NodeRuntime
 from ..bus.zenoh_bus import ZenohBus, ZenohEndpoints, zenoh_config
@@ -27,13 +27,17 @@ from .node import PlantNode
 NAME = "plant"
 
 
-def wait_meta(rt: NodeRuntime, timeout: float) -> RunMeta:
-    """The launcher's run/meta is every node's start signal (and the realtime origin)."""
-    early: list = []
-    meta = rt.next_of((RunMeta,), timeout, sink=early.append).msg
-    for inc in early:  # what came before it is read again afterwards
-        rt.keep(inc)
-    return meta
+def wait_start(rt: NodeRuntime, timeout: float) -> float:
+    """The launcher's start (its run/meta, or its hellos that repeat it): the run's
+    real-time origin, a Unix time."""
+    if not rt.meta_seen:
+        early: list = []
+        rt.next_of((RunMeta, Hello), timeout, sink=early.append)
+        while not rt.meta_seen:
+            rt.next_of((RunMeta, Hello), timeout, sink=early.append)
+        for inc in early:  # what came before it is read again afterwards
+            rt.keep(inc)
+    return rt.t0_unix
 
 
 def main(scenario: Scenario, run_id: str, clock: str, endpoints: ZenohEndpoints, nodes: list[str],
@@ -48,17 +52,14 @@ def main(scenario: Scenario, run_id: str, clock: str, endpoints: ZenohEndpoints,
         bus.subscribe(f"{root}/node/**")
         bus.subscribe(topics.meta(run_id))
         rt = NodeRuntime(bus, run_id, NAME, NetworkModel(scenario.network, scenario.seed), os.getpid())
-        bus.declare(*[topics.state(run_id, i) for i in range(scenario.n_vehicles)], topics.tick(run_id),
-                    topics.end(run_id), topics.go(run_id), topics.net_events(run_id, NAME), topics.bye(run_id, NAME),
-                    topics.hello(run_id, NAME))
         rt.handshake(set(nodes), rc.now, timeout)
-        meta = wait_meta(rt, timeout)
+        t0 = wait_start(rt, timeout)
         plant = PlantNode(scenario, run_id)
         try:
             if clock == "lockstep":
                 _lockstep(plant, rt, scenario, run_id, timeout)
             else:
-                rc.set_origin(meta.t0_unix)
+                rc.set_origin(t0)
                 _realtime(plant, rt, rc, scenario)
         finally:
             rt.bye(rc.now() if clock == "realtime" else plant.k * scenario.dt)

@@ -5,7 +5,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -47,20 +46,18 @@ def test_lockstep_equals_simulate(tmp_path, overrides):
 
 
 def test_two_concurrent_emulations_do_not_interfere(tmp_path):
+    """Two `coopcruise emulate` commands at once on one machine, as two users would."""
     overs = [["duration_s=4"], ["duration_s=4", "controller.kind=decentralized", "vehicles.1.x0=[0,-1]"]]
     outs = [tmp_path / "a.mcap", tmp_path / "b.mcap"]
-    errors = []
-
-    def go(k):
-        try:
-            emulate(load_scenario("paper-emu-nonsymmetric", overs[k]), clock="lockstep", out=outs[k], timeout=30)
-        except Exception as exn:  # noqa: BLE001 - reported below
-            errors.append(exn)
-
-    threads = [threading.Thread(target=go, args=(k,)) for k in range(2)]
-    [t.start() for t in threads]
-    [t.join() for t in threads]
-    assert not errors
+    procs = []
+    for over, out in zip(overs, outs):
+        sets = [a for o in over for a in ("--set", o)]
+        procs.append(subprocess.Popen([sys.executable, "-m", "coopcruise.tools.cli", "emulate", "paper-emu-nonsymmetric",
+                                       "--clock", "lockstep", "--out", str(out), "--quiet", *sets],
+                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE))
+    for p in procs:
+        _, err = p.communicate(timeout=120)
+        assert p.returncode == 0, err.decode()
     for k in range(2):
         _same_run(run_log("paper-emu-nonsymmetric", *overs[k]), outs[k])
         run_ids = {lm.msg.header.run_id for lm in read_log(outs[k])}

@@ -169,3 +169,39 @@ def _cores() -> int:
 
 def format_bench(r: dict) -> str:
     return "\n".join(f"{k:<18} {v:.4g}" if isinstance(v, float) else f"{k:<18} {v}" for k, v in r.items())
+
+
+def platoon_of(n: int, base: Scenario) -> Scenario:
+    """An n-vehicle predecessor chain cycling through the paper's Table 1 vehicles (from a
+    7-vehicle preset), for sizing benchmarks."""
+    vs = [base.vehicles[k % len(base.vehicles)] for k in range(n)]
+    data = base.model_dump(mode="json")
+    data["vehicles"] = [v.model_dump(mode="json") for v in vs]
+    data["graph"] = {"edges": [[k, k + 1] for k in range(n - 1)]}
+    data["name"] = f"{base.name}-x{n}"
+    return Scenario.model_validate(data)
+
+
+def bench_emulate(scenario: Scenario, clock: str, progress=None) -> dict:
+    """One emulation, reported as the figures of merit of its log."""
+    from .emulate import emulate
+    from .metrics import compute_metrics
+    from .runlog import load_run
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "bench.mcap"
+        s = emulate(scenario, clock=clock, out=out, progress=progress, timeout=60)
+        m = compute_metrics(load_run(out))
+    run_s = s.run_s
+    keys = ("deadline_misses", "tick_error_ms_p99", "tick_error_ms_max", "bus_latency_ms_p50", "bus_latency_ms_p99",
+            "solve_ms_p50", "solve_ms_p99", "synchronized")
+    return {
+        "scenario": scenario.name, "n_vehicles": scenario.n_vehicles, "clock": clock,
+        "duration_s": scenario.duration_s, "run_wall_s": run_s, "startup_s": s.startup_s,
+        "shutdown_s": s.wall_s - s.startup_s - run_s,
+        "real_time_factor": scenario.duration_s / run_s if run_s > 0 else None,
+        **{k: m[k] for k in keys},
+        "machine": f"{platform.machine()}, {_cores()} cores, Python {platform.python_version()}",
+    }

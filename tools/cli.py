@@ -109,7 +109,7 @@ def cmd_emulate(args) -> int:
         return 1
     m = compute_metrics(load_run(summary.out))
     extra = {"clock": args.clock, "startup_s": round(summary.startup_s, 3),
-             "real_time_factor": round(summary.steps * sc.dt / max(summary.wall_s - summary.startup_s, 1e-9), 2)}
+             "real_time_factor": round(summary.steps * sc.dt / max(summary.run_s, 1e-9), 2)}
     _print_summary(sc, summary, m, summary.out, args.json, extra)
     return 0
 
@@ -131,7 +131,7 @@ def cmd_node(args) -> int:
         return agent_main(sc, args.run_id, args.vehicle, args.clock, ep, nodes, args.timeout)
     from ..bus.recorder_node import main as recorder_main
     out = args.out or f"runs/{sc.name}-{args.run_id}.mcap"
-    return recorder_main(args.run_id, out, ep, nodes, args.timeout, args.ready_file)
+    return recorder_main(args.run_id, out, ep, nodes, args.timeout, args.ready_file, args.clock)
 
 
 def cmd_metrics(args) -> int:
@@ -160,12 +160,17 @@ def cmd_plot(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from .bench import bench_solver, format_bench
+    from .bench import bench_emulate, bench_solver, format_bench, platoon_of
 
-    if args.what != "solver":
-        raise UsageError(f"bench: unknown benchmark {args.what!r} (available: solver)")
+    if args.what == "emulate":
+        sc = load_scenario(args.scenario or "paper-emu-nonsymmetric", args.overrides, None)
+        if args.vehicles:
+            sc = platoon_of(args.vehicles, load_scenario("paper-sim-nonsymmetric", args.overrides, None))
+        res = bench_emulate(sc, args.clock, progress=None if args.quiet else Progress(sc.duration_s, sc.dt, False))
+        print(json.dumps(res, indent=2) if args.json else format_bench(res))
+        return 0
     # the issue's figure is for Np = 20; a --set of its own still wins
-    sc = load_scenario(args.scenario, ["controller.Np=20", *args.overrides], None)
+    sc = load_scenario(args.scenario or "paper-sim-nonsymmetric", ["controller.Np=20", *args.overrides], None)
     res = bench_solver(sc, max_instances=args.instances, slsqp_instances=args.slsqp_instances,
                        progress=None if args.quiet else lambda s: print(s, file=sys.stderr))
     print(json.dumps(res, indent=2) if args.json else format_bench(res))
@@ -232,8 +237,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_plot)
 
     p = sub.add_parser("bench", help="benchmarks that print figures")
-    p.add_argument("what", choices=["solver"])
-    p.add_argument("--scenario", default="paper-sim-nonsymmetric")
+    p.add_argument("what", choices=["solver", "emulate"])
+    p.add_argument("--scenario", default=None, help="solver: paper-sim-nonsymmetric; emulate: paper-emu-nonsymmetric")
+    p.add_argument("--clock", choices=["realtime", "lockstep"], default="realtime", help="emulate: the clock")
+    p.add_argument("--vehicles", type=int, help="emulate: an N-vehicle chain of Table 1's vehicles instead")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE")
     p.add_argument("--instances", type=int, default=2000, help="bargaining instances to time")
     p.add_argument("--slsqp-instances", type=int, default=200, help="of which also solved by SLSQP")

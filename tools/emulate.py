@@ -47,8 +47,9 @@ class EmulateSummary:
     reason: str
     detail: str
     wall_s: float
-    startup_s: float
+    startup_s: float  # launch until run/meta (processes up, mesh verified)
     out: str
+    run_s: float = 0.0  # run/meta until run/end: the run itself
     pids: dict[str, int] = field(default_factory=dict)
 
 
@@ -154,7 +155,6 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                 bus.subscribe(topics.end(run_id))
                 bus.subscribe(f"{topics.root(run_id)}/node/**")
                 rt = NodeRuntime(bus, run_id, NAME, None, os.getpid())
-                bus.declare(topics.meta(run_id), topics.bye(run_id, NAME), topics.hello(run_id, NAME))
                 kids.start("recorder", cli + ["recorder", *common, *links("recorder"), "--out", str(out),
                                               "--ready-file", str(ready)])
                 _wait_file(ready, kids, timeout)
@@ -198,14 +198,15 @@ def _supervise(sc: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc: RunCl
     t0 = unix_now() + 0.2 if clock == "realtime" else 0.0
     meta = run_meta(sc, run_id, "emulate", clock, names, pids).model_copy(update={"t0_unix": t0})
     bus.publish(topics.meta(run_id), meta)
+    rt.announce_start(t0, rc.now())
     started = stopwatch()
     end: RunEnd | None = None
     n = sc.n_steps
     others = set(names) - {NAME}
     last_meta = started
     while end is None:
-        if not others <= rt.started_nodes() and stopwatch() - last_meta > 0.2:
-            bus.publish(topics.meta(run_id), meta)  # a node has not acknowledged it yet
+        if not others <= rt.started_nodes() and stopwatch() - last_meta > 0.1:
+            rt.announce_start(t0, rc.now())  # a node has not acknowledged the start yet
             last_meta = stopwatch()
         if interrupted:
             raise KeyboardInterrupt
@@ -221,13 +222,14 @@ def _supervise(sc: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc: RunCl
             progress(inc.msg.header.step + 1, n)
         elif isinstance(inc.msg, RunEnd):
             end = inc.msg
+            ended = stopwatch()
     rt.bye(rc.now() if clock == "realtime" else end.header.t)
     kids.wait_all(timeout)
     bad = kids.failed()
     if bad:
         raise EmulationError(f"{bad[0]} exited with status {bad[1]}: {kids.tail(bad[0])}")
     return EmulateSummary(run_id=run_id, steps=end.steps, reason=end.reason, detail=end.detail, wall_s=0.0,
-                          startup_s=started, out=str(out), pids=pids)
+                          startup_s=started, out=str(out), pids=pids, run_s=ended - started)
 
 
 def _handshake_supervised(rt, names, rc, kids, timeout, interrupted) -> None:

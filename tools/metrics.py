@@ -12,6 +12,9 @@ norm `|x_i - x_j|` of the state difference.
 * `bargain_reached`: every beta's step-to-step change over the last 10% of the run stays
   below `controller.bargain_tol` times the largest initial beta (relative to the initial
   scale: beta itself tends to zero); null for controllers without a disagreement point.
+* `tick_error_ms_*` (real time): how late the plant's ticks woke; `bus_latency_ms_*`
+  (real time): from a state, command or plan header's send time to its receipt by the
+  recorder, as MCAP log time minus publish time.
 * `string_stability_gain`: the largest ratio `||e_ij||_2 / ||e_jm||_2` of position errors
   on consecutive edges `m -> j -> i` (the empirical L2 gain along the string), null when
   the graph has no two consecutive edges.
@@ -114,6 +117,12 @@ def compute_metrics(run: RunData) -> dict:
         "fallback_steps": int((status == "fallback").sum()),
         "disagreement_steps": int((status == "disagreement").sum()),
         "agreed_steps": int((status == "agreed").sum()),
+        "engine": run.meta.engine,
+        "clock": run.meta.clock,
+        "tick_error_ms_p99": _pct(run.tick_error_ms, 99) if run.meta.clock == "realtime" else None,
+        "tick_error_ms_max": float(run.tick_error_ms.max()) if run.meta.clock == "realtime" and run.tick_error_ms.size else None,
+        "bus_latency_ms_p50": _pct(run.latency_ms, 50),
+        "bus_latency_ms_p99": _pct(run.latency_ms, 99),
     }
 
 

@@ -35,6 +35,8 @@ class RunData:
     solve_ms: np.ndarray  # (K, N)
     late: int  # deadline misses (vehicle-periods)
     end: RunEnd | None
+    tick_error_ms: np.ndarray  # (ticks,) how late the plant woke (real time), else zeros
+    latency_ms: np.ndarray  # send -> recorder receipt of every networked message (real time), else empty
 
     @property
     def kind(self) -> str:
@@ -66,7 +68,11 @@ def load_run(path: str | Path) -> RunData:
     psi, beta, solve = (np.full((steps, n), np.nan) for _ in range(3))
     status = np.full((steps, n), "", dtype=object)
     late, end, last = 0, None, 0
+    tick_err, latency = [], []
+    realtime = meta.clock == "realtime"
     for lm in msgs:
+        if realtime and isinstance(lm.msg, (PlantState, Plan)) or (realtime and lm.topic.endswith("/command")):
+            latency.append((lm.log_time_ns - lm.publish_time_ns) / 1e6)
         m = lm.msg
         if isinstance(m, PlantState):
             k = m.header.step
@@ -83,6 +89,7 @@ def load_run(path: str | Path) -> RunData:
             solve[k, i] = m.solve_ms
         elif isinstance(m, Tick):
             late += len(m.late)
+            tick_err.append(m.tick_error_ms)
         elif isinstance(m, RunEnd):
             end = m
     T = last + 1
@@ -90,5 +97,5 @@ def load_run(path: str | Path) -> RunData:
         path=path, meta=meta, scenario=scenario, t=np.arange(T) * scenario.dt, x=x[:T],
         speed=speed[:T], gap=gap[:T], plan_t=np.arange(min(T, steps)) * scenario.dt,
         u=u[:T], psi=psi[:T], beta=beta[:T], status=status[:T], solve_ms=solve[:T],
-        late=late, end=end,
+        late=late, end=end, tick_error_ms=np.array(tick_err), latency_ms=np.array(latency),
     )
