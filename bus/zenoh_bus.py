@@ -113,7 +113,6 @@ class ZenohBus:
         self.session = session
         self.now = now
         self.inbox: queue.Queue[Received] = queue.Queue()
-        self._pubs: dict[str, zenoh.Publisher] = {}
         self._exact: set[str] = set()
         self._prefixes: list[str] = []
         self.sent: dict[str, int] = {}
@@ -133,11 +132,11 @@ class ZenohBus:
             self._exact.add(key_expr)
 
     def publish(self, topic: str, msg: BaseModel) -> None:
-        pub = self._pubs.get(topic)
-        if pub is None:
-            pub = self._pubs[topic] = self.session.declare_publisher(
-                topic, congestion_control=zenoh.CongestionControl.BLOCK, express=True)  # no batching delay
-        pub.put(msg.model_dump_json().encode())
+        # session.put with the whole key rather than a declared publisher: a declared
+        # publisher names its key by a resource id, and we saw peers drop its data as
+        # "Received Data for unknown key_expr" for the rest of a run
+        self.session.put(topic, msg.model_dump_json().encode(),
+                         congestion_control=zenoh.CongestionControl.BLOCK, express=True)
         self.sent[topic] = max(self.sent.get(topic, -1), msg.header.seq)
 
     @staticmethod
@@ -146,8 +145,6 @@ class ZenohBus:
 
     def close(self) -> None:
         self._sub.undeclare()
-        for p in self._pubs.values():
-            p.undeclare()
 
 
 __all__ = ["ZenohBus", "ZenohEndpoints", "endpoints_from_env", "zenoh_config", "free_ports", "topics"]

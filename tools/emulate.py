@@ -40,6 +40,14 @@ class EmulationError(RuntimeError):
     """A child failed or the run could not complete; the message is one line."""
 
 
+class _StartFailed(EmulationError):
+    """The nodes did not all come up and start; the launch is tried again."""
+
+
+START_ATTEMPTS = 3
+START_ACK_S = 3.0  # every node acknowledges the start within this, or the launch is redone
+
+
 @dataclass
 class EmulateSummary:
     run_id: str
@@ -122,10 +130,9 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
         scen_file = tmpd / "scenario.json"
         scen_file.write_text(json.dumps(scenario.model_dump(mode="json")))
         names = node_names(scenario.n_vehicles)
-        # an explicit full mesh on loopback: every node listens on its own port and
-        # connects to every other one (no reliance on gossip to find each other)
-        ports = dict(zip(names, free_ports(len(names))))
-        ep = {n: f"tcp/127.0.0.1:{p}" for n, p in ports.items()}
+        # an explicit full mesh on loopback: every node listens on its own port (fresh ones
+        # for every launch attempt) and connects to the nodes started before it
+        ep: dict[str, str] = {}
 
         def links(me: str) -> list[str]:
             """Listen on its own port, connect to every node started before it: exactly one
@@ -138,7 +145,6 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
         common = [str(scen_file), "--run-id", run_id, "--clock", clock, "--nodes", ",".join(names),
                   "--timeout", str(timeout)]
         cli = [sys.executable, "-m", "coopcruise.tools.cli", "node"]
-        kids = _Children(tmpd)
         ready = tmpd / "recorder.ready"
         interrupted: list[int] = []
 
@@ -146,36 +152,56 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
             interrupted.append(signum)
 
         old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-        mine = ZenohEndpoints(mode="peer", listen=(ep[NAME],), gossip=False)
         try:
-            with zenoh.open(zenoh_config(mine)) as session:  # listening before any child starts
-                rc = RunClock()
-                bus = ZenohBus(session, rc.now, run_id)
-                bus.subscribe(topics.tick(run_id))
-                bus.subscribe(topics.end(run_id))
-                bus.subscribe(f"{topics.root(run_id)}/node/**")
-                rt = NodeRuntime(bus, run_id, NAME, None, os.getpid())
-                kids.start("recorder", cli + ["recorder", *common, *links("recorder"), "--out", str(out),
-                                              "--ready-file", str(ready)])
-                _wait_file(ready, kids, timeout)
-                kids.start("plant", cli + ["plant", *common, *links("plant")])
-                for i in range(scenario.n_vehicles):
-                    a = agent_name(i)
-                    kids.start(a, cli + ["agent", *common, "--vehicle", str(i), *links(a)])
-                summary = _supervise(scenario, run_id, clock, rt, rc, names, kids, progress, timeout, interrupted, out)
-                bus.close()
-            summary.startup_s = summary.startup_s - t_start
-            summary.wall_s = stopwatch() - t_start
-            return summary
-        except BaseException:
-            kids.stop_all()
-            keep = out.with_suffix(".logs")  # the children's output, for whoever looks into it
-            shutil.copytree(tmpd, keep, dirs_exist_ok=True, ignore=shutil.ignore_patterns("*.json", "*.ready"))
-            raise
+            for attempt in range(1, START_ATTEMPTS + 1):
+                ep.update({n: f"tcp/127.0.0.1:{p}" for n, p in zip(names, free_ports(len(names)))})
+                kids = _Children(tmpd)
+                try:
+                    summary = _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, ready,
+                                      progress, timeout, interrupted)
+                except _StartFailed as exn:
+                    kids.stop_all()
+                    if attempt == START_ATTEMPTS:
+                        raise EmulationError(f"{exn} (after {attempt} attempts)") from exn
+                    if progress is not None:
+                        print(f"coopcruise: start failed ({exn}); launching again", file=sys.stderr)
+                    ready.unlink(missing_ok=True)
+                    continue
+                except BaseException:
+                    kids.stop_all()
+                    keep = out.with_suffix(".logs")  # the children's output, for whoever looks into it
+                    shutil.copytree(tmpd, keep, dirs_exist_ok=True, ignore=shutil.ignore_patterns("*.json", "*.ready"))
+                    raise
+                finally:
+                    kids.stop_all()
+                summary.startup_s = summary.startup_s - t_start
+                summary.wall_s = stopwatch() - t_start
+                return summary
         finally:
-            kids.stop_all()
             for s, h in old.items():
                 signal.signal(s, h)
+
+
+def _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, ready, progress, timeout,
+            interrupted) -> EmulateSummary:
+    mine = ZenohEndpoints(mode="peer", listen=(ep[NAME],), gossip=False)
+    with zenoh.open(zenoh_config(mine)) as session:  # listening before any child starts
+        rc = RunClock()
+        bus = ZenohBus(session, rc.now, run_id)
+        bus.subscribe(topics.tick(run_id))
+        bus.subscribe(topics.end(run_id))
+        bus.subscribe(f"{topics.root(run_id)}/node/**")
+        rt = NodeRuntime(bus, run_id, NAME, None, os.getpid())
+        kids.start("recorder", cli + ["recorder", *common, *links("recorder"), "--out", str(out),
+                                      "--ready-file", str(ready)])
+        _wait_file(ready, kids, timeout)
+        kids.start("plant", cli + ["plant", *common, *links("plant")])
+        for i in range(scenario.n_vehicles):
+            a = agent_name(i)
+            kids.start(a, cli + ["agent", *common, "--vehicle", str(i), *links(a)])
+        summary = _supervise(scenario, run_id, clock, rt, rc, names, kids, progress, timeout, interrupted, out)
+        bus.close()
+    return summary
 
 
 def _wait_file(path: Path, kids: _Children, timeout: float) -> None:
@@ -205,14 +231,18 @@ def _supervise(sc: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc: RunCl
     others = set(names) - {NAME}
     last_meta = started
     while end is None:
-        if not others <= rt.started_nodes() and stopwatch() - last_meta > 0.1:
+        all_started = others <= rt.started_nodes()
+        if not all_started and stopwatch() - last_meta > 0.1:
             rt.announce_start(t0, rc.now())  # a node has not acknowledged the start yet
             last_meta = stopwatch()
+        if not all_started and stopwatch() - started > START_ACK_S:
+            raise _StartFailed(f"no start acknowledged by {sorted(others - rt.started_nodes())}")
         if interrupted:
             raise KeyboardInterrupt
         bad = kids.failed()
         if bad:
-            raise EmulationError(f"{bad[0]} exited with status {bad[1]}: {kids.tail(bad[0], 1)}")
+            kind = EmulationError if all_started else _StartFailed
+            raise kind(f"{bad[0]} exited with status {bad[1]}: {kids.tail(bad[0], 1)}")
         inc = rt.get(timeout=0.2)
         if inc is None:
             continue
@@ -244,6 +274,6 @@ def _handshake_supervised(rt, names, rc, kids, timeout, interrupted) -> None:
                 raise KeyboardInterrupt
             bad = kids.failed()
             if bad:
-                raise EmulationError(f"{bad[0]} exited with status {bad[1]}: {kids.tail(bad[0], 1)}")
-            if stopwatch() - t0 > timeout:
-                raise EmulationError(f"nodes did not all connect within {timeout:.0f} s")
+                raise _StartFailed(f"{bad[0]} exited with status {bad[1]}: {kids.tail(bad[0], 1)}")
+            if stopwatch() - t0 > min(timeout, 15.0):
+                raise _StartFailed("the nodes did not all hear each other")
