@@ -17,20 +17,12 @@ gain = st.floats(0.2, 2.0) | st.floats(-2.0, -0.2)
 period = st.floats(0.01, 0.5)
 
 
-@given(coef, coef, gain, period)
-def test_zoh_matches_scipy(a1, a2, b1, T):
+@pytest.mark.parametrize("method,ours", [("zoh", zoh), ("bilinear", tustin)])
+@given(a1=coef, a2=coef, b1=gain, T=period)
+def test_discretisation_matches_scipy(method, ours, a1, a2, b1, T):
     m = VehicleModel(a1, a2, b1)
-    ad, bd, *_ = cont2discrete((m.A, m.b[:, None], np.eye(2), np.zeros((2, 1))), T, method="zoh")
-    d = zoh(m, T)
-    assert np.allclose(d.Ad, ad, atol=1e-12, rtol=0)
-    assert np.allclose(d.Bd, bd[:, 0], atol=1e-12, rtol=0)
-
-
-@given(coef, coef, gain, period)
-def test_tustin_matches_scipy_bilinear(a1, a2, b1, T):
-    m = VehicleModel(a1, a2, b1)
-    ad, bd, *_ = cont2discrete((m.A, m.b[:, None], np.eye(2), np.zeros((2, 1))), T, method="bilinear")
-    d = tustin(m, T)
+    ad, bd, *_ = cont2discrete((m.A, m.b[:, None], np.eye(2), np.zeros((2, 1))), T, method=method)
+    d = ours(m, T)
     assert np.allclose(d.Ad, ad, atol=1e-12, rtol=0)
     assert np.allclose(d.Bd, bd[:, 0], atol=1e-12, rtol=0)
 
