@@ -102,11 +102,11 @@ class ZenohBus:
     `sent` tracks the last seq published per topic, for the lockstep accounting and the
     final `Bye`.
 
-    One Zenoh subscriber per node covers the run's whole key space and `subscribe` only
-    adds a filter: with a subscriber per topic, a peer now and then never received one of
-    them in our runs (Zenoh 1.x, peer mode); one wildcard subscriber has held up."""
+    A node declares a few wildcard subscribers (`keys`, by default the run's whole key
+    space) and `subscribe` only adds a filter: with a subscriber per topic, a peer now
+    and then never received one of them in our runs (Zenoh 1.x, peer mode)."""
 
-    def __init__(self, session: zenoh.Session, now, run_id: str):
+    def __init__(self, session: zenoh.Session, now, run_id: str, keys: list[str] | None = None):
         # Zenoh's callback threads need the GIL to enqueue; at the default 5 ms switch
         # interval a busy main thread would hold every message back by up to 5 ms
         sys.setswitchinterval(2e-4)
@@ -122,7 +122,8 @@ class ZenohBus:
             if topic in self._exact or any(topic.startswith(p) for p in self._prefixes):
                 self.inbox.put(Received(topic, sample.payload.to_bytes(), self.now()))
 
-        self._sub = session.declare_subscriber(topics.everything(run_id), on_sample)
+        # a few wildcard key expressions (default: the whole run) cut what reaches Python
+        self._subs = [session.declare_subscriber(k, on_sample) for k in (keys or [topics.everything(run_id)])]
 
     def subscribe(self, key_expr: str) -> None:
         """Receive a topic, or every topic under a prefix (`.../**`)."""
@@ -144,7 +145,8 @@ class ZenohBus:
         return model_for(topic).model_validate_json(payload)
 
     def close(self) -> None:
-        self._sub.undeclare()
+        for sub in self._subs:
+            sub.undeclare()
 
 
 __all__ = ["ZenohBus", "ZenohEndpoints", "endpoints_from_env", "zenoh_config", "free_ports", "topics"]

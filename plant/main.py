@@ -44,7 +44,8 @@ def main(scenario: Scenario, run_id: str, clock: str, endpoints: ZenohEndpoints,
          timeout: float = 60.0) -> int:
     with zenoh.open(zenoh_config(endpoints)) as session:
         rc = RunClock()
-        bus = ZenohBus(session, rc.now, run_id)
+        root = topics.root(run_id)
+        bus = ZenohBus(session, rc.now, run_id, [f"{root}/vehicle/*/command", f"{root}/clock/done/**", f"{root}/node/**", f"{root}/run/*"])
         root = topics.root(run_id)
         for i in range(scenario.n_vehicles):
             bus.subscribe(topics.command(run_id, i))

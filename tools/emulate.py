@@ -187,7 +187,8 @@ def _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, r
     mine = ZenohEndpoints(mode="peer", listen=(ep[NAME],), gossip=False)
     with zenoh.open(zenoh_config(mine)) as session:  # listening before any child starts
         rc = RunClock()
-        bus = ZenohBus(session, rc.now, run_id)
+        root = topics.root(run_id)
+        bus = ZenohBus(session, rc.now, run_id, [f"{root}/plant/tick", f"{root}/run/*", f"{root}/node/**"])
         bus.subscribe(topics.tick(run_id))
         bus.subscribe(topics.end(run_id))
         bus.subscribe(f"{topics.root(run_id)}/node/**")
