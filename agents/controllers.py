@@ -177,6 +177,24 @@ class BaseController:
     def _from_moves(self, x: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.pred.inputs(z), self.pred.trajectory(x, z)
 
+    def _settle(self, res, terms, betas, memory: Memory, z_dec, decentralized):
+        """SPEC §3's outcome of a bargaining solve, as (status, free moves or None):
+        `agreed` with the bargain; on an empty log domain the decentralized solution
+        (computed by `decentralized()` unless given), `agreed` if it exceeds no beta by
+        more than round-off relative to the run's cost scale, else `disagreement`;
+        `fallback` (None) when a solver fails."""
+        if res.found:
+            return "agreed", res.z
+        if res.status != "infeasible":
+            return "fallback", None
+        if z_dec is None:
+            z_dec = decentralized()
+        if z_dec is None:
+            return "fallback", None
+        excess = max(t.value(z_dec) - b for t, b in zip(terms, betas))
+        near = excess <= self.cfg.feasibility_tol * memory.cost_scale
+        return ("agreed" if near else "disagreement"), z_dec
+
     def _update(self, beta: float, psi: float) -> float:
         c = self.cfg
         return update_beta(beta, psi, c.mu, c.eps_rel, c.eps_abs)
@@ -234,19 +252,7 @@ class Bargaining(BaseController):
             key.append(r)
         betas_arr = np.array(betas)
         res = self._solve_bargain(tuple(key), terms, np.ones(len(terms)), betas_arr, bounds)
-        if res.found:
-            status, z = "agreed", res.z
-        elif res.status == "infeasible":
-            if z_dec is None:
-                z_dec = self.decentralized(inp)
-            if z_dec is None:
-                status, z = "fallback", None
-            else:
-                excess = max(t.value(z_dec) - b for t, b in zip(terms, betas_arr))
-                near = excess <= c.feasibility_tol * memory.cost_scale
-                status, z = ("agreed" if near else "disagreement"), z_dec
-        else:
-            status, z = "fallback", None
+        status, z = self._settle(res, terms, betas_arr, memory, z_dec, lambda: self.decentralized(inp))
         if z is None:
             U, X = self._fallback(inp, memory)
             psi = None
@@ -320,19 +326,7 @@ class CentralizedBargaining(Centralized):
         lam = np.array(c.bargain_weights) if c.bargain_weights else np.full(pl.n, 1.0 / pl.n)
         betas = np.array(memory.betas)
         res = self._solve_bargain(("central",), terms, lam, betas, bounds)
-        if res.found:
-            status, z = "agreed", res.z
-        elif res.status == "infeasible":
-            if z_dec is None:
-                z_dec = self._decentralized_all(inp)
-            if z_dec is None:
-                status, z = "fallback", None
-            else:
-                excess = max(t.value(z_dec) - b for t, b in zip(terms, betas))
-                status = "agreed" if excess <= c.feasibility_tol * memory.cost_scale else "disagreement"
-                z = z_dec
-        else:
-            status, z = "fallback", None
+        status, z = self._settle(res, terms, betas, memory, z_dec, lambda: self._decentralized_all(inp))
         if z is None:
             U, X = self._fallback(inp, memory)
             d = self._finish(inp, memory, U, X, status)

@@ -28,16 +28,20 @@ class Progress:
         self.t0 = stopwatch()
         self.tty = sys.stderr.isatty()
         self._last = -1
+        self._k0 = 0
 
     def __call__(self, k: int, n: int) -> None:
         if self.quiet:
             return
+        if self._last < 0:
+            self.t0 = stopwatch()  # the rate counts from the first step, not from start-up
+            self._k0 = k
         tenth = (10 * k) // max(n, 1)
         if not self.tty and tenth == self._last:
             return
         self._last = tenth
         wall = stopwatch() - self.t0
-        rtf = (k * self.dt) / wall if wall > 0 else float("inf")
+        rtf = ((k - self._k0) * self.dt) / wall if wall > 0 else float("inf")
         line = f"step {k}/{n}  t={k * self.dt:.1f}s  {rtf:.1f}x real time"
         sys.stderr.write(("\r" + line) if self.tty else line + "\n")
         if self.tty and k >= n:
