@@ -52,12 +52,17 @@ def main(scenario: Scenario, run_id: str, vehicle: int, clock: str, endpoints: Z
     with zenoh.open(zenoh_config(endpoints)) as session:
         rc = RunClock()
         root = topics.root(run_id)
-        bus = ZenohBus(session, rc.now, run_id, [f"{root}/plant/*/state", f"{root}/vehicle/*/plan", f"{root}/clock/go", f"{root}/node/**", f"{root}/run/*"])
+        bus = ZenohBus(session, rc.now, run_id, [
+            f"{root}/plant/*/state",
+            f"{root}/vehicle/*/plan",
+            f"{root}/clock/go",
+            f"{root}/node/**",
+            f"{root}/run/*",
+        ])
         node = AgentNode(scenario, vehicle, run_id, stopwatch=stopwatch)
         my_topics = set(node.subscriptions())
         for t in sorted(my_topics):
             bus.subscribe(t)
-        root = topics.root(run_id)
         bus.subscribe(topics.go(run_id))
         bus.subscribe(topics.end(run_id))
         bus.subscribe(topics.meta(run_id))

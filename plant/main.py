@@ -45,8 +45,12 @@ def main(scenario: Scenario, run_id: str, clock: str, endpoints: ZenohEndpoints,
     with zenoh.open(zenoh_config(endpoints)) as session:
         rc = RunClock()
         root = topics.root(run_id)
-        bus = ZenohBus(session, rc.now, run_id, [f"{root}/vehicle/*/command", f"{root}/clock/done/**", f"{root}/node/**", f"{root}/run/*"])
-        root = topics.root(run_id)
+        bus = ZenohBus(session, rc.now, run_id, [
+            f"{root}/vehicle/*/command",
+            f"{root}/clock/done/**",
+            f"{root}/node/**",
+            f"{root}/run/*",
+        ])
         for i in range(scenario.n_vehicles):
             bus.subscribe(topics.command(run_id, i))
         bus.subscribe(f"{root}/clock/done/**")
