@@ -19,10 +19,10 @@ import json
 import os
 import queue
 import socket
-import sys
 from dataclasses import dataclass
 
 import zenoh
+
 from pydantic import BaseModel
 
 from . import topics
@@ -107,9 +107,6 @@ class ZenohBus:
     and then never received one of them in our runs (Zenoh 1.x, peer mode)."""
 
     def __init__(self, session: zenoh.Session, now, run_id: str, keys: list[str] | None = None):
-        # Zenoh's callback threads need the GIL to enqueue; at the default 5 ms switch
-        # interval a busy main thread would hold every message back by up to 5 ms
-        sys.setswitchinterval(2e-4)
         self.session = session
         self.now = now
         self.inbox: queue.Queue[Received] = queue.Queue()
@@ -136,8 +133,9 @@ class ZenohBus:
         # session.put with the whole key rather than a declared publisher: a declared
         # publisher names its key by a resource id, and we saw peers drop its data as
         # "Received Data for unknown key_expr" for the rest of a run
-        self.session.put(topic, msg.model_dump_json().encode(),
-                         congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+        # not express: letting Zenoh batch cost no latency here (p50 2.3 ms vs 2.7 ms) and
+        # saved enough CPU on 2 cores to make lockstep 15% faster
+        self.session.put(topic, msg.model_dump_json().encode(), congestion_control=zenoh.CongestionControl.BLOCK)
         self.sent[topic] = max(self.sent.get(topic, -1), msg.header.seq)
 
     @staticmethod
