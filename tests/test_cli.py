@@ -50,3 +50,8 @@ def test_bench_solver_on_real_instances():
     assert {"p50_ms", "p99_ms", "slsqp_p50_ms", "speedup", "max_objective_gap"} <= set(b)
     assert b["n_vehicles"] == 7 and b["Np"] == 20 and b["slsqp_instances"] == 10
     assert b["max_objective_gap"] <= 1e-6  # SLSQP never finds a better bargain
+
+
+def test_node_agent_needs_a_vehicle_that_exists():
+    r = cli("node", "agent", "paper-emu-nonsymmetric", "--run-id", "x", "--vehicle", "9")
+    assert r.returncode == 2 and "--vehicle must be one of 0..3" in r.stderr and "Traceback" not in r.stderr
