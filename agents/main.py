@@ -23,7 +23,6 @@ from ..bus.messages import ClockDone, ClockGo, Header, Plan, PlantState, RunEnd
 from ..bus.network import NetworkModel
 from ..bus.runtime import NodeRuntime
 from ..bus.zenoh_bus import ZenohBus, ZenohEndpoints, zenoh_config
-from ..plant.main import wait_start
 from ..scenarios.schema import Scenario
 from .node import AgentNode, agent_name, window
 
@@ -69,12 +68,11 @@ def main(scenario: Scenario, run_id: str, vehicle: int, clock: str, endpoints: Z
         bus.subscribe(f"{root}/node/**")
         rt = NodeRuntime(bus, run_id, name, NetworkModel(scenario.network, scenario.seed), os.getpid())
         rt.handshake(set(nodes), rc.now, timeout)
-        t0 = wait_start(rt, timeout)
         try:
             if clock == "lockstep":
                 _lockstep(node, rt, scenario, run_id, my_topics, timeout)
             else:
-                rc.set_origin(t0)
+                rc.set_origin(rt.t0_unix)  # the handshake ends with the launcher's start
                 _realtime(node, rt, rc)
         finally:
             rt.bye(rc.now() if clock == "realtime" else 0.0)

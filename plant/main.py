@@ -17,7 +17,7 @@ import zenoh
 from ..agents.node import agent_name
 from ..bus import topics
 from ..bus.clock import RunClock
-from ..bus.messages import ClockDone, ClockGo, Command, Header, Hello, RunMeta, Tick
+from ..bus.messages import ClockDone, ClockGo, Command, Header, Tick
 from ..bus.network import NetworkModel
 from ..bus.runtime import NodeRuntime
 from ..bus.zenoh_bus import ZenohBus, ZenohEndpoints, zenoh_config
@@ -25,19 +25,6 @@ from ..scenarios.schema import Scenario
 from .node import PlantNode
 
 NAME = "plant"
-
-
-def wait_start(rt: NodeRuntime, timeout: float) -> float:
-    """The launcher's start (its run/meta, or its hellos that repeat it): the run's
-    real-time origin, a Unix time."""
-    if not rt.meta_seen:
-        early: list = []
-        rt.next_of((RunMeta, Hello), timeout, sink=early.append)
-        while not rt.meta_seen:
-            rt.next_of((RunMeta, Hello), timeout, sink=early.append)
-        for inc in early:  # what came before it is read again afterwards
-            rt.keep(inc)
-    return rt.t0_unix
 
 
 def main(scenario: Scenario, run_id: str, clock: str, endpoints: ZenohEndpoints, nodes: list[str],
@@ -58,13 +45,12 @@ def main(scenario: Scenario, run_id: str, clock: str, endpoints: ZenohEndpoints,
         bus.subscribe(topics.meta(run_id))
         rt = NodeRuntime(bus, run_id, NAME, NetworkModel(scenario.network, scenario.seed), os.getpid())
         rt.handshake(set(nodes), rc.now, timeout)
-        t0 = wait_start(rt, timeout)
         plant = PlantNode(scenario, run_id)
         try:
             if clock == "lockstep":
                 _lockstep(plant, rt, scenario, run_id, timeout)
             else:
-                rc.set_origin(t0)
+                rc.set_origin(rt.t0_unix)  # the handshake ends with the launcher's start
                 _realtime(plant, rt, rc, scenario)
         finally:
             rt.bye(rc.now() if clock == "realtime" else plant.k * scenario.dt)

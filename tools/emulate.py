@@ -86,6 +86,12 @@ class _Children:
         self.procs[name] = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                             preexec_fn=_die_with_parent, env=env)
 
+    def check(self, error: type[Exception]) -> None:
+        """Raise `error` naming the first child that exited with a non-zero status."""
+        bad = self.failed()
+        if bad:
+            raise error(f"{bad[0]} exited with status {bad[1]}: {self.tail(bad[0], 1)}")
+
     def failed(self) -> tuple[str, int] | None:
         for name, p in self.procs.items():
             rc = p.poll()
@@ -158,7 +164,7 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                 kids = _Children(tmpd)
                 try:
                     summary = _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, ready,
-                                      progress, timeout, interrupted)
+                                      progress, timeout, interrupted, t_start)
                 except _StartFailed as exn:
                     kids.stop_all()
                     if attempt == START_ATTEMPTS:
@@ -174,7 +180,6 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                     raise
                 finally:
                     kids.stop_all()
-                summary.startup_s = summary.startup_s - t_start
                 summary.wall_s = stopwatch() - t_start
                 return summary
         finally:
@@ -183,7 +188,7 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
 
 
 def _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, ready, progress, timeout,
-            interrupted) -> EmulateSummary:
+            interrupted, t_start) -> EmulateSummary:
     mine = ZenohEndpoints(mode="peer", listen=(ep[NAME],), gossip=False)
     with zenoh.open(zenoh_config(mine)) as session:  # listening before any child starts
         rc = RunClock()
@@ -200,7 +205,8 @@ def _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, r
         for i in range(scenario.n_vehicles):
             a = agent_name(i)
             kids.start(a, cli + ["agent", *common, "--vehicle", str(i), *links(a)])
-        summary = _supervise(scenario, run_id, clock, rt, rc, names, kids, progress, timeout, interrupted, out)
+        summary = _supervise(scenario, run_id, clock, rt, rc, names, kids, progress, timeout, interrupted, out,
+                             t_start)
         bus.close()
     return summary
 
@@ -208,16 +214,15 @@ def _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, r
 def _wait_file(path: Path, kids: _Children, timeout: float) -> None:
     t0 = stopwatch()
     while not path.exists():
-        bad = kids.failed()
-        if bad:
-            raise EmulationError(f"{bad[0]} exited with status {bad[1]}: {kids.tail(bad[0], 1)}")
+        kids.check(EmulationError)
         if stopwatch() - t0 > timeout:
             raise EmulationError("recorder did not start")
         sleep(0.02)
 
 
 def _supervise(sc: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc: RunClock, names: list[str],
-               kids: _Children, progress, timeout: float, interrupted: list[int], out: Path) -> EmulateSummary:
+               kids: _Children, progress, timeout: float, interrupted: list[int], out: Path,
+               t_start: float) -> EmulateSummary:
     bus = rt.bus
     _handshake_supervised(rt, names, rc, kids, timeout, interrupted)
     pids = {**rt.peers_pids, NAME: os.getpid()}
@@ -230,20 +235,17 @@ def _supervise(sc: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc: RunCl
     end: RunEnd | None = None
     n = sc.n_steps
     others = set(names) - {NAME}
-    last_meta = started
+    last_announce = started
     while end is None:
         all_started = others <= rt.started_nodes()
-        if not all_started and stopwatch() - last_meta > 0.1:
+        if not all_started and stopwatch() - last_announce > 0.1:
             rt.announce_start(t0, rc.now())  # a node has not acknowledged the start yet
-            last_meta = stopwatch()
+            last_announce = stopwatch()
         if not all_started and stopwatch() - started > START_ACK_S:
             raise _StartFailed(f"no start acknowledged by {sorted(others - rt.started_nodes())}")
         if interrupted:
             raise KeyboardInterrupt
-        bad = kids.failed()
-        if bad:
-            kind = EmulationError if all_started else _StartFailed
-            raise kind(f"{bad[0]} exited with status {bad[1]}: {kids.tail(bad[0], 1)}")
+        kids.check(EmulationError if all_started else _StartFailed)
         inc = rt.get(timeout=0.2)
         if inc is None:
             continue
@@ -256,11 +258,9 @@ def _supervise(sc: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc: RunCl
             ended = stopwatch()
     rt.bye(rc.now() if clock == "realtime" else end.header.t)
     kids.wait_all(timeout)
-    bad = kids.failed()
-    if bad:
-        raise EmulationError(f"{bad[0]} exited with status {bad[1]}: {kids.tail(bad[0])}")
+    kids.check(EmulationError)
     return EmulateSummary(run_id=run_id, steps=end.steps, reason=end.reason, detail=end.detail, wall_s=0.0,
-                          startup_s=started, out=str(out), pids=pids, run_s=ended - started)
+                          startup_s=started - t_start, out=str(out), pids=pids, run_s=ended - started)
 
 
 def _handshake_supervised(rt, names, rc, kids, timeout, interrupted) -> None:
@@ -273,8 +273,6 @@ def _handshake_supervised(rt, names, rc, kids, timeout, interrupted) -> None:
         except NodeTimeout:
             if interrupted:
                 raise KeyboardInterrupt
-            bad = kids.failed()
-            if bad:
-                raise _StartFailed(f"{bad[0]} exited with status {bad[1]}: {kids.tail(bad[0], 1)}")
+            kids.check(_StartFailed)
             if stopwatch() - t0 > min(timeout, 15.0):
                 raise _StartFailed("the nodes did not all hear each other")
