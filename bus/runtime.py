@@ -8,6 +8,7 @@ A node's main owns a `NodeRuntime`; the node itself (plant, agent) stays a step 
 from __future__ import annotations
 
 import queue
+from collections import deque
 from dataclasses import dataclass
 
 from pydantic import BaseModel
@@ -39,7 +40,7 @@ class NodeRuntime:
         self.pid = pid
         self.receiver = Receiver(run_id, name, network) if network is not None else None
         self.seen: dict[str, int] = {}  # topic -> highest seq received
-        self._backlog: list[Incoming] = []
+        self._backlog: deque[Incoming] = deque()  # read before the bus
         self._hello_seq = 0
         self._net_topic = topics.net_events(run_id, name)
         self.peers_pids: dict[str, int] = {}
@@ -73,23 +74,24 @@ class NodeRuntime:
             self.seen[raw.topic] = seq
         return Incoming(raw.topic, msg, raw.wall, raw.payload)
 
-    def get(self, timeout: float | None) -> Incoming | None:
-        """Next message (hellos included), or None after `timeout` seconds."""
-        if self._backlog:
-            return self._backlog.pop(0)
+    def _read(self, timeout: float | None) -> Incoming | None:
+        """Next message from the bus itself (the backlog left alone)."""
         try:
             raw = self.bus.inbox.get(timeout=timeout)
         except queue.Empty:
             return None
         return self._decode(raw)
 
-    def keep(self, inc: Incoming) -> None:
-        """Put a message back, to be read again by the next `get`."""
-        self._backlog.append(inc)
+    def get(self, timeout: float | None) -> Incoming | None:
+        """Next message (hellos included), or None after `timeout` seconds: first what the
+        handshake set aside, in arrival order, then the bus."""
+        if self._backlog:
+            return self._backlog.popleft()
+        return self._read(timeout)
 
     def drain(self) -> list[Incoming]:
-        out = self._backlog
-        self._backlog = []
+        out = list(self._backlog)
+        self._backlog.clear()
         while True:
             try:
                 raw = self.bus.inbox.get_nowait()
@@ -157,7 +159,9 @@ class NodeRuntime:
             if t - last_sent >= 0.05:
                 self._send_hello(sorted(heard), t)
                 last_sent = t
-            inc = self.get(timeout=0.02)
+            # from the bus, never the backlog: what is set aside here must not come back
+            # round (a state that came before the start once kept a node from seeing it)
+            inc = self._read(timeout=0.02)
             if inc is not None:
                 if tap is not None:
                     tap(inc)

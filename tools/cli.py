@@ -124,6 +124,9 @@ def cmd_node(args) -> int:
 
     sc = load_scenario(args.scenario, args.overrides, args.seed)
     ep = endpoints_from_env(args.mode, args.connect, args.listen, args.zenoh_config)
+    import zenoh
+
+    zenoh.try_init_log_from_env()  # Zenoh's own log on stderr when RUST_LOG asks for it
     nodes = args.nodes.split(",") if args.nodes else node_names(sc.n_vehicles)
     if args.role == "plant":
         from ..plant.main import main as plant_main

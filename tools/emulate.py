@@ -167,16 +167,16 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                                       progress, timeout, interrupted, t_start)
                 except _StartFailed as exn:
                     kids.stop_all()
+                    kept = _keep_logs(tmpd, out.with_suffix(".logs") / f"attempt-{attempt}")
                     if attempt == START_ATTEMPTS:
-                        raise EmulationError(f"{exn} (after {attempt} attempts)") from exn
+                        raise EmulationError(f"{exn} (after {attempt} attempts; logs in {kept})") from exn
                     if progress is not None:
-                        print(f"coopcruise: start failed ({exn}); launching again", file=sys.stderr)
+                        print(f"coopcruise: start failed ({exn}; logs in {kept}); launching again", file=sys.stderr)
                     ready.unlink(missing_ok=True)
                     continue
                 except BaseException:
                     kids.stop_all()
-                    keep = out.with_suffix(".logs")  # the children's output, for whoever looks into it
-                    shutil.copytree(tmpd, keep, dirs_exist_ok=True, ignore=shutil.ignore_patterns("*.json", "*.ready"))
+                    _keep_logs(tmpd, out.with_suffix(".logs"))  # for whoever looks into it
                     raise
                 finally:
                     kids.stop_all()
@@ -185,6 +185,12 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
         finally:
             for s, h in old.items():
                 signal.signal(s, h)
+
+
+def _keep_logs(tmpd: Path, dest: Path) -> Path:
+    """Copy the children's output (not the scenario file or the ready flag) to `dest`."""
+    shutil.copytree(tmpd, dest, dirs_exist_ok=True, ignore=shutil.ignore_patterns("*.json", "*.ready"))
+    return dest
 
 
 def _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, ready, progress, timeout,
