@@ -50,22 +50,11 @@ def main(scenario: Scenario, run_id: str, vehicle: int, clock: str, endpoints: Z
     name = agent_name(vehicle)
     with zenoh.open(zenoh_config(endpoints)) as session:
         rc = RunClock()
-        root = topics.root(run_id)
-        bus = ZenohBus(session, rc.now, run_id, [
-            f"{root}/plant/*/state",
-            f"{root}/vehicle/*/plan",
-            f"{root}/clock/go",
-            f"{root}/node/**",
-            f"{root}/run/*",
-        ])
+        bus = ZenohBus(session, rc.now)
         node = AgentNode(scenario, vehicle, run_id, stopwatch=stopwatch)
         my_topics = set(node.subscriptions())
-        for t in sorted(my_topics):
-            bus.subscribe(t)
-        bus.subscribe(topics.go(run_id))
-        bus.subscribe(topics.end(run_id))
-        bus.subscribe(topics.meta(run_id))
-        bus.subscribe(f"{root}/node/**")
+        for key in [*sorted(my_topics), topics.go(run_id), f"{topics.root(run_id)}/run/*", topics.nodes(run_id)]:
+            bus.subscribe(key)
         rt = NodeRuntime(bus, run_id, name, NetworkModel(scenario.network, scenario.seed), os.getpid())
         rt.handshake(set(nodes), rc.now, timeout)
         try:

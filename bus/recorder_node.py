@@ -36,7 +36,7 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, nodes: list[st
     signal.signal(signal.SIGTERM, on_term)
     with zenoh.open(zenoh_config(endpoints)) as session, McapRecorder.to_path(out) as rec:
         rc = RunClock()
-        bus = ZenohBus(session, rc.now, run_id)
+        bus = ZenohBus(session, rc.now)
         bus.subscribe(topics.everything(run_id))
         rt = NodeRuntime(bus, run_id, NAME, None, os.getpid())
         if ready_file:

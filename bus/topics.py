@@ -3,6 +3,7 @@ all under `coopcruise/<run_id>/`, so two runs never see each other's messages.""
 
 from __future__ import annotations
 
+import functools
 import re
 
 from . import messages as m
@@ -52,6 +53,11 @@ def bye(run_id: str, name: str) -> str:
     return f"{root(run_id)}/node/{name}/bye"
 
 
+def nodes(run_id: str) -> str:
+    """Key expression matching every node's hello and bye."""
+    return f"{root(run_id)}/node/**"
+
+
 def go(run_id: str) -> str:
     return f"{root(run_id)}/clock/go"
 
@@ -80,6 +86,7 @@ _KINDS = [
 ]
 
 
+@functools.lru_cache(maxsize=4096)
 def model_for(topic: str) -> type:
     """The message model recorded on a topic (raises KeyError for an unknown topic)."""
     for pattern, model in _KINDS:

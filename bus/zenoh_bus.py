@@ -25,7 +25,6 @@ import zenoh
 
 from pydantic import BaseModel
 
-from . import topics
 from .topics import model_for
 
 
@@ -100,34 +99,22 @@ class ZenohBus:
     """Publishes pydantic messages as JSON; receives into one FIFO inbox (the callback
     only enqueues: nothing is solved or written on Zenoh's threads, nothing is dropped).
     `sent` tracks the last seq published per topic, for the lockstep accounting and the
-    final `Bye`.
+    final `Bye`. One Zenoh subscriber per `subscribe`d key expression, so only what a
+    node asked for reaches its Python (no two of a node's keys may overlap)."""
 
-    A node declares a few wildcard subscribers (`keys`, by default the run's whole key
-    space) and `subscribe` only adds a filter: with a subscriber per topic, a peer now
-    and then never received one of them in our runs (Zenoh 1.x, peer mode)."""
-
-    def __init__(self, session: zenoh.Session, now, run_id: str, keys: list[str] | None = None):
+    def __init__(self, session: zenoh.Session, now):
         self.session = session
         self.now = now
         self.inbox: queue.Queue[Received] = queue.Queue()
-        self._exact: set[str] = set()
-        self._prefixes: list[str] = []
         self.sent: dict[str, int] = {}
+        self._subs: list = []
 
-        def on_sample(sample: zenoh.Sample) -> None:
-            topic = str(sample.key_expr)
-            if topic in self._exact or any(topic.startswith(p) for p in self._prefixes):
-                self.inbox.put(Received(topic, sample.payload.to_bytes(), self.now()))
-
-        # a few wildcard key expressions (default: the whole run) cut what reaches Python
-        self._subs = [session.declare_subscriber(k, on_sample) for k in (keys or [topics.everything(run_id)])]
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        self.inbox.put(Received(str(sample.key_expr), sample.payload.to_bytes(), self.now()))
 
     def subscribe(self, key_expr: str) -> None:
-        """Receive a topic, or every topic under a prefix (`.../**`)."""
-        if key_expr.endswith("/**"):
-            self._prefixes.append(key_expr[:-2])
-        else:
-            self._exact.add(key_expr)
+        """Receive a topic, or every topic a wildcard key (`.../**`, `.../*/plan`) names."""
+        self._subs.append(self.session.declare_subscriber(key_expr, self._on_sample))
 
     def publish(self, topic: str, msg: BaseModel) -> None:
         # session.put with the whole key rather than a declared publisher: a declared
@@ -147,4 +134,4 @@ class ZenohBus:
             sub.undeclare()
 
 
-__all__ = ["ZenohBus", "ZenohEndpoints", "endpoints_from_env", "zenoh_config", "free_ports", "topics"]
+__all__ = ["ZenohBus", "ZenohEndpoints", "endpoints_from_env", "zenoh_config", "free_ports"]

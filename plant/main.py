@@ -31,18 +31,11 @@ def main(scenario: Scenario, run_id: str, clock: str, endpoints: ZenohEndpoints,
          timeout: float = 60.0) -> int:
     with zenoh.open(zenoh_config(endpoints)) as session:
         rc = RunClock()
-        root = topics.root(run_id)
-        bus = ZenohBus(session, rc.now, run_id, [
-            f"{root}/vehicle/*/command",
-            f"{root}/clock/done/**",
-            f"{root}/node/**",
-            f"{root}/run/*",
-        ])
+        bus = ZenohBus(session, rc.now)
         for i in range(scenario.n_vehicles):
             bus.subscribe(topics.command(run_id, i))
-        bus.subscribe(f"{root}/clock/done/**")
-        bus.subscribe(f"{root}/node/**")
-        bus.subscribe(topics.meta(run_id))
+        for key in (f"{topics.root(run_id)}/clock/done/**", topics.nodes(run_id), topics.meta(run_id)):
+            bus.subscribe(key)
         rt = NodeRuntime(bus, run_id, NAME, NetworkModel(scenario.network, scenario.seed), os.getpid())
         rt.handshake(set(nodes), rc.now, timeout)
         plant = PlantNode(scenario, run_id)

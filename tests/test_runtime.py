@@ -38,11 +38,11 @@ def test_messages_before_the_start_are_kept_and_the_start_still_seen(two_session
     after it, in order; it must not keep the node from reading the start."""
     a, b = two_sessions
     rc = RunClock()
-    bus = ZenohBus(a, rc.now, RUN)
+    bus = ZenohBus(a, rc.now)
     for key in (topics.state(RUN, 0), topics.state(RUN, 1), topics.meta(RUN), f"{topics.root(RUN)}/node/**"):
         bus.subscribe(key)
     rt = NodeRuntime(bus, RUN, "agent/0", None, 1)
-    other = ZenohBus(b, rc.now, RUN)
+    other = ZenohBus(b, rc.now)
     _until(lambda: a.info.peers_zid() and b.info.peers_zid())
     time.sleep(0.2)  # both subscriptions known on the other side
 

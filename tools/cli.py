@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -119,13 +120,30 @@ def cmd_emulate(args) -> int:
 
 
 def cmd_node(args) -> int:
+    """One node of an emulation. With COOPCRUISE_PROFILE=DIR set, the node writes its
+    cProfile statistics to DIR/<role>[-<vehicle>].prof when it ends."""
+    profile_dir = os.environ.get("COOPCRUISE_PROFILE")
+    if not profile_dir:
+        return _run_node(args)
+    import cProfile
+
+    prof = cProfile.Profile()
+    try:
+        return prof.runcall(_run_node, args)
+    finally:
+        Path(profile_dir).mkdir(parents=True, exist_ok=True)
+        suffix = f"-{args.vehicle}" if args.role == "agent" else ""
+        prof.dump_stats(str(Path(profile_dir) / f"{args.role}{suffix}.prof"))
+
+
+def _run_node(args) -> int:
+    import zenoh
+
     from ..bus.zenoh_bus import endpoints_from_env
     from .emulate import node_names
 
     sc = load_scenario(args.scenario, args.overrides, args.seed)
     ep = endpoints_from_env(args.mode, args.connect, args.listen, args.zenoh_config)
-    import zenoh
-
     zenoh.try_init_log_from_env()  # Zenoh's own log on stderr when RUST_LOG asks for it
     nodes = args.nodes.split(",") if args.nodes else node_names(sc.n_vehicles)
     if args.role == "plant":

@@ -45,7 +45,8 @@ class _StartFailed(EmulationError):
 
 
 START_ATTEMPTS = 3
-START_ACK_S = 3.0  # every node acknowledges the start within this, or the launch is redone
+START_ACK_S = 3.0
+RECORDER_NICE = 10  # every node acknowledges the start within this, or the launch is redone
 
 
 @dataclass
@@ -80,11 +81,17 @@ class _Children:
         self.logdir = logdir
         self.procs: dict[str, subprocess.Popen] = {}
 
-    def start(self, name: str, argv: list[str]) -> None:
+    def start(self, name: str, argv: list[str], nice: int = 0) -> None:
         log = (self.logdir / (name.replace("/", "-") + ".log")).open("wb")
         env = {**os.environ, "COOPCRUISE_ZENOH_GOSSIP": "0"}
+
+        def setup() -> None:
+            _die_with_parent()
+            if nice:
+                os.nice(nice)
+
         self.procs[name] = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                            preexec_fn=_die_with_parent, env=env)
+                                            preexec_fn=setup, env=env)
 
     def check(self, error: type[Exception]) -> None:
         """Raise `error` naming the first child that exited with a non-zero status."""
@@ -198,14 +205,16 @@ def _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, r
     mine = ZenohEndpoints(mode="peer", listen=(ep[NAME],), gossip=False)
     with zenoh.open(zenoh_config(mine)) as session:  # listening before any child starts
         rc = RunClock()
-        root = topics.root(run_id)
-        bus = ZenohBus(session, rc.now, run_id, [f"{root}/plant/tick", f"{root}/run/*", f"{root}/node/**"])
-        bus.subscribe(topics.tick(run_id))
-        bus.subscribe(topics.end(run_id))
-        bus.subscribe(f"{topics.root(run_id)}/node/**")
+        bus = ZenohBus(session, rc.now)
+        keys = [topics.end(run_id), topics.nodes(run_id)] + ([topics.tick(run_id)] if progress else [])
+        for key in keys:  # the ticks only to show progress
+            bus.subscribe(key)
         rt = NodeRuntime(bus, run_id, NAME, None, os.getpid())
+        # in lockstep the recorder is off the critical path (the run ends when it has caught
+        # up): it yields the CPU to the plant and agents. In real time its receipt times are
+        # the latency figures, so it runs at normal priority.
         kids.start("recorder", cli + ["recorder", *common, *links("recorder"), "--out", str(out),
-                                      "--ready-file", str(ready)])
+                                      "--ready-file", str(ready)], nice=RECORDER_NICE if clock == "lockstep" else 0)
         _wait_file(ready, kids, timeout)
         kids.start("plant", cli + ["plant", *common, *links("plant")])
         for i in range(scenario.n_vehicles):
