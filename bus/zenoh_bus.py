@@ -67,6 +67,9 @@ def zenoh_config(ep: ZenohEndpoints) -> zenoh.Config:
         conf.insert_json5("connect/endpoints", json.dumps(list(ep.connect)))
         # peers start in any order: retry a refused connection soon, and keep at it
         conf.insert_json5("connect/retry", '{"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}')
+        # open() returns at once instead of waiting (500 ms) for every peer: the start
+        # handshake is what waits until everyone hears everyone
+        conf.insert_json5("scouting/delay", "0")
     if ep.listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(ep.listen)))
     elif ep.mode == "peer":
