@@ -54,8 +54,10 @@ class BargainResult:
 
 
 # Bounds far outside the scaled problem (|u| <= 30 when the costs are 1e-11) are capped at
-# this distance in scaled units: the interior-point method stalls on such ranges. A
-# solution that comes near a capped bound is solved again without the cap.
+# this distance in scaled units: the interior-point method stalls on such ranges. When
+# the cap might matter (an infeasible answer, or a solution near a capped bound) and the
+# log's domain does not provably lie inside the capped bounds, the problem is solved again
+# without the cap.
 BOUND_CAP = 1e4
 
 _SOLVED = {clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved}
@@ -75,6 +77,8 @@ class BargainProgram:
         # |R z + d|^2 = |T z + Q'd|^2 + |d - Q Q'd|^2 with R = Q T (thin QR): the cone of a
         # term needs rank(R) + 2 rows, not one per predicted state (62 -> 7 at Np = 20)
         self._qr = [np.linalg.qr(t.R, mode="reduced") if t.R.shape[0] > t.R.shape[1] else None for t in terms]
+        # for the cap test: |g . T^-1 w| <= |w| |T^-T g| for each bound row g and term
+        self._row_gain = [_row_gain(qr[1], self._G) if qr is not None else None for qr in self._qr]
         self._build(terms)
         self._solver: clarabel.DefaultSolver | None = None
 
@@ -168,18 +172,42 @@ class BargainProgram:
         for k in range(self.K):
             b[row + 1] = 1.0
             row += 3
-        for k, t in enumerate(terms):
-            d, c = t.d, t.c
-            if self._qr[k] is not None:
-                Q = self._qr[k][0]
-                d = Q.T @ t.d
-                c = t.c + float(np.sum((t.d - Q @ d) ** 2))  # the part of d no z can reach
+        for k, (d, c) in enumerate(self._reduced(terms)):
             slack = (betas[k] - c) / S[k]
             b[row] = (slack + 1.0) / 2.0
             b[row + 1] = (slack - 1.0) / 2.0
             b[row + 2 : row + 2 + d.size] = d / np.sqrt(S[k])
             row += 2 + d.size
         return b
+
+    def _reduced(self, terms: list[LsqCost]) -> list[tuple[np.ndarray, float]]:
+        """Each term's `(d, c)` with R reduced to its thin QR: `|R z + d|^2 + c` equals
+        `|T z + Q'd|^2 + c + |d - Q Q'd|^2` (the part of d no z can reach)."""
+        out = []
+        for t, qr in zip(terms, self._qr):
+            if qr is None:
+                out.append((t.d, t.c))
+            else:
+                d = qr[0].T @ t.d
+                out.append((d, t.c + float(np.sum((t.d - qr[0] @ d) ** 2))))
+        return out
+
+    def _cap_inactive(self, terms, betas: np.ndarray, bounds: Bounds, sigma: float) -> bool:
+        """True when the log's domain provably lies inside the capped bounds, so that the
+        capped problem is the problem. Any point of the domain has, for every term k,
+        `|T_k z + e_k| < r_k = sqrt(beta_k - c_k)`: z lies in an ellipsoid centred at
+        `-T_k^-1 e_k`, on which `g . z <= g . centre + r_k |T_k^-T g|` for each bound row g."""
+        capped = bounds.h / sigma > BOUND_CAP
+        reach = np.full(self._G.shape[0], np.inf)
+        for k, (e, c) in enumerate(self._reduced(terms)):
+            if self._row_gain[k] is None:
+                continue
+            r2 = betas[k] - c
+            if r2 <= 0:
+                return True  # the domain is empty whatever the bounds
+            centre = -np.linalg.solve(self._qr[k][1], e)
+            reach = np.minimum(reach, self._G @ centre + np.sqrt(r2) * self._row_gain[k])
+        return bool(np.all(reach[capped] / sigma <= BOUND_CAP))
 
     def solve(self, terms: list[LsqCost], betas: np.ndarray, bounds: Bounds) -> BargainResult:
         betas = np.asarray(betas, dtype=float)
@@ -188,7 +216,10 @@ class BargainProgram:
         values = self._values(sigma, S)
         res = self._solve(terms, betas, bounds, sigma, S, values, BOUND_CAP)
         near_cap = res.z is not None and np.any(bounds.G @ res.z / sigma > 0.5 * BOUND_CAP)
-        if (near_cap or not res.found) and np.any(bounds.h / sigma > BOUND_CAP):
+        if np.any(bounds.h / sigma > BOUND_CAP) and (
+            res.status == "failed"
+            or ((near_cap or res.status == "infeasible") and not self._cap_inactive(terms, betas, bounds, sigma))
+        ):
             res = self._solve(terms, betas, bounds, sigma, S, values, np.inf)  # the cap may matter
         return res
 
@@ -227,6 +258,13 @@ class BargainProgram:
         if status in _SOLVED:
             return BargainResult("infeasible", z, float("nan"), elapsed, sol.iterations, "boundary")
         return BargainResult("failed", None, float("nan"), elapsed, sol.iterations, str(status))
+
+
+def _row_gain(T: np.ndarray, G: np.ndarray) -> np.ndarray | None:
+    """`|T^-T g|` for every row g of G (None when T is singular: no bound from it)."""
+    if T.shape[0] != T.shape[1] or abs(np.linalg.det(T)) < 1e-300 or np.linalg.cond(T) > 1e12:
+        return None
+    return np.linalg.norm(np.linalg.solve(T.T, G.T), axis=0)
 
 
 def _csc_positions(A: sp.csc_matrix) -> tuple[np.ndarray, np.ndarray]:

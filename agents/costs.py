@@ -96,7 +96,7 @@ def own_cost(
     cancellation), so the cone has 3 Np rows however many neighbours there are.
     """
     Np = p.Np
-    qs = w.q_sqrt(Np)
+    qs = p.cached(("q_sqrt", w.Q), lambda: w.q_sqrt(Np))
     targets = [(wij, Xj.reshape(-1)) for wij, Xj in neighbours]
     if g:
         targets.append((g, Xref.reshape(-1)))
@@ -104,10 +104,13 @@ def own_cost(
     cbar = sum(t[0] * t[1] for t in targets) / W
     spread = sum(t[0] * float(((qs * (t[1] - cbar)) ** 2).sum()) for t in targets)
     sw = np.sqrt(W)
-    R = np.vstack([sw * qs[:, None] * p.Gu, np.sqrt(w.r) * p.M])
-    d = np.concatenate([sw * qs * (p.Phi @ x - cbar), np.zeros(Np)])
-    E = p.Gu[1::2] if w.lam > 0 else np.zeros((0, p.Nu))
-    e = (p.Phi @ x)[1::2] - Xref[:, 1] if w.lam > 0 else np.zeros(0)
+    R = p.cached(("own_R", W, w), lambda: np.vstack([sw * qs[:, None] * p.Gu, np.sqrt(w.r) * p.M]))
+    free = p.Phi @ x
+    d = np.concatenate([sw * qs * (free - cbar), np.zeros(Np)])
+    if w.lam > 0:
+        E, e = p.cached("speed_rows", lambda: p.Gu[1::2]), free[1::2] - Xref[:, 1]
+    else:
+        E, e = np.zeros((0, p.Nu)), np.zeros(0)
     return LsqCost(R=R, d=d, c=spread, E=E, e=e, lam=w.lam)
 
 
@@ -117,10 +120,10 @@ def neighbour_cost(
     """kappa_r(u_i) for a vehicle r that hears i: r's plan X_r fixed, i's trajectory from
     its free moves. Only `w_ri |X_r - X_i|^2_Q` depends on u_i; `rest` is every other term
     of psi_r, evaluated on the plans."""
-    qs = w.q_sqrt(p.Np)
+    qs = p.cached(("q_sqrt", w.Q), lambda: w.q_sqrt(p.Np))
     s = np.sqrt(w_ri)
     return LsqCost(
-        R=s * qs[:, None] * p.Gu,
+        R=p.cached(("neighbour_R", w_ri, w.Q), lambda: s * qs[:, None] * p.Gu),
         d=s * qs * (p.Phi @ x - X_r.reshape(-1)),
         c=rest,
         E=np.zeros((0, p.Nu)),
@@ -178,9 +181,9 @@ def vehicle_bounds(
     """`|u| <= u_max` on the free moves and `v_lo <= v(t) <= v_hi` on the predicted speed
     deviations (v_lo, v_hi already relative to the cruise speed)."""
     Nu = p.Nu
-    Sv = p.Gu[1::2]
+    Sv = p.cached("speed_rows", lambda: p.Gu[1::2])
     free_v = (p.Phi @ x)[1::2]
-    G = np.vstack([np.eye(Nu), -np.eye(Nu), Sv, -Sv])
+    G = p.cached("bound_rows", lambda: np.vstack([np.eye(Nu), -np.eye(Nu), Sv, -Sv]))
     h = np.concatenate([np.full(2 * Nu, u_max), v_hi - free_v, free_v - v_lo])
     return Bounds(G=G, h=h)
 

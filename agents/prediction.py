@@ -7,7 +7,7 @@ of the `Nu` free moves for the rest of the horizon. Built once per vehicle.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -22,6 +22,15 @@ class Predictor:
     Gu: np.ndarray  # (2Np, Nu) = G M
     Ad: np.ndarray
     Bd: np.ndarray
+    # matrices the costs derive from these and reuse every step (costs.py); never compared
+    derived: dict = field(default_factory=dict, compare=False, repr=False)
+
+    def cached(self, key, make):
+        """`make()` once per key for this predictor."""
+        got = self.derived.get(key)
+        if got is None:
+            got = self.derived[key] = make()
+        return got
 
     @property
     def Np(self) -> int:

@@ -101,3 +101,46 @@ def test_scaling_leaves_the_solution_unchanged(scale):
     res = BargainProgram(scaled, weights, b2).solve(scaled, betas * scale, b2)
     assert res.found
     assert np.allclose(res.z / r, base.z, atol=1e-5)
+
+
+def _capped_instance(rng, ill=1.0):
+    """A random instance whose costs are tiny next to its bounds, so the bound cap is in
+    play; `ill` < 1 squeezes one direction of every R (a long, thin log domain)."""
+    terms, weights, betas, bounds = random_instance(rng, K=2)
+    s = 1e-12
+    squeeze = np.diag([ill] + [1.0] * (terms[0].R.shape[1] - 1))
+    tiny = [LsqCost(t.R @ squeeze, t.d * np.sqrt(s), t.c * s, t.E, t.e, t.lam) for t in terms]
+    betas = betas * s
+    betas[1] *= rng.choice([0.05, 1.0])  # now and then below what term 1 can reach
+    return tiny, weights, betas, bounds
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+@given(st.integers(0, 2**31 - 1), st.sampled_from([1.0, 1e-7]))
+def test_the_bound_cap_test_is_sound(seed, ill):
+    """Where the cap is declared inactive, solving without it gives the same answer."""
+    from coopcruise.agents import conic
+
+    rng = np.random.default_rng(seed)
+    terms, weights, betas, bounds = _capped_instance(rng, ill)
+    prog = BargainProgram(terms, weights, bounds)
+    S = np.maximum(np.abs(betas), 1e-300)
+    sigma = float(np.sqrt(np.max(S)))
+    assert np.any(bounds.h / sigma > conic.BOUND_CAP)
+    if not prog._cap_inactive(terms, betas, bounds, sigma):
+        assert ill < 1.0  # only a thin domain reaches past the cap
+        return
+    values = prog._values(sigma, S)
+    capped = prog._solve(terms, betas, bounds, sigma, S, values, conic.BOUND_CAP)
+    free = prog._solve(terms, betas, bounds, sigma, S, values, np.inf)
+    assert capped.status == free.status or "failed" in (capped.status, free.status)
+    if capped.found and free.found:
+        assert abs(capped.objective - free.objective) <= 1e-6 * max(1.0, abs(free.objective))
+
+
+def test_a_domain_reaching_past_the_cap_is_solved_without_it():
+    rng = np.random.default_rng(8)
+    terms, weights, betas, bounds = _capped_instance(rng, ill=1e-9)
+    prog = BargainProgram(terms, weights, bounds)
+    sigma = float(np.sqrt(np.max(betas)))
+    assert not prog._cap_inactive(terms, betas, bounds, sigma)

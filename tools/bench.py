@@ -200,6 +200,7 @@ def bench_emulate(scenario: Scenario, clock: str, progress=None) -> dict:
     return {
         "scenario": scenario.name, "n_vehicles": scenario.n_vehicles, "clock": clock,
         "duration_s": scenario.duration_s, "run_wall_s": run_s, "startup_s": s.startup_s,
+        "launch_attempts": s.attempts,
         "shutdown_s": s.wall_s - s.startup_s - run_s,
         "real_time_factor": scenario.duration_s / run_s if run_s > 0 else None,
         **{k: m[k] for k in keys},

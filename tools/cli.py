@@ -106,14 +106,14 @@ def cmd_emulate(args) -> int:
     from .runlog import load_run
 
     sc = load_scenario(args.scenario, args.overrides, args.seed)
-    progress = Progress(sc.duration_s, sc.dt, args.quiet)
+    progress = None if args.quiet else Progress(sc.duration_s, sc.dt, False)
     try:
         summary = emulate(sc, clock=args.clock, out=args.out, progress=progress, timeout=args.timeout)
     except EmulationError as exn:
         print(f"coopcruise: emulate: {exn}", file=sys.stderr)
         return 1
     m = compute_metrics(load_run(summary.out))
-    extra = {"clock": args.clock, "startup_s": round(summary.startup_s, 3),
+    extra = {"clock": args.clock, "startup_s": round(summary.startup_s, 3), "launch_attempts": summary.attempts,
              "real_time_factor": round(summary.steps * sc.dt / max(summary.run_s, 1e-9), 2)}
     _print_summary(sc, summary, m, summary.out, args.json, extra)
     return 0

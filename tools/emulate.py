@@ -60,6 +60,7 @@ class EmulateSummary:
     out: str
     run_s: float = 0.0  # run/meta until run/end: the run itself
     pids: dict[str, int] = field(default_factory=dict)
+    attempts: int = 1  # launches it took (a start not acknowledged in time is relaunched)
 
 
 def node_names(n: int) -> list[str]:
@@ -188,6 +189,7 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                 finally:
                     kids.stop_all()
                 summary.wall_s = stopwatch() - t_start
+                summary.attempts = attempt
                 return summary
         finally:
             for s, h in old.items():
