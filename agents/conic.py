@@ -224,6 +224,18 @@ class BargainProgram:
         return res
 
     def _solve(self, terms, betas, bounds, sigma, S, values, cap) -> BargainResult:
+        reused = self._solver is not None
+        res = self._solve_once(terms, betas, bounds, sigma, S, values, cap)
+        if reused and (res.status == "failed" or res.detail.startswith("stalled")):
+            # a solver updated in place now and then stalls where a fresh one does not
+            # (seen: 0.04 short of the optimum in log units); one more try from scratch
+            self._solver = None
+            again = self._solve_once(terms, betas, bounds, sigma, S, values, cap)
+            if res.status == "failed" or (again.found and again.objective >= res.objective):
+                res = again  # (a stalled iterate inside the domain proves a bargain exists)
+        return res
+
+    def _solve_once(self, terms, betas, bounds, sigma, S, values, cap) -> BargainResult:
         b = self._rhs(terms, betas, bounds, sigma, S, cap)
         try:
             if self._solver is None:

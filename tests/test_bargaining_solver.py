@@ -144,3 +144,26 @@ def test_a_domain_reaching_past_the_cap_is_solved_without_it():
     prog = BargainProgram(terms, weights, bounds)
     sigma = float(np.sqrt(np.max(betas)))
     assert not prog._cap_inactive(terms, betas, bounds, sigma)
+
+
+@pytest.mark.slow
+def test_a_reused_program_answers_as_a_fresh_one_on_a_runs_instances():
+    """Each step updates one Clarabel solver in place; on every bargaining instance of a
+    run it must do as well as a solver built from scratch (an updated solver once stalled
+    0.8 short of the optimum, in log units, and that iterate was taken)."""
+    from coopcruise.scenarios.load import load_scenario
+    from coopcruise.tools.bench import capture_instances
+
+    sc = load_scenario("paper-sim-nonsymmetric", ["controller.Np=20", "duration_s=40"], None)
+    programs = {}
+    compared = 0
+    for inst in capture_instances(sc):
+        prog = programs.get(inst.key) or programs.setdefault(
+            inst.key, BargainProgram(inst.terms, inst.weights, inst.bounds))
+        reused = prog.solve(inst.terms, inst.betas, inst.bounds)
+        fresh = BargainProgram(inst.terms, inst.weights, inst.bounds).solve(inst.terms, inst.betas, inst.bounds)
+        if fresh.found:
+            assert reused.found, (reused, fresh)
+            assert reused.objective >= fresh.objective - 1e-6 * max(1.0, abs(fresh.objective))
+            compared += 1
+    assert compared > 1000
