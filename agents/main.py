@@ -5,7 +5,8 @@ Messages are queued by Zenoh's callbacks and handed to the `AgentNode` in arriva
 once every message arriving at its instant is in, exactly as in `simulate`:
 
 * lockstep: on `clock/go` for window k (and once the messages it lists are in), every
-  event of the window is processed in virtual-time order; then `clock/done`.
+  event of the window is processed in virtual-time order; then what it sent, with
+  `clock/done`.
 * realtime: events are processed when their (run-clock) time comes.
 """
 
@@ -76,11 +77,16 @@ def _ingest(ev: _Events, rt: NodeRuntime, inc, now: float) -> None:
             ev.push(at, _PRIO[inc.topic.rsplit("/", 1)[-1]], inc)
 
 
-def _run_events(node: AgentNode, ev: _Events, rt: NodeRuntime, ok, send_time=None) -> None:
+def _run_events(node: AgentNode, ev: _Events, rt: NodeRuntime, ok, send_time=None, out=None) -> None:
+    """Process the queued events up to `ok`; what a step sends is published at once, or
+    collected in `out` (lockstep: sent at the end of the window)."""
     for t, _prio, _n, item in ev.pop_until(ok):
         if item == "step":
             for topic, msg in node.step(send_time):
-                rt.bus.publish(topic, msg)
+                if out is None:
+                    rt.bus.publish(topic, msg)
+                else:
+                    out.append((topic, msg))
         else:
             due = node.on_message(item.topic, item.msg, t)
             if due is not None:
@@ -88,18 +94,44 @@ def _run_events(node: AgentNode, ev: _Events, rt: NodeRuntime, ok, send_time=Non
 
 
 def _lockstep(node: AgentNode, rt: NodeRuntime, sc: Scenario, run_id: str, my_topics: set[str], timeout: float) -> None:
+    """Window k starts with `clock/go` for k, which rides on the agent's own state (or
+    comes alone: the final one). Once every message it lists is in, the window's events
+    run in virtual-time order; what they send goes out at the end, `clock/done` riding on
+    the last command (alone when there is none), listing all the agent has sent."""
     ev = _Events()
     dt = sc.dt
+    k_next = 0
     while True:
-        go = rt.next_of((ClockGo,), timeout, sink=lambda m: _ingest(ev, rt, m, m.msg.header.t)).msg
+        got: list[ClockGo] = []
+
+        def take(inc) -> None:
+            if isinstance(inc.msg, ClockGo):
+                got.append(inc.msg)
+                return
+            _ingest(ev, rt, inc, inc.msg.header.t)
+            if isinstance(inc.barrier, ClockGo) and inc.barrier.header.step >= k_next:
+                got.append(inc.barrier)
+
+        rt.until(lambda: bool(got), timeout, take, lambda: f"for clock/go {k_next}")
+        go = got[0]
         need = {t: s for t, s in go.expect.items() if t in my_topics}
         rt.wait_for(need, timeout, lambda inc: _ingest(ev, rt, inc, inc.msg.header.t))
         if go.final:
             return
         k = go.header.step
-        _run_events(node, ev, rt, lambda t: window(t, dt) <= k)
-        done = ClockDone(header=Header(run_id=run_id, sender=node.name, seq=k, step=k, t=k * dt), sent=dict(rt.bus.sent))
-        rt.bus.publish(topics.done(run_id, node.name), done)
+        k_next = k + 1
+        out: list = []
+        _run_events(node, ev, rt, lambda t: window(t, dt) <= k, out=out)
+        last = max((n for n, (topic, _) in enumerate(out) if topic.endswith("/command")), default=None)
+        for topic, msg in (out if last is None else out[:last] + out[last + 1:]):
+            rt.bus.publish(topic, msg)
+        header = Header(run_id=run_id, sender=node.name, seq=k, step=k, t=k * dt)
+        if last is None:
+            rt.bus.publish(topics.done(run_id, node.name), ClockDone(header=header, sent=dict(rt.bus.sent)))
+        else:
+            topic, cmd = out[last]
+            sent = {**rt.bus.sent, topic: max(rt.bus.sent.get(topic, -1), cmd.header.seq)}
+            rt.bus.publish(topic, cmd, barrier=ClockDone(header=header, sent=sent))
 
 
 def _realtime(node: AgentNode, rt: NodeRuntime, rc: RunClock) -> None:

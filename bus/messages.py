@@ -16,6 +16,12 @@ topic named in `bus.topics`. Who publishes / who reads:
 | ClockGo     | clock/go                 | plant (lockstep)  | agents: window k may run         |
 | ClockDone   | clock/done/<name>        | agent (lockstep)  | plant: the agent finished window k |
 | Bye         | node/<name>/bye          | every Zenoh node  | recorder, launcher: what it sent |
+
+The lockstep barriers mostly ride on other messages as the Zenoh put's attachment (not
+logged, not part of the payload): `clock/go` for window k on every state of step k,
+`clock/done` on an agent's last command of the window. They are messages of their own
+(and logged) only where there is nothing to ride on: the final go, the done of an agent
+that sent no command.
 """
 
 from __future__ import annotations

@@ -17,7 +17,7 @@ from . import topics
 from .delivery import Receiver
 from .messages import Bye, Header, Hello, RunMeta
 from .network import NetworkModel
-from .zenoh_bus import ZenohBus
+from .zenoh_bus import ZenohBus, decode_barrier
 
 
 class NodeTimeout(RuntimeError):
@@ -30,6 +30,7 @@ class Incoming:
     msg: BaseModel
     wall: float  # run time at which the callback saw it
     payload: bytes  # exactly what crossed the bus
+    barrier: BaseModel | None = None  # a lockstep ClockGo / ClockDone riding on it
 
 
 class NodeRuntime:
@@ -72,7 +73,8 @@ class NodeRuntime:
         seq = msg.header.seq
         if seq > self.seen.get(raw.topic, -1):
             self.seen[raw.topic] = seq
-        return Incoming(raw.topic, msg, raw.wall, raw.payload)
+        barrier = decode_barrier(raw.attachment) if raw.attachment else None
+        return Incoming(raw.topic, msg, raw.wall, raw.payload, barrier)
 
     def _read(self, timeout: float | None) -> Incoming | None:
         """Next message from the bus itself (the backlog left alone)."""
@@ -107,15 +109,22 @@ class NodeRuntime:
     def wait_for(self, expect: dict[str, int], timeout: float, sink) -> None:
         """Hand every message to `sink` until all of `expect` (topic -> seq) has arrived.
         Times out after `timeout` seconds without any message other than hellos."""
+        def missing() -> str:
+            return str(sorted(t for t, s in expect.items() if self.seen.get(t, -1) < s)[:4])
+
+        self.until(lambda: self.has_all(expect), timeout, sink, missing)
+
+    def until(self, done, timeout: float, sink, what=lambda: "") -> None:
+        """Hand every message but hellos to `sink` until `done()`; NodeTimeout after
+        `timeout` seconds without any such message."""
         deadline = self.bus.now() + timeout
-        while not self.has_all(expect):
+        while not done():
             inc = self.get(timeout=0.05)
             if inc is not None and not isinstance(inc.msg, Hello):
                 deadline = self.bus.now() + timeout
                 sink(inc)
             elif self.bus.now() > deadline:
-                missing = {t: s for t, s in expect.items() if self.seen.get(t, -1) < s}
-                raise NodeTimeout(f"{self.name}: still missing {sorted(missing)[:4]} after {timeout:.0f} s")
+                raise NodeTimeout(f"{self.name}: still waiting after {timeout:.0f} s {what()}".rstrip())
 
     def next_of(self, kinds: tuple[type, ...], timeout: float, sink=None):
         """Wait for the next message of one of `kinds`; every other message goes to `sink`

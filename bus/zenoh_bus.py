@@ -25,6 +25,7 @@ import zenoh
 
 from pydantic import BaseModel
 
+from .messages import ClockDone, ClockGo
 from .topics import model_for
 
 
@@ -96,6 +97,7 @@ class Received:
     topic: str
     payload: bytes
     wall: float  # run-clock reading when the callback ran
+    attachment: bytes | None = None  # a lockstep barrier riding on the message, if any
 
 
 class ZenohBus:
@@ -113,19 +115,26 @@ class ZenohBus:
         self._subs: list = []
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        self.inbox.put(Received(str(sample.key_expr), sample.payload.to_bytes(), self.now()))
+        att = sample.attachment
+        self.inbox.put(Received(str(sample.key_expr), sample.payload.to_bytes(), self.now(),
+                                None if att is None else att.to_bytes()))
 
     def subscribe(self, key_expr: str) -> None:
         """Receive a topic, or every topic a wildcard key (`.../**`, `.../*/plan`) names."""
         self._subs.append(self.session.declare_subscriber(key_expr, self._on_sample))
 
-    def publish(self, topic: str, msg: BaseModel) -> None:
+    def publish(self, topic: str, msg: BaseModel, barrier: BaseModel | None = None) -> None:
+        """Send `msg` on `topic`; a lockstep `barrier` (ClockGo, ClockDone) may ride along
+        as the put's attachment instead of being a message of its own. The payload, the
+        part that is logged, is the message alone."""
         # session.put with the whole key rather than a declared publisher: a declared
         # publisher names its key by a resource id, and we saw peers drop its data as
         # "Received Data for unknown key_expr" for the rest of a run
         # not express: letting Zenoh batch cost no latency here (p50 2.3 ms vs 2.7 ms) and
         # saved enough CPU on 2 cores to make lockstep 15% faster
-        self.session.put(topic, msg.model_dump_json().encode(), congestion_control=zenoh.CongestionControl.BLOCK)
+        att = None if barrier is None else encode_barrier(barrier)
+        self.session.put(topic, msg.model_dump_json().encode(), congestion_control=zenoh.CongestionControl.BLOCK,
+                         attachment=att)
         self.sent[topic] = max(self.sent.get(topic, -1), msg.header.seq)
 
     @staticmethod
@@ -135,6 +144,23 @@ class ZenohBus:
     def close(self) -> None:
         for sub in self._subs:
             sub.undeclare()
+
+
+def encode_barrier(barrier: BaseModel) -> bytes:
+    return type(barrier).__name__.encode() + b"\n" + barrier.model_dump_json().encode()
+
+
+def decode_barrier(att: bytes) -> BaseModel | None:
+    """A barrier from a put's attachment (None for anything else)."""
+    kind, _, body = att.partition(b"\n")
+    model = _BARRIERS.get(kind)
+    try:
+        return model.model_validate_json(body) if model is not None else None
+    except ValueError:
+        return None
+
+
+_BARRIERS = {b"ClockGo": ClockGo, b"ClockDone": ClockDone}
 
 
 __all__ = ["ZenohBus", "ZenohEndpoints", "endpoints_from_env", "zenoh_config", "free_ports"]

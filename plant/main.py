@@ -1,8 +1,9 @@
 """`coopcruise node plant`: the plant node on Zenoh, the clock master of the run.
 
-* lockstep: for each window k it publishes the states, then `clock/go` (with the messages
-  every agent must have before it runs), waits for every agent's `clock/done`, waits for
-  the commands they report, integrates the period and moves on. Virtual time.
+* lockstep: for each window k it publishes the states with `clock/go` riding on them
+  (the messages every agent must have before it runs), waits until every agent has
+  reported the window done, waits for the commands they report, integrates the period
+  and moves on. Virtual time.
 * realtime: it ticks every dt of run time on a monotonic clock, takes commands as they
   arrive (each effective from its arrival instant, the network model's delay included),
   logs how late each tick woke and which vehicles' commands missed it.
@@ -17,7 +18,7 @@ import zenoh
 from ..agents.node import agent_name
 from ..bus import topics
 from ..bus.clock import RunClock
-from ..bus.messages import ClockDone, ClockGo, Command, Header, Tick
+from ..bus.messages import ClockDone, ClockGo, Command, Header, PlantState, Tick
 from ..bus.network import NetworkModel
 from ..bus.runtime import NodeRuntime
 from ..bus.zenoh_bus import ZenohBus, ZenohEndpoints, zenoh_config
@@ -59,35 +60,43 @@ def _handle_command(plant: PlantNode, rt: NodeRuntime, inc, now: float) -> None:
 
 
 def _lockstep(plant: PlantNode, rt: NodeRuntime, sc: Scenario, run_id: str, timeout: float) -> None:
+    """Window k: the states of step k go out with `clock/go` for k riding on each of them
+    (so every agent gets it with its own state), listing every state and plan sent so
+    far; then the plant waits until each agent has reported window k done (a `clock/done`
+    riding on its last command, or sent alone when it sent no command) and for the
+    commands reported, integrates the period, and goes on. At the end a `clock/go` marked
+    final goes out alone."""
     agents = [agent_name(i) for i in range(sc.n_vehicles)]
     plan_topics = {topics.plan(run_id, i) for i in range(sc.n_vehicles)}
-    for topic, msg in plant.start():
-        rt.bus.publish(topic, msg)
     expect: dict[str, int] = {}
+    out = plant.start()
     k = 0
     while True:
-        expect.update({t: s for t, s in rt.bus.sent.items() if "/plant/" in t and t.endswith("/state")})
-        go = ClockGo(header=Header(run_id=run_id, sender=NAME, seq=k, step=k, t=k * sc.dt), expect=dict(expect))
-        rt.bus.publish(topics.go(run_id), go)
+        states = [(t, m) for t, m in out if isinstance(m, PlantState)]
+        expect.update({t: m.header.seq for t, m in states})
+        go = ClockGo(header=Header(run_id=run_id, sender=NAME, seq=k, step=k, t=k * sc.dt), expect=dict(expect),
+                     final=plant.done)
+        for topic, msg in out:
+            rt.bus.publish(topic, msg, barrier=go if isinstance(msg, PlantState) and not plant.done else None)
+        if plant.done:
+            rt.bus.publish(topics.go(run_id), go)
+            return
         reported: dict[str, int] = {}
         waiting = set(agents)
-        while waiting:
-            inc = rt.next_of((ClockDone,), timeout, sink=lambda m: _handle_command(plant, rt, m, m.msg.header.t))
-            if inc.msg.header.step == k:
-                waiting.discard(inc.msg.header.sender)
-                reported.update(inc.msg.sent)
+
+        def take(inc, k=k) -> None:
+            _handle_command(plant, rt, inc, inc.msg.header.t)
+            done = inc.msg if isinstance(inc.msg, ClockDone) else inc.barrier
+            if isinstance(done, ClockDone) and done.header.step == k:
+                waiting.discard(done.header.sender)
+                reported.update(done.sent)
+
+        rt.until(lambda: not waiting, timeout, take, lambda: f"for window {k} from {sorted(waiting)}")
         commands = {t: s for t, s in reported.items() if t.endswith("/command")}
         rt.wait_for(commands, timeout, lambda inc: _handle_command(plant, rt, inc, inc.msg.header.t))
         expect.update({t: s for t, s in reported.items() if t in plan_topics})
-        for topic, msg in plant.end_period():
-            rt.bus.publish(topic, msg)
+        out = plant.end_period()
         k += 1
-        if plant.done:
-            expect.update({t: s for t, s in rt.bus.sent.items() if t.endswith("/state")})
-            final = ClockGo(header=Header(run_id=run_id, sender=NAME, seq=k, step=k, t=k * sc.dt),
-                            expect=dict(expect), final=True)
-            rt.bus.publish(topics.go(run_id), final)
-            return
 
 
 def _realtime(plant: PlantNode, rt: NodeRuntime, rc: RunClock, sc: Scenario) -> None:

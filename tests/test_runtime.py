@@ -7,7 +7,7 @@ import zenoh
 
 from coopcruise.bus import topics
 from coopcruise.bus.clock import RunClock
-from coopcruise.bus.messages import Header, PlantState
+from coopcruise.bus.messages import ClockGo, Header, PlantState
 from coopcruise.bus.runtime import NodeRuntime
 from coopcruise.bus.zenoh_bus import ZenohBus, ZenohEndpoints, free_ports, zenoh_config
 from coopcruise.scenarios.load import load_scenario
@@ -58,3 +58,23 @@ def test_messages_before_the_start_are_kept_and_the_start_still_seen(two_session
     assert rt.meta_seen
     kept = {inc.topic for inc in rt.drain()}
     assert wanted <= kept and topics.meta(RUN) in kept
+
+
+def test_a_barrier_rides_on_a_message_and_is_not_part_of_its_payload(two_sessions):
+    a, b = two_sessions
+    rc = RunClock()
+    bus = ZenohBus(a, rc.now)
+    bus.subscribe(topics.state(RUN, 2))
+    rt = NodeRuntime(bus, RUN, "agent/2", None, 1)
+    other = ZenohBus(b, rc.now)
+    go = ClockGo(header=Header(run_id=RUN, sender="plant", seq=7, step=7, t=0.7), expect={topics.state(RUN, 2): 7})
+    st = PlantState(header=Header(run_id=RUN, sender="plant", seq=7, step=7, t=0.7), vehicle=2, x=(0.5, -0.25),
+                    u_applied=1.0, speed=25.0, gap=20.0)
+    got = None
+    t0 = time.monotonic()
+    while got is None:  # (a new subscription may miss the first puts)
+        assert time.monotonic() - t0 < 5.0
+        other.publish(topics.state(RUN, 2), st, barrier=go)
+        got = rt.get(timeout=0.05)
+    assert got.barrier == go
+    assert got.msg == st and got.payload == st.model_dump_json().encode()
