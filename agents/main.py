@@ -96,8 +96,9 @@ def _run_events(node: AgentNode, ev: _Events, rt: NodeRuntime, ok, send_time=Non
 def _lockstep(node: AgentNode, rt: NodeRuntime, sc: Scenario, run_id: str, my_topics: set[str], timeout: float) -> None:
     """Window k starts with `clock/go` for k, which rides on the agent's own state (or
     comes alone: the final one). Once every message it lists is in, the window's events
-    run in virtual-time order; what they send goes out at the end, `clock/done` riding on
-    the last command (alone when there is none), listing all the agent has sent."""
+    run in virtual-time order; what they send goes out at the end: first the last command
+    with `clock/done` riding on it (alone when there is none), listing all the agent has
+    sent, this window's plans included, then the rest."""
     ev = _Events()
     dt = sc.dt
     k_next = 0
@@ -122,16 +123,19 @@ def _lockstep(node: AgentNode, rt: NodeRuntime, sc: Scenario, run_id: str, my_to
         k_next = k + 1
         out: list = []
         _run_events(node, ev, rt, lambda t: window(t, dt) <= k, out=out)
-        last = max((n for n, (topic, _) in enumerate(out) if topic.endswith("/command")), default=None)
-        for topic, msg in (out if last is None else out[:last] + out[last + 1:]):
-            rt.bus.publish(topic, msg)
         header = Header(run_id=run_id, sender=node.name, seq=k, step=k, t=k * dt)
+        sent = dict(rt.bus.sent)
+        for topic, msg in out:
+            sent[topic] = max(sent.get(topic, -1), msg.header.seq)
+        done = ClockDone(header=header, sent=sent)
+        last = max((n for n, (topic, _) in enumerate(out) if topic.endswith("/command")), default=None)
         if last is None:
-            rt.bus.publish(topics.done(run_id, node.name), ClockDone(header=header, sent=dict(rt.bus.sent)))
-        else:
-            topic, cmd = out[last]
-            sent = {**rt.bus.sent, topic: max(rt.bus.sent.get(topic, -1), cmd.header.seq)}
-            rt.bus.publish(topic, cmd, barrier=ClockDone(header=header, sent=sent))
+            rt.bus.publish(topics.done(run_id, node.name), done)
+        else:  # the plant waits for this one: it goes first, the plans right after it
+            rt.bus.publish(*out[last], barrier=done)
+        for n, (topic, msg) in enumerate(out):
+            if n != last:
+                rt.bus.publish(topic, msg)
 
 
 def _realtime(node: AgentNode, rt: NodeRuntime, rc: RunClock) -> None:
