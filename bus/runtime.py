@@ -126,22 +126,6 @@ class NodeRuntime:
             elif self.bus.now() > deadline:
                 raise NodeTimeout(f"{self.name}: still waiting after {timeout:.0f} s {what()}".rstrip())
 
-    def next_of(self, kinds: tuple[type, ...], timeout: float, sink=None):
-        """Wait for the next message of one of `kinds`; every other message goes to `sink`
-        (or is dropped when there is none: hellos after the handshake)."""
-        deadline = self.bus.now() + timeout
-        while True:
-            inc = self.get(timeout=0.05)
-            if inc is not None:
-                if isinstance(inc.msg, kinds):
-                    return inc
-                if not isinstance(inc.msg, Hello):
-                    deadline = self.bus.now() + timeout
-                    if sink is not None:
-                        sink(inc)
-            elif self.bus.now() > deadline:
-                raise NodeTimeout(f"{self.name}: nothing of {[k.__name__ for k in kinds]} after {timeout:.0f} s")
-
     # -- the network model at this end --------------------------------------------------
     def arrival(self, inc: Incoming, now: float) -> float | None:
         """When the message counts as arrived (None: dropped); logs the network's verdict."""
