@@ -22,9 +22,11 @@ from runs import run_log
 
 pytestmark = pytest.mark.slow
 
+# sensor loss leaves windows in which an agent sends no command (its clock/done goes alone)
 NET = ["network.v2v.delay_ms=130", "network.v2v.jitter_ms=60", "network.v2v.loss=0.1",
-       "network.sensor.delay_ms=40", "network.sensor.jitter_ms=30", "network.actuation.delay_ms=50",
-       "network.actuation.jitter_ms=20", "network.actuation.distribution=pareto", "seed=5"]
+       "network.sensor.delay_ms=40", "network.sensor.jitter_ms=30", "network.sensor.loss=0.2",
+       "network.actuation.delay_ms=50", "network.actuation.jitter_ms=20", "network.actuation.distribution=pareto",
+       "seed=5"]
 
 
 def _same_run(sim_path, emu_path):
