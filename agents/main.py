@@ -20,16 +20,13 @@ import zenoh
 
 from ..bus import topics
 from ..bus.clock import RunClock, stopwatch
+from ..bus.memory import PRIORITY_COMPUTE, delivery_priority
 from ..bus.messages import ClockDone, ClockGo, Header, Plan, PlantState, RunEnd
 from ..bus.network import NetworkModel
 from ..bus.runtime import NodeRuntime
 from ..bus.zenoh_bus import ZenohBus, ZenohEndpoints, zenoh_config
 from ..scenarios.schema import Scenario
 from .node import AgentNode, agent_name, window
-
-_PRIO = {"plan": 0, "command": 1, "state": 2}
-_STEP = 4  # after every delivery of the same instant
-
 
 class _Events:
     """The agent's own event queue, ordered as the in-memory bus orders it."""
@@ -74,7 +71,7 @@ def _ingest(ev: _Events, rt: NodeRuntime, inc, now: float) -> None:
     if isinstance(inc.msg, (Plan, PlantState)):
         at = rt.arrival(inc, now)
         if at is not None:
-            ev.push(at, _PRIO[inc.topic.rsplit("/", 1)[-1]], inc)
+            ev.push(at, delivery_priority(inc.topic), inc)
 
 
 def _run_events(node: AgentNode, ev: _Events, rt: NodeRuntime, ok, send_time=None, out=None) -> None:
@@ -90,7 +87,7 @@ def _run_events(node: AgentNode, ev: _Events, rt: NodeRuntime, ok, send_time=Non
         else:
             due = node.on_message(item.topic, item.msg, t)
             if due is not None:
-                ev.push(due, _STEP, "step")
+                ev.push(due, PRIORITY_COMPUTE, "step")  # after every delivery of the instant
 
 
 def _lockstep(node: AgentNode, rt: NodeRuntime, sc: Scenario, run_id: str, my_topics: set[str], timeout: float) -> None:

@@ -28,6 +28,12 @@ PRIORITY_TIMER = 3
 PRIORITY_COMPUTE = 4
 
 
+def delivery_priority(topic: str) -> int:
+    """Where a delivery on `topic` goes among the events of one instant (the lockstep
+    agents order their own events by the same rule)."""
+    return _PRIORITY.get(topic.rsplit("/", 1)[-1], 1)
+
+
 class VirtualClock:
     def __init__(self) -> None:
         self.now = 0.0
@@ -66,7 +72,7 @@ class MemoryBus:
 
     def publish(self, topic: str, msg: BaseModel) -> None:
         self.record(topic, msg)
-        prio = _PRIORITY.get(topic.rsplit("/", 1)[-1], 1)
+        prio = delivery_priority(topic)
         for sub in self._subs.get(topic, ()):
             got = self._receivers[sub.name].receive(topic, msg, self.clock.now)
             if got.event is not None:
