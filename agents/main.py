@@ -14,17 +14,14 @@ from __future__ import annotations
 
 import heapq
 import itertools
-import os
-
-import zenoh
 
 from ..bus import topics
 from ..bus.clock import RunClock, stopwatch
 from ..bus.memory import PRIORITY_COMPUTE, delivery_priority
 from ..bus.messages import ClockDone, ClockGo, Header, Plan, PlantState, RunEnd
 from ..bus.network import NetworkModel
-from ..bus.runtime import NodeRuntime
-from ..bus.zenoh_bus import ZenohBus, ZenohEndpoints, zenoh_config
+from ..bus.runtime import NodeRuntime, zenoh_node
+from ..bus.zenoh_bus import ZenohEndpoints
 from ..scenarios.schema import Scenario
 from .node import AgentNode, agent_name, window
 
@@ -46,15 +43,11 @@ class _Events:
 def main(scenario: Scenario, run_id: str, vehicle: int, clock: str, endpoints: ZenohEndpoints,
          nodes: list[str], timeout: float = 60.0) -> int:
     name = agent_name(vehicle)
-    with zenoh.open(zenoh_config(endpoints)) as session:
-        rc = RunClock()
-        bus = ZenohBus(session, rc.now)
-        node = AgentNode(scenario, vehicle, run_id, stopwatch=stopwatch)
-        my_topics = set(node.subscriptions())
-        for key in [*sorted(my_topics), topics.go(run_id), f"{topics.root(run_id)}/run/*", topics.nodes(run_id)]:
-            bus.subscribe(key)
-        rt = NodeRuntime(bus, run_id, name, NetworkModel(scenario.network, scenario.seed), os.getpid())
-        rt.handshake(set(nodes), rc.now, timeout)
+    node = AgentNode(scenario, vehicle, run_id, stopwatch=stopwatch)
+    my_topics = set(node.subscriptions())
+    keys = [*sorted(my_topics), topics.go(run_id), topics.run_topics(run_id), topics.nodes(run_id)]
+    network = NetworkModel(scenario.network, scenario.seed)
+    with zenoh_node(endpoints, run_id, name, keys, network, nodes, timeout) as (rt, rc):
         try:
             if clock == "lockstep":
                 _lockstep(node, rt, scenario, run_id, my_topics, timeout)
@@ -63,7 +56,6 @@ def main(scenario: Scenario, run_id: str, vehicle: int, clock: str, endpoints: Z
                 _realtime(node, rt, rc)
         finally:
             rt.bye(rc.now() if clock == "realtime" else 0.0)
-        bus.close()
     return 0
 
 

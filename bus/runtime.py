@@ -7,17 +7,21 @@ A node's main owns a `NodeRuntime`; the node itself (plant, agent) stays a step 
 
 from __future__ import annotations
 
+import os
 import queue
 from collections import deque
+from contextlib import contextmanager
 from dataclasses import dataclass
 
+import zenoh
 from pydantic import BaseModel
 
 from . import topics
+from .clock import RunClock
 from .delivery import Receiver
 from .messages import Bye, Header, Hello, RunMeta
 from .network import NetworkModel
-from .zenoh_bus import ZenohBus, decode_barrier
+from .zenoh_bus import ZenohBus, ZenohEndpoints, decode_barrier, zenoh_config
 
 
 class NodeTimeout(RuntimeError):
@@ -199,3 +203,19 @@ class NodeRuntime:
         sent = dict(self.bus.sent)
         h = Header(run_id=self.run_id, sender=self.name, seq=0, step=0, t=max(t, 0.0))
         self.bus.publish(topic, Bye(header=h, sent=sent, reason=reason))
+
+
+@contextmanager
+def zenoh_node(endpoints: ZenohEndpoints, run_id: str, name: str, keys: list[str], network: NetworkModel | None,
+               nodes: list[str], timeout: float):
+    """A node shell's Zenoh side: open the session, subscribe to `keys`, and wait for the
+    launcher's start (the handshake); yields the `NodeRuntime` and the node's `RunClock`."""
+    with zenoh.open(zenoh_config(endpoints)) as session:
+        rc = RunClock()
+        bus = ZenohBus(session, rc.now)
+        for key in keys:
+            bus.subscribe(key)
+        rt = NodeRuntime(bus, run_id, name, network, os.getpid())
+        rt.handshake(set(nodes), rc.now, timeout)
+        yield rt, rc
+        bus.close()

@@ -53,6 +53,11 @@ def bye(run_id: str, name: str) -> str:
     return f"{root(run_id)}/node/{name}/bye"
 
 
+def run_topics(run_id: str) -> str:
+    """Key expression matching run/meta and run/end."""
+    return f"{root(run_id)}/run/*"
+
+
 def nodes(run_id: str) -> str:
     """Key expression matching every node's hello and bye."""
     return f"{root(run_id)}/node/**"
@@ -64,6 +69,11 @@ def go(run_id: str) -> str:
 
 def done(run_id: str, name: str) -> str:
     return f"{root(run_id)}/clock/done/{name}"
+
+
+def dones(run_id: str) -> str:
+    """Key expression matching every node's clock/done."""
+    return f"{root(run_id)}/clock/done/**"
 
 
 def everything(run_id: str) -> str:

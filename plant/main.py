@@ -11,17 +11,14 @@
 
 from __future__ import annotations
 
-import os
-
-import zenoh
 
 from ..agents.node import agent_name
 from ..bus import topics
 from ..bus.clock import RunClock
 from ..bus.messages import ClockDone, ClockGo, Command, Header, PlantState, Tick
 from ..bus.network import NetworkModel
-from ..bus.runtime import NodeRuntime
-from ..bus.zenoh_bus import ZenohBus, ZenohEndpoints, zenoh_config
+from ..bus.runtime import NodeRuntime, zenoh_node
+from ..bus.zenoh_bus import ZenohEndpoints
 from ..scenarios.schema import Scenario
 from .node import PlantNode
 
@@ -30,15 +27,10 @@ NAME = "plant"
 
 def main(scenario: Scenario, run_id: str, clock: str, endpoints: ZenohEndpoints, nodes: list[str],
          timeout: float = 60.0) -> int:
-    with zenoh.open(zenoh_config(endpoints)) as session:
-        rc = RunClock()
-        bus = ZenohBus(session, rc.now)
-        for i in range(scenario.n_vehicles):
-            bus.subscribe(topics.command(run_id, i))
-        for key in (f"{topics.root(run_id)}/clock/done/**", topics.nodes(run_id), topics.meta(run_id)):
-            bus.subscribe(key)
-        rt = NodeRuntime(bus, run_id, NAME, NetworkModel(scenario.network, scenario.seed), os.getpid())
-        rt.handshake(set(nodes), rc.now, timeout)
+    keys = [*(topics.command(run_id, i) for i in range(scenario.n_vehicles)),
+            topics.dones(run_id), topics.nodes(run_id), topics.meta(run_id)]
+    network = NetworkModel(scenario.network, scenario.seed)
+    with zenoh_node(endpoints, run_id, NAME, keys, network, nodes, timeout) as (rt, rc):
         plant = PlantNode(scenario, run_id)
         try:
             if clock == "lockstep":
@@ -48,7 +40,6 @@ def main(scenario: Scenario, run_id: str, clock: str, endpoints: ZenohEndpoints,
                 _realtime(plant, rt, rc, scenario)
         finally:
             rt.bye(rc.now() if clock == "realtime" else plant.k * scenario.dt)
-        bus.close()
     return 0
 
 
