@@ -81,6 +81,10 @@ def psi_value(
     return total
 
 
+def _q_sqrt(p: Predictor, w: CostWeights) -> np.ndarray:
+    return p.cached(("q_sqrt", w.Q), lambda: w.q_sqrt(p.Np))
+
+
 def own_cost(
     p: Predictor,
     x: np.ndarray,
@@ -96,7 +100,7 @@ def own_cost(
     cancellation), so the cone has 3 Np rows however many neighbours there are.
     """
     Np = p.Np
-    qs = p.cached(("q_sqrt", w.Q), lambda: w.q_sqrt(Np))
+    qs = _q_sqrt(p, w)
     targets = [(wij, Xj.reshape(-1)) for wij, Xj in neighbours]
     if g:
         targets.append((g, Xref.reshape(-1)))
@@ -120,7 +124,7 @@ def neighbour_cost(
     """kappa_r(u_i) for a vehicle r that hears i: r's plan X_r fixed, i's trajectory from
     its free moves. Only `w_ri |X_r - X_i|^2_Q` depends on u_i; `rest` is every other term
     of psi_r, evaluated on the plans."""
-    qs = p.cached(("q_sqrt", w.Q), lambda: w.q_sqrt(p.Np))
+    qs = _q_sqrt(p, w)
     s = np.sqrt(w_ri)
     return LsqCost(
         R=p.cached(("neighbour_R", w_ri, w.Q), lambda: s * qs[:, None] * p.Gu),
