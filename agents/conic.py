@@ -23,45 +23,43 @@ terms; each step rescales the values in place and replaces the right-hand side.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import clarabel
 import numpy as np
 import scipy.sparse as sp
 
 from .costs import Bounds, LsqCost
-
-
-class SolverError(RuntimeError):
-    """The conic solver failed (a panic, a numerical error); never a crash upstream."""
+from .exact import CERTIFIED, Costs, Lifted, NashProduct, Outcome, active_set, guess_active, kkt_residual
+from .qp import QuadProgram
 
 
 @dataclass(frozen=True)
 class BargainResult:
-    """Outcome of one bargaining solve. `status` is `solved`, `infeasible` (the log's
-    domain is empty: some beta_k <= min kappa_k) or `failed`."""
+    """Outcome of one bargaining solve: OPTIMAL (z certified by its KKT residual),
+    INFEASIBLE (no point has every `kappa_k < beta_k`, shown by the exact test in
+    `detail`), or FAILED (neither could be shown). `finished`: Clarabel's own point was
+    not certified and the active-set finish (or the phase-one search) was needed."""
 
-    status: str
+    outcome: Outcome
     z: np.ndarray | None
     objective: float
-    solve_s: float  # the solver's own time (Clarabel's report), no Python overhead
-    iterations: int
+    residual: float = np.inf
+    finished: bool = False
     detail: str = ""
 
     @property
     def found(self) -> bool:
-        return self.status == "solved"
+        return self.outcome is Outcome.OPTIMAL
 
 
 # Bounds far outside the scaled problem (|u| <= 30 when the costs are 1e-11) are capped at
-# this distance in scaled units: the interior-point method stalls on such ranges. When
-# the cap might matter (an infeasible answer, or a solution near a capped bound) and the
-# log's domain does not provably lie inside the capped bounds, the problem is solved again
-# without the cap.
+# this distance in scaled units for Clarabel: the interior-point method stalls on such
+# ranges. The cap never changes the answer: the finish works on the true bounds, and a
+# capped point is inside them.
 BOUND_CAP = 1e4
 
 _SOLVED = {clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved}
-_INFEASIBLE = {clarabel.SolverStatus.PrimalInfeasible, clarabel.SolverStatus.AlmostPrimalInfeasible}
 
 
 class BargainProgram:
@@ -77,10 +75,10 @@ class BargainProgram:
         # |R z + d|^2 = |T z + Q'd|^2 + |d - Q Q'd|^2 with R = Q T (thin QR): the cone of a
         # term needs rank(R) + 2 rows, not one per predicted state (62 -> 7 at Np = 20)
         self._qr = [np.linalg.qr(t.R, mode="reduced") if t.R.shape[0] > t.R.shape[1] else None for t in terms]
-        # for the cap test: |g . T^-1 w| <= |w| |T^-T g| for each bound row g and term
-        self._row_gain = [_row_gain(qr[1], self._G) if qr is not None else None for qr in self._qr]
         self._build(terms)
         self._solver: clarabel.DefaultSolver | None = None
+        self.L = Lifted(terms, bounds.G)
+        self._qp: QuadProgram | None = None  # the phase-one test's weighted QPs
 
     # layout of x = [z, s, t, l]
     def _s(self, k: int) -> int:
@@ -192,51 +190,125 @@ class BargainProgram:
                 out.append((d, t.c + float(np.sum((t.d - qr[0] @ d) ** 2))))
         return out
 
-    def _cap_inactive(self, terms, betas: np.ndarray, bounds: Bounds, sigma: float) -> bool:
-        """True when the log's domain provably lies inside the capped bounds, so that the
-        capped problem is the problem. Any point of the domain has, for every term k,
-        `|T_k z + e_k| < r_k = sqrt(beta_k - c_k)`: z lies in an ellipsoid centred at
-        `-T_k^-1 e_k`, on which `g . z <= g . centre + r_k |T_k^-T g|` for each bound row g."""
-        capped = bounds.h / sigma > BOUND_CAP
-        reach = np.full(self._G.shape[0], np.inf)
-        for k, (e, c) in enumerate(self._reduced(terms)):
-            if self._row_gain[k] is None:
-                continue
-            r2 = betas[k] - c
-            if r2 <= 0:
-                return True  # the domain is empty whatever the bounds
-            centre = -np.linalg.solve(self._qr[k][1], e)
-            reach = np.minimum(reach, self._G @ centre + np.sqrt(r2) * self._row_gain[k])
-        return bool(np.all(reach[capped] / sigma <= BOUND_CAP))
-
-    def solve(self, terms: list[LsqCost], betas: np.ndarray, bounds: Bounds) -> BargainResult:
+    def solve(self, terms: list[LsqCost], betas: np.ndarray, bounds: Bounds, warm: np.ndarray | None = None) -> BargainResult:
+        """The certified bargain, or a certified empty domain (see the module doc).
+        `warm` (free moves, e.g. the previous plan's, shifted) is where the finish starts
+        if it lies in the log's domain and the bounds; Clarabel runs only otherwise, or
+        when that finish does not certify."""
         betas = np.asarray(betas, dtype=float)
+        L = self.L
+        nash = NashProduct(Costs(L, terms), self.weights, betas)
+        b = L.b(terms, bounds)
+        start = None
+        costs = nash.costs
+        for z0 in (warm, costs.centre(1.0 / np.abs(betas))):
+            if z0 is None:
+                continue
+            x0 = L.lift(terms, np.asarray(z0, dtype=float))
+            if np.all(L.A @ x0 <= b):
+                start = x0
+                if nash.in_domain(x0):
+                    got = self._finish(nash, b, x0)
+                    if got.found:
+                        return got
+        # neither start lies in the domain (or finished): decide feasibility exactly
+        verdict = self._phase_one(terms, betas, bounds, nash, b, start)
+        if not isinstance(verdict, BargainResult):
+            got = self._finish(nash, b, verdict)
+            if got.found:
+                return replace(got, finished=True)
+        elif verdict.outcome is Outcome.INFEASIBLE:
+            return verdict
+        # the phase one was undecided, or its point did not finish: Clarabel's point
+        z, how = self._clarabel(terms, betas, bounds)
+        if z is not None:
+            x0 = L.lift(terms, z)
+            if nash.in_domain(x0):
+                got = self._finish(nash, b, x0)
+                if got.found:
+                    return replace(got, finished=True)
+        return BargainResult(Outcome.FAILED, None, float("nan"), detail=f"Clarabel {how}; phase one: {verdict.detail if isinstance(verdict, BargainResult) else 'interior point did not finish'}")
+
+    def _finish(self, nash: NashProduct, b: np.ndarray, x0: np.ndarray) -> BargainResult:
+        L = self.L
+        fin = active_set(nash, L.A, b, x0, guess_active(L.A, L.abs_A, b, x0))
+        res = kkt_residual(nash, L, b, fin)
+        if res > CERTIFIED:
+            return BargainResult(Outcome.FAILED, None, float("nan"), res, True,
+                                 f"finish: KKT residual {res:.2e} after {fin.iterations} iterations")
+        z = fin.x[: self.n].copy()
+        return BargainResult(Outcome.OPTIMAL, z, -nash.value(fin.x), res, fin.changed)
+
+    def _phase_one(self, terms, betas, bounds, nash: NashProduct, b, start):
+        """Is there a point inside the bounds with every `kappa_k < beta_k`? With
+        `v_k = (kappa_k - beta_k) / beta_k` and `g(theta) = min_bounds sum theta_k v_k`
+        (theta on the simplex), the answer is no exactly when some `g(theta) > 0`
+        (`max_theta g = min_x max_k v_k` for these convex costs). The exact test tries
+        each `theta = e_k` (one cost alone cannot get below its beta), then searches
+        theta. Returns an interior point, or the INFEASIBLE/FAILED result."""
+        K, L = len(terms), self.L
+        S = np.abs(betas)
+        qp = self._qp or QuadProgram(terms, bounds)
+        self._qp = qp
+        worst = -np.inf
+
+        def trial(theta, warm):
+            r = qp.solve(terms, bounds, weights=theta / S, warm=warm)
+            if not r.found:
+                return r, None, None
+            v = (np.array([t.value(r.z) for t in terms]) - betas) / S
+            return r, v, float(theta @ v)
+
+        x = None if start is None else start[: self.n]
+        for k in range(K):
+            theta = np.zeros(K)
+            theta[k] = 1.0
+            r, v, g = trial(theta, x)
+            if v is None:
+                return BargainResult(Outcome.FAILED, None, float("nan"), detail=f"phase one: {r.detail}")
+            if g >= 0:
+                return BargainResult(Outcome.INFEASIBLE, None, float("nan"), detail=(
+                    f"term {k}: beta {betas[k]:.6g} <= min kappa {betas[k] + g * S[k]:.6g}"))
+            if np.all(v < 0):
+                return r.x
+            x = r.z
+            worst = max(worst, g)
+        # every cost alone can get below its beta, not all at once at their minimisers
+        theta = np.full(K, 1.0 / K)
+        lo, hi = 0.0, 1.0
+        for it in range(100):
+            r, v, g = trial(theta, x)
+            if v is None:
+                break
+            if np.all(v < 0):
+                return L.lift(terms, r.z)
+            worst = max(worst, g)
+            if g > 0:
+                return BargainResult(Outcome.INFEASIBLE, None, float("nan"), detail=(
+                    f"weights {np.round(theta, 6).tolist()}: min over the bounds of "
+                    f"sum theta_k (kappa_k - beta_k) / beta_k = {g:.3g} > 0"))
+            x = r.z
+            if K == 2:  # bisection on g'(theta_1) = v_1 - v_0 (Danskin)
+                if v[1] > v[0]:
+                    lo = theta[1]
+                else:
+                    hi = theta[1]
+                t1 = 0.5 * (lo + hi)
+                theta = np.array([1.0 - t1, t1])
+            else:  # mirror ascent on the simplex
+                theta = theta * np.exp(v / max(float(np.max(np.abs(v))), 1e-300) / np.sqrt(it + 1))
+                theta /= theta.sum()
+        if worst >= -CERTIFIED:
+            return BargainResult(Outcome.INFEASIBLE, None, float("nan"), detail=(
+                f"no interior: min_x max_k (kappa_k - beta_k) / beta_k = {worst:.2e} to within {CERTIFIED:g}"))
+        return BargainResult(Outcome.FAILED, None, float("nan"), detail="phase one: undecided")
+
+    def _clarabel(self, terms, betas, bounds) -> tuple[np.ndarray | None, str]:
+        """Clarabel on the scaled program: its z (or None) and how it ended."""
         S = np.maximum(np.abs(betas), 1e-300)
         sigma = float(np.sqrt(np.max(S)))
         values = self._values(sigma, S)
-        res = self._solve(terms, betas, bounds, sigma, S, values, BOUND_CAP)
-        near_cap = res.z is not None and np.any(bounds.G @ res.z / sigma > 0.5 * BOUND_CAP)
-        if np.any(bounds.h / sigma > BOUND_CAP) and (
-            res.status == "failed"
-            or ((near_cap or res.status == "infeasible") and not self._cap_inactive(terms, betas, bounds, sigma))
-        ):
-            res = self._solve(terms, betas, bounds, sigma, S, values, np.inf)  # the cap may matter
-        return res
-
-    def _solve(self, terms, betas, bounds, sigma, S, values, cap) -> BargainResult:
-        reused = self._solver is not None
-        res = self._solve_once(terms, betas, bounds, sigma, S, values, cap)
-        if reused and (res.status == "failed" or res.detail.startswith("stalled")):
-            # a solver updated in place now and then stalls where a fresh one does not
-            # (seen: 0.04 short of the optimum in log units); one more try from scratch
-            self._solver = None
-            again = self._solve_once(terms, betas, bounds, sigma, S, values, cap)
-            if res.status == "failed" or (again.found and again.objective >= res.objective):
-                res = again  # (a stalled iterate inside the domain proves a bargain exists)
-        return res
-
-    def _solve_once(self, terms, betas, bounds, sigma, S, values, cap) -> BargainResult:
-        b = self._rhs(terms, betas, bounds, sigma, S, cap)
+        b = self._rhs(terms, betas, bounds, sigma, S, BOUND_CAP)
         try:
             if self._solver is None:
                 A = self._A_pattern.copy()
@@ -253,30 +325,10 @@ class BargainProgram:
             raise
         except BaseException as exn:  # a Rust panic surfaces as BaseException
             self._solver = None
-            return BargainResult("failed", None, float("nan"), 0.0, 0, repr(exn))
-        elapsed = float(sol.solve_time)
-        status = sol.status
-        if status in _INFEASIBLE:
-            return BargainResult("infeasible", None, float("nan"), elapsed, sol.iterations, str(status))
+            return None, repr(exn)
         z = np.asarray(sol.x[: self.n]) * sigma
-        kappas = np.array([t.value(z) for t in terms]) if np.all(np.isfinite(z)) else None
-        inside = kappas is not None and bool(np.all(kappas < betas))
-        if inside:
-            # Solved, or a stalled solve (InsufficientProgress near the round-off floor)
-            # whose iterate is strictly inside the log's domain: a valid bargain.
-            obj = float(self.weights @ np.log(betas - kappas))
-            detail = "" if status in _SOLVED else f"stalled: {status}"
-            return BargainResult("solved", z, obj, elapsed, sol.iterations, detail)
-        if status in _SOLVED:
-            return BargainResult("infeasible", z, float("nan"), elapsed, sol.iterations, "boundary")
-        return BargainResult("failed", None, float("nan"), elapsed, sol.iterations, str(status))
-
-
-def _row_gain(T: np.ndarray, G: np.ndarray) -> np.ndarray | None:
-    """`|T^-T g|` for every row g of G (None when T is singular: no bound from it)."""
-    if T.shape[0] != T.shape[1] or abs(np.linalg.det(T)) < 1e-300 or np.linalg.cond(T) > 1e12:
-        return None
-    return np.linalg.norm(np.linalg.solve(T.T, G.T), axis=0)
+        how = "solved" if sol.status in _SOLVED else str(sol.status)
+        return (z if np.all(np.isfinite(z)) else None), how
 
 
 def _csc_positions(A: sp.csc_matrix) -> tuple[np.ndarray, np.ndarray]:

@@ -40,12 +40,11 @@ from .costs import (
     stack_bounds,
     vehicle_bounds,
 )
+from .exact import Outcome
 from .disagreement import initial_beta, update_beta
 from .platoon import Platoon, initial_plan
 from .prediction import shift_plan
-from .qp import QuadProgram
-
-STATUSES = ("agreed", "disagreement", "fallback", "baseline")
+from .qp import QPResult, QuadProgram
 
 
 @dataclass(frozen=True)
@@ -95,6 +94,23 @@ class Decision:
     status: str
     solve_ms: float
     memory: Memory
+    certificate: str = "none"  # "optimal" | "infeasible" | "none" (see Certified)
+    kkt_residual: float | None = None
+    detail: str = ""
+
+
+@dataclass(frozen=True)
+class Certified:
+    """The free moves a step applies and what shows they are right: `optimal` (the
+    program's KKT residual), `infeasible` (the bargain's domain is empty, `detail` says
+    why; the residual is the applied decentralized solution's), or `none` with `z` None
+    (a solver failed with neither: the step falls back)."""
+
+    status: str
+    z: np.ndarray | None
+    certificate: str
+    residual: float | None
+    detail: str = ""
 
 
 def initial_plan_view(platoon: Platoon, j: int, x0: np.ndarray) -> PlanView:
@@ -137,21 +153,30 @@ class BaseController:
         pl = self.platoon
         return vehicle_bounds(pl.predictors[i], x, pl.u_max, pl.v_lo, pl.v_hi)
 
-    def _solve_qp(self, key: tuple, terms: list[LsqCost], bounds: Bounds):
+    def _solve_qp(self, key: tuple, terms: list[LsqCost], bounds: Bounds, warm=None):
         prog = self._qp.get(key)
         if prog is None:
             prog = self._qp[key] = QuadProgram(terms, bounds)
-        return prog.solve(terms, bounds)
+        return prog.solve(terms, bounds, warm=warm)
 
-    def _solve_bargain(self, key: tuple, terms, weights, betas, bounds):
+    def _solve_bargain(self, key: tuple, terms, weights, betas, bounds, warm=None):
         prog = self._bargain.get(key)
         if prog is None:
             prog = self._bargain[key] = BargainProgram(terms, weights, bounds)
-        return prog.solve(terms, betas, bounds)
+        return prog.solve(terms, betas, bounds, warm=warm)
 
-    def decentralized(self, inp: StepInputs):
-        """`min psi_i(u_i)` given the neighbours' plans: the free moves, or None."""
-        return self._solve_qp(("dec",), [self.own(inp)], self.bounds(self.i, inp.x)).z
+    def _warm(self, inp: StepInputs, memory: Memory) -> np.ndarray | None:
+        """The previous plan's free moves shifted to now (where the exact finish starts;
+        it changes no answer, only how fast it is found), or None before the first plan."""
+        if memory.plan_u is None:
+            return None
+        _, U = shift_plan(memory.plan_x, memory.plan_u, inp.step - memory.plan_step)
+        return U[: self.pred.Nu]
+
+    def decentralized(self, inp: StepInputs, memory: Memory | None = None):
+        """`min psi_i(u_i)` given the neighbours' plans: the certified QP result."""
+        warm = None if memory is None else self._warm(inp, memory)
+        return self._solve_qp(("dec",), [self.own(inp)], self.bounds(self.i, inp.x), warm)
 
     def _fallback(self, inp: StepInputs, memory: Memory) -> tuple[np.ndarray, np.ndarray]:
         """The previous plan shifted to now, or no input at all if there is none."""
@@ -162,7 +187,7 @@ class BaseController:
         X = (self.pred.Phi @ inp.x + self.pred.G @ U).reshape(-1, 2)
         return U, X
 
-    def _finish(self, inp, memory, U, X, status, beta=None, betas=None, psi=None):
+    def _finish(self, inp, memory, U, X, status, beta=None, betas=None, psi=None, cert: Certified | None = None):
         if psi is None:
             psi = psi_value(
                 X, U, self._neighbours(self.i, inp.plans), self.platoon.pinned[self.i],
@@ -172,28 +197,35 @@ class BaseController:
         return Decision(
             u=float(U[0]), plan_u=U, plan_x=X, beta=beta, psi=float(psi), status=status,
             solve_ms=0.0, memory=mem,
+            certificate=cert.certificate if cert else "none",
+            kkt_residual=cert.residual if cert else None, detail=cert.detail if cert else "",
         )
 
     def _from_moves(self, x: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.pred.inputs(z), self.pred.trajectory(x, z)
 
-    def _settle(self, res, terms, betas, memory: Memory, z_dec, decentralized):
-        """SPEC §3's outcome of a bargaining solve, as (status, free moves or None):
-        `agreed` with the bargain; on an empty log domain the decentralized solution
-        (computed by `decentralized()` unless given), `agreed` if it exceeds no beta by
-        more than round-off relative to the run's cost scale, else `disagreement`;
-        `fallback` (None) when a solver fails."""
+    def _settle(self, res, terms, betas, memory: Memory, dec, decentralized) -> Certified:
+        """SPEC §3's outcome of a bargaining solve: `agreed` with the certified bargain; on
+        a certified empty log domain the decentralized solution (`dec`, or computed by
+        `decentralized()`), `agreed` if it exceeds no beta_r by more than
+        `feasibility_tol` times the run's cost scale (round-off near convergence), else
+        `disagreement`; `fallback` when a solve is certified neither way."""
         if res.found:
-            return "agreed", res.z
-        if res.status != "infeasible":
-            return "fallback", None
-        if z_dec is None:
-            z_dec = decentralized()
-        if z_dec is None:
-            return "fallback", None
-        excess = max(t.value(z_dec) - b for t, b in zip(terms, betas))
+            return Certified("agreed", res.z, "optimal", res.residual)
+        if res.outcome is not Outcome.INFEASIBLE:
+            return Certified("fallback", None, "none", None, f"bargain: {res.detail}")
+        if dec is None:
+            dec = decentralized()
+        if not dec.found:
+            return Certified("fallback", None, "none", None, f"{res.detail}; decentralized: {dec.detail}")
+        excess = max(t.value(dec.z) - b for t, b in zip(terms, betas))
         near = excess <= self.cfg.feasibility_tol * memory.cost_scale
-        return ("agreed" if near else "disagreement"), z_dec
+        return Certified("agreed" if near else "disagreement", dec.z, "infeasible", dec.residual, res.detail)
+
+    def _qp_outcome(self, res) -> Certified:
+        if res.found:
+            return Certified("baseline", res.z, "optimal", res.residual)
+        return Certified("fallback", None, "none", None, res.detail)
 
     def _update(self, beta: float, psi: float) -> float:
         c = self.cfg
@@ -209,12 +241,12 @@ class Decentralized(BaseController):
     kind = "decentralized"
 
     def decide(self, inp: StepInputs, memory: Memory) -> Decision:
-        z = self.decentralized(inp)
-        if z is None:
+        cert = self._qp_outcome(self.decentralized(inp, memory))
+        if cert.z is None:
             U, X = self._fallback(inp, memory)
-            return self._finish(inp, memory, U, X, "fallback")
-        U, X = self._from_moves(inp.x, z)
-        return self._finish(inp, memory, U, X, "baseline")
+        else:
+            U, X = self._from_moves(inp.x, cert.z)
+        return self._finish(inp, memory, U, X, cert.status, cert=cert)
 
 
 class Bargaining(BaseController):
@@ -235,10 +267,10 @@ class Bargaining(BaseController):
         pl, c = self.platoon, self.cfg
         own = self.own(inp)
         bounds = self.bounds(self.i, inp.x)
-        z_dec = None
+        dec = None
         if memory.beta is None:
-            z_dec = self.decentralized(inp)
-            psi_dec = own.value(z_dec) if z_dec is not None else own.value(np.zeros(self.pred.Nu))
+            dec = self.decentralized(inp, memory)
+            psi_dec = own.value(dec.z) if dec.found else own.value(np.zeros(self.pred.Nu))
             beta = c.beta0[self.i] if c.beta0 else initial_beta(psi_dec, c.rho, c.eps_abs)
             memory = replace(memory, beta=beta, cost_scale=max(psi_dec, c.eps_abs))
         terms, betas, key = [own], [memory.beta], [self.i]
@@ -251,15 +283,16 @@ class Bargaining(BaseController):
             betas.append(view.beta)
             key.append(r)
         betas_arr = np.array(betas)
-        res = self._solve_bargain(tuple(key), terms, np.ones(len(terms)), betas_arr, bounds)
-        status, z = self._settle(res, terms, betas_arr, memory, z_dec, lambda: self.decentralized(inp))
-        if z is None:
+        warm = self._warm(inp, memory)
+        res = self._solve_bargain(tuple(key), terms, np.ones(len(terms)), betas_arr, bounds, warm)
+        cert = self._settle(res, terms, betas_arr, memory, dec, lambda: self.decentralized(inp, memory))
+        if cert.z is None:
             U, X = self._fallback(inp, memory)
             psi = None
         else:
-            U, X = self._from_moves(inp.x, z)
-            psi = own.value(z)
-        d = self._finish(inp, memory, U, X, status, psi=psi)
+            U, X = self._from_moves(inp.x, cert.z)
+            psi = own.value(cert.z)
+        d = self._finish(inp, memory, U, X, cert.status, psi=psi, cert=cert)
         beta = self._update(memory.beta, d.psi)
         return replace(d, beta=beta, memory=replace(d.memory, beta=beta))
 
@@ -286,12 +319,12 @@ class Centralized(BaseController):
 
     def decide(self, inp: StepInputs, memory: Memory) -> Decision:
         terms, bounds, _ = self._central_terms(inp)
-        res = self._solve_qp(("central",), terms, bounds)
-        if not res.found:
+        cert = self._qp_outcome(self._solve_qp(("central",), terms, bounds))
+        if cert.z is None:
             U, X = self._fallback(inp, memory)
-            return self._finish(inp, memory, U, X, "fallback")
-        U, X = self._from_moves(inp.x, self._own_moves(res.z))
-        return self._finish(inp, memory, U, X, "baseline", psi=terms[self.i].value(res.z))
+            return self._finish(inp, memory, U, X, cert.status, cert=cert)
+        U, X = self._from_moves(inp.x, self._own_moves(cert.z))
+        return self._finish(inp, memory, U, X, cert.status, psi=terms[self.i].value(cert.z), cert=cert)
 
 
 class CentralizedBargaining(Centralized):
@@ -300,42 +333,45 @@ class CentralizedBargaining(Centralized):
 
     kind = "centralized-bargaining"
 
-    def _decentralized_all(self, inp: StepInputs) -> np.ndarray | None:
-        """Each vehicle's decentralized solution, stacked (the disagreement fallback)."""
-        pl, parts = self.platoon, []
+    def _decentralized_all(self, inp: StepInputs) -> QPResult:
+        """Each vehicle's decentralized solution, stacked (the disagreement fallback),
+        certified when every part is (the residual is the largest of theirs)."""
+        pl, parts, worst = self.platoon, [], 0.0
         for j in range(pl.n):
             xj = inp.x if j == self.i else np.asarray(inp.states[j])
             neigh = [(w, inp.plans[m].X) for m, w in pl.in_edges[j]]
             cost = own_cost(pl.predictors[j], xj, neigh, pl.pinned[j], inp.Xref, pl.weights)
             res = self._solve_qp(("dec", j), [cost], self.bounds(j, xj))
-            if res.z is None:
-                return None
+            if not res.found:
+                return res
             parts.append(res.z)
-        return np.concatenate(parts)
+            worst = max(worst, res.residual)
+        z = np.concatenate(parts)
+        return QPResult(Outcome.OPTIMAL, z, float("nan"), worst)
 
     def decide(self, inp: StepInputs, memory: Memory) -> Decision:
         c, pl = self.cfg, self.platoon
         terms, bounds, _ = self._central_terms(inp)
-        z_dec = None
+        dec = None
         if memory.betas is None:
-            z_dec = self._decentralized_all(inp)
-            zz = z_dec if z_dec is not None else np.zeros(pl.n * self.pred.Nu)
+            dec = self._decentralized_all(inp)
+            zz = dec.z if dec.found else np.zeros(pl.n * self.pred.Nu)
             psis = [t.value(zz) for t in terms]
             betas0 = c.beta0 or tuple(initial_beta(p, c.rho, c.eps_abs) for p in psis)
             memory = replace(memory, betas=tuple(betas0), cost_scale=max(max(psis), c.eps_abs))
         lam = np.array(c.bargain_weights) if c.bargain_weights else np.full(pl.n, 1.0 / pl.n)
         betas = np.array(memory.betas)
         res = self._solve_bargain(("central",), terms, lam, betas, bounds)
-        status, z = self._settle(res, terms, betas, memory, z_dec, lambda: self._decentralized_all(inp))
-        if z is None:
+        cert = self._settle(res, terms, betas, memory, dec, lambda: self._decentralized_all(inp))
+        if cert.z is None:
             U, X = self._fallback(inp, memory)
-            d = self._finish(inp, memory, U, X, status)
+            d = self._finish(inp, memory, U, X, cert.status, cert=cert)
             new = list(betas)
             new[self.i] = self._update(betas[self.i], d.psi)
         else:
-            U, X = self._from_moves(inp.x, self._own_moves(z))
-            psis = [t.value(z) for t in terms]
-            d = self._finish(inp, memory, U, X, status, psi=psis[self.i])
+            U, X = self._from_moves(inp.x, self._own_moves(cert.z))
+            psis = [t.value(cert.z) for t in terms]
+            d = self._finish(inp, memory, U, X, cert.status, psi=psis[self.i], cert=cert)
             new = [self._update(b, p) for b, p in zip(betas, psis)]
         beta = new[self.i]
         return replace(d, beta=beta, memory=replace(d.memory, beta=beta, betas=tuple(new)))

@@ -179,7 +179,8 @@ class AgentNode:
         plan = Plan(
             header=header, vehicle=self.i, x_measured=(float(x[0]), float(x[1])),
             plan_u=[float(v) for v in d.plan_u], plan_x=[(float(a), float(b)) for a, b in d.plan_x],
-            beta=d.beta, psi=d.psi, status=d.status, solve_ms=d.solve_ms, used=used,
+            beta=d.beta, psi=d.psi, status=d.status, certificate=d.certificate,
+            kkt_residual=d.kkt_residual, detail=d.detail, solve_ms=d.solve_ms, used=used,
             controller=self.controller.kind,
         )
         return [(topics.command(self.run_id, self.i), cmd), (topics.plan(self.run_id, self.i), plan)]

@@ -1,9 +1,18 @@
-"""qpsolvers adapter for the quadratic baselines (SPEC §3).
+"""qpsolvers adapter for the quadratic baselines and the phase-one test (SPEC §3).
 
-    min_z  sum_k kappa_k(z)   s.t.  G z <= h
+    min_z  sum_k w_k kappa_k(z)   s.t.  G z <= h        (w = 1 for the baselines)
 
-with the L1 terms in epigraph form (slacks `l`, `-l <= E z + e <= l`). The Hessian
-`2 sum R_k' R_k` depends only on the structure, so it is formed once per program.
+over the lifted `x = [z, l]` of `exact` (the L1 terms in epigraph form). The solve is
+exact and certified:
+
+1. The centre `x_c`: z minimising the least-squares part `sum_k w_k |R_k z + d_k|^2`,
+   each L1 slack at `|E z + e|`. Where no
+   row binds there, it is the optimum, and no solver runs (most steps of a run).
+2. Otherwise Clarabel, through qpsolvers, solves the problem in the deviation
+   `y = x - x_c`: `min |R y|^2 + a'y`. The cost's constant `|R z_c + d|^2 + c`, which can
+   dwarf what the bounds add (1.7e7 against 287 at step 0 of paper-emu-nonsymmetric),
+   never reaches the solver's relative gap test.
+3. The active-set finish of `exact` from the solver's point, and the KKT certificate.
 """
 
 from __future__ import annotations
@@ -15,61 +24,94 @@ import qpsolvers
 import scipy.sparse as sp
 
 from .costs import Bounds, LsqCost
+from .exact import CERTIFIED, Costs, Finish, Lifted, Outcome, WeightedSum, active_set, guess_active, kkt_residual
 
 QP_SOLVER = "clarabel"
 
 
 @dataclass(frozen=True)
 class QPResult:
-    found: bool
+    """`outcome` is OPTIMAL (certified: `residual <= exact.CERTIFIED`) or FAILED. `x` is
+    the lifted point (for warm starts), `finished`: the solver's own point was not
+    certified and the active-set finish was needed."""
+
+    outcome: Outcome
     z: np.ndarray | None
     objective: float
+    residual: float = np.inf
+    finished: bool = False
     detail: str = ""
+    x: np.ndarray | None = None
+
+    @property
+    def found(self) -> bool:
+        return self.outcome is Outcome.OPTIMAL
 
 
 class QuadProgram:
     def __init__(self, terms: list[LsqCost], bounds: Bounds, solver: str = QP_SOLVER):
-        self.n = terms[0].R.shape[1]
+        self.L = Lifted(terms, bounds.G)
+        self.n = self.L.n
         self.solver = solver
-        self._p = [t.E.shape[0] if t.lam > 0 else 0 for t in terms]
-        n_l = sum(self._p)
-        H = sum(2.0 * t.R.T @ t.R for t in terms)
-        P = np.zeros((self.n + n_l, self.n + n_l))
-        P[: self.n, : self.n] = H
-        self._P = sp.csc_matrix(P)
-        rows = [np.hstack([bounds.G, np.zeros((bounds.G.shape[0], n_l))])]
-        off = self.n
-        for t, p in zip(terms, self._p):
-            if not p:
-                continue
-            blk = np.zeros((2 * p, self.n + n_l))
-            blk[:p, : self.n] = t.E
-            blk[p:, : self.n] = -t.E
-            blk[:p, off : off + p] = -np.eye(p)
-            blk[p:, off : off + p] = -np.eye(p)
-            rows.append(blk)
-            off += p
-        self._Gfull = sp.csc_matrix(np.vstack(rows))
+        self._unit = np.ones(len(terms))
+        self._A = sp.csc_matrix(self.L.A)
 
-    def solve(self, terms: list[LsqCost], bounds: Bounds) -> QPResult:
-        q = np.zeros(self._P.shape[0])
-        q[: self.n] = sum(2.0 * t.R.T @ t.d for t in terms)
-        h_parts = [bounds.h]
-        off = self.n
-        for t, p in zip(terms, self._p):
-            if p:
-                q[off : off + p] = t.lam
-                h_parts += [-t.e, t.e]
-                off += p
-        h = np.concatenate(h_parts)
+    def solve(
+        self, terms: list[LsqCost], bounds: Bounds, weights: np.ndarray | None = None,
+        warm: np.ndarray | None = None,
+    ) -> QPResult:
+        """The certified optimum. `warm` (free moves inside the bounds, e.g. the previous
+        plan's) is where the finish begins when the centre is outside the bounds; the
+        solver runs only when neither finish certifies."""
+        w = self._unit if weights is None else np.asarray(weights, dtype=float)
+        L = self.L
+        costs = Costs(L, terms)
+        obj = WeightedSum(costs, w)
+        b = L.b(terms, bounds)
+        xc = L.lift(terms, costs.centre(w))
+        tries = []
+        if np.all(L.A @ xc <= b):
+            tries.append(("centre", xc))
+        elif warm is not None:
+            x0 = L.lift(terms, np.asarray(warm, dtype=float))
+            if np.all(L.A @ x0 <= b):
+                tries.append(("warm", x0))
+        tries.append(("solver", None))
+        detail = ""
+        for how, x0 in tries:
+            if x0 is None:
+                x0, detail = self._clarabel(terms, w, b, xc)
+                if x0 is None:
+                    break
+            if how == "centre" and L.m == L.n:  # no bound binds: the centre is the optimum
+                fin = Finish(x0, (), np.zeros(L.A.shape[0]), 0, True, ())
+            else:
+                fin = active_set(obj, L.A, b, x0, guess_active(L.A, L.abs_A, b, x0))
+            res = kkt_residual(obj, L, b, fin)
+            if res <= CERTIFIED:
+                z = fin.x[: self.n].copy()
+                return QPResult(Outcome.OPTIMAL, z, obj.value(fin.x), res, how == "solver" and fin.changed, how, fin.x)
+            detail = f"{how}: KKT residual {res:.2e} after {fin.iterations} iterations"
+        return QPResult(Outcome.FAILED, None, float("nan"), detail=detail or "not certified")
+
+    def _clarabel(self, terms, w, b, xc) -> tuple[np.ndarray | None, str]:
+        """Clarabel's answer in the deviation from the centre, lifted back."""
+        L = self.L
+        n = L.n
+        H = np.zeros((L.m, L.m))
+        H[:n, :n] = (w @ L.RtR_flat).reshape(n, n)
+        q = np.zeros(L.m)
+        zc = xc[:n]
+        for wk, t, sl in zip(w, terms, L.l_slices):
+            q[:n] += wk * 2.0 * (t.R.T @ (t.R @ zc + t.d))  # ~0 at the centre; kept exact
+            q[sl] = wk * t.lam
         try:
-            problem = qpsolvers.Problem(self._P, q, self._Gfull, h)
+            problem = qpsolvers.Problem(sp.csc_matrix(H), q, self._A, b - L.A @ xc)
             sol = qpsolvers.solve_problem(problem, solver=self.solver)
         except (KeyboardInterrupt, SystemExit):
             raise
         except BaseException as exn:  # backend errors and panics become a result
-            return QPResult(False, None, float("nan"), repr(exn))
-        if not sol.found or sol.x is None:
-            return QPResult(False, None, float("nan"), "not found")
-        z = np.asarray(sol.x[: self.n])
-        return QPResult(True, z, float(sum(t.value(z) for t in terms)))
+            return None, f"solver: {exn!r}"
+        if sol.x is None or not np.all(np.isfinite(sol.x)):
+            return None, "solver: no point"
+        return L.lift(terms, zc + np.asarray(sol.x[:n])), ""

@@ -87,6 +87,11 @@ class Plan(_Msg):
     beta: float | None = Field(description="disagreement point after this step's update")
     psi: float = Field(description="realised local cost psi_i(u(k))")
     status: Literal["agreed", "disagreement", "fallback", "baseline"]
+    certificate: Literal["optimal", "infeasible", "none"] = Field(
+        "none", description="what shows the decision is right: optimal (KKT residual below 1e-9), "
+        "infeasible (the bargain's domain is empty; detail says why), none (fallback, or a control law with no solve)")
+    kkt_residual: float | None = Field(None, description="relative KKT residual of the applied solution")
+    detail: str = Field("", description="the infeasibility certificate, or why the step fell back")
     solve_ms: float
     used: list[MsgRef]
     controller: str

@@ -1,5 +1,8 @@
-"""The conic bargaining solve against independent witnesses: scipy SLSQP from several
-starts on random feasible instances, and the analytic answer of a one-term problem."""
+"""The bargaining and QP solves against independent witnesses: the KKT conditions checked
+by `kkt.py` (its own multipliers, no shared code), scipy SLSQP from several starts,
+analytic answers (a one-term bargain is the QP; a cost's constant moves no optimum; two
+costs whose sublevel sets are disjoint by a known margin), and instances harvested from
+whole runs of the paper presets."""
 
 import numpy as np
 import pytest
@@ -9,7 +12,10 @@ from scipy.optimize import minimize
 
 from coopcruise.agents.conic import BargainProgram
 from coopcruise.agents.costs import Bounds, LsqCost
+from coopcruise.agents.exact import CERTIFIED, Outcome
 from coopcruise.agents.qp import QuadProgram
+
+from kkt import kkt_violation
 
 
 def random_instance(rng, n=4, K=3, lam=False, slack=(0.2, 2.0)):
@@ -50,22 +56,42 @@ def slsqp_best(terms, weights, betas, bounds, starts):
 
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
 @given(st.integers(0, 2**31 - 1), st.booleans())
-def test_conic_matches_slsqp_and_satisfies_constraints(seed, lam):
+def test_bargain_is_certified_and_matches_slsqp(seed, lam):
     rng = np.random.default_rng(seed)
     terms, weights, betas, bounds = random_instance(rng, lam=lam)
     res = BargainProgram(terms, weights, bounds).solve(terms, betas, bounds)
-    assert res.found, res
+    assert res.outcome is Outcome.OPTIMAL and res.residual <= CERTIFIED, res
     z = res.z
-    kap = np.array([t.value(z) for t in terms])
-    assert np.all(kap < betas)
-    assert np.all(bounds.G @ z <= bounds.h + 1e-7)
+    assert np.all(np.array([t.value(z) for t in terms]) < betas)
+    assert np.all(bounds.G @ z <= bounds.h + 1e-12)
+    if not lam:
+        assert kkt_violation(terms, bounds, z, weights, betas) <= CERTIFIED
     starts = [np.zeros(z.size)] + [rng.uniform(-0.05, 0.05, z.size) for _ in range(3)]
     ref = slsqp_best(terms, weights, betas, bounds, starts)
-    # the conic optimum is never beaten; on smooth instances SLSQP reaches it (with the
+    # the certified optimum is never beaten; on smooth instances SLSQP reaches it (with the
     # L1 term the objective is not differentiable and SLSQP is no reliable witness)
-    assert res.objective >= ref - 1e-6 * max(1.0, abs(ref))
+    assert res.objective >= ref - 1e-9 * max(1.0, abs(ref))
     if not lam:
         assert abs(res.objective - ref) <= 1e-6 * max(1.0, abs(ref))
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+@given(st.integers(0, 2**31 - 1), st.sampled_from([1.0, 1e-6, 1e-12]))
+def test_a_warm_start_anywhere_in_the_domain_gives_the_same_bargain(seed, scale):
+    """Where the finish starts (the shifted plan, the centre, Clarabel's point) changes
+    no answer, at any scale of the costs."""
+    rng = np.random.default_rng(seed)
+    terms, weights, betas, bounds = random_instance(rng)
+    r = np.sqrt(scale)
+    terms = [LsqCost(t.R, t.d * r, t.c * scale, t.E, t.e, t.lam) for t in terms]
+    bounds = Bounds(bounds.G, bounds.h * r)
+    betas = betas * scale
+    prog = BargainProgram(terms, weights, bounds)
+    cold = prog.solve(terms, betas, bounds)
+    warm = prog.solve(terms, betas, bounds, warm=rng.uniform(-0.2, 0.2, cold.z.size) * r)
+    assert cold.found and warm.found
+    assert np.allclose(warm.z, cold.z, rtol=0, atol=1e-7 * r)
+    assert kkt_violation(terms, bounds, warm.z, weights, betas) <= CERTIFIED
 
 
 def test_one_term_bargain_is_the_cost_minimiser():
@@ -75,18 +101,42 @@ def test_one_term_bargain_is_the_cost_minimiser():
     res = BargainProgram(terms, weights, bounds).solve(terms, betas, bounds)
     qp = QuadProgram(terms, bounds).solve(terms, bounds)
     assert res.found and qp.found
-    assert np.allclose(res.z, qp.z, atol=1e-5)
-    assert np.isclose(res.objective, weights[0] * np.log(betas[0] - qp.objective), rtol=1e-7)
+    assert np.allclose(res.z, qp.z, rtol=0, atol=1e-9)
+    assert np.isclose(res.objective, weights[0] * np.log(betas[0] - qp.objective), rtol=1e-12)
 
 
-def test_empty_domain_is_reported_infeasible():
+@pytest.mark.parametrize("margin", [0.9, 1 - 1e-6])
+def test_a_bargain_below_one_costs_floor_is_certified_infeasible(margin):
+    """beta_1 below the least value kappa_1 can take over the bounds, by a known margin:
+    INFEASIBLE with the exact test naming term 1, never a failure."""
     rng = np.random.default_rng(5)
     terms, weights, betas, bounds = random_instance(rng, K=2)
     floor = QuadProgram([terms[1]], bounds).solve([terms[1]], bounds).objective
     betas = betas.copy()
-    betas[1] = 0.9 * floor  # below the least value term 1 can take
+    betas[1] = margin * floor
     res = BargainProgram(terms, weights, bounds).solve(terms, betas, bounds)
-    assert res.status == "infeasible" and not res.found
+    assert res.outcome is Outcome.INFEASIBLE and not res.found, res
+    assert res.detail.startswith("term 1:")
+
+
+@pytest.mark.parametrize("ratio, expect", [(0.95, Outcome.INFEASIBLE), (1.05, Outcome.OPTIMAL)])
+def test_two_costs_each_feasible_alone_but_not_together(ratio, expect):
+    """kappa_0 = |z - a|^2, kappa_1 = |z + a|^2, beta = ratio |a|^2 each: each alone can get
+    below its beta (at +-a, cost 0), both together exactly when ratio > 1 (at best z = 0,
+    where both equal |a|^2; weights 1/2 give min (kappa_0 + kappa_1)/2 = |a|^2)."""
+    n = 3
+    a = np.array([1.0, -2.0, 0.5])
+    I = np.eye(n)
+    terms = [LsqCost(I, -a, 0.0, np.zeros((0, n)), np.zeros(0), 0.0),
+             LsqCost(I, a, 0.0, np.zeros((0, n)), np.zeros(0), 0.0)]
+    bounds = Bounds(np.vstack([I, -I]), np.full(2 * n, 10.0))
+    betas = np.full(2, ratio * float(a @ a))
+    res = BargainProgram(terms, np.ones(2), bounds).solve(terms, betas, bounds)
+    assert res.outcome is expect, res
+    if expect is Outcome.OPTIMAL:
+        assert np.allclose(res.z, 0.0, atol=1e-12)
+    else:
+        assert res.detail.startswith("weights")
 
 
 @pytest.mark.parametrize("scale", [1e-12, 1.0, 1e8])
@@ -99,71 +149,128 @@ def test_scaling_leaves_the_solution_unchanged(scale):
     scaled = [LsqCost(t.R, t.d * r, t.c * scale, t.E, t.e, t.lam) for t in terms]
     b2 = Bounds(bounds.G, bounds.h * r)
     res = BargainProgram(scaled, weights, b2).solve(scaled, betas * scale, b2)
-    assert res.found
-    assert np.allclose(res.z / r, base.z, atol=1e-5)
+    assert res.found and res.residual <= CERTIFIED
+    assert np.allclose(res.z / r, base.z, rtol=0, atol=1e-9)
 
 
-def _capped_instance(rng, ill=1.0):
-    """A random instance whose costs are tiny next to its bounds, so the bound cap is in
-    play; `ill` < 1 squeezes one direction of every R (a long, thin log domain)."""
+def test_tiny_costs_far_inside_wide_bounds_are_solved_exactly():
+    """Costs of 1e-12 with |u| <= 30 (the late steps of a run): the bounds are 1e7 times
+    the domain, which stalls an interior-point method; the answer is the unconstrained
+    bargain, certified."""
+    rng = np.random.default_rng(8)
     terms, weights, betas, bounds = random_instance(rng, K=2)
     s = 1e-12
-    squeeze = np.diag([ill] + [1.0] * (terms[0].R.shape[1] - 1))
-    tiny = [LsqCost(t.R @ squeeze, t.d * np.sqrt(s), t.c * s, t.E, t.e, t.lam) for t in terms]
-    betas = betas * s
-    betas[1] *= rng.choice([0.05, 1.0])  # now and then below what term 1 can reach
-    return tiny, weights, betas, bounds
+    tiny = [LsqCost(t.R, t.d * np.sqrt(s), t.c * s, t.E, t.e, t.lam) for t in terms]
+    wide = Bounds(bounds.G, bounds.h * 30.0)
+    res = BargainProgram(tiny, weights, wide).solve(tiny, betas * s, wide)
+    assert res.found and kkt_violation(tiny, wide, res.z, weights, betas * s) <= CERTIFIED
 
 
-@pytest.mark.filterwarnings("ignore::RuntimeWarning")
-@given(st.integers(0, 2**31 - 1), st.sampled_from([1.0, 1e-7]))
-def test_the_bound_cap_test_is_sound(seed, ill):
-    """Where the cap is declared inactive, solving without it gives the same answer."""
-    from coopcruise.agents import conic
+def _qp_instance(rng, n=5, shift=None):
+    """Two least-squares costs with a binding box `|z - shift| <= 0.1`, posed in z: the
+    same problem as at shift 0, moved. A large shift gives a cost whose value at z = 0
+    (the constant qpsolvers leaves out) dwarfs its optimum, as a free response that the
+    inputs cancel does at step 0 of paper-emu-nonsymmetric (1.7e7 against 287)."""
+    v = np.zeros(n) if shift is None else shift
+    terms = []
+    for _ in range(2):
+        R = rng.normal(size=(12, n))
+        d = 3.0 * rng.normal(size=12)
+        terms.append(LsqCost(R, d - R @ v, 0.0, np.zeros((0, n)), np.zeros(0), 0.0))
+    G = np.vstack([np.eye(n), -np.eye(n)])
+    bounds = Bounds(G, np.full(2 * n, 0.1) + G @ v)
+    return terms, bounds
 
+
+def test_a_qp_whose_constant_dwarfs_its_optimum_is_exact():
+    """Moved by v (|v| ~ 1e3, the cost at z = 0 is 1e7 times its optimum), the
+    minimiser moves by v, to round-off."""
+    v = np.array([800.0, -1200.0, 500.0, 900.0, -700.0])
+    base_terms, base_bounds = _qp_instance(np.random.default_rng(2))
+    far_terms, far_bounds = _qp_instance(np.random.default_rng(2), shift=v)
+    base = QuadProgram(base_terms, base_bounds).solve(base_terms, base_bounds)
+    far = QuadProgram(far_terms, far_bounds).solve(far_terms, far_bounds)
+    assert base.found and far.found
+    at_zero = sum(t.value(np.zeros(5)) for t in far_terms)
+    assert at_zero > 1e5 * far.objective
+    assert np.any(np.isclose(np.abs(base.z), 0.1))  # a bound binds
+    assert np.allclose(far.z - v, base.z, rtol=0, atol=1e-9)
+    assert abs(far.objective - base.objective) <= 1e-9 * base.objective
+    assert kkt_violation(far_terms, far_bounds, far.z) <= CERTIFIED
+
+
+@given(st.integers(0, 2**31 - 1))
+def test_qp_is_certified_and_no_feasible_point_does_better(seed):
     rng = np.random.default_rng(seed)
-    terms, weights, betas, bounds = _capped_instance(rng, ill)
-    prog = BargainProgram(terms, weights, bounds)
-    S = np.maximum(np.abs(betas), 1e-300)
-    sigma = float(np.sqrt(np.max(S)))
-    assert np.any(bounds.h / sigma > conic.BOUND_CAP)
-    if not prog._cap_inactive(terms, betas, bounds, sigma):
-        assert ill < 1.0  # only a thin domain reaches past the cap
-        return
-    values = prog._values(sigma, S)
-    capped = prog._solve(terms, betas, bounds, sigma, S, values, conic.BOUND_CAP)
-    free = prog._solve(terms, betas, bounds, sigma, S, values, np.inf)
-    assert capped.status == free.status or "failed" in (capped.status, free.status)
-    if capped.found and free.found:
-        assert abs(capped.objective - free.objective) <= 1e-6 * max(1.0, abs(free.objective))
+    v = rng.choice([0.0, 1e3]) * rng.normal(size=5)
+    terms, bounds = _qp_instance(rng, shift=v)
+    res = QuadProgram(terms, bounds).solve(terms, bounds)
+    assert res.found and res.residual <= CERTIFIED
+    assert kkt_violation(terms, bounds, res.z) <= CERTIFIED
+    for _ in range(20):  # feasible perturbations never lower the cost
+        z = v + np.clip(res.z - v + rng.normal(scale=1e-3, size=res.z.size), -0.1, 0.1)
+        assert sum(t.value(z) for t in terms) >= res.objective * (1 - 1e-12)
 
 
-def test_a_domain_reaching_past_the_cap_is_solved_without_it():
-    rng = np.random.default_rng(8)
-    terms, weights, betas, bounds = _capped_instance(rng, ill=1e-9)
-    prog = BargainProgram(terms, weights, bounds)
-    sigma = float(np.sqrt(np.max(betas)))
-    assert not prog._cap_inactive(terms, betas, bounds, sigma)
+# -- instances harvested from whole runs ---------------------------------------------
+
+PAPER = ["paper-sim-symmetric", "paper-sim-nonsymmetric", "paper-emu-symmetric", "paper-emu-nonsymmetric"]
+
+
+def harvest(preset: str, kind: str):
+    """Every program the agents of a whole run posed, with what they answered:
+    `(kind, terms, weights, betas, bounds, result)`."""
+    from coopcruise.scenarios.load import load_scenario
+    from coopcruise.tools.simulate import simulate
+
+    sc = load_scenario(preset, [f"controller.kind={kind}"], None)
+    found = []
+
+    def hook(agent):
+        ctrl = agent.controller
+        qp, bargain = ctrl._solve_qp, ctrl._solve_bargain
+
+        def spy_qp(key, terms, bounds, warm=None):
+            r = qp(key, terms, bounds, warm)
+            found.append(("qp", terms, None, None, bounds, r))
+            return r
+
+        def spy_bargain(key, terms, weights, betas, bounds, warm=None):
+            r = bargain(key, terms, weights, betas, bounds, warm)
+            found.append(("bargain", terms, np.asarray(weights), np.asarray(betas), bounds, r))
+            return r
+
+        ctrl._solve_qp, ctrl._solve_bargain = spy_qp, spy_bargain
+
+    simulate(sc, lambda topic, msg: None, agent_hook=hook)
+    return found
 
 
 @pytest.mark.slow
-def test_a_reused_program_answers_as_a_fresh_one_on_a_runs_instances():
-    """Each step updates one Clarabel solver in place; on every bargaining instance of a
-    run it must do as well as a solver built from scratch (an updated solver once stalled
-    0.8 short of the optimum, in log units, and that iterate was taken)."""
-    from coopcruise.scenarios.load import load_scenario
-    from coopcruise.tools.bench import capture_instances
-
-    sc = load_scenario("paper-sim-nonsymmetric", ["controller.Np=20", "duration_s=40"], None)
-    programs = {}
-    compared = 0
-    for inst in capture_instances(sc):
-        prog = programs.get(inst.key) or programs.setdefault(
-            inst.key, BargainProgram(inst.terms, inst.weights, inst.bounds))
-        reused = prog.solve(inst.terms, inst.betas, inst.bounds)
-        fresh = BargainProgram(inst.terms, inst.weights, inst.bounds).solve(inst.terms, inst.betas, inst.bounds)
-        if fresh.found:
-            assert reused.found, (reused, fresh)
-            assert reused.objective >= fresh.objective - 1e-6 * max(1.0, abs(fresh.objective))
-            compared += 1
-    assert compared > 1000
+@pytest.mark.parametrize("kind", ["bargaining", "centralized"])
+@pytest.mark.parametrize("preset", PAPER)
+def test_every_solve_of_a_whole_run_is_certified(preset, kind):
+    """Each decision of a 60 s run (the late steps, where costs are 1e-9 of their start,
+    included) passes the independent KKT check, or is an infeasible bargain whose
+    certificate the exact test reproduces; none fails."""
+    found = harvest(preset, kind)
+    counts = {"qp": 0, "bargain": 0, "infeasible": 0}
+    tiny = 0
+    for what, terms, weights, betas, bounds, r in found:
+        assert r.outcome is not Outcome.FAILED, (what, r.detail)
+        if r.outcome is Outcome.INFEASIBLE:
+            k = int(r.detail.split(":")[0].split()[1]) if r.detail.startswith("term") else None
+            if k is not None:  # re-derive the floor of term k with a separate program
+                floor = QuadProgram([terms[k]], bounds).solve([terms[k]], bounds)
+                assert floor.found and betas[k] <= floor.objective * (1 + 1e-9)
+            counts["infeasible"] += 1
+            continue
+        assert r.residual <= CERTIFIED
+        assert kkt_violation(terms, bounds, r.z, weights, betas) <= CERTIFIED, (what, len(terms))
+        counts[what] += 1
+        if what == "bargain" and betas.max() < 1e-6:
+            tiny += 1
+    if kind == "bargaining":
+        assert counts["bargain"] > 1000 and tiny > 0, counts
+    else:
+        assert counts["qp"] >= 600, counts

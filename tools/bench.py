@@ -40,6 +40,7 @@ class Instance:
     weights: np.ndarray
     betas: np.ndarray
     bounds: Bounds
+    warm: np.ndarray | None = None  # where the run's solve started (the shifted plan)
 
 
 def capture_instances(scenario: Scenario) -> list[Instance]:
@@ -51,9 +52,9 @@ def capture_instances(scenario: Scenario) -> list[Instance]:
         ctrl = agent.controller
         inner = ctrl._solve_bargain
 
-        def spy(key, terms, weights, betas, bounds, vid=agent.i):
-            found.append(Instance((vid, key), terms, np.asarray(weights), np.asarray(betas), bounds))
-            return inner(key, terms, weights, betas, bounds)
+        def spy(key, terms, weights, betas, bounds, warm=None, vid=agent.i):
+            found.append(Instance((vid, key), terms, np.asarray(weights), np.asarray(betas), bounds, warm))
+            return inner(key, terms, weights, betas, bounds, warm)
 
         ctrl._solve_bargain = spy
 
@@ -117,7 +118,7 @@ def bench_solver(scenario: Scenario, max_instances: int = 2000, slsqp_instances:
         if prog is None:
             prog = programs[inst.key] = BargainProgram(inst.terms, inst.weights, inst.bounds)
         t0 = stopwatch()
-        res = prog.solve(inst.terms, inst.betas, inst.bounds)
+        res = prog.solve(inst.terms, inst.betas, inst.bounds, warm=inst.warm)
         times.append(stopwatch() - t0)
         results.append(res)
     solved = [k for k, r in enumerate(results) if r.found]

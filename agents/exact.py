@@ -1,0 +1,423 @@
+"""Exact finish and certificates for the controllers' convex programs (SPEC §3).
+
+Both kinds of program are posed over `x = [z, l]`: the free moves z, then one slack per
+L1 row of each cost (`-l_k <= E_k z + e_k <= l_k`), so that every cost is smooth,
+
+    kappa_k(x) = |R_k z + d_k|^2 + c_k + lam_k 1'l_k,
+
+and every constraint is linear, `A x <= b` (the bounds `G z <= h`, then the L1 rows).
+
+    weighted sum (the QPs, and the phase-one test):  min   sum_k w_k kappa_k(x)
+    Nash product (the bargains):                     min  -sum_k w_k log(beta_k - kappa_k(x))
+
+An interior-point solver (Clarabel) gets close; `active_set` finishes from there: a primal
+active-set method whose inner steps are Newton steps on the working set's equality-
+constrained problem (exact in one step for a quadratic; damped, inside the log's domain,
+for the Nash product). `kkt_residual` then certifies the answer: the largest of the
+stationarity, primal, complementarity and dual-sign residuals, each relative to the
+floating-point size of the numbers it is made of (`|A||x| + |b|` for a constraint, the sum
+of the magnitudes of the gradient's terms for stationarity). `CERTIFIED = 1e-9`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+
+from .costs import Bounds, LsqCost
+
+CERTIFIED = 1e-9  # a KKT residual at most this (relative) certifies an optimum
+_TINY = 1e-300
+
+
+class Outcome(str, Enum):
+    """How a solve ended: an optimum certified by its KKT residual, a proof that the
+    problem has no (interior) feasible point, or neither."""
+
+    OPTIMAL = "optimal"
+    INFEASIBLE = "infeasible"
+    FAILED = "failed"
+
+
+class Lifted:
+    """The layout `x = [z, l]` and the constraint matrix `A` for costs whose `R` and `E`
+    are fixed (built once per program); `b` and the cost vectors change per step."""
+
+    def __init__(self, terms: list[LsqCost], G: np.ndarray):
+        self.n = G.shape[1]
+        self.l_sizes = [t.E.shape[0] if t.lam > 0 else 0 for t in terms]
+        self.m = self.n + sum(self.l_sizes)
+        rows = [np.hstack([G, np.zeros((G.shape[0], self.m - self.n))])]
+        self.l_slices: list[slice] = []
+        off = self.n
+        for t, p in zip(terms, self.l_sizes):
+            self.l_slices.append(slice(off, off + p))
+            if p:
+                blk = np.zeros((2 * p, self.m))
+                blk[:p, : self.n] = t.E
+                blk[p:, : self.n] = -t.E
+                blk[:p, off : off + p] = -np.eye(p)
+                blk[p:, off : off + p] = -np.eye(p)
+                rows.append(blk)
+            off += p
+        self.A = np.vstack(rows)
+        self.abs_A = np.abs(self.A)
+        self.row_norm = self.abs_A.max(axis=1)
+        self.RtR_flat = np.stack([(2.0 * t.R.T @ t.R).ravel() for t in terms])  # (K, n*n)
+        # Iterations use each R_k reduced to its thin QR, R_k = Q_k T_k (90 rows -> 5 at
+        # Np = 30): |R z + d|^2 = |T z + Q'd|^2 + |d - Q Q'd|^2. The certificate uses R.
+        self.Q = [np.linalg.qr(t.R, mode="reduced")[0] if t.R.shape[0] > t.R.shape[1] else None for t in terms]
+        Ts = [t.R if Q is None else Q.T @ t.R for t, Q in zip(terms, self.Q)]
+        self.R_all = np.vstack(Ts)
+        self.abs_R_all = np.abs(self.R_all)
+        self.row_starts = _starts([T.shape[0] for T in Ts])
+        self.full_R = np.vstack([t.R for t in terms])
+        self.abs_full_R = np.abs(self.full_R)
+        self.full_starts = _starts([t.R.shape[0] for t in terms])
+        # L1 slacks: each x_l entry's term, and the terms' weights lam_k
+        self.lam = np.array([t.lam if p else 0.0 for t, p in zip(terms, self.l_sizes)])
+        self.l_owner = np.repeat(np.arange(len(terms)), self.l_sizes)
+
+    def b(self, terms: list[LsqCost], bounds: Bounds) -> np.ndarray:
+        parts = [bounds.h]
+        for t, p in zip(terms, self.l_sizes):
+            if p:
+                parts += [-t.e, t.e]
+        return np.concatenate(parts)
+
+    def lift(self, terms: list[LsqCost], z: np.ndarray) -> np.ndarray:
+        """`[z, l]` with each slack at its least feasible value `|E z + e|`."""
+        x = np.zeros(self.m)
+        x[: self.n] = z
+        for t, sl in zip(terms, self.l_slices):
+            if sl.stop > sl.start:
+                x[sl] = np.abs(t.E @ z + t.e)
+        return x
+
+
+def _starts(sizes: list[int]) -> np.ndarray:
+    return np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(int)
+
+
+class Costs:
+    """The K costs `kappa_k(x)` of one step over the lifted layout."""
+
+    def __init__(self, lifted: Lifted, terms: list[LsqCost]):
+        self.L = lifted
+        self.K = len(terms)
+        self.terms = terms
+        ds, cs = [], []
+        for t, Q in zip(terms, lifted.Q):
+            if Q is None:
+                ds.append(t.d)
+                cs.append(t.c)
+            else:
+                e = Q.T @ t.d
+                ds.append(e)
+                cs.append(t.c + float(np.sum((t.d - Q @ e) ** 2)))
+        self.d = np.concatenate(ds)
+        self.c = np.array(cs)
+        self.full_d = np.concatenate([t.d for t in terms])
+        self.full_c = np.array([t.c for t in terms])
+
+    def centre(self, weights: np.ndarray) -> np.ndarray:
+        """The free moves minimising `sum_k w_k |R_k z + d_k|^2` (no bounds, no L1)."""
+        L = self.L
+        sw = np.repeat(np.sqrt(weights), np.diff(np.append(L.row_starts, L.R_all.shape[0])))
+        return np.linalg.lstsq(L.R_all * sw[:, None], -sw * self.d, rcond=None)[0]
+
+    def values(self, x: np.ndarray) -> np.ndarray:
+        L = self.L
+        r = L.R_all @ x[: L.n] + self.d
+        out = np.add.reduceat(r * r, L.row_starts) + self.c
+        if L.m > L.n:
+            out += L.lam * np.bincount(L.l_owner, weights=x[L.n :], minlength=self.K)
+        return out
+
+    def evaluate_full(self, x: np.ndarray):
+        """`evaluate(x, sizes=True)` from the unreduced `R_k, d_k`: the certificate's."""
+        L = self.L
+        return self._evaluate(x, True, L.full_R, L.abs_full_R, L.full_starts, self.full_d, self.full_c)
+
+    def evaluate(self, x: np.ndarray, sizes: bool = False):
+        """Values (K,), gradients (K, m) and, if asked, the gradients' floating-point
+        sizes (K, m): `2|R|'(|R||z| + |d|)` and `lam`."""
+        L = self.L
+        return self._evaluate(x, sizes, L.R_all, L.abs_R_all, L.row_starts, self.d, self.c)
+
+    def _evaluate(self, x, sizes, R, abs_R, starts, d, c):
+        L = self.L
+        n, z = L.n, x[: L.n]
+        r = R @ z + d
+        kap = np.add.reduceat(r * r, starts) + c
+        g = np.zeros((self.K, L.m))
+        g[:, :n] = 2.0 * np.add.reduceat(R * r[:, None], starts, axis=0)
+        s = None
+        if sizes:
+            rs = abs_R @ np.abs(z) + np.abs(d)
+            s = np.zeros((self.K, L.m))
+            s[:, :n] = 2.0 * np.add.reduceat(abs_R * rs[:, None], starts, axis=0)
+        if L.m > n:
+            kap += L.lam * np.bincount(L.l_owner, weights=x[n:], minlength=self.K)
+            cols = np.arange(n, L.m)
+            g[L.l_owner, cols] = L.lam[L.l_owner]
+            if sizes:
+                s[L.l_owner, cols] = L.lam[L.l_owner]
+        return kap, g, s
+
+    def hessian(self, weights: np.ndarray) -> np.ndarray:
+        L = self.L
+        Hz = (weights @ L.RtR_flat).reshape(L.n, L.n)
+        if L.m == L.n:
+            return Hz
+        H = np.zeros((L.m, L.m))
+        H[: L.n, : L.n] = Hz
+        return H
+
+
+class WeightedSum:
+    """`f(x) = sum_k w_k kappa_k(x)`: the QPs (w = 1) and the phase-one test."""
+
+    quadratic = True
+
+    def __init__(self, costs: Costs, weights: np.ndarray):
+        self.costs = costs
+        self.w = np.asarray(weights, dtype=float)
+        self._H = costs.hessian(self.w)
+
+    def in_domain(self, x: np.ndarray) -> bool:
+        return True
+
+    def value(self, x: np.ndarray) -> float:
+        return float(self.w @ self.costs.values(x))
+
+    def derivatives(self, x: np.ndarray, sizes: bool = False, full: bool = False):
+        """Gradient, Hessian and (if asked) the gradient's floating-point size; `full`
+        from the unreduced costs (for the certificate)."""
+        _, g, s = self.costs.evaluate_full(x) if full else self.costs.evaluate(x, sizes)
+        return self.w @ g, self._H, (self.w @ s if sizes or full else None)
+
+
+class NashProduct:
+    """`f(x) = -sum_k w_k log(beta_k - kappa_k(x))` on the log's domain."""
+
+    quadratic = False
+
+    def __init__(self, costs: Costs, weights: np.ndarray, betas: np.ndarray):
+        self.costs = costs
+        self.w = np.asarray(weights, dtype=float)
+        self.betas = np.asarray(betas, dtype=float)
+        self.sc_weight = float(np.min(self.w))  # f / min(w) is self-concordant
+
+    def slack(self, x: np.ndarray) -> np.ndarray:
+        return self.betas - self.costs.values(x)
+
+    def in_domain(self, x: np.ndarray) -> bool:
+        return bool(np.all(self.slack(x) > 0))
+
+    def value(self, x: np.ndarray) -> float:
+        s = self.slack(x)
+        return float(-self.w @ np.log(s)) if np.all(s > 0) else np.inf
+
+    def derivatives(self, x: np.ndarray, sizes: bool = False, full: bool = False):
+        kap, g_k, sz_k = self.costs.evaluate_full(x) if full else self.costs.evaluate(x, sizes)
+        s = self.betas - kap
+        if full and not np.all(s > 0):
+            return None, None, None
+        coef = self.w / s
+        g = coef @ g_k
+        H = self.costs.hessian(coef) + (g_k.T * (self.w / s**2)) @ g_k
+        size = None
+        if sizes or full:
+            # a term's size: its gradient's own, and the error of s_k = beta_k - kappa_k
+            cond = (np.abs(self.betas) + np.abs(kap)) / s
+            size = coef @ sz_k + (coef * cond) @ np.abs(g_k)
+        return g, H, size
+
+
+@dataclass(frozen=True)
+class Finish:
+    x: np.ndarray
+    active: tuple[int, ...]
+    multipliers: np.ndarray  # one per row of A (zero off the active set)
+    iterations: int
+    converged: bool
+    initial: tuple[int, ...]  # the working set it started from
+
+    @property
+    def changed(self) -> bool:
+        """The active set differs from the guess read off the starting point."""
+        return set(self.active) != set(self.initial)
+
+
+def guess_active(A: np.ndarray, abs_A: np.ndarray, b: np.ndarray, x: np.ndarray, rel: float = 1e-6) -> list[int]:
+    """Rows tight (or violated) at x to within `rel` of their size: the starting working set."""
+    size = abs_A @ np.abs(x) + np.abs(b)
+    return [int(i) for i in np.nonzero(b - A @ x <= rel * np.maximum(size, _TINY))[0]]
+
+
+def active_set(obj, A: np.ndarray, b: np.ndarray, x0: np.ndarray, active: list[int], max_iter: int = 80) -> Finish:
+    """Primal active-set method from `x0` (in the objective's domain, feasible up to the
+    rows of `active`, which the first step makes tight).
+
+    Each iteration solves the KKT system of the working set W,
+    `[H A_W'; A_W 0] [p; lam] = [-g; b_W - A_W x]`. Where the step vanishes (relative to
+    the gradient's floating-point size at x0; for a quadratic, right after a full step,
+    whose lam are the multipliers at the new point) it drops the row of most negative
+    multiplier or stops. Otherwise it steps: a full step for a quadratic, a Newton step
+    with Armijo backtracking inside the domain otherwise, cut short by the first row it
+    would cross, which joins W.
+    """
+    m = x0.size
+    x = x0.copy()
+    W = list(dict.fromkeys(active))
+    initial = tuple(W)
+    if not obj.quadratic and not W and m == obj.costs.L.n:
+        # most bargains: no bound binds. Newton on the log alone, then check the bounds
+        free = _newton_free(obj, x)
+        if free is not None and np.all(A @ free[0] <= b):
+            return Finish(free[0], (), np.zeros(A.shape[0]), free[1], True, initial)
+    lam = np.zeros(0)
+    f = obj.value(x)
+    g, H, size = obj.derivatives(x, sizes=True)
+    scale0 = max(float(np.max(size)), _TINY) if m else 1.0
+    row_norm = np.abs(A).max(axis=1)
+    at_optimum = False  # a quadratic's full step ended at the working set's optimum
+    it = 0
+    for it in range(1, max_iter + 1):
+        if it > 1:
+            g, H, _ = obj.derivatives(x)
+        AW = A[W]
+        nW = len(W)
+        K = np.zeros((m + nW, m + nW))
+        K[:m, :m] = H
+        K[:m, m:] = AW.T
+        K[m:, :m] = AW
+        tight = b[W] - AW @ x
+        rhs = np.concatenate([-g, tight])
+        try:
+            sol = np.linalg.solve(K, rhs)
+            if not np.all(np.isfinite(sol)):
+                raise np.linalg.LinAlgError
+        except np.linalg.LinAlgError:
+            sol = np.linalg.lstsq(K, rhs, rcond=None)[0]
+        p, lam = sol[:m], sol[m:]
+        pmax = float(np.max(np.abs(p))) if m else 0.0
+        on_W = not nW or float(np.max(np.abs(tight) / (np.abs(AW) @ np.abs(x) + np.abs(b[W]) + _TINY))) <= 1e-15
+        stationary = at_optimum or pmax <= 1e-15 * max(float(np.max(np.abs(x))), _TINY) or (
+            on_W and float(np.max(np.abs(H @ p))) <= 1e-14 * scale0)
+        if stationary:
+            at_optimum = False
+            if nW == 0:
+                break
+            neg = lam * row_norm[W]
+            j = int(np.argmin(neg))
+            if neg[j] >= -1e-13 * scale0:
+                break
+            W.pop(j)
+            continue
+        t = 1.0
+        if not obj.quadratic:
+            # A full step inside the region of quadratic convergence (Newton decrement
+            # below 1/4 for the self-concordant -w log(s), w >= 1 after scaling), where
+            # the decrease is below f's round-off; Armijo backtracking outside it.
+            slope = float(g @ p)
+            damped = -slope / obj.sc_weight >= 0.0625
+            for _ in range(60):
+                xt = x + t * p
+                ft = obj.value(xt)
+                if np.isfinite(ft) and (not damped or ft <= f + 1e-4 * t * slope):
+                    break
+                t *= 0.5
+            else:
+                break  # no decrease left to find: round-off
+        slack = b - A @ x
+        Ap = A @ p
+        inW = np.zeros(A.shape[0], dtype=bool)
+        inW[W] = True
+        block = (~inW) & (Ap > 0)
+        blocked = False
+        if np.any(block):
+            ratios = np.full(A.shape[0], np.inf)
+            ratios[block] = np.maximum(slack[block], 0.0) / Ap[block]
+            j = int(np.argmin(ratios))
+            if ratios[j] < t:
+                t = ratios[j]
+                W.append(j)
+                blocked = True
+        x = x + t * p
+        if obj.quadratic:
+            at_optimum = not blocked  # lam of this solve are the new point's
+            if at_optimum and nW == 0:
+                break
+            if at_optimum:
+                neg = lam * row_norm[W]
+                j = int(np.argmin(neg))
+                if neg[j] >= -1e-13 * scale0:
+                    break
+                W.pop(j)
+                at_optimum = False
+        else:
+            f = obj.value(x)
+    else:
+        return _finish(A, x, W, lam, max_iter, False, initial)
+    return _finish(A, x, W, lam, it, True, initial)
+
+
+def _newton_free(obj, x: np.ndarray, max_iter: int = 60) -> tuple[np.ndarray, int] | None:
+    """Damped Newton on `f` with no constraint but the log's domain, from x inside it:
+    step `1 / (1 + delta)` while the decrement `delta` (of the self-concordant f/min w)
+    exceeds 1/4, full steps after; it stops one step after `delta^2 < 1e-14` (the next
+    one is below 1e-28). None if it does not converge."""
+    for it in range(1, max_iter + 1):
+        g, H, _ = obj.derivatives(x)
+        try:
+            p = np.linalg.solve(H, -g)
+        except np.linalg.LinAlgError:
+            return None
+        dec2 = -float(g @ p) / obj.sc_weight
+        if not np.isfinite(dec2) or dec2 < 0:
+            return None
+        if dec2 <= 1e-28:
+            return x, it
+        t = 1.0 if dec2 < 0.0625 else 1.0 / (1.0 + np.sqrt(dec2))
+        for _ in range(60):
+            xt = x + t * p
+            if obj.in_domain(xt):
+                break
+            t *= 0.5
+        else:
+            return None
+        x = xt
+        if dec2 < 1e-14:
+            return x, it
+    return None
+
+
+def _finish(A, x, W, lam, iterations, converged, initial) -> Finish:
+    full = np.zeros(A.shape[0])
+    if len(W) and lam.size == len(W):
+        full[W] = lam
+    return Finish(x, tuple(W), full, iterations, converged, initial)
+
+
+def kkt_residual(obj, lifted: Lifted, b: np.ndarray, fin: Finish) -> float:
+    """The certificate's residual at `fin.x` with `fin.multipliers` (see the module doc);
+    infinite outside the objective's domain."""
+    x, lam = fin.x, fin.multipliers
+    A, aA = lifted.A, lifted.abs_A
+    g, _, size = obj.derivatives(x, full=True)
+    if g is None:
+        return np.inf  # outside the log's domain
+    scale = size + aA.T @ np.abs(lam)
+    smax = max(float(np.max(scale)), _TINY)
+    stat = np.abs(g + A.T @ lam) / np.maximum(scale, 1e-14 * smax)
+    rows = np.maximum(aA @ np.abs(x) + np.abs(b), _TINY)
+    gap = (A @ x - b) / rows
+    primal = max(float(np.max(gap, initial=0.0)), 0.0)
+    on = lam != 0
+    compl = float(np.max(np.abs(gap[on]), initial=0.0))
+    dual = max(float(np.max(-lam * lifted.row_norm, initial=0.0)) / smax, 0.0)
+    return max(float(np.max(stat, initial=0.0)), primal, compl, dual)
