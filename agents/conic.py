@@ -70,32 +70,23 @@ class BargainProgram:
         self.n = terms[0].R.shape[1]
         self.K = len(terms)
         self.weights = np.asarray(weights, dtype=float)
-        self._G = bounds.G
-        self._l_sizes = [t.E.shape[0] if t.lam > 0 else 0 for t in terms]
-        # |R z + d|^2 = |T z + Q'd|^2 + |d - Q Q'd|^2 with R = Q T (thin QR): the cone of a
-        # term needs rank(R) + 2 rows, not one per predicted state (62 -> 7 at Np = 20)
-        self._qr = [np.linalg.qr(t.R, mode="reduced") if t.R.shape[0] > t.R.shape[1] else None for t in terms]
+        self.L = Lifted(terms, bounds.G)  # the layout [z, l], A, and each R_k's thin QR
+        self._nG = bounds.G.shape[0]
         self._build(terms)
         self._solver: clarabel.DefaultSolver | None = None
-        self.L = Lifted(terms, bounds.G)
         self._qp: QuadProgram | None = None  # the phase-one test's weighted QPs
 
-    # layout of x = [z, s, t, l]
-    def _s(self, k: int) -> int:
-        return self.n + k
-
-    def _t(self, k: int) -> int:
-        return self.n + self.K + k
-
-    def _l(self, k: int) -> slice:
-        start = self.n + 2 * self.K + sum(self._l_sizes[:k])
-        return slice(start, start + self._l_sizes[k])
-
     def _build(self, terms: list[LsqCost]) -> None:
-        n, K = self.n, self.K
-        nx = n + 2 * K + sum(self._l_sizes)
+        """Clarabel's layout `[z, s, t, l]`: the lifted rows `A [z; l] <= b` as a
+        nonnegative cone, then per term the exponential cone `(s_k, 1, t_k)` and the
+        second-order cone of `|T_k z + e_k|^2 <= beta_k - c_k - t_k - lam 1'l_k` on the
+        thin-QR factor `T_k` (rank(R) + 2 rows, not one per predicted state)."""
+        L, n, K = self.L, self.n, self.K
+        nl = L.m - n
+        nx = n + 2 * K + nl
+        s_col, t_col = n, n + K  # s_k, t_k at s_col + k, t_col + k; l after them
         # dense row blocks with, per entry, how it scales: 0 constant, 1 the residual
-        # R_k (x sigma / sqrt(S_k)), 2 the L1 weight of term k (x sigma / S_k)
+        # T_k (x sigma / sqrt(S_k)), 2 the L1 weight of term k (x sigma / S_k)
         blocks, kinds, owners = [], [], []
 
         def add(blk, kind=None, owner=None):
@@ -103,39 +94,31 @@ class BargainProgram:
             kinds.append(np.zeros_like(blk, dtype=int) if kind is None else kind)
             owners.append(np.zeros_like(blk, dtype=int) if owner is None else owner)
 
-        Gb = np.zeros((self._G.shape[0], nx))
-        Gb[:, :n] = self._G
-        add(Gb)
-        n_nonneg = self._G.shape[0]
-        for k, t in enumerate(terms):
-            p = self._l_sizes[k]
-            if not p:
-                continue
-            blk = np.zeros((2 * p, nx))
-            blk[:p, :n] = t.E
-            blk[p:, :n] = -t.E
-            blk[:p, self._l(k)] = -np.eye(p)
-            blk[p:, self._l(k)] = -np.eye(p)
-            add(blk)
-            n_nonneg += 2 * p
-        cones: list = [clarabel.NonnegativeConeT(n_nonneg)]
+        lin = np.zeros((L.A.shape[0], nx))
+        lin[:, :n] = L.A[:, :n]
+        lin[:, n + 2 * K :] = L.A[:, n:]
+        add(lin)
+        cones: list = [clarabel.NonnegativeConeT(L.A.shape[0])]
         for k in range(K):
             blk = np.zeros((3, nx))
-            blk[0, self._s(k)] = -1.0
-            blk[2, self._t(k)] = -1.0
+            blk[0, s_col + k] = -1.0
+            blk[2, t_col + k] = -1.0
             add(blk)
             cones.append(clarabel.ExponentialConeT())
+        stops = np.append(L.row_starts[1:], L.R_all.shape[0])
         for k, t in enumerate(terms):
-            Rk = t.R if self._qr[k] is None else self._qr[k][1]
-            m = Rk.shape[0]
+            Tk = L.R_all[L.row_starts[k] : stops[k]]
+            m = Tk.shape[0]
             blk = np.zeros((2 + m, nx))
             kind = np.zeros((2 + m, nx), dtype=int)
-            blk[0:2, self._t(k)] = 0.5
-            blk[2:, :n] = -Rk
+            blk[0:2, t_col + k] = 0.5
+            blk[2:, :n] = -Tk
             kind[2:, :n] = 1
-            if self._l_sizes[k]:
-                blk[0:2, self._l(k)] = 0.5 * t.lam
-                kind[0:2, self._l(k)] = 2
+            sl = L.l_slices[k]
+            if sl.stop > sl.start:
+                cols = slice(sl.start + 2 * K, sl.stop + 2 * K)
+                blk[0:2, cols] = 0.5 * t.lam
+                kind[0:2, cols] = 2
             add(blk, kind, np.full((2 + m, nx), k))
             cones.append(clarabel.SecondOrderConeT(2 + m))
         F, Kd, Ow = np.vstack(blocks), np.vstack(kinds), np.vstack(owners)
@@ -157,38 +140,25 @@ class BargainProgram:
         factor = np.stack([np.ones(self.K), sigma / np.sqrt(S), sigma / S])
         return self._base * factor[self._kind, self._owner]
 
-    def _rhs(self, terms, betas, bounds: Bounds, sigma: float, S: np.ndarray, cap: float) -> np.ndarray:
+    def _rhs(self, costs: Costs, lifted_b: np.ndarray, betas, sigma: float, S: np.ndarray) -> np.ndarray:
         b = np.zeros(self._m)
-        b[: self._G.shape[0]] = np.minimum(bounds.h / sigma, cap)
-        row = self._G.shape[0]
-        for k, t in enumerate(terms):
-            p = self._l_sizes[k]
-            if p:
-                b[row : row + p] = -t.e / sigma
-                b[row + p : row + 2 * p] = t.e / sigma
-                row += 2 * p
+        nA = lifted_b.size
+        b[:nA] = lifted_b / sigma
+        b[: self._nG] = np.minimum(b[: self._nG], BOUND_CAP)
+        row = nA
         for k in range(self.K):
             b[row + 1] = 1.0
             row += 3
-        for k, (d, c) in enumerate(self._reduced(terms)):
-            slack = (betas[k] - c) / S[k]
+        L = self.L
+        stops = np.append(L.row_starts[1:], L.R_all.shape[0])
+        for k in range(self.K):
+            d = costs.d[L.row_starts[k] : stops[k]]
+            slack = (betas[k] - costs.c[k]) / S[k]
             b[row] = (slack + 1.0) / 2.0
             b[row + 1] = (slack - 1.0) / 2.0
             b[row + 2 : row + 2 + d.size] = d / np.sqrt(S[k])
             row += 2 + d.size
         return b
-
-    def _reduced(self, terms: list[LsqCost]) -> list[tuple[np.ndarray, float]]:
-        """Each term's `(d, c)` with R reduced to its thin QR: `|R z + d|^2 + c` equals
-        `|T z + Q'd|^2 + c + |d - Q Q'd|^2` (the part of d no z can reach)."""
-        out = []
-        for t, qr in zip(terms, self._qr):
-            if qr is None:
-                out.append((t.d, t.c))
-            else:
-                d = qr[0].T @ t.d
-                out.append((d, t.c + float(np.sum((t.d - qr[0] @ d) ** 2))))
-        return out
 
     def solve(self, terms: list[LsqCost], betas: np.ndarray, bounds: Bounds, warm: np.ndarray | None = None) -> BargainResult:
         """The certified bargain, or a certified empty domain (see the module doc).
@@ -220,7 +190,7 @@ class BargainProgram:
         elif verdict.outcome is Outcome.INFEASIBLE:
             return verdict
         # the phase one was undecided, or its point did not finish: Clarabel's point
-        z, how = self._clarabel(terms, betas, bounds)
+        z, how = self._clarabel(nash.costs, b, betas)
         if z is not None:
             x0 = L.lift(terms, z)
             if nash.in_domain(x0):
@@ -303,12 +273,18 @@ class BargainProgram:
                 f"no interior: min_x max_k (kappa_k - beta_k) / beta_k = {worst:.2e} to within {CERTIFIED:g}"))
         return BargainResult(Outcome.FAILED, None, float("nan"), detail="phase one: undecided")
 
-    def _clarabel(self, terms, betas, bounds) -> tuple[np.ndarray | None, str]:
+    def clarabel_point(self, terms: list[LsqCost], betas: np.ndarray, bounds: Bounds) -> tuple[np.ndarray | None, str]:
+        """Clarabel's answer alone, unfinished and uncertified: the last resort of `solve`,
+        and a second solver to check it against."""
+        betas = np.asarray(betas, dtype=float)
+        return self._clarabel(Costs(self.L, terms), self.L.b(terms, bounds), betas)
+
+    def _clarabel(self, costs: Costs, lifted_b: np.ndarray, betas) -> tuple[np.ndarray | None, str]:
         """Clarabel on the scaled program: its z (or None) and how it ended."""
         S = np.maximum(np.abs(betas), 1e-300)
         sigma = float(np.sqrt(np.max(S)))
         values = self._values(sigma, S)
-        b = self._rhs(terms, betas, bounds, sigma, S, BOUND_CAP)
+        b = self._rhs(costs, lifted_b, betas, sigma, S)
         try:
             if self._solver is None:
                 A = self._A_pattern.copy()

@@ -75,6 +75,22 @@ def test_bargain_is_certified_and_matches_slsqp(seed, lam):
         assert abs(res.objective - ref) <= 1e-6 * max(1.0, abs(ref))
 
 
+@given(st.integers(0, 2**31 - 1), st.booleans())
+def test_clarabel_alone_lands_near_the_certified_bargain(seed, lam):
+    """A second solver: Clarabel's interior point (to its own tolerance) is within 1e-6 of
+    the certified optimum in the log objective, and never above it."""
+    rng = np.random.default_rng(seed)
+    terms, weights, betas, bounds = random_instance(rng, lam=lam)
+    prog = BargainProgram(terms, weights, bounds)
+    res = prog.solve(terms, betas, bounds)
+    z, how = prog.clarabel_point(terms, betas, bounds)
+    assert res.found and z is not None and how == "solved"
+    kap = np.array([t.value(z) for t in terms])
+    assert np.all(kap < betas)
+    other = float(weights @ np.log(betas - kap))
+    assert res.objective - 1e-6 * max(1.0, abs(res.objective)) <= other <= res.objective + 1e-12
+
+
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
 @given(st.integers(0, 2**31 - 1), st.sampled_from([1.0, 1e-6, 1e-12]))
 def test_a_warm_start_anywhere_in_the_domain_gives_the_same_bargain(seed, scale):

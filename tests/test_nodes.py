@@ -58,6 +58,7 @@ def test_divergence_ends_the_run_instead_of_crashing():
 
 
 CORE = ["plant/dynamics.py", "agents/prediction.py", "agents/costs.py", "agents/conic.py", "agents/qp.py",
+        "agents/exact.py",
         "agents/controllers.py", "agents/disagreement.py", "agents/platoon.py", "bus/network.py",
         "scenarios/schema.py", "scenarios/reference.py", "tools/metrics.py"]
 

@@ -37,10 +37,15 @@ def test_disagreement_points_converge_in_the_nonsymmetric_game(preset):
 
 @pytest.mark.slow
 def test_nonbargaining_is_reported_as_no_agreement():
+    """The vehicles settle at offsets the model cannot explain: no synchronization, no
+    agreement. The disagreement points settle too (exact bargains move them smoothly),
+    but at the positive costs the offsets leave, not near zero as in an agreement."""
     m = run_metrics("nonbargaining")
     assert m["completed"]
     assert m["synchronized"] is False and m["agreement_time_s"] is None
-    assert m["bargain_reached"] is False
+    assert m["beta_final_ratio"] > 1e-2
+    agreed = run_metrics("paper-emu-nonsymmetric", "controller.kind=bargaining")
+    assert agreed["beta_final_ratio"] < 1e-6
 
 
 @pytest.mark.slow

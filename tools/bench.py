@@ -12,6 +12,11 @@ run; the build is not timed). SLSQP runs twice on a subset:
   from the decentralized solution (whose QP is not counted). `speedup_vs_grad` is
   against this.
 
+Every solve is certified (optimal with its KKT residual, or infeasible); `failed` counts
+those that are neither, `needed_exact_finish` the share of optimal bargains whose finish
+changed the active set read off its starting point or needed the phase-one test or
+Clarabel (the rest are Newton steps from the shifted plan or the centre).
+
 `max_objective_gap` is the largest amount (in the log objective, i.e. relative in the
 Nash product) by which either SLSQP run beat the conic solution; <= 0 means the conic
 solve is at least as good everywhere.
@@ -28,6 +33,7 @@ from scipy.optimize import minimize
 from ..bus.clock import stopwatch
 from ..agents.conic import BargainProgram
 from ..agents.costs import Bounds, LsqCost
+from ..agents.exact import Outcome
 from ..agents.qp import QuadProgram
 from ..scenarios.schema import Scenario
 from .simulate import simulate
@@ -121,7 +127,18 @@ def bench_solver(scenario: Scenario, max_instances: int = 2000, slsqp_instances:
         res = prog.solve(inst.terms, inst.betas, inst.bounds, warm=inst.warm)
         times.append(stopwatch() - t0)
         results.append(res)
+    qp_programs: dict[int, QuadProgram] = {}
+    qp_times = []
+    for inst in picked:  # the decentralized QP of the same step (the own cost alone)
+        own = [inst.terms[0]]
+        qp = qp_programs.get(inst.key[0]) or qp_programs.setdefault(inst.key[0], QuadProgram(own, inst.bounds))
+        t0 = stopwatch()
+        qp.solve(own, inst.bounds, warm=inst.warm)
+        qp_times.append(stopwatch() - t0)
+    qp_ms = np.array(qp_times) * 1e3
     solved = [k for k, r in enumerate(results) if r.found]
+    infeasible = sum(r.outcome is Outcome.INFEASIBLE for r in results)
+    finished = sum(r.finished for r in results if r.found)
     sub = solved[:: max(1, len(solved) // max(1, slsqp_instances))][:slsqp_instances]
     progress and progress(f"solving {len(sub)} of them with SLSQP ...")
     sl_times, gr_times, gaps = [], [], []
@@ -148,9 +165,15 @@ def bench_solver(scenario: Scenario, max_instances: int = 2000, slsqp_instances:
         "Nu": scenario.controller.Nu,
         "instances": len(picked),
         "solved": len(solved),
+        "certified_infeasible": infeasible,
+        "failed": len(results) - len(solved) - infeasible,
+        "max_kkt_residual": float(max(results[k].residual for k in solved)) if solved else None,
+        "needed_exact_finish": finished / len(solved) if solved else None,
         "p50_ms": float(np.percentile(ms, 50)),
         "p99_ms": float(np.percentile(ms, 99)),
         "mean_ms": float(ms.mean()),
+        "qp_p50_ms": float(np.percentile(qp_ms, 50)),
+        "qp_p99_ms": float(np.percentile(qp_ms, 99)),
         "slsqp_instances": len(sub),
         "slsqp_p50_ms": p50(sl),
         "slsqp_p99_ms": float(np.percentile(sl, 99)) if sl.size else None,

@@ -91,6 +91,9 @@ def _print_summary(sc, summary, m, out, as_json: bool, extra: dict | None = None
     if m["bargain_reached"] is not None:
         print(f"  bargain {'reached' if m['bargain_reached'] else 'NOT reached'}; steps agreed "
               f"{m['agreed_steps']}, disagreement {m['disagreement_steps']}, fallback {m['fallback_steps']}")
+    if m["max_kkt_residual"] is not None:
+        print(f"  certified: {m['certified_optimal_steps']} optimal, {m['certified_infeasible_steps']} infeasible "
+              f"bargains; max KKT residual {m['max_kkt_residual']:.1e}")
     line = f"  solve p50 {m['solve_ms_p50']:.3f} ms, p99 {m['solve_ms_p99']:.3f} ms; deadline misses {m['deadline_misses']}"
     if m["min_gap_m"] is not None:
         line += f"; min gap {m['min_gap_m']:.2f} m; max speed {m['speed_max']:.2f} m/s"

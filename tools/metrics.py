@@ -12,6 +12,11 @@ norm `|x_i - x_j|` of the state difference.
 * `bargain_reached`: every beta's step-to-step change over the last 10% of the run stays
   below `controller.bargain_tol` times the largest initial beta (relative to the initial
   scale: beta itself tends to zero); null for controllers without a disagreement point.
+* `beta_final_ratio`: the largest `beta_i(end) / beta_i(0)`: near zero when the bargain
+  ends in agreement (1e-10 on the paper presets), a sizeable fraction when the betas
+  settle at the costs of a platoon that cannot agree.
+* `certified_optimal_steps`, `certified_infeasible_steps`, `max_kkt_residual`: what the
+  plans say shows each decision right (docs/design.md, "Exact decisions").
 * `tick_error_ms_*` (real time): how late the plant's ticks woke; `bus_latency_ms_*`
   (real time): from a state, command or plan header's send time to its receipt by the
   recorder, as MCAP log time minus publish time.
@@ -84,12 +89,15 @@ def compute_metrics(run: RunData) -> dict:
         agreement = float(run.t[k])
     betas = run.beta
     bargain = None
+    beta_ratio = None
     if np.isfinite(betas).any():
         b = betas[np.all(np.isfinite(betas), axis=1)]
         if completed and len(b) > 2:
             btail = b[-max(2, int(np.ceil(0.1 * len(b)))):]
             scale = float(np.max(np.abs(b[0])))
             bargain = bool(np.max(np.abs(np.diff(btail, axis=0))) <= c.bargain_tol * scale)
+        if len(b):
+            beta_ratio = float(np.max(np.abs(b[-1]) / np.maximum(np.abs(b[0]), 1e-300)))
         else:
             bargain = False
     status = run.status
@@ -108,6 +116,7 @@ def compute_metrics(run: RunData) -> dict:
         "sync_error_final": final,
         "sync_error_rms": float(np.sqrt(np.nanmean(err**2))),
         "bargain_reached": bargain,
+        "beta_final_ratio": beta_ratio,
         "string_stability_gain": _string_gain(run),
         "min_gap_m": float(gaps.min()) if gaps.size else None,
         "speed_max": float(np.nanmax(run.speed)),
@@ -117,6 +126,9 @@ def compute_metrics(run: RunData) -> dict:
         "fallback_steps": int((status == "fallback").sum()),
         "disagreement_steps": int((status == "disagreement").sum()),
         "agreed_steps": int((status == "agreed").sum()),
+        "certified_optimal_steps": int((run.certificate == "optimal").sum()),
+        "certified_infeasible_steps": int((run.certificate == "infeasible").sum()),
+        "max_kkt_residual": float(np.nanmax(run.kkt_residual)) if np.isfinite(run.kkt_residual).any() else None,
         "engine": run.meta.engine,
         "clock": run.meta.clock,
         "tick_error_ms_p99": _pct(run.tick_error_ms, 99) if run.meta.clock == "realtime" else None,

@@ -33,6 +33,8 @@ class RunData:
     beta: np.ndarray  # (K, N), nan for controllers without one
     status: np.ndarray  # (K, N) of str ('' where no plan)
     solve_ms: np.ndarray  # (K, N)
+    certificate: np.ndarray  # (K, N) of str: optimal, infeasible, none ('' where no plan)
+    kkt_residual: np.ndarray  # (K, N), nan where none
     late: int  # deadline misses (vehicle-periods)
     end: RunEnd | None
     tick_error_ms: np.ndarray  # (ticks,) how late the plant woke (real time), else zeros
@@ -67,6 +69,8 @@ def load_run(path: str | Path) -> RunData:
     u = np.full((steps, n), np.nan)
     psi, beta, solve = (np.full((steps, n), np.nan) for _ in range(3))
     status = np.full((steps, n), "", dtype=object)
+    cert = np.full((steps, n), "", dtype=object)
+    kkt = np.full((steps, n), np.nan)
     late, end, last = 0, None, 0
     tick_err, latency = [], []
     realtime = meta.clock == "realtime"
@@ -86,6 +90,8 @@ def load_run(path: str | Path) -> RunData:
             psi[k, i] = m.psi
             beta[k, i] = np.nan if m.beta is None else m.beta
             status[k, i] = m.status
+            cert[k, i] = m.certificate
+            kkt[k, i] = np.nan if m.kkt_residual is None else m.kkt_residual
             solve[k, i] = m.solve_ms
         elif isinstance(m, Tick):
             late += len(m.late)
@@ -97,5 +103,6 @@ def load_run(path: str | Path) -> RunData:
         path=path, meta=meta, scenario=scenario, t=np.arange(T) * scenario.dt, x=x[:T],
         speed=speed[:T], gap=gap[:T], plan_t=np.arange(min(T, steps)) * scenario.dt,
         u=u[:T], psi=psi[:T], beta=beta[:T], status=status[:T], solve_ms=solve[:T],
+        certificate=cert[:T], kkt_residual=kkt[:T],
         late=late, end=end, tick_error_ms=np.array(tick_err), latency_ms=np.array(latency),
     )
