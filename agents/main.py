@@ -19,7 +19,6 @@ from ..bus import topics
 from ..bus.clock import RunClock, stopwatch
 from ..bus.memory import PRIORITY_COMPUTE, delivery_priority
 from ..bus.messages import ClockDone, ClockGo, Header, Plan, PlantState, RunEnd
-from ..bus.network import NetworkModel
 from ..bus.runtime import NodeRuntime, zenoh_node
 from ..bus.zenoh_bus import ZenohEndpoints
 from ..scenarios.schema import Scenario
@@ -40,23 +39,33 @@ class _Events:
             yield heapq.heappop(self.heap)
 
 
-def main(scenario: Scenario, run_id: str, vehicle: int, clock: str, endpoints: ZenohEndpoints,
-         nodes: list[str], timeout: float = 60.0) -> int:
+def main(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float = 60.0) -> int:
+    """Vehicle `vehicle`'s controller in the run that the coordinator's run/meta describes."""
     name = agent_name(vehicle)
-    node = AgentNode(scenario, vehicle, run_id, stopwatch=stopwatch)
-    my_topics = set(node.subscriptions())
-    keys = [*sorted(my_topics), topics.go(run_id), topics.run_topics(run_id), topics.nodes(run_id)]
-    network = NetworkModel(scenario.network, scenario.seed)
-    with zenoh_node(endpoints, run_id, name, keys, network, nodes, timeout) as (rt, rc):
+    found: dict = {}
+
+    def keys(meta, sc):
+        if not 0 <= vehicle < sc.n_vehicles:
+            raise NoSuchVehicle(f"node agent: --vehicle {vehicle}: the run has vehicles 0..{sc.n_vehicles - 1}")
+        node = found["node"] = AgentNode(sc, vehicle, run_id, stopwatch=stopwatch)
+        found["topics"] = set(node.subscriptions())
+        return [*sorted(found["topics"]), topics.go(run_id)]
+
+    with zenoh_node(endpoints, run_id, name, keys, timeout) as (rt, rc, meta, scenario):
+        node, my_topics = found["node"], found["topics"]
         try:
-            if clock == "lockstep":
+            if meta.clock == "lockstep":
                 _lockstep(node, rt, scenario, run_id, my_topics, timeout)
             else:
-                rc.set_origin(rt.t0_unix)  # the handshake ends with the launcher's start
+                rc.set_origin(rt.t0_unix)  # the start the coordinator announced
                 _realtime(node, rt, rc)
         finally:
-            rt.bye(rc.now() if clock == "realtime" else 0.0)
+            rt.bye(rc.now() if meta.clock == "realtime" else 0.0)
     return 0
+
+
+class NoSuchVehicle(ValueError):
+    """The run has no vehicle of that index (one line)."""
 
 
 def _ingest(ev: _Events, rt: NodeRuntime, inc, now: float) -> None:

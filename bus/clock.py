@@ -46,3 +46,8 @@ def sleep(seconds: float) -> None:
 
 def unix_now() -> float:
     return time.time()
+
+
+def utc_stamp() -> str:
+    """Now as `YYYYmmddTHHMMSSZ` (UTC), for file names."""
+    return time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())

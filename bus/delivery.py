@@ -11,6 +11,7 @@ from __future__ import annotations
 import zlib
 from dataclasses import dataclass
 
+from . import topics
 from .messages import Header, NetEvent
 from .network import PLANT_ID, NetworkModel
 
@@ -53,7 +54,7 @@ class Receiver:
     def receive(self, topic: str, msg, now: float) -> Arrival:
         kind = topic.rsplit("/", 1)[-1]
         h = msg.header
-        if kind not in NETWORKED or h.sender in ("launcher", "recorder"):
+        if kind not in NETWORKED or h.sender in (topics.COORDINATOR, "recorder"):
             return Arrival(now, None)
         link = link_class(h.sender, self.name)
         if self.network.is_ideal(link):

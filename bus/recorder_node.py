@@ -2,8 +2,10 @@
 
 It subscribes to the run's whole key space, takes each message from a FIFO (never
 dropped), writes the bytes exactly as they crossed the bus, and finishes when every node
-has said `bye` and everything their byes list has arrived (or on SIGTERM / Ctrl-C: the
-file is finished either way, so an interrupted run leaves a readable log).
+named in run/meta has said `bye` and everything their byes list has arrived (or on
+SIGTERM / Ctrl-C: the file is finished either way, so an interrupted run leaves a
+readable log). Its own bye, once the file is complete, is the one message of a run that
+is not in the log: the coordinator waits for it.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from . import topics
 from .clock import RunClock
 from .messages import Bye, RunMeta
 from .recorder import McapRecorder
-from .runtime import NodeRuntime
+from .runtime import NodeRuntime, RunAborted
 from .zenoh_bus import ZenohBus, ZenohEndpoints, zenoh_config
 
 NAME = "recorder"
@@ -28,31 +30,56 @@ class _Stop(Exception):
     pass
 
 
-def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, nodes: list[str], timeout: float = 60.0,
-         ready_file: str | None = None, clock: str = "realtime") -> int:
+def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float = 60.0,
+         ready_file: str | None = None) -> int:
     def on_term(signum, frame):
         raise _Stop()
 
     signal.signal(signal.SIGTERM, on_term)
-    with zenoh.open(zenoh_config(endpoints)) as session, McapRecorder.to_path(out) as rec:
+    with zenoh.open(zenoh_config(endpoints)) as session:
         rc = RunClock()
         bus = ZenohBus(session, rc.now)
         bus.subscribe(topics.everything(run_id))
         rt = NodeRuntime(bus, run_id, NAME, None, os.getpid())
-        if ready_file:
-            Path(ready_file).write_text("ready\n")
-        others = set(nodes) - {NAME}
-        byes: dict[str, Bye] = {}
-        def write(inc) -> None:
-            if isinstance(inc.msg, RunMeta) and clock == "realtime":
-                rc.set_origin(inc.msg.t0_unix)  # receipt times on the run's clock from here on
-            _write(rec, inc, clock == "realtime")
+        with McapRecorder.to_path(out) as rec:
+            if ready_file:
+                Path(ready_file).write_text("ready\n")
+            byes: dict[str, Bye] = {}
+            # until run/meta says which clock the run keeps, what comes waits: then run/meta
+            # is written first and the rest after it, on the run's clock
+            pending: list = []
+            realtime: list[bool] = []
 
-        try:
-            _record(rt, write, others, byes, lambda: rt.handshake(set(nodes), rc.now, timeout, tap=write))
-        except (_Stop, KeyboardInterrupt):
-            for inc in rt.drain():
-                write(inc)
+            def write(inc) -> None:
+                if not realtime:
+                    if not isinstance(inc.msg, RunMeta):
+                        pending.append(inc)
+                        return
+                    realtime.append(inc.msg.clock == "realtime")
+                    if realtime[0]:
+                        rc.set_origin(inc.msg.t0_unix)  # receipt times on the run's clock from here on
+                    _write(rec, inc, realtime[0])
+                    for p in pending:
+                        _write(rec, p, realtime[0])
+                    pending.clear()
+                    return
+                _write(rec, inc, realtime[0])
+
+            try:
+                _record(rt, write, byes, lambda: rt.handshake({topics.COORDINATOR}, rc.now, timeout, tap=write))
+            except (_Stop, KeyboardInterrupt):
+                for inc in rt.drain():
+                    write(inc)
+                interrupted = True
+            except RunAborted:  # the run never started: no log of it
+                rec.close()
+                Path(out).unlink(missing_ok=True)
+                raise
+            else:
+                interrupted = False
+        if not interrupted:
+            rt.bye(rc.now(), reason="log complete")  # the coordinator waits for this one
+            rt.linger(timeout)
         bus.close()
     return 0
 
@@ -65,8 +92,10 @@ def _write(rec: McapRecorder, inc, realtime: bool) -> None:
         rec.write_raw(inc.topic, inc.payload, sent)
 
 
-def _record(rt: NodeRuntime, write, others: set[str], byes: dict, handshake) -> None:
+def _record(rt: NodeRuntime, write, byes: dict, handshake) -> None:
+    """Everything until every node of run/meta has said bye and what their byes list is in."""
     handshake()  # writes what it reads as it goes, run/meta included
+    others = set(rt.meta.nodes) - {NAME}
     while True:
         inc = rt.get(timeout=0.2)
         if inc is None:

@@ -17,15 +17,35 @@ import zenoh
 from pydantic import BaseModel
 
 from . import topics
-from .clock import RunClock
+from .clock import RunClock, sleep
 from .delivery import Receiver
 from .messages import Bye, Header, Hello, RunMeta
 from .network import NetworkModel
 from .zenoh_bus import ZenohBus, ZenohEndpoints, decode_barrier, zenoh_config
+from ..scenarios.load import validate
 
 
 class NodeTimeout(RuntimeError):
     """Something a node waited for did not come (a peer died or never connected)."""
+
+
+class RunAborted(NodeTimeout):
+    """The coordinator said the run will not start or go on (its bye: "failed: ...")."""
+
+
+def _gave_up(msg) -> bool:
+    return isinstance(msg, Bye) and msg.header.sender == topics.COORDINATOR and msg.reason.startswith("failed")
+
+
+def _closing(msg) -> bool:
+    """The coordinator's last word: the run is over (closed) or will not go on (failed)."""
+    return _gave_up(msg) or (isinstance(msg, Bye) and msg.header.sender == topics.COORDINATOR
+                             and msg.reason == CLOSED)
+
+
+CLOSED = "closed"  # the coordinator's reason once the recorder has the whole log
+LINGER_AFTER_S = 1.0
+ABORT_LINGER_S = 6.0  # longer than a failing coordinator repeats its last word
 
 
 @dataclass(frozen=True)
@@ -50,7 +70,9 @@ class NodeRuntime:
         self._net_topic = topics.net_events(run_id, name)
         self.peers_pids: dict[str, int] = {}
         self._heard: dict[str, set[str]] = {}
-        self.meta_seen = False  # the launcher's start has come (run/meta or its hello)
+        self.meta_seen = False  # the coordinator's start has come (run/meta or its hello)
+        self.meta: RunMeta | None = None  # run/meta: the scenario every node runs
+        self.ready = True  # acknowledge the start (a started hello) only once ready
         self.t0_unix = 0.0
         self._last_ack = -1.0
         self.start_t0: float | None = None  # launcher: the start it announces in its hellos
@@ -62,14 +84,16 @@ class NodeRuntime:
             msg = self.bus.decode(raw.topic, raw.payload)
         except (KeyError, ValueError):
             return None  # not a coopcruise message: ignore
+        if isinstance(msg, RunMeta) and self.meta is None and msg.header.sender == topics.COORDINATOR:
+            self.meta = msg
         start = msg.t0_unix if isinstance(msg, RunMeta) else (
-            msg.start_t0 if isinstance(msg, Hello) and msg.header.sender == "launcher" else None)
-        if start is not None and self.name != "launcher":
-            # the launcher repeats its start (in its hellos) until every node acknowledges it
+            msg.start_t0 if isinstance(msg, Hello) and msg.header.sender == topics.COORDINATOR else None)
+        if start is not None and self.name != topics.COORDINATOR and (self.meta is not None or self.meta_seen):
+            # the coordinator repeats its start (in its hellos) until every node acknowledges it
             first = not self.meta_seen
             self.meta_seen = True
             self.t0_unix = start
-            if first or raw.wall - self._last_ack > 0.05:
+            if self.ready and (first or raw.wall - self._last_ack > 0.05):
                 self._last_ack = raw.wall
                 self._send_hello(sorted(self._heard), max(raw.wall, 0.0), started=True)
             if not first and isinstance(msg, RunMeta):
@@ -124,6 +148,8 @@ class NodeRuntime:
         deadline = self.bus.now() + timeout
         while not done():
             inc = self.get(timeout=0.05)
+            if inc is not None and _gave_up(inc.msg):
+                self._abort(inc.msg)
             if inc is not None and not isinstance(inc.msg, Hello):
                 deadline = self.bus.now() + timeout
                 sink(inc)
@@ -164,6 +190,8 @@ class NodeRuntime:
                     tap(inc)
                 if isinstance(inc.msg, Hello):
                     self.note_hello(inc.msg)
+                elif _gave_up(inc.msg):
+                    self._abort(inc.msg)
                 elif tap is None:
                     self._backlog.append(inc)
             if now() > deadline:
@@ -183,10 +211,18 @@ class NodeRuntime:
         others = set(expected) - {self.name}
         return others <= set(self._heard) and all(set(expected) - {n} <= self._heard[n] for n in others)
 
+    def set_ready(self, t: float) -> None:
+        """The node has subscribed to what the scenario in run/meta asks for: acknowledge
+        the start from now on (at once, if it has come)."""
+        self.ready = True
+        if self.meta_seen:
+            self._send_hello(sorted(self._heard), t, started=True)
+
     def _send_hello(self, heard: list[str], t: float, started: bool = False) -> None:
         h = Header(run_id=self.run_id, sender=self.name, seq=self._hello_seq, step=0, t=max(t, 0.0))
         self._hello_seq += 1
-        msg = Hello(header=h, heard=heard, pid=self.pid, started=started or self.meta_seen, start_t0=self.start_t0)
+        msg = Hello(header=h, heard=heard, pid=self.pid, started=started or (self.meta_seen and self.ready),
+                    start_t0=self.start_t0)
         self.bus.publish(topics.hello(self.run_id, self.name), msg)
 
     def announce_start(self, t0_unix: float, t: float) -> None:
@@ -198,6 +234,24 @@ class NodeRuntime:
         """Nodes whose latest hello says they have run/meta."""
         return set(self._started)
 
+    def _abort(self, bye: Bye) -> None:
+        if os.environ.get("COOPCRUISE_LINGER") == "1":
+            sleep(ABORT_LINGER_S)  # the coordinator, still repeating its failure, exits first
+        raise RunAborted(f"{self.name}: the coordinator gave up: {bye.reason}")
+
+    def linger(self, timeout: float) -> None:
+        """Wait for the coordinator's last word (its bye saying `closed` or `failed`), so
+        that in containers the coordinator is the first node to exit (`docker-compose
+        up --exit-code-from coordinator`). Only when COOPCRUISE_LINGER=1."""
+        if os.environ.get("COOPCRUISE_LINGER") != "1":
+            return
+        deadline = self.bus.now() + timeout
+        while self.bus.now() < deadline:
+            inc = self.get(timeout=0.2)
+            if inc is not None and _closing(inc.msg):
+                sleep(LINGER_AFTER_S)  # the coordinator exits first
+                return
+
     def bye(self, t: float, reason: str = "done") -> None:
         topic = topics.bye(self.run_id, self.name)
         sent = dict(self.bus.sent)
@@ -206,16 +260,25 @@ class NodeRuntime:
 
 
 @contextmanager
-def zenoh_node(endpoints: ZenohEndpoints, run_id: str, name: str, keys: list[str], network: NetworkModel | None,
-               nodes: list[str], timeout: float):
-    """A node shell's Zenoh side: open the session, subscribe to `keys`, and wait for the
-    launcher's start (the handshake); yields the `NodeRuntime` and the node's `RunClock`."""
+def zenoh_node(endpoints: ZenohEndpoints, run_id: str, name: str, keys_for, timeout: float):
+    """A node shell's Zenoh side: open the session, wait for the coordinator's start (the
+    handshake) and the scenario it sends in run/meta, subscribe to what `keys_for(meta)`
+    asks for, apply the scenario's network model at this end, then acknowledge the start.
+    Yields the `NodeRuntime`, the node's `RunClock` and the `RunMeta`."""
     with zenoh.open(zenoh_config(endpoints)) as session:
         rc = RunClock()
         bus = ZenohBus(session, rc.now)
-        for key in keys:
+        for key in (topics.run_topics(run_id), topics.nodes(run_id)):
             bus.subscribe(key)
-        rt = NodeRuntime(bus, run_id, name, network, os.getpid())
-        rt.handshake(set(nodes), rc.now, timeout)
-        yield rt, rc
+        rt = NodeRuntime(bus, run_id, name, None, os.getpid())
+        rt.ready = False
+        rt.handshake({topics.COORDINATOR}, rc.now, timeout, until=lambda: rt.meta is not None and rt.meta_seen)
+        meta = rt.meta
+        scenario = validate(meta.scenario, "run/meta.scenario")
+        for key in keys_for(meta, scenario):
+            bus.subscribe(key)
+        rt.receiver = Receiver(run_id, name, NetworkModel(scenario.network, scenario.seed))
+        rt.set_ready(rc.now())
+        yield rt, rc, meta, scenario
+        rt.linger(timeout)
         bus.close()

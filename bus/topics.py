@@ -9,6 +9,7 @@ import re
 from . import messages as m
 
 PREFIX = "coopcruise"
+COORDINATOR = "coordinator"  # the node that runs the run protocol (hellos, run/meta, start, end)
 
 
 def root(run_id: str) -> str:

@@ -28,6 +28,8 @@ from pydantic import BaseModel
 from .messages import ClockDone, ClockGo
 from .topics import model_for
 
+CLIENT_CONNECT_MS = 30_000  # how long a client's open() waits for its router
+
 
 @dataclass(frozen=True)
 class ZenohEndpoints:
@@ -71,6 +73,11 @@ def zenoh_config(ep: ZenohEndpoints) -> zenoh.Config:
         # open() returns at once instead of waiting (500 ms) for every peer: the start
         # handshake is what waits until everyone hears everyone
         conf.insert_json5("scouting/delay", "0")
+        if ep.mode == "client":
+            # a client starts before its router listens (depends_on waits only for the
+            # container): keep trying for a while rather than fail at open()
+            conf.insert_json5("connect/timeout_ms", json.dumps({"client": CLIENT_CONNECT_MS}))
+            conf.insert_json5("connect/exit_on_failure", json.dumps({"client": True}))
     if ep.listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(ep.listen)))
     elif ep.mode == "peer":

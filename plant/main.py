@@ -16,7 +16,6 @@ from ..agents.node import agent_name
 from ..bus import topics
 from ..bus.clock import RunClock
 from ..bus.messages import ClockDone, ClockGo, Command, Header, PlantState, Tick
-from ..bus.network import NetworkModel
 from ..bus.runtime import NodeRuntime, zenoh_node
 from ..bus.zenoh_bus import ZenohEndpoints
 from ..scenarios.schema import Scenario
@@ -25,21 +24,24 @@ from .node import PlantNode
 NAME = "plant"
 
 
-def main(scenario: Scenario, run_id: str, clock: str, endpoints: ZenohEndpoints, nodes: list[str],
-         timeout: float = 60.0) -> int:
-    keys = [*(topics.command(run_id, i) for i in range(scenario.n_vehicles)),
-            topics.dones(run_id), topics.nodes(run_id), topics.meta(run_id)]
-    network = NetworkModel(scenario.network, scenario.seed)
-    with zenoh_node(endpoints, run_id, NAME, keys, network, nodes, timeout) as (rt, rc):
+def main(run_id: str, endpoints: ZenohEndpoints, timeout: float = 60.0) -> int:
+    """The plant of the run that the coordinator's run/meta describes."""
+    def keys(meta, sc):
+        return [*(topics.command(run_id, i) for i in range(sc.n_vehicles)), topics.dones(run_id)]
+
+    with zenoh_node(endpoints, run_id, NAME, keys, timeout) as (rt, rc, meta, scenario):
+        # the clock starts once every node has what it needs (it acknowledged the start)
+        others = set(meta.nodes) - {NAME, topics.COORDINATOR}
+        rt.handshake(others, rc.now, timeout, until=lambda: others <= rt.started_nodes())
         plant = PlantNode(scenario, run_id)
         try:
-            if clock == "lockstep":
+            if meta.clock == "lockstep":
                 _lockstep(plant, rt, scenario, run_id, timeout)
             else:
-                rc.set_origin(rt.t0_unix)  # the handshake ends with the launcher's start
+                rc.set_origin(rt.t0_unix)  # the start the coordinator announced
                 _realtime(plant, rt, rc, scenario)
         finally:
-            rt.bye(rc.now() if clock == "realtime" else plant.k * scenario.dt)
+            rt.bye(rc.now() if meta.clock == "realtime" else plant.k * scenario.dt)
     return 0
 
 

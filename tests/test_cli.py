@@ -1,10 +1,14 @@
 """End-to-end runs of the command line, as a user runs it."""
 
 import json
+import os
 import subprocess
 import sys
 
 import pytest
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def cli(*args, cwd=None):
@@ -52,6 +56,31 @@ def test_bench_solver_on_real_instances():
     assert b["max_objective_gap"] <= 1e-6  # SLSQP never finds a better bargain
 
 
-def test_node_agent_needs_a_vehicle_that_exists():
-    r = cli("node", "agent", "paper-emu-nonsymmetric", "--run-id", "x", "--vehicle", "9")
-    assert r.returncode == 2 and "--vehicle must be one of 0..3" in r.stderr and "Traceback" not in r.stderr
+def test_node_roles_other_than_the_coordinator_take_no_scenario():
+    r = cli("node", "agent", "paper-emu-nonsymmetric", "--run-id", "x", "--vehicle", "1")
+    assert r.returncode == 2 and "runs the one the coordinator sends" in r.stderr and "Traceback" not in r.stderr
+    r = cli("node", "agent", "--run-id", "x")
+    assert r.returncode == 2 and "--vehicle is required" in r.stderr
+
+
+def test_a_coordinator_with_a_bad_scenario_fails_in_one_line():
+    env = {**os.environ, "COOPCRUISE_SET": "vehicles.9.a1=1", "COOPCRUISE_RUN_ID": "badrun"}
+    r = subprocess.run([sys.executable, "-m", "coopcruise.tools.cli", "node", "coordinator"], capture_output=True,
+                       text=True, env=env, timeout=60)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.stderr.count("\n") == 1 and "vehicles.9" in r.stderr
+
+
+def test_the_compose_file_is_the_generated_one(tmp_path):
+    """docker-compose.yml is `coopcruise compose paper-emu-nonsymmetric`; a 7-vehicle
+    scenario gets 7 agent services."""
+    r = cli("compose", "paper-emu-nonsymmetric")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout == (ROOT / "docker-compose.yml").read_text()
+    r = cli("compose", "paper-sim-nonsymmetric", "--set", "controller.kind=centralized")
+    assert r.returncode == 0 and all(f"  agent-{i}:" in r.stdout for i in range(7)) and "  agent-7:" not in r.stdout
+    assert "controller.kind=centralized" in r.stdout
+    mine = tmp_path / "my.toml"
+    mine.write_text((ROOT / "scenarios" / "presets" / "paper-emu-symmetric.toml").read_text())
+    r = cli("compose", str(mine))  # the coordinator's container could not see it
+    assert r.returncode == 2 and "must lie under scenarios/" in r.stderr

@@ -119,3 +119,4 @@ def test_killing_the_launcher_leaves_nothing_behind(tmp_path, sig):
     assert _procs_with(str(out)) == []
     states = [m for m in read_log(out) if isinstance(m.msg, PlantState)]
     assert len(states) > 4
+

@@ -11,7 +11,7 @@ from coopcruise.bus.messages import ClockGo, Header, PlantState
 from coopcruise.bus.runtime import NodeRuntime
 from coopcruise.bus.zenoh_bus import ZenohBus, ZenohEndpoints, free_ports, zenoh_config
 from coopcruise.scenarios.load import load_scenario
-from coopcruise.tools.simulate import run_meta
+from coopcruise.bus.coordinator import run_meta
 
 RUN = "rt0001"
 

@@ -125,9 +125,20 @@ def cmd_emulate(args) -> int:
 def cmd_node(args) -> int:
     """One node of an emulation. With COOPCRUISE_PROFILE=DIR set, the node writes its
     cProfile statistics to DIR/<role>[-<vehicle>].prof when it ends."""
+    from ..bus.runtime import NodeTimeout
+
     profile_dir = os.environ.get("COOPCRUISE_PROFILE")
     if not profile_dir:
-        return _run_node(args)
+        import zenoh
+
+        try:
+            return _run_node(args)
+        except NodeTimeout as exn:  # a peer never came, or the coordinator gave up
+            print(f"coopcruise: {exn}", file=sys.stderr)
+            return 1
+        except zenoh.ZError as exn:  # the router never came
+            print(f"coopcruise: node {args.role}: {str(exn).splitlines()[0]}", file=sys.stderr)
+            return 1
     import cProfile
 
     prof = cProfile.Profile()
@@ -143,23 +154,76 @@ def _run_node(args) -> int:
     import zenoh
 
     from ..bus.zenoh_bus import endpoints_from_env
-    from .emulate import node_names
 
-    sc = load_scenario(args.scenario, args.overrides, args.seed)
     ep = endpoints_from_env(args.mode, args.connect, args.listen, args.zenoh_config)
     zenoh.try_init_log_from_env()  # Zenoh's own log on stderr when RUST_LOG asks for it
-    nodes = args.nodes.split(",") if args.nodes else node_names(sc.n_vehicles)
+    run_id = args.run_id or os.environ.get("COOPCRUISE_RUN_ID")
+    if not run_id:
+        raise UsageError(f"node {args.role}: --run-id (or COOPCRUISE_RUN_ID) is required")
+    if args.role == "coordinator":
+        return _run_coordinator(args, run_id, ep)
+    if args.scenario or args.overrides or args.seed is not None or args.clock:
+        raise UsageError(f"node {args.role}: takes no scenario or clock: it runs the one the coordinator sends")
     if args.role == "plant":
         from ..plant.main import main as plant_main
-        return plant_main(sc, args.run_id, args.clock, ep, nodes, args.timeout)
+        return plant_main(run_id, ep, args.timeout)
     if args.role == "agent":
-        if args.vehicle is None or not 0 <= args.vehicle < sc.n_vehicles:
-            raise UsageError(f"node agent: --vehicle must be one of 0..{sc.n_vehicles - 1}")
-        from ..agents.main import main as agent_main
-        return agent_main(sc, args.run_id, args.vehicle, args.clock, ep, nodes, args.timeout)
+        if args.vehicle is None:
+            raise UsageError("node agent: --vehicle is required")
+        from ..agents.main import NoSuchVehicle, main as agent_main
+        try:
+            return agent_main(run_id, args.vehicle, ep, args.timeout)
+        except NoSuchVehicle as exn:
+            raise UsageError(str(exn)) from None
     from ..bus.recorder_node import main as recorder_main
-    out = args.out or f"runs/{sc.name}-{args.run_id}.mcap"
-    return recorder_main(args.run_id, out, ep, nodes, args.timeout, args.ready_file, args.clock)
+    if args.out and args.out_dir:
+        raise UsageError("node recorder: --out or --out-dir, not both")
+    if args.out_dir:  # one file per run, named by its start time and run id: never overwritten
+        from ..bus.clock import utc_stamp
+        out = Path(args.out_dir) / f"{utc_stamp()}-{run_id}.mcap"
+    else:
+        out = Path(args.out or f"runs/{run_id}.mcap")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    print(f"recorder: run {run_id} -> {out}", flush=True)
+    return recorder_main(run_id, out, ep, args.timeout, args.ready_file)
+
+
+def _run_coordinator(args, run_id: str, ep) -> int:
+    """The coordinator: the scenario from the command line or COOPCRUISE_SCENARIO,
+    COOPCRUISE_SET (whitespace-separated PATH=VALUE), COOPCRUISE_SEED, COOPCRUISE_CLOCK.
+    A bad scenario is one line, exit 2, after telling the waiting nodes to give up."""
+    from ..bus.coordinator import abort, main as coordinator_main
+
+    env = os.environ
+    scenario = args.scenario or env.get("COOPCRUISE_SCENARIO") or "paper-emu-nonsymmetric"
+    overrides = list(args.overrides) or env.get("COOPCRUISE_SET", "").split()
+    seed = args.seed if args.seed is not None else (int(env["COOPCRUISE_SEED"]) if env.get("COOPCRUISE_SEED") else None)
+    clock = args.clock or env.get("COOPCRUISE_CLOCK") or "realtime"
+    try:
+        if clock not in ("realtime", "lockstep"):
+            raise UsageError(f"COOPCRUISE_CLOCK: {clock!r}: must be realtime or lockstep")
+        sc = load_scenario(scenario, overrides, seed)
+    except (ScenarioError, UsageError) as exn:
+        abort(run_id, ep, f"failed: {exn}")
+        raise
+    return coordinator_main(sc, run_id, clock, ep, args.timeout, log=lambda m: print(m, flush=True))
+
+
+def cmd_router(args) -> int:
+    from ..bus.router import main as router_main
+
+    run_id = args.run_id or (os.environ.get("COOPCRUISE_RUN_ID") if args.exit_after_run else None)
+    if args.exit_after_run and not run_id:
+        raise UsageError("router: --exit-after-run needs --run-id or COOPCRUISE_RUN_ID")
+    return router_main(args.listen or ["tcp/0.0.0.0:7447"], run_id, log=lambda m: print(m, flush=True))
+
+
+def cmd_compose(args) -> int:
+    from .compose import compose_file
+
+    sc = load_scenario(args.scenario, args.overrides, args.seed)
+    sys.stdout.write(compose_file(sc, args.scenario, args.overrides, args.seed))
+    return 0
 
 
 def cmd_metrics(args) -> int:
@@ -238,20 +302,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_emulate)
 
     p = sub.add_parser("node", help="one node of an emulation (what containers and other hosts run)")
-    p.add_argument("role", choices=["plant", "agent", "recorder"])
-    _add_scenario_args(p)
-    p.add_argument("--run-id", required=True, help="the run's id: its key expressions are coopcruise/<run id>/**")
+    p.add_argument("role", choices=["coordinator", "plant", "agent", "recorder"])
+    p.add_argument("scenario", nargs="?", help="coordinator: preset name or scenario file (env COOPCRUISE_SCENARIO, "
+                   "default paper-emu-nonsymmetric); the other roles run the scenario the coordinator sends")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE",
+                   help="coordinator: override a field (env COOPCRUISE_SET, whitespace-separated)")
+    p.add_argument("--seed", type=int, default=None, help="coordinator: network seed (env COOPCRUISE_SEED)")
+    p.add_argument("--run-id", help="the run's id: its key expressions are coopcruise/<run id>/** (env COOPCRUISE_RUN_ID)")
     p.add_argument("--vehicle", type=int, help="agent: the vehicle it controls")
-    p.add_argument("--clock", choices=["realtime", "lockstep"], default="realtime")
-    p.add_argument("--nodes", help="comma-separated node names of the run (default: recorder, plant, agents, launcher)")
+    p.add_argument("--clock", choices=["realtime", "lockstep"], help="coordinator: the clock (env COOPCRUISE_CLOCK, default realtime)")
     p.add_argument("--mode", choices=["peer", "client"], help="Zenoh mode (env COOPCRUISE_ZENOH_MODE, default peer)")
     p.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (env COOPCRUISE_ZENOH_CONNECT)")
     p.add_argument("--listen", action="append", help="Zenoh endpoint to listen on (env COOPCRUISE_ZENOH_LISTEN)")
     p.add_argument("--zenoh-config", help="Zenoh JSON5 config file (env COOPCRUISE_ZENOH_CONFIG)")
-    p.add_argument("--out", help="recorder: the MCAP file")
+    p.add_argument("--out", help="recorder: the MCAP file (default runs/<run id>.mcap)")
+    p.add_argument("--out-dir", help="recorder: a folder for <start time>-<run id>.mcap")
     p.add_argument("--ready-file", help="recorder: file written once it listens")
     p.add_argument("--timeout", type=float, default=60.0)
     p.set_defaults(fn=cmd_node)
+
+    p = sub.add_parser("router", help="a Zenoh router for nodes in client mode (containers, several hosts)")
+    p.add_argument("--listen", action="append", help="endpoint to listen on (default tcp/0.0.0.0:7447)")
+    p.add_argument("--run-id", help="end with this run (env COOPCRUISE_RUN_ID when --exit-after-run)")
+    p.add_argument("--exit-after-run", action="store_true", help="end with the run of COOPCRUISE_RUN_ID")
+    p.set_defaults(fn=cmd_router)
+
+    p = sub.add_parser("compose", help="print a docker-compose file for a scenario (one agent service per vehicle)")
+    _add_scenario_args(p)
+    p.set_defaults(fn=cmd_compose)
 
     p = sub.add_parser("metrics", help="figures of merit of a recorded run")
     p.add_argument("log")

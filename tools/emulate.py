@@ -1,9 +1,11 @@
 """`coopcruise emulate`: the launcher. Starts a recorder, a plant and one agent per
-vehicle, each its own process on Zenoh, runs the scenario, supervises them, and stops
-every process it started.
+vehicle, each its own process on Zenoh, runs the coordinator (the run protocol,
+`bus.coordinator`) in its own process, supervises them, and stops every process it
+started. The children get no scenario: they run the one the coordinator sends.
 
-* No router or other service: every node (the launcher too) listens on its own free
-  loopback port and connects to all the others, in peer mode, multicast scouting off.
+* No router or other service: every node (the launcher's coordinator too) listens on its
+  own free loopback port and connects to all the others, in peer mode, multicast
+  scouting off.
 * Supervision: a child that dies is reported by name with its exit status and the others
   are stopped; Ctrl-C or SIGTERM stops them all cleanly (the recorder finishes the MCAP
   file); every child gets SIGTERM from the kernel if the launcher itself dies.
@@ -12,7 +14,6 @@ every process it started.
 from __future__ import annotations
 
 import ctypes
-import json
 import os
 import shutil
 import signal
@@ -25,28 +26,17 @@ from pathlib import Path
 import zenoh
 
 from ..agents.node import agent_name
-from ..bus import topics
-from ..bus.clock import RunClock, sleep, stopwatch, unix_now
-from ..bus.messages import Hello, RunEnd, Tick
-from ..bus.runtime import NodeRuntime, NodeTimeout
+from ..bus.clock import RunClock, sleep, stopwatch
+from ..bus.coordinator import NAME, RunFailed, StartFailed, coordinate, keys, new_run_id, node_names
+from ..bus.runtime import NodeRuntime
 from ..bus.zenoh_bus import ZenohBus, ZenohEndpoints, free_ports, zenoh_config
 from ..scenarios.schema import Scenario
-from .simulate import new_run_id, run_meta
 
-NAME = "launcher"
-
-
-class EmulationError(RuntimeError):
-    """A child failed or the run could not complete; the message is one line."""
-
-
-class _StartFailed(EmulationError):
-    """The nodes did not all come up and start; the launch is tried again."""
-
+EmulationError = RunFailed  # a child failed or the run could not complete (one line)
+_StartFailed = StartFailed  # the nodes did not all come up and start: the launch is redone
 
 START_ATTEMPTS = 3
-START_ACK_S = 3.0
-RECORDER_NICE = 10  # every node acknowledges the start within this, or the launch is redone
+RECORDER_NICE = 10
 
 
 @dataclass
@@ -61,11 +51,6 @@ class EmulateSummary:
     run_s: float = 0.0  # run/meta until run/end: the run itself
     pids: dict[str, int] = field(default_factory=dict)
     attempts: int = 1  # launches it took (a start not acknowledged in time is relaunched)
-
-
-def node_names(n: int) -> list[str]:
-    """Every node of a run, in start order (the launcher first: it listens before any child)."""
-    return [NAME, "recorder", "plant", *[agent_name(i) for i in range(n)]]
 
 
 def _die_with_parent() -> None:
@@ -141,8 +126,6 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
     t_start = stopwatch()
     with tempfile.TemporaryDirectory(prefix="coopcruise-") as tmp:
         tmpd = Path(tmp)
-        scen_file = tmpd / "scenario.json"
-        scen_file.write_text(json.dumps(scenario.model_dump(mode="json")))
         names = node_names(scenario.n_vehicles)
         # an explicit full mesh on loopback: every node listens on its own port (fresh ones
         # for every launch attempt) and connects to the nodes started before it
@@ -156,8 +139,7 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                 out += ["--connect", ep[other]]
             return out
 
-        common = [str(scen_file), "--run-id", run_id, "--clock", clock, "--nodes", ",".join(names),
-                  "--timeout", str(timeout)]
+        common = ["--run-id", run_id, "--timeout", str(timeout)]
         cli = [sys.executable, "-m", "coopcruise.tools.cli", "node"]
         ready = tmpd / "recorder.ready"
         interrupted: list[int] = []
@@ -208,8 +190,7 @@ def _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, r
     with zenoh.open(zenoh_config(mine)) as session:  # listening before any child starts
         rc = RunClock()
         bus = ZenohBus(session, rc.now)
-        keys = [topics.end(run_id), topics.nodes(run_id)] + ([topics.tick(run_id)] if progress else [])
-        for key in keys:  # the ticks only to show progress
+        for key in keys(run_id, progress is not None):  # the ticks only to show progress
             bus.subscribe(key)
         rt = NodeRuntime(bus, run_id, NAME, None, os.getpid())
         # in lockstep the recorder is off the critical path (the run ends when it has caught
@@ -222,10 +203,16 @@ def _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, r
         for i in range(scenario.n_vehicles):
             a = agent_name(i)
             kids.start(a, cli + ["agent", *common, "--vehicle", str(i), *links(a)])
-        summary = _supervise(scenario, run_id, clock, rt, rc, names, kids, progress, timeout, interrupted, out,
-                             t_start)
+        started = stopwatch()
+        outcome = coordinate(scenario, run_id, clock, rt, rc, names, timeout, watch=kids.check, progress=progress,
+                             interrupted=lambda: bool(interrupted))
+        kids.wait_all(timeout)
+        kids.check(EmulationError)
         bus.close()
-    return summary
+    end = outcome.end
+    return EmulateSummary(run_id=run_id, steps=end.steps, reason=end.reason, detail=end.detail, wall_s=0.0,
+                          startup_s=started - t_start + outcome.startup_s, out=str(out), pids=outcome.pids,
+                          run_s=outcome.run_s)
 
 
 def _wait_file(path: Path, kids: _Children, timeout: float) -> None:
@@ -235,61 +222,3 @@ def _wait_file(path: Path, kids: _Children, timeout: float) -> None:
         if stopwatch() - t0 > timeout:
             raise EmulationError("recorder did not start")
         sleep(0.02)
-
-
-def _supervise(sc: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc: RunClock, names: list[str],
-               kids: _Children, progress, timeout: float, interrupted: list[int], out: Path,
-               t_start: float) -> EmulateSummary:
-    bus = rt.bus
-    _handshake_supervised(rt, names, rc, kids, timeout, interrupted)
-    pids = {**rt.peers_pids, NAME: os.getpid()}
-    pids = {n: p for n, p in pids.items() if n in names}
-    t0 = unix_now() + 0.2 if clock == "realtime" else 0.0
-    meta = run_meta(sc, run_id, "emulate", clock, names, pids).model_copy(update={"t0_unix": t0})
-    bus.publish(topics.meta(run_id), meta)
-    rt.announce_start(t0, rc.now())
-    started = stopwatch()
-    end: RunEnd | None = None
-    n = sc.n_steps
-    others = set(names) - {NAME}
-    last_announce = started
-    while end is None:
-        all_started = others <= rt.started_nodes()
-        if not all_started and stopwatch() - last_announce > 0.1:
-            rt.announce_start(t0, rc.now())  # a node has not acknowledged the start yet
-            last_announce = stopwatch()
-        if not all_started and stopwatch() - started > START_ACK_S:
-            raise _StartFailed(f"no start acknowledged by {sorted(others - rt.started_nodes())}")
-        if interrupted:
-            raise KeyboardInterrupt
-        kids.check(EmulationError if all_started else _StartFailed)
-        inc = rt.get(timeout=0.2)
-        if inc is None:
-            continue
-        if isinstance(inc.msg, Hello):
-            rt.note_hello(inc.msg)
-        elif isinstance(inc.msg, Tick) and progress:
-            progress(inc.msg.header.step + 1, n)
-        elif isinstance(inc.msg, RunEnd):
-            end = inc.msg
-            ended = stopwatch()
-    rt.bye(rc.now() if clock == "realtime" else end.header.t)
-    kids.wait_all(timeout)
-    kids.check(EmulationError)
-    return EmulateSummary(run_id=run_id, steps=end.steps, reason=end.reason, detail=end.detail, wall_s=0.0,
-                          startup_s=started - t_start, out=str(out), pids=pids, run_s=ended - started)
-
-
-def _handshake_supervised(rt, names, rc, kids, timeout, interrupted) -> None:
-    """The launcher's handshake, watching its children while it waits."""
-    t0 = stopwatch()
-    while True:
-        try:
-            rt.handshake(set(names), rc.now, timeout=1.0, until=lambda: rt.mesh_complete(set(names)))
-            return
-        except NodeTimeout:
-            if interrupted:
-                raise KeyboardInterrupt
-            kids.check(_StartFailed)
-            if stopwatch() - t0 > min(timeout, 15.0):
-                raise _StartFailed("the nodes did not all hear each other")

@@ -3,17 +3,16 @@ in-memory bus, in virtual time (SPEC §5). Fast and deterministic."""
 
 from __future__ import annotations
 
-import uuid
 from dataclasses import dataclass
 from typing import Callable
 
-from .. import __version__
 from ..agents.node import AgentNode
 from ..agents.platoon import build_platoon
 from ..bus import topics
+from ..bus.coordinator import new_run_id, run_meta
 from ..bus.clock import stopwatch
 from ..bus.memory import PRIORITY_COMPUTE, PRIORITY_TIMER, MemoryBus, VirtualClock
-from ..bus.messages import Command, Header, RunEnd, RunMeta
+from ..bus.messages import Command, RunEnd
 from ..bus.network import NetworkModel
 from ..plant.node import PlantNode
 from ..scenarios.schema import Scenario
@@ -27,18 +26,6 @@ class RunSummary:
     detail: str
     messages: int
     wall_s: float
-
-
-def new_run_id() -> str:
-    return uuid.uuid4().hex[:12]
-
-
-def run_meta(scenario: Scenario, run_id: str, engine: str, clock: str, nodes: list[str], pids=None) -> RunMeta:
-    return RunMeta(
-        header=Header(run_id=run_id, sender="launcher", seq=0, step=0, t=0.0),
-        scenario=scenario.model_dump(mode="json"), seed=scenario.seed, engine=engine,
-        clock=clock, version=__version__, nodes=nodes, pids=pids or {},
-    )
 
 
 def simulate(

@@ -1,0 +1,191 @@
+"""`coopcruise node coordinator`: the run protocol, a node of its own.
+
+The coordinator is the one node that knows the scenario before the run. The local
+launcher runs it in its own process (with its children watched while it waits); in
+containers it is a service like the others. It
+
+1. waits until every node of the run hears every other one (the hello mesh),
+2. sends `run/meta` with the scenario in full, and repeats it, with the start in its
+   hellos, until every node acknowledges it (a node acknowledges once it has subscribed to
+   what that scenario needs: every other node runs the scenario it receives here, so none
+   needs a scenario file and none can run a different one),
+3. waits for `run/end` (the plant's last word), says its bye, and
+4. as a node of its own, waits for the recorder's bye (the log is complete) and says its
+   last word, a bye saying `closed` (or `failed: ...`), which ends the router and the
+   nodes that linger for it in containers.
+
+The plant starts its clock only once every node has acknowledged the start.
+"""
+
+from __future__ import annotations
+
+import os
+import uuid
+from dataclasses import dataclass, field
+
+import zenoh
+
+from . import topics
+from .clock import RunClock, stopwatch, unix_now
+from .messages import Bye, Header, Hello, RunEnd, RunMeta, Tick
+from .runtime import CLOSED, NodeRuntime, NodeTimeout
+from .zenoh_bus import ZenohBus, ZenohEndpoints, zenoh_config
+from ..scenarios.schema import Scenario
+
+NAME = topics.COORDINATOR
+START_ACK_S = 3.0  # every node acknowledges the start within this, or the start failed
+START_MARGIN_S = 0.5  # realtime: the run's clock starts this long after run/meta
+MESH_S = 15.0  # every node hears every other within this (containers start in any order)
+
+
+class RunFailed(RuntimeError):
+    """The run could not start or complete; the message is one line."""
+
+
+class StartFailed(RunFailed):
+    """The nodes did not all come up and acknowledge the start (a launcher may retry)."""
+
+
+@dataclass
+class RunOutcome:
+    end: RunEnd
+    startup_s: float  # until run/meta (every node up, the mesh verified)
+    run_s: float  # run/meta until run/end
+    pids: dict[str, int] = field(default_factory=dict)
+
+
+def new_run_id() -> str:
+    return uuid.uuid4().hex[:12]
+
+
+def node_names(n: int) -> list[str]:
+    """Every node of an n-vehicle run, in start order (the coordinator first: it listens
+    before any other starts)."""
+    return [NAME, "recorder", "plant", *[f"agent/{i}" for i in range(n)]]
+
+
+def run_meta(scenario: Scenario, run_id: str, engine: str, clock: str, nodes: list[str], pids=None,
+             t0_unix: float = 0.0) -> RunMeta:
+    from .. import __version__
+
+    return RunMeta(
+        header=Header(run_id=run_id, sender=NAME, seq=0, step=0, t=0.0),
+        scenario=scenario.model_dump(mode="json"), seed=scenario.seed, engine=engine, clock=clock,
+        version=__version__, nodes=list(nodes), pids=dict(pids or {}), t0_unix=t0_unix,
+    )
+
+
+def coordinate(scenario: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc: RunClock, names: list[str],
+               timeout: float, watch=None, progress=None, interrupted=lambda: False) -> RunOutcome:
+    """Run the protocol over `rt` (subscribed to run/end, the nodes' hellos and, to show
+    progress, the ticks). `watch(error_class)` is called while waiting (the launcher
+    checks its children there); `interrupted()` true raises KeyboardInterrupt."""
+    t_start = stopwatch()
+    watch = watch or (lambda error: None)
+    _mesh(rt, rc, names, timeout, watch, interrupted)
+    pids = {n: p for n, p in {**rt.peers_pids, NAME: os.getpid()}.items() if n in names}
+    t0 = unix_now() + START_MARGIN_S if clock == "realtime" else 0.0
+    meta = run_meta(scenario, run_id, "emulate", clock, names, pids, t0)
+    rt.bus.publish(topics.meta(run_id), meta)
+    rt.announce_start(t0, rc.now())
+    started = stopwatch()
+    others = set(names) - {NAME}
+    last = started
+    end: RunEnd | None = None
+    n = scenario.n_steps
+    while end is None:
+        all_started = others <= rt.started_nodes()
+        if not all_started and stopwatch() - last > 0.1:  # run/meta and the start, again
+            rt.bus.publish(topics.meta(run_id), meta)
+            rt.announce_start(t0, rc.now())
+            last = stopwatch()
+        if not all_started and stopwatch() - started > START_ACK_S:
+            raise StartFailed(f"no start acknowledged by {sorted(others - rt.started_nodes())}")
+        if interrupted():
+            raise KeyboardInterrupt
+        watch(RunFailed if all_started else StartFailed)
+        inc = rt.get(timeout=0.2)
+        if inc is None:
+            if all_started and stopwatch() - started > timeout + scenario.duration_s * (2 if clock == "realtime" else 50):
+                raise RunFailed(f"no run/end after {stopwatch() - started:.0f} s")
+            continue
+        if isinstance(inc.msg, Hello):
+            rt.note_hello(inc.msg)
+        elif isinstance(inc.msg, Tick) and progress:
+            progress(inc.msg.header.step + 1, n)
+        elif isinstance(inc.msg, RunEnd):
+            end = inc.msg
+    ended = stopwatch()
+    rt.bye(rc.now() if clock == "realtime" else end.header.t)
+    return RunOutcome(end=end, startup_s=started - t_start, run_s=ended - started, pids=pids)
+
+
+def _mesh(rt: NodeRuntime, rc: RunClock, names: list[str], timeout: float, watch, interrupted) -> None:
+    """Until every node says it hears every other one."""
+    t0 = stopwatch()
+    while True:
+        try:
+            rt.handshake(set(names), rc.now, timeout=1.0, until=lambda: rt.mesh_complete(set(names)))
+            return
+        except NodeTimeout:
+            if interrupted():
+                raise KeyboardInterrupt
+            watch(StartFailed)
+            if stopwatch() - t0 > min(timeout, MESH_S):
+                heard = set(rt._heard) | {NAME}
+                raise StartFailed(f"the nodes did not all hear each other (missing: {sorted(set(names) - heard)})")
+
+
+def keys(run_id: str, progress: bool) -> list[str]:
+    """What the coordinator listens to."""
+    return [topics.end(run_id), topics.nodes(run_id)] + ([topics.tick(run_id)] if progress else [])
+
+
+def main(scenario: Scenario, run_id: str, clock: str, endpoints: ZenohEndpoints, timeout: float = 60.0,
+         log=print) -> int:
+    """The coordinator as a node: 0 when the run completed and the recorder has the log,
+    1 otherwise (with one line saying why)."""
+    names = node_names(scenario.n_vehicles)
+    with zenoh.open(zenoh_config(endpoints)) as session:
+        rc = RunClock()
+        bus = ZenohBus(session, rc.now)
+        for key in keys(run_id, False):
+            bus.subscribe(key)
+        rt = NodeRuntime(bus, run_id, NAME, None, os.getpid())
+        log(f"coordinator: run {run_id}, {scenario.name}, {scenario.n_vehicles} vehicles, {clock}; "
+            f"waiting for {', '.join(n for n in names if n != NAME)}")
+        try:
+            out = coordinate(scenario, run_id, clock, rt, rc, names, timeout)
+        except RunFailed as exn:
+            log(f"coordinator: {exn}")
+            rt.bye(rc.now(), reason=f"failed: {exn}")  # the waiting nodes give up
+            return 1
+        log(f"coordinator: run/end: {out.end.reason} after {out.end.steps} steps "
+            f"({out.run_s:.1f} s); waiting for the recorder")
+        t = stopwatch()
+        recorded = False
+        while stopwatch() - t < timeout and not recorded:
+            inc = rt.get(timeout=0.2)
+            recorded = inc is not None and isinstance(inc.msg, Bye) and inc.msg.header.sender == "recorder"
+        rt.bye(rc.now(), reason=CLOSED if recorded else "failed: the recorder did not finish the log")
+        bus.close()
+    if not recorded:
+        log("coordinator: the recorder did not say it has the whole log")
+        return 1
+    log(f"coordinator: log complete; {out.end.reason}")
+    return 0 if out.end.reason == "completed" else 1
+
+
+def abort(run_id: str, endpoints: ZenohEndpoints, reason: str, repeat_s: float = 4.0) -> None:
+    """Tell the nodes waiting for this run that it will not start (a coordinator whose
+    scenario is bad): its bye, `reason` starting with "failed", repeated for `repeat_s`
+    so that nodes still connecting hear it too."""
+    from .clock import sleep
+
+    with zenoh.open(zenoh_config(endpoints)) as session:
+        rc = RunClock()
+        rt = NodeRuntime(ZenohBus(session, rc.now), run_id, NAME, None, os.getpid())
+        t = stopwatch()
+        while stopwatch() - t < repeat_s:
+            rt.bye(rc.now(), reason=reason)
+            sleep(0.1)

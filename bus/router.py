@@ -1,0 +1,65 @@
+"""`coopcruise router`: a Zenoh router for nodes in client mode (containers, several
+hosts). eclipse-zenoh opens a session in router mode from Python: no separate binary.
+
+With a run id it ends with that run, on the coordinator's last word (its bye saying
+`closed` or `failed: ...`), so that `docker-compose up` returns by itself. Without
+one it serves until SIGTERM or Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+
+import zenoh
+
+from . import topics
+from .clock import sleep, stopwatch
+from .runtime import ABORT_LINGER_S, LINGER_AFTER_S, _closing
+from .zenoh_bus import ZenohBus
+
+
+class _Stop(Exception):
+    pass
+
+
+def main(listen: list[str], run_id: str | None = None, log=print) -> int:
+    def on_term(signum, frame):
+        raise _Stop()
+
+    signal.signal(signal.SIGTERM, on_term)
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"router"')
+    conf.insert_json5("listen/endpoints", json.dumps(listen))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    try:
+        with zenoh.open(conf) as session:
+            log(f"router: listening on {', '.join(listen)}" + (f", until run {run_id} ends" if run_id else ""))
+            if not run_id:
+                while True:
+                    signal.pause()
+            bus = ZenohBus(session, stopwatch)
+            bus.subscribe(topics.nodes(run_id))
+            reason = _until_the_run_ends(bus)
+            log(f"router: run {run_id}: {reason}")
+            # the coordinator exits first (`up --exit-code-from coordinator` takes its status)
+            sleep(ABORT_LINGER_S if reason.startswith("failed") else LINGER_AFTER_S)
+    except (_Stop, KeyboardInterrupt):
+        pass
+    return 0
+
+
+def _until_the_run_ends(bus: ZenohBus) -> str:
+    import queue
+
+    while True:
+        try:
+            raw = bus.inbox.get(timeout=0.5)
+        except queue.Empty:
+            continue
+        try:
+            msg = bus.decode(raw.topic, raw.payload)
+        except (KeyError, ValueError):
+            continue
+        if _closing(msg):
+            return msg.reason
