@@ -235,9 +235,14 @@ class NodeRuntime:
         return set(self._started)
 
     def _abort(self, bye: Bye) -> None:
-        if os.environ.get("COOPCRUISE_LINGER") == "1":
-            sleep(ABORT_LINGER_S)  # the coordinator, still repeating its failure, exits first
         raise RunAborted(f"{self.name}: the coordinator gave up: {bye.reason}")
+
+    @staticmethod
+    def linger_aborted() -> None:
+        """After a RunAborted, with COOPCRUISE_LINGER=1: let the coordinator, still
+        repeating its failure, exit first."""
+        if os.environ.get("COOPCRUISE_LINGER") == "1":
+            sleep(ABORT_LINGER_S)
 
     def linger(self, timeout: float) -> None:
         """Wait for the coordinator's last word (its bye saying `closed` or `failed`), so

@@ -4,6 +4,8 @@ session into a real MCAP file and read back through the log reader."""
 from __future__ import annotations
 
 from functools import lru_cache
+
+import numpy as np
 from pathlib import Path
 import tempfile
 
@@ -28,3 +30,13 @@ def run_log(preset: str, *overrides: str) -> Path:
 @lru_cache(maxsize=None)
 def run_metrics(preset: str, *overrides: str) -> dict:
     return compute_metrics(load_run(run_log(preset, *overrides)))
+
+
+def same_run(sim_path, emu_path) -> None:
+    """Two logs of one scenario and seed hold the same trajectories (to 1e-9), inputs,
+    statuses and deadline misses."""
+    a, b = load_run(sim_path), load_run(emu_path)
+    assert a.x.shape == b.x.shape
+    assert np.nanmax(np.abs(a.x - b.x)) <= 1e-9
+    assert np.array_equal(np.nan_to_num(a.u), np.nan_to_num(b.u)) and (a.status == b.status).all()
+    assert a.late == b.late

@@ -18,7 +18,7 @@ from coopcruise.tools.emulate import emulate
 from coopcruise.tools.metrics import compute_metrics
 from coopcruise.tools.runlog import load_run
 
-from runs import run_log
+from runs import run_log, same_run as _same_run
 
 pytestmark = pytest.mark.slow
 
@@ -27,14 +27,6 @@ NET = ["network.v2v.delay_ms=130", "network.v2v.jitter_ms=60", "network.v2v.loss
        "network.sensor.delay_ms=40", "network.sensor.jitter_ms=30", "network.sensor.loss=0.2",
        "network.actuation.delay_ms=50", "network.actuation.jitter_ms=20", "network.actuation.distribution=pareto",
        "seed=5"]
-
-
-def _same_run(sim_path, emu_path):
-    a, b = load_run(sim_path), load_run(emu_path)
-    assert a.x.shape == b.x.shape
-    assert np.nanmax(np.abs(a.x - b.x)) <= 1e-9
-    assert np.array_equal(np.nan_to_num(a.u), np.nan_to_num(b.u)) and (a.status == b.status).all()
-    assert a.late == b.late
 
 
 @pytest.mark.parametrize("overrides", [[], NET], ids=["ideal-network", "delay-jitter-loss"])

@@ -125,7 +125,7 @@ def cmd_emulate(args) -> int:
 def cmd_node(args) -> int:
     """One node of an emulation. With COOPCRUISE_PROFILE=DIR set, the node writes its
     cProfile statistics to DIR/<role>[-<vehicle>].prof when it ends."""
-    from ..bus.runtime import NodeTimeout
+    from ..bus.runtime import NodeRuntime, NodeTimeout, RunAborted
 
     profile_dir = os.environ.get("COOPCRUISE_PROFILE")
     if not profile_dir:
@@ -134,7 +134,9 @@ def cmd_node(args) -> int:
         try:
             return _run_node(args)
         except NodeTimeout as exn:  # a peer never came, or the coordinator gave up
-            print(f"coopcruise: {exn}", file=sys.stderr)
+            print(f"coopcruise: {exn}", file=sys.stderr, flush=True)
+            if isinstance(exn, RunAborted):
+                NodeRuntime.linger_aborted()
             return 1
         except zenoh.ZError as exn:  # the router never came
             print(f"coopcruise: node {args.role}: {str(exn).splitlines()[0]}", file=sys.stderr)

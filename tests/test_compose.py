@@ -1,0 +1,145 @@
+"""The bench in containers: docker-compose.yml run by docker-compose, every node a
+container of the one node image (built here from the host's wheels, on a local base
+image where none can be pulled), the nodes Zenoh clients of the router container."""
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+
+from coopcruise.bus.messages import Command, Plan, PlantState, RunMeta
+from coopcruise.bus.recorder import read_log
+from coopcruise.tools.metrics import compute_metrics
+from coopcruise.tools.runlog import load_run
+
+from runs import run_log, same_run
+
+pytestmark = pytest.mark.slow
+ROOT = Path(__file__).resolve().parents[1]
+NET = ["duration_s=8", "network.v2v.delay_ms=130", "network.v2v.jitter_ms=60", "network.v2v.loss=0.1", "seed=5"]
+
+
+def _no_engine() -> str | None:
+    for tool in ("docker", "docker-compose"):
+        if shutil.which(tool) is None:
+            return f"no {tool} on this machine"
+    if subprocess.run(["docker", "info"], capture_output=True, timeout=60).returncode != 0:
+        return "the Docker engine does not answer"
+    return None
+
+
+@pytest.fixture(scope="module")
+def image():
+    why = _no_engine()
+    if why:
+        pytest.skip(f"compose tests skipped: {why}")
+    r = subprocess.run([str(ROOT / "docker" / "prepare.sh"), sys.executable], capture_output=True, text=True,
+                       timeout=1200)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return r.stdout.strip()
+
+
+class Stack:
+    """docker-compose.yml in a project of its own under tmp_path (its scenarios/ and
+    runs/compose/ beside it), named uniquely."""
+
+    def __init__(self, tmp_path: Path, **env):
+        self.dir = tmp_path
+        self.project = "cc" + uuid.uuid4().hex[:10]
+        shutil.copy(ROOT / "docker-compose.yml", tmp_path / "docker-compose.yml")
+        (tmp_path / "scenarios").mkdir()
+        (tmp_path / "runs" / "compose").mkdir(parents=True)
+        self.env = {**os.environ, "COOPCRUISE_RUN_ID": self.project, **env}
+
+    def cmd(self, *args) -> list[str]:
+        return ["docker-compose", "-p", self.project, *args]
+
+    def up(self, timeout: float = 300) -> subprocess.CompletedProcess:
+        return subprocess.run(self.cmd("up", "--no-color", "--exit-code-from", "coordinator"), cwd=self.dir,
+                              env=self.env, capture_output=True, text=True, timeout=timeout)
+
+    def logs(self) -> list[Path]:
+        return sorted((self.dir / "runs" / "compose").glob("*.mcap"))
+
+    def down(self) -> None:
+        subprocess.run(self.cmd("down", "--remove-orphans"), cwd=self.dir, env=self.env, capture_output=True, timeout=120)
+        label = f"label=com.docker.compose.project={self.project}"
+        left = subprocess.run(["docker", "ps", "-aq", "--filter", label], capture_output=True, text=True).stdout.split()
+        nets = subprocess.run(["docker", "network", "ls", "-q", "--filter", label], capture_output=True, text=True).stdout.split()
+        assert left == [] and nets == [], (left, nets)
+
+
+@pytest.fixture
+def stack(tmp_path, image):
+    made = []
+
+    def make(**env):
+        s = Stack(tmp_path, **env)
+        made.append(s)
+        return s
+
+    yield make
+    for s in made:
+        s.down()  # and nothing is left behind
+
+
+def test_the_bench_runs_in_containers_and_logs_the_run(stack):
+    s = stack(COOPCRUISE_SET="duration_s=20")
+    r = s.up()
+    assert r.returncode == 0, r.stdout[-3000:]
+    [log] = s.logs()
+    assert log.name.endswith(f"-{s.project}.mcap")
+    msgs = list(read_log(log))
+    meta = next(m.msg for m in msgs if isinstance(m.msg, RunMeta))
+    assert meta.scenario["name"] == "paper-emu-nonsymmetric" and meta.scenario["duration_s"] == 20
+    assert meta.clock == "realtime" and meta.engine == "emulate"
+    for i in range(4):
+        assert sorted(m.msg.header.step for m in msgs if isinstance(m.msg, PlantState) and m.msg.vehicle == i) == list(range(201))
+        assert sum(isinstance(m.msg, Command) and m.msg.vehicle == i for m in msgs) == 200
+        assert sum(isinstance(m.msg, Plan) and m.msg.vehicle == i for m in msgs) == 200
+    assert compute_metrics(load_run(log))["synchronized"]
+
+
+def test_lockstep_in_containers_equals_simulate(stack):
+    """Separate hosts on a real network, v2v delay, jitter and loss from the network
+    model: the same trajectories as the in-process engine, bit for bit."""
+    s = stack(COOPCRUISE_CLOCK="lockstep", COOPCRUISE_SET=" ".join(NET))
+    r = s.up()
+    assert r.returncode == 0, r.stdout[-3000:]
+    [log] = s.logs()
+    same_run(run_log("paper-emu-nonsymmetric", *NET), log)
+
+
+def test_a_bad_scenario_fails_at_once_and_nothing_hangs(stack):
+    s = stack(COOPCRUISE_SET="vehicles.9.a1=1")
+    t0 = time.monotonic()
+    r = s.up(timeout=120)
+    assert r.returncode == 2
+    assert "coordinator_1  | coopcruise: --set: vehicles.9" in r.stdout
+    assert time.monotonic() - t0 < 60
+    assert s.logs() == []  # no log of a run that never started
+
+
+def test_ctrl_c_on_up_stops_every_service_and_the_log_stays_readable(stack):
+    s = stack(COOPCRUISE_SET="duration_s=120")
+    p = subprocess.Popen(s.cmd("up", "--no-color"), cwd=s.dir, env=s.env, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL)
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 120:  # until states are being recorded
+        logs = s.logs()
+        if logs and logs[0].stat().st_size > 100_000:
+            break
+        time.sleep(0.5)
+    p.send_signal(signal.SIGINT)
+    p.wait(timeout=60)
+    running = subprocess.run(["docker", "ps", "-q", "--filter", f"label=com.docker.compose.project={s.project}"],
+                             capture_output=True, text=True).stdout.split()
+    assert running == []
+    states = [m for m in read_log(s.logs()[0]) if isinstance(m.msg, PlantState)]
+    assert len(states) > 20
