@@ -25,10 +25,23 @@ ROOT = Path(__file__).resolve().parents[1]
 NET = ["duration_s=8", "network.v2v.delay_ms=130", "network.v2v.jitter_ms=60", "network.v2v.loss=0.1", "seed=5"]
 
 
+def _compose_command() -> list[str] | None:
+    """docker-compose (1.29 here), or the `docker compose` plugin where that is what there is."""
+    if shutil.which("docker-compose"):
+        return ["docker-compose"]
+    if shutil.which("docker") and subprocess.run(["docker", "compose", "version"], capture_output=True).returncode == 0:
+        return ["docker", "compose"]
+    return None
+
+
+COMPOSE = _compose_command()
+
+
 def _no_engine() -> str | None:
-    for tool in ("docker", "docker-compose"):
-        if shutil.which(tool) is None:
-            return f"no {tool} on this machine"
+    if shutil.which("docker") is None:
+        return "no docker on this machine"
+    if COMPOSE is None:
+        return "neither docker-compose nor the docker compose plugin"
     if subprocess.run(["docker", "info"], capture_output=True, timeout=60).returncode != 0:
         return "the Docker engine does not answer"
     return None
@@ -58,7 +71,7 @@ class Stack:
         self.env = {**os.environ, "COOPCRUISE_RUN_ID": self.project, **env}
 
     def cmd(self, *args) -> list[str]:
-        return ["docker-compose", "-p", self.project, *args]
+        return [*COMPOSE, "-p", self.project, *args]
 
     def up(self, timeout: float = 300) -> subprocess.CompletedProcess:
         return subprocess.run(self.cmd("up", "--no-color", "--exit-code-from", "coordinator"), cwd=self.dir,
@@ -121,7 +134,7 @@ def test_a_bad_scenario_fails_at_once_and_nothing_hangs(stack):
     t0 = time.monotonic()
     r = s.up(timeout=120)
     assert r.returncode == 2
-    assert "coordinator_1  | coopcruise: --set: vehicles.9" in r.stdout
+    assert "| coopcruise: --set: vehicles.9" in r.stdout  # the coordinator's one line
     assert time.monotonic() - t0 < 60
     assert s.logs() == []  # no log of a run that never started
 
