@@ -127,47 +127,29 @@ class AgentNode:
             self.plans[j] = [h for h in self.plans[j] if h.msg.header.step >= best.msg.header.step]
         return best
 
-    def _state_estimate(self, j: int, k: int) -> tuple[np.ndarray, MsgRef | None]:
-        """Latest state of vehicle j, propagated with its last applied input if older."""
-        h = self.states.get(j)
-        if h is None:
-            return np.asarray(self.sc.vehicles[j].x0, dtype=float), None
-        p = self.platoon.predictors[j]
-        x = np.asarray(h.msg.x, dtype=float)
-        for _ in range(max(0, k - h.msg.header.step)):
-            x = p.Ad @ x + p.Bd * h.msg.u_applied
-        return x, MsgRef(topic=h.topic, sender=h.msg.header.sender, seq=h.msg.header.seq)
-
     def _step(self, topic: str, st: PlantState, T: float, send_time=None) -> list[tuple[str, object]]:
+        """Gather the step's inputs (which plans are visible at T, the latest states), then
+        the pure decision over them (`decision_inputs`, `controller.decide`), which replay
+        runs too."""
         k = st.header.step
         self.last_step = k
         used = [MsgRef(topic=topic, sender=st.header.sender, seq=st.header.seq)]
-        views: dict[int, PlanView] = {}
+        plans: dict[int, Plan | None] = {}
         for j in self.reads:
             h = self._visible_plan(j, k, T)
-            if h is None:
-                views[j] = initial_plan_view(self.platoon, j, self.sc.vehicles[j].x0)
-            else:
-                p = h.msg
-                views[j] = plan_view(j, p.header.seq, p.header.step, k, p.plan_x, p.plan_u, p.beta)
-                used.append(MsgRef(topic=h.topic, sender=p.header.sender, seq=p.header.seq))
-        mem = self.memory
-        if mem.plan_x is None:
-            views[self.i] = initial_plan_view(self.platoon, self.i, self.sc.vehicles[self.i].x0)
-        else:
-            views[self.i] = plan_view(self.i, -1, mem.plan_step, k, mem.plan_x, mem.plan_u, mem.beta)
-        states: dict[int, np.ndarray] = {}
+            plans[j] = None if h is None else h.msg
+            if h is not None:
+                used.append(MsgRef(topic=h.topic, sender=h.msg.header.sender, seq=h.msg.header.seq))
+        states: dict[int, PlantState | None] = {}
         if self.central:
             for j in self.reads:
-                states[j], ref = self._state_estimate(j, k)
-                if ref is not None:
-                    used.append(ref)
-        Np = self.sc.controller.Np
+                h = self.states.get(j)
+                states[j] = None if h is None else h.msg
+                if h is not None:
+                    used.append(MsgRef(topic=h.topic, sender=h.msg.header.sender, seq=h.msg.header.seq))
+        mem = self.memory
         x = np.asarray(st.x, dtype=float)
-        inputs = StepInputs(
-            step=k, x=x, plans=views, Xref=horizon_reference(self.sc, k, Np),
-            xref_now=reference(self.sc, k * self.sc.dt), states=states,
-        )
+        inputs = decision_inputs(self.sc, self.platoon, self.i, k, x, plans, states, mem)
         t0 = self.stopwatch() if self.stopwatch else 0.0
         d = self.controller.decide(inputs, mem)
         if self.stopwatch:
@@ -176,11 +158,59 @@ class AgentNode:
         header = Header(run_id=self.run_id, sender=self.name, seq=self.seq, step=k, t=send_time() if send_time else T)
         self.seq += 1
         cmd = Command(header=header, vehicle=self.i, u=d.u)
+        m = d.memory
         plan = Plan(
             header=header, vehicle=self.i, x_measured=(float(x[0]), float(x[1])),
             plan_u=[float(v) for v in d.plan_u], plan_x=[(float(a), float(b)) for a, b in d.plan_x],
             beta=d.beta, psi=d.psi, status=d.status, certificate=d.certificate,
             kkt_residual=d.kkt_residual, detail=d.detail, solve_ms=d.solve_ms, used=used,
-            controller=self.controller.kind,
+            controller=self.controller.kind, cost_scale=m.cost_scale,
+            betas=None if m.betas is None else [float(b) for b in m.betas],
         )
         return [(topics.command(self.run_id, self.i), cmd), (topics.plan(self.run_id, self.i), plan)]
+
+
+def state_estimate(platoon: Platoon, sc: Scenario, j: int, k: int, msg: PlantState | None) -> np.ndarray:
+    """Vehicle j's state at step k from its latest measurement (propagated with its last
+    applied input when older), or its initial state before any."""
+    if msg is None:
+        return np.asarray(sc.vehicles[j].x0, dtype=float)
+    p = platoon.predictors[j]
+    x = np.asarray(msg.x, dtype=float)
+    for _ in range(max(0, k - msg.header.step)):
+        x = p.Ad @ x + p.Bd * msg.u_applied
+    return x
+
+
+def decision_inputs(
+    sc: Scenario, platoon: Platoon, i: int, k: int, x: np.ndarray, plans: dict[int, Plan | None],
+    states: dict[int, PlantState | None], memory: Memory,
+) -> StepInputs:
+    """What agent i decides step k from: its measured state x, the latest plan of each
+    vehicle it reads (None before its first: x0 held), its own previous plan (from
+    `memory`), the other vehicles' latest states (centralized kinds). Pure: the agent
+    node and `coopcruise replay` both call it."""
+    views: dict[int, PlanView] = {}
+    for j, p in plans.items():
+        views[j] = initial_plan_view(platoon, j, sc.vehicles[j].x0) if p is None else plan_view(
+            j, p.header.seq, p.header.step, k, p.plan_x, p.plan_u, p.beta)
+    if memory.plan_x is None:
+        views[i] = initial_plan_view(platoon, i, sc.vehicles[i].x0)
+    else:
+        views[i] = plan_view(i, -1, memory.plan_step, k, memory.plan_x, memory.plan_u, memory.beta)
+    est = {j: state_estimate(platoon, sc, j, k, m) for j, m in states.items()}
+    Np = sc.controller.Np
+    return StepInputs(step=k, x=x, plans=views, Xref=horizon_reference(sc, k, Np),
+                      xref_now=reference(sc, k * sc.dt), states=est)
+
+
+def memory_from_plan(plan: Plan | None) -> Memory:
+    """An agent's memory after the step that sent `plan` (Memory() before any): what a
+    replay starts a step from."""
+    if plan is None:
+        return Memory()
+    return Memory(
+        beta=plan.beta, betas=None if plan.betas is None else tuple(plan.betas),
+        plan_u=np.asarray(plan.plan_u, dtype=float), plan_x=np.asarray(plan.plan_x, dtype=float),
+        plan_step=plan.header.step, cost_scale=plan.cost_scale,
+    )

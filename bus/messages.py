@@ -95,6 +95,9 @@ class Plan(_Msg):
     solve_ms: float
     used: list[MsgRef]
     controller: str
+    cost_scale: float | None = Field(None, description="the run's cost scale (the feasibility tolerance's unit), "
+                                     "fixed at the agent's first step; null for controllers without a bargain")
+    betas: list[float] | None = Field(None, description="centralized-bargaining: every vehicle's beta after this step")
 
 
 class Tick(_Msg):

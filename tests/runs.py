@@ -3,6 +3,8 @@ session into a real MCAP file and read back through the log reader."""
 
 from __future__ import annotations
 
+import atexit
+import shutil
 from functools import lru_cache
 
 import numpy as np
@@ -16,6 +18,7 @@ from coopcruise.tools.runlog import load_run
 from coopcruise.tools.simulate import simulate
 
 _DIR = Path(tempfile.mkdtemp(prefix="coopcruise-test-runs-"))
+atexit.register(shutil.rmtree, _DIR, ignore_errors=True)  # the session's runs leave nothing behind
 
 
 @lru_cache(maxsize=None)

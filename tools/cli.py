@@ -228,6 +228,33 @@ def cmd_compose(args) -> int:
     return 0
 
 
+def cmd_replay(args) -> int:
+    from .replay import check, format_report, plot_counterfactual
+    from .runlog import read_run
+
+    if not args.check:
+        raise UsageError("replay: say what to do: --check (re-execute every decision against its recorded inputs)")
+    msgs, meta, sc = read_run(args.log)
+    if args.vehicle is not None and not 0 <= args.vehicle < sc.n_vehicles:
+        raise UsageError(f"replay: --vehicle {args.vehicle}: the run has vehicles 0..{sc.n_vehicles - 1}")
+    rep = check(sc, meta.header.run_id, msgs, vehicle=args.vehicle, from_step=args.from_step, controller=args.controller)
+    counterfactual = rep.controller != rep.recorded_controller
+    out = {**rep.summary()}
+    if counterfactual:
+        folder = Path(args.out or Path(args.log).with_suffix(""))
+        folder.mkdir(parents=True, exist_ok=True)
+        png = folder / f"replay-{rep.controller}.png"
+        plot_counterfactual(rep, sc.dt, png)
+        out["plot"] = str(png)
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        print(format_report(rep))
+        if counterfactual:
+            print(f"  plot: {out['plot']}")
+    return 0 if counterfactual or rep.reproduced else 1
+
+
 def cmd_metrics(args) -> int:
     from .metrics import compute_metrics, format_metrics
     from .runlog import load_run
@@ -332,6 +359,17 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("compose", help="print a docker-compose file for a scenario (one agent service per vehicle)")
     _add_scenario_args(p)
     p.set_defaults(fn=cmd_compose)
+
+    p = sub.add_parser("replay", help="re-execute a recorded run's decisions against their recorded inputs")
+    p.add_argument("log")
+    p.add_argument("--check", action="store_true", help="re-execute each decision and compare it with the recorded one")
+    p.add_argument("--vehicle", type=int, help="only this vehicle's decisions")
+    p.add_argument("--from-step", type=int, default=0, help="from this step on (a decision needs only its own inputs)")
+    p.add_argument("--controller", choices=["bargaining", "centralized-bargaining", "centralized", "decentralized",
+                                            "linear-consensus"], help="another controller on the same inputs (a counterfactual)")
+    p.add_argument("--out", help="counterfactual: folder for the comparison plot (default: beside the log)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(fn=cmd_replay)
 
     p = sub.add_parser("metrics", help="figures of merit of a recorded run")
     p.add_argument("log")

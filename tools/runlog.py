@@ -49,7 +49,9 @@ class RunData:
         return f"{self.scenario.name} / {self.kind}"
 
 
-def load_run(path: str | Path) -> RunData:
+def read_run(path: str | Path) -> tuple[list, RunMeta, Scenario]:
+    """A log's messages in order, its run/meta and the scenario it ran; LogError (one line)
+    for anything that is not a readable coopcruise run log."""
     path = str(path)
     try:
         msgs = list(read_log(path))
@@ -61,7 +63,12 @@ def load_run(path: str | Path) -> RunData:
     if not metas:
         raise LogError(f"{path}: run/meta: missing (not a coopcruise run log)")
     meta = metas[0]
-    scenario = validate(meta.scenario, f"{path}:run/meta.scenario")
+    return msgs, meta, validate(meta.scenario, f"{path}:run/meta.scenario")
+
+
+def load_run(path: str | Path) -> RunData:
+    path = str(path)
+    msgs, meta, scenario = read_run(path)
     n, steps = scenario.n_vehicles, scenario.n_steps
     x = np.full((steps + 1, n, 2), np.nan)
     speed = np.full((steps + 1, n), np.nan)

@@ -1,0 +1,205 @@
+"""`coopcruise replay RUN.mcap --check`: every recorded decision re-executed offline.
+
+A decision depends only on what its plan message names (`used`: the measured state, the
+partners' plans, the other vehicles' states for the centralized kinds) and on the agent's
+memory after its previous step, which its previous plan message carries (beta, every
+beta for centralized-bargaining, the cost scale, the plan itself). `check` rebuilds the
+step's inputs from those messages with the agent node's own pure `decision_inputs` and
+runs the controller's `decide` again, so a run of any engine (simulate, lockstep or
+real-time emulation, containers) replays with no difference: a real-time run is not
+deterministic, but each decision given its recorded inputs is.
+
+With another controller (`counterfactual`) the same recorded inputs go to that
+controller, whose own memory carries from step to step: an open-loop "what would it
+have commanded".
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..agents.controllers import Memory, make_controller
+from ..agents.node import CENTRAL_KINDS, decision_inputs, memory_from_plan
+from ..agents.platoon import build_platoon
+from ..bus import topics
+from ..bus.messages import Plan, PlantState
+from ..plant.dynamics import VehicleModel
+from ..scenarios.schema import Scenario
+
+TOLERANCE = 1e-9
+
+
+@dataclass
+class VehicleReport:
+    vehicle: int
+    steps: int = 0
+    max_command_diff: float = 0.0
+    max_plan_diff: float = 0.0
+    max_beta_diff: float = 0.0
+    first_diff_step: int | None = None
+    recorded_u: list[float] = field(default_factory=list)
+    replayed_u: list[float] = field(default_factory=list)
+    step_index: list[int] = field(default_factory=list)
+
+
+@dataclass
+class ReplayReport:
+    controller: str
+    recorded_controller: str
+    vehicles: list[VehicleReport]
+
+    @property
+    def first_diff(self) -> dict | None:
+        firsts = [(v.first_diff_step, v.vehicle) for v in self.vehicles if v.first_diff_step is not None]
+        if not firsts:
+            return None
+        step, vehicle = min(firsts)
+        return {"step": step, "vehicle": vehicle}
+
+    @property
+    def reproduced(self) -> bool:
+        return self.first_diff is None
+
+    def summary(self) -> dict:
+        vs = self.vehicles
+        return {
+            "reproduced": self.reproduced,
+            "controller": self.controller,
+            "recorded_controller": self.recorded_controller,
+            "decisions": sum(v.steps for v in vs),
+            "max_command_diff": max((v.max_command_diff for v in vs), default=0.0),
+            "max_plan_diff": max((v.max_plan_diff for v in vs), default=0.0),
+            "max_beta_diff": max((v.max_beta_diff for v in vs), default=0.0),
+            "first_diff": self.first_diff,
+            "vehicles": [
+                {"vehicle": v.vehicle, "steps": v.steps, "max_command_diff": v.max_command_diff,
+                 "max_plan_diff": v.max_plan_diff, "max_beta_diff": v.max_beta_diff,
+                 "first_diff_step": v.first_diff_step}
+                for v in vs
+            ],
+        }
+
+
+def _beta_diff(a: float | None, b: float | None) -> float:
+    if a is None or b is None:
+        return 0.0 if a is None and b is None else np.inf
+    return abs(a - b) / max(1.0, abs(b))
+
+
+def check(scenario: Scenario, run_id: str, messages, vehicle: int | None = None, from_step: int = 0,
+          controller: str | None = None) -> ReplayReport:
+    """Replay the decisions of `messages` (a log's, in order): each vehicle's (or only
+    `vehicle`'s) from `from_step` on, with the recorded controller or `controller`."""
+    kind = controller or scenario.controller.kind
+    sc = scenario if kind == scenario.controller.kind else scenario.model_copy(
+        update={"controller": scenario.controller.model_copy(update={"kind": kind})})
+    platoon = build_platoon(sc)
+    by_ref: dict[tuple[str, int], object] = {}
+    own: dict[int, list[Plan]] = {i: [] for i in range(sc.n_vehicles)}
+    states_at: dict[tuple[int, int], PlantState] = {}
+    plans_of: dict[int, list[Plan]] = {i: [] for i in range(sc.n_vehicles)}
+    for lm in messages:
+        m = lm.msg
+        if isinstance(m, Plan):
+            by_ref[(lm.topic, m.header.seq)] = m
+            own[m.vehicle].append(m)
+            plans_of[m.vehicle].append(m)
+        elif isinstance(m, PlantState):
+            by_ref[(lm.topic, m.header.seq)] = m
+            states_at[(m.vehicle, m.header.step)] = m
+    counterfactual = kind != scenario.controller.kind
+    central = kind in CENTRAL_KINDS
+    report = ReplayReport(kind, scenario.controller.kind, [])
+    for i in range(sc.n_vehicles):
+        if vehicle is not None and i != vehicle:
+            continue
+        v = sc.vehicles[i]
+        ctrl = make_controller(kind, platoon, i, sc.controller, VehicleModel(v.a1, v.a2, v.b1))
+        reads = [j for j in (range(platoon.n) if central else platoon.reads(i)) if j != i]
+        rep = VehicleReport(i)
+        recorded = sorted(own[i], key=lambda p: p.header.seq)
+        mem = Memory()
+        for n, p in enumerate(recorded):
+            k = p.header.step
+            if k < from_step:
+                continue
+            used = {(r.topic, r.seq) for r in p.used}
+            plans = {}
+            for j in reads:
+                topic = topics.plan(run_id, j)
+                hit = [by_ref[u] for u in used if u[0] == topic and u in by_ref]
+                if hit:
+                    plans[j] = hit[0]
+                elif counterfactual:  # a vehicle the run did not read: its latest earlier plan
+                    older = [q for q in plans_of[j] if q.header.step < k]
+                    plans[j] = max(older, key=lambda q: q.header.step) if older else None
+                else:
+                    plans[j] = None
+            states = {}
+            if central:
+                for j in reads:
+                    topic = topics.state(run_id, j)
+                    hit = [by_ref[u] for u in used if u[0] == topic and u in by_ref]
+                    states[j] = hit[0] if hit else (states_at.get((j, k)) if counterfactual else None)
+            if not counterfactual:
+                mem = memory_from_plan(recorded[n - 1] if n > 0 else None)
+            x = np.asarray(p.x_measured, dtype=float)
+            d = ctrl.decide(decision_inputs(sc, platoon, i, k, x, plans, states, mem), mem)
+            if counterfactual:
+                mem = d.memory
+            du = abs(d.u - p.plan_u[0])
+            dplan = max(float(np.max(np.abs(np.asarray(d.plan_u) - np.asarray(p.plan_u)))),
+                        float(np.max(np.abs(np.asarray(d.plan_x) - np.asarray(p.plan_x)))))
+            db = _beta_diff(d.beta, p.beta) if not counterfactual else 0.0
+            rep.steps += 1
+            rep.max_command_diff = max(rep.max_command_diff, du)
+            rep.max_plan_diff = max(rep.max_plan_diff, dplan)
+            rep.max_beta_diff = max(rep.max_beta_diff, db)
+            if rep.first_diff_step is None and max(du, dplan, db) > TOLERANCE:
+                rep.first_diff_step = k
+            rep.step_index.append(k)
+            rep.recorded_u.append(p.plan_u[0])
+            rep.replayed_u.append(d.u)
+        report.vehicles.append(rep)
+    return report
+
+
+def format_report(r: ReplayReport) -> str:
+    s = r.summary()
+    head = (f"replay: {s['decisions']} decisions of {s['recorded_controller']}"
+            + (f", replayed by {s['controller']}" if s["controller"] != s["recorded_controller"] else ""))
+    lines = [head]
+    for v in s["vehicles"]:
+        first = "" if v["first_diff_step"] is None else f", first difference at step {v['first_diff_step']}"
+        lines.append(f"  vehicle {v['vehicle']}: {v['steps']} steps; max difference: command {v['max_command_diff']:.3g}, "
+                     f"plan {v['max_plan_diff']:.3g}, beta {v['max_beta_diff']:.3g}{first}")
+    if s["controller"] == s["recorded_controller"]:
+        f = s["first_diff"]
+        lines.append("every decision reproduced (to 1e-9)" if f is None else
+                     f"NOT reproduced: first at step {f['step']}, vehicle {f['vehicle']}")
+    return "\n".join(lines)
+
+
+def plot_counterfactual(r: ReplayReport, dt: float, path) -> None:
+    """Recorded against replayed commands, one panel per vehicle."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(r.vehicles)
+    fig, axes = plt.subplots(n, 1, figsize=(8, 1.8 * n + 0.8), sharex=True, squeeze=False)
+    for ax, v in zip(axes[:, 0], r.vehicles):
+        t = np.asarray(v.step_index) * dt
+        ax.plot(t, v.recorded_u, label=f"recorded ({r.recorded_controller})", lw=1.2)
+        ax.plot(t, v.replayed_u, "--", label=f"{r.controller}, same inputs", lw=1.2)
+        ax.set_ylabel(f"u{v.vehicle}")
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(loc="upper right", fontsize=8)
+    axes[-1, 0].set_xlabel("t (s)")
+    fig.suptitle("Counterfactual: the commands another controller gives the recorded inputs", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
