@@ -5,17 +5,17 @@ topic named in `bus.topics`. Who publishes / who reads:
 
 | model       | topic                    | from              | read by                          |
 | ----------- | ------------------------ | ----------------- | -------------------------------- |
-| RunMeta     | run/meta                 | launcher, first   | recorder, replay                 |
+| RunMeta     | run/meta                 | coordinator, first| every node (the scenario), replay |
 | PlantState  | plant/<i>/state          | plant, each tick  | agent i (all agents: centralized)|
 | Command     | vehicle/<i>/command      | agent i           | plant                            |
 | Plan        | vehicle/<i>/plan         | agent i           | agents that read i (v2v)         |
 | Tick        | plant/tick               | plant, each tick  | metrics (deadline misses)        |
 | NetEvent    | net/<node>/events        | each receiver     | metrics, replay (what the network did) |
-| RunEnd      | run/end                  | plant, last       | launcher, metrics                |
+| RunEnd      | run/end                  | plant, last       | coordinator, metrics             |
 | Hello       | node/<name>/hello        | every Zenoh node  | every Zenoh node (start handshake) |
 | ClockGo     | clock/go                 | plant (lockstep)  | agents: window k may run         |
 | ClockDone   | clock/done/<name>        | agent (lockstep)  | plant: the agent finished window k |
-| Bye         | node/<name>/bye          | every Zenoh node  | recorder, launcher: what it sent |
+| Bye         | node/<name>/bye          | every Zenoh node  | recorder, coordinator, router    |
 
 The lockstep barriers mostly ride on other messages as the Zenoh put's attachment (not
 logged, not part of the payload): `clock/go` for window k on every state of step k,
@@ -37,7 +37,7 @@ class _Msg(BaseModel):
 
 class Header(_Msg):
     run_id: str
-    sender: str = Field(description="node name: plant, agent/<i>, launcher, network")
+    sender: str = Field(description="node name: coordinator, plant, agent/<i>, recorder, network")
     seq: int = Field(description="per-sender, per-topic sequence number, from 0")
     step: int = Field(description="control step k the message belongs to")
     t: float = Field(description="send time, virtual or wall seconds since the run start")
@@ -132,8 +132,8 @@ class Hello(_Msg):
     header: Header
     heard: list[str] = Field(description="nodes this one has heard from so far")
     pid: int
-    started: bool = Field(False, description="this node has the launcher's start (its acknowledgement)")
-    start_t0: float | None = Field(None, description="launcher only: the run starts, header times count from this Unix time")
+    started: bool = Field(False, description="this node has the coordinator's start and is ready (its acknowledgement)")
+    start_t0: float | None = Field(None, description="coordinator only: the run starts, header times count from this Unix time")
 
 
 class ClockGo(_Msg):
@@ -150,7 +150,9 @@ class ClockDone(_Msg):
 
 
 class Bye(_Msg):
-    """A node's last word: everything it published, so the recorder knows when it has all."""
+    """A node's last word: everything it published, so the recorder knows when it has all.
+    The recorder's own (reason `log complete`) says the log is whole; the coordinator's
+    last (`closed`, or `failed: ...`) ends the router and the nodes that linger for it."""
 
     header: Header
     sent: dict[str, int]

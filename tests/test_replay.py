@@ -97,4 +97,4 @@ def test_an_emulated_run_replays_exactly(tmp_path, clock):
     assert emulate(sc, clock=clock, out=out, timeout=30).reason == "completed"
     r, rep = _replay(out)
     assert r.returncode == 0, r.stderr
-    assert rep["reproduced"] and rep["decisions"] > 200
+    assert rep["reproduced"] and rep["decisions"] > 150  # sensor loss: some steps have no decision
