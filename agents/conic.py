@@ -164,7 +164,14 @@ class BargainProgram:
         """The certified bargain, or a certified empty domain (see the module doc).
         `warm` (free moves, e.g. the previous plan's, shifted) is where the finish starts
         if it lies in the log's domain and the bounds; Clarabel runs only otherwise, or
-        when that finish does not certify."""
+        when that finish does not certify. A numerical error is FAILED, never raised."""
+        try:
+            with np.errstate(all="ignore"):
+                return self._solve(terms, betas, bounds, warm)
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exn:
+            return BargainResult(Outcome.FAILED, None, float("nan"), detail=f"numerical error: {exn!r}")
+
+    def _solve(self, terms, betas, bounds, warm) -> BargainResult:
         betas = np.asarray(betas, dtype=float)
         L = self.L
         nash = NashProduct(Costs(L, terms), self.weights, betas)

@@ -228,7 +228,8 @@ class NashProduct:
             return None, None, None
         coef = self.w / s
         g = coef @ g_k
-        H = self.costs.hessian(coef) + (g_k.T * (self.w / s**2)) @ g_k
+        v = g_k * (np.sqrt(self.w) / s)[:, None]  # (w / s^2) g g' without forming s^2
+        H = self.costs.hessian(coef) + v.T @ v
         size = None
         if sizes or full:
             # a term's size: its gradient's own, and the error of s_k = beta_k - kappa_k
@@ -297,12 +298,17 @@ def active_set(obj, A: np.ndarray, b: np.ndarray, x0: np.ndarray, active: list[i
         K[m:, :m] = AW
         tight = b[W] - AW @ x
         rhs = np.concatenate([-g, tight])
+        if not (np.all(np.isfinite(K)) and np.all(np.isfinite(rhs))):
+            return _finish(A, x, W, lam, it, False, initial)  # over- or underflow: no finish
         try:
             sol = np.linalg.solve(K, rhs)
             if not np.all(np.isfinite(sol)):
                 raise np.linalg.LinAlgError
         except np.linalg.LinAlgError:
-            sol = np.linalg.lstsq(K, rhs, rcond=None)[0]
+            try:
+                sol = np.linalg.lstsq(K, rhs, rcond=None)[0]
+            except np.linalg.LinAlgError:
+                return _finish(A, x, W, lam, it, False, initial)
         p, lam = sol[:m], sol[m:]
         pmax = float(np.max(np.abs(p))) if m else 0.0
         on_W = not nW or float(np.max(np.abs(tight) / (np.abs(AW) @ np.abs(x) + np.abs(b[W]) + _TINY))) <= 1e-15
@@ -373,6 +379,8 @@ def _newton_free(obj, x: np.ndarray, max_iter: int = 60) -> tuple[np.ndarray, in
     one is below 1e-28). None if it does not converge."""
     for it in range(1, max_iter + 1):
         g, H, _ = obj.derivatives(x)
+        if not (np.all(np.isfinite(H)) and np.all(np.isfinite(g))):
+            return None
         try:
             p = np.linalg.solve(H, -g)
         except np.linalg.LinAlgError:

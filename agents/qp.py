@@ -62,7 +62,15 @@ class QuadProgram:
     ) -> QPResult:
         """The certified optimum. `warm` (free moves inside the bounds, e.g. the previous
         plan's) is where the finish begins when the centre is outside the bounds; the
-        solver runs only when neither finish certifies."""
+        solver runs only when neither finish certifies. A numerical error is FAILED,
+        never raised."""
+        try:
+            with np.errstate(all="ignore"):
+                return self._solve(terms, bounds, weights, warm)
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exn:
+            return QPResult(Outcome.FAILED, None, float("nan"), detail=f"numerical error: {exn!r}")
+
+    def _solve(self, terms, bounds, weights, warm) -> QPResult:
         w = self._unit if weights is None else np.asarray(weights, dtype=float)
         L = self.L
         costs = Costs(L, terms)

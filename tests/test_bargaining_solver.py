@@ -290,3 +290,20 @@ def test_every_solve_of_a_whole_run_is_certified(preset, kind):
         assert counts["bargain"] > 1000 and tiny > 0, counts
     else:
         assert counts["qp"] >= 600, counts
+
+
+@pytest.mark.parametrize("scale", [1e-120, 1e-250, 1e-305])
+def test_costs_near_the_floating_point_floor_never_crash(scale):
+    """A long run drives costs towards the smallest doubles: the solve still answers (a
+    failure there is a fallback, never an exception), and is exact while the numbers it
+    needs stay representable."""
+    rng = np.random.default_rng(4)
+    terms, weights, betas, bounds = random_instance(rng, K=2)
+    r = np.sqrt(scale)
+    tiny = [LsqCost(t.R, t.d * r, t.c * scale, t.E, t.e, t.lam) for t in terms]
+    b2 = Bounds(bounds.G, bounds.h * r)
+    res = BargainProgram(tiny, weights, b2).solve(tiny, betas * scale, b2)
+    qp = QuadProgram(tiny, b2).solve(tiny, b2)
+    assert res.outcome in set(Outcome) and qp.outcome in set(Outcome)
+    if scale >= 1e-120:
+        assert res.found and qp.found
