@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import IO, Iterator
 
 from mcap.reader import make_reader
+from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 from pydantic import BaseModel
 
@@ -28,7 +29,8 @@ class RecorderError(RuntimeError):
 class McapRecorder:
     def __init__(self, stream: IO[bytes]):
         self._stream = stream
-        self._writer = Writer(stream, compression=CompressionType.NONE)
+        # small chunks: a writer killed mid-run loses at most the last 64 KiB
+        self._writer = Writer(stream, compression=CompressionType.NONE, chunk_size=64 * 1024)
         self._writer.start(profile="", library="coopcruise")
         self._schemas: dict[type, int] = {}
         self._channels: dict[str, tuple[int, type]] = {}
@@ -100,15 +102,59 @@ class LoggedMessage:
     publish_time_ns: int = 0
 
 
-def read_log(source: str | Path | IO[bytes], topics: list[str] | None = None) -> Iterator[LoggedMessage]:
-    """Every message of a log, parsed back into its model, in log-time order."""
+MAGIC = b"\x89MCAP0\r\n"
+
+
+def read_log(source: str | Path | IO[bytes], topics: list[str] | None = None,
+             on_truncated=None) -> Iterator[LoggedMessage]:
+    """Every message of a log, parsed back into its model, in log-time order.
+
+    A file whose writer was killed (no summary, a torn last record) is read record by
+    record instead: every complete message is kept, and `on_truncated(detail)` hears
+    where it ends (without one, the error stands)."""
     stream = open(source, "rb") if isinstance(source, (str, Path)) else source
     try:
-        reader = make_reader(stream)
-        for _schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
-            model = model_for(channel.topic)
-            yield LoggedMessage(channel.topic, message.log_time, model.model_validate_json(message.data),
+        start = stream.tell()
+        try:
+            reader = make_reader(stream)
+            got = [(channel.topic, message) for _s, channel, message in
+                   reader.iter_messages(topics=topics, log_time_order=True)]
+        except Exception:  # noqa: BLE001 - is it a torn MCAP file, or not one at all?
+            stream.seek(start)
+            if on_truncated is None or stream.read(len(MAGIC)) != MAGIC:
+                raise
+            stream.seek(start)
+            got = _salvage(stream, topics, on_truncated)
+        for topic, message in got:
+            model = model_for(topic)
+            yield LoggedMessage(topic, message.log_time, model.model_validate_json(message.data),
                                 message.publish_time)
     finally:
         if isinstance(source, (str, Path)):
             stream.close()
+
+
+def _salvage(stream: IO[bytes], topics, on_truncated) -> list:
+    """The complete messages of a file read front to back, in log-time order."""
+    from mcap.records import Channel, DataEnd, Footer, Message
+
+    channels: dict[int, str] = {}
+    got = []
+    complete = False
+    try:
+        for record in StreamReader(stream, record_size_limit=1 << 30).records:
+            if isinstance(record, Channel):
+                channels[record.id] = record.topic
+            elif isinstance(record, Message) and record.channel_id in channels:
+                topic = channels[record.channel_id]
+                if topics is None or topic in topics:
+                    got.append((topic, record))
+            elif isinstance(record, (DataEnd, Footer)):
+                complete = True
+    except Exception as exn:  # noqa: BLE001 - the torn end
+        on_truncated(f"truncated after {len(got)} complete messages ({type(exn).__name__})")
+    else:
+        if not complete:
+            on_truncated(f"truncated after {len(got)} complete messages (no summary: its writer did not finish)")
+    got.sort(key=lambda tm: tm[1].log_time)
+    return got

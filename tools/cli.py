@@ -84,7 +84,7 @@ def _print_summary(sc, summary, m, out, as_json: bool, extra: dict | None = None
         return
     print(f"{sc.name}: {sc.controller.kind}, {sc.n_vehicles} vehicles, {summary.steps} steps "
           f"({summary.reason}{': ' + summary.detail if summary.detail else ''}) in {summary.wall_s:.2f} s wall")
-    sync = "synchronized" if m["synchronized"] else "NOT synchronized"
+    sync = {True: "synchronized", False: "NOT synchronized", None: "no verdict (the run did not finish)"}[m["synchronized"]]
     agree = m["agreement_time_s"]
     print(f"  {sync}: final sync error {m['sync_error_final']:.3g} (initial {m['sync_error_initial']:.3g}), "
           f"agreement {f'at {agree:.1f} s' if agree is not None else 'never reached'}")

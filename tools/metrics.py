@@ -4,6 +4,9 @@ Edges are the graph's edges plus the leader's pinning to its reference, so the p
 synchronized only if it also holds the reference. The error on an edge is the Euclidean
 norm `|x_i - x_j|` of the state difference.
 
+* `end_reason`: the plant's run/end (`completed`, `diverged`, `failed`), or `interrupted`
+  when the log has none (the run was stopped, or its writer killed). Such a run gets no
+  verdict: `synchronized` and `bargain_reached` are null.
 * `sync_error_final`: max over edges and over the last 10% of the run.
 * `synchronized`: the run completed and `sync_error_final < 5%` of the initial spread
   (the largest edge error at t = 0).
@@ -75,6 +78,9 @@ def compute_metrics(run: RunData) -> dict:
     T = len(run.t)
     diverged = run.end is not None and run.end.reason == "diverged"
     completed = run.end is not None and run.end.reason == "completed"
+    # a run that stopped short (no run/end: its log was cut, or it was interrupted) gets no
+    # verdict on agreement; a diverged one does (it did not agree)
+    finished = completed or diverged
     err = edge_errors(run)
     worst = np.nanmax(err, axis=1)
     tail = max(1, int(np.ceil(0.1 * T)))
@@ -109,13 +115,13 @@ def compute_metrics(run: RunData) -> dict:
         "duration_s": float(run.t[-1]),
         "completed": completed,
         "diverged": diverged,
-        "end_reason": run.end.reason if run.end else "missing",
-        "synchronized": bool(completed and final < 0.05 * spread0),
+        "end_reason": run.end.reason if run.end else "interrupted",
+        "synchronized": bool(completed and final < 0.05 * spread0) if finished else None,
         "agreement_time_s": agreement,
         "sync_error_initial": spread0,
         "sync_error_final": final,
         "sync_error_rms": float(np.sqrt(np.nanmean(err**2))),
-        "bargain_reached": bargain,
+        "bargain_reached": bargain if finished else None,
         "beta_final_ratio": beta_ratio,
         "string_stability_gain": _string_gain(run),
         "min_gap_m": float(gaps.min()) if gaps.size else None,

@@ -3,6 +3,7 @@ alone."""
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -49,12 +50,17 @@ class RunData:
         return f"{self.scenario.name} / {self.kind}"
 
 
-def read_run(path: str | Path) -> tuple[list, RunMeta, Scenario]:
+def _warn(line: str) -> None:
+    print(f"coopcruise: {line}", file=sys.stderr)
+
+
+def read_run(path: str | Path, warn=_warn) -> tuple[list, RunMeta, Scenario]:
     """A log's messages in order, its run/meta and the scenario it ran; LogError (one line)
-    for anything that is not a readable coopcruise run log."""
+    for anything that is not a readable coopcruise run log. A file whose writer was killed
+    gives every complete message, and `warn` one line saying where it ends."""
     path = str(path)
     try:
-        msgs = list(read_log(path))
+        msgs = list(read_log(path, on_truncated=lambda detail: warn(f"{path}: {detail}")))
     except FileNotFoundError as exn:
         raise LogError(f"{path}: no such file") from exn
     except Exception as exn:  # noqa: BLE001 - any unreadable file becomes one line
@@ -66,9 +72,9 @@ def read_run(path: str | Path) -> tuple[list, RunMeta, Scenario]:
     return msgs, meta, validate(meta.scenario, f"{path}:run/meta.scenario")
 
 
-def load_run(path: str | Path) -> RunData:
+def load_run(path: str | Path, warn=_warn) -> RunData:
     path = str(path)
-    msgs, meta, scenario = read_run(path)
+    msgs, meta, scenario = read_run(path, warn)
     n, steps = scenario.n_vehicles, scenario.n_steps
     x = np.full((steps + 1, n, 2), np.nan)
     speed = np.full((steps + 1, n), np.nan)
