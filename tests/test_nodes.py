@@ -58,18 +58,80 @@ def test_divergence_ends_the_run_instead_of_crashing():
 
 
 CORE = ["plant/dynamics.py", "agents/prediction.py", "agents/costs.py", "agents/conic.py", "agents/qp.py",
-        "agents/exact.py",
-        "agents/controllers.py", "agents/disagreement.py", "agents/platoon.py", "bus/network.py",
-        "scenarios/schema.py", "scenarios/reference.py", "tools/metrics.py"]
+        "agents/exact.py", "agents/controllers.py", "agents/disagreement.py", "agents/platoon.py",
+        "bus/network.py", "scenarios/schema.py", "scenarios/reference.py", "tools/metrics.py",
+        "tools/rundata.py"]
+FORBIDDEN = {"zenoh", "mcap", "time", "os", "socket", "threading"}
+PACKAGE = {"agents", "plant", "bus", "scenarios", "tools"}  # coopcruise.<folder> is <folder>/
+
+
+def _module_file(parts: list[str]) -> Path | None:
+    """The file of coopcruise's module `coopcruise.<parts>` (a package's __init__.py)."""
+    if not parts:
+        return ROOT / "coopcruise" / "__init__.py"
+    base = ROOT.joinpath(*parts)
+    for cand in (base.with_suffix(".py"), base / "__init__.py"):
+        if cand.exists():
+            return cand
+    return None
+
+
+def _imports(rel: str) -> tuple[set[str], set[str]]:
+    """(external top-level modules, coopcruise files) one file imports, relative and
+    absolute imports both."""
+    path = ROOT / rel
+    pkg = list(Path(rel).parent.parts)  # agents/conic.py is coopcruise.agents.conic
+    external, internal = set(), set()
+
+    def add(parts: list[str], names=()) -> None:
+        f = _module_file(parts)
+        if f is not None:
+            internal.add(str(f.relative_to(ROOT)))
+        for n in names:  # `from . import topics`: the names may be modules too
+            g = _module_file([*parts, n])
+            if g is not None:
+                internal.add(str(g.relative_to(ROOT)))
+
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            for a in node.names:
+                top = a.name.split(".")
+                if top[0] == "coopcruise":
+                    add(top[1:])
+                else:
+                    external.add(top[0])
+        elif isinstance(node, ast.ImportFrom):
+            names = [a.name for a in node.names]
+            if node.level:
+                base = pkg[: len(pkg) - (node.level - 1)] if node.level > 1 else pkg
+                add(base + (node.module.split(".") if node.module else []), names)
+            elif node.module.split(".")[0] == "coopcruise":
+                add(node.module.split(".")[1:], names)
+            else:
+                external.add(node.module.split(".")[0])
+    return external, internal
 
 
 def test_core_imports_no_clock_no_io_no_bus():
+    """The core, and everything it imports in turn, never reaches a clock, the OS, the bus
+    or MCAP (metrics computes from messages: the log's file is runlog's business)."""
     for rel in CORE:
-        tree = ast.parse((ROOT / rel).read_text())
-        names = set()
-        for node in ast.walk(tree):
-            if isinstance(node, ast.Import):
-                names |= {a.name.split(".")[0] for a in node.names}
-            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-                names.add(node.module.split(".")[0])
-        assert not names & {"zenoh", "mcap", "time", "os", "socket", "threading"}, (rel, names)
+        seen, todo, reached = set(), [rel], set()
+        while todo:
+            f = todo.pop()
+            if f in seen:
+                continue
+            seen.add(f)
+            ext, internal = _imports(f)
+            reached |= {(f, e) for e in ext & FORBIDDEN}
+            todo += sorted(internal - seen)
+        assert not reached, (rel, sorted(reached))
+
+
+def test_the_purity_walk_follows_relative_and_transitive_imports():
+    """The walk must see through `from .x import y` chains: runlog reaches mcap (through
+    bus/recorder.py), so anything importing runlog is impure."""
+    ext, internal = _imports("tools/runlog.py")
+    assert "bus/recorder.py" in internal and "tools/rundata.py" in internal
+    ext, _ = _imports("bus/recorder.py")
+    assert "mcap" in ext

@@ -33,7 +33,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..scenarios.reference import reference
-from .runlog import RunData
+from .rundata import RunData
 
 
 def _edges(run: RunData) -> list[tuple[int, int]]:

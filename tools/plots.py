@@ -16,7 +16,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .runlog import RunData  # noqa: E402
+from .rundata import RunData  # noqa: E402
 
 
 def _vehicles(ax, t, Y, ylabel, log=False):
