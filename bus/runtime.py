@@ -170,9 +170,9 @@ class NodeRuntime:
     def handshake(self, expected: set[str], now, timeout: float = 30.0, tap=None, until=None) -> None:
         """Publish a hello every 50 ms (listing whom this node has heard) until `until()` is
         true. Hellos are periodic, so one that is lost early in a link's life costs
-        nothing. Without `until`, a node waits for the launcher's start (run/meta, or the
-        launcher's hellos that repeat it; `t0_unix` then holds the run's origin); the
-        launcher itself passes `mesh_complete`. `tap` sees every message read
+        nothing. Without `until`, a node waits for the coordinator's start (run/meta, or
+        the coordinator's hellos that repeat it; `t0_unix` then holds the run's origin);
+        the coordinator itself passes `mesh_complete`. `tap` sees every message read
         here (the recorder keeps the hellos too)."""
         heard = self._heard  # kept across calls, so a caller may wait in slices
         done = until or (lambda: self.meta_seen)
