@@ -53,7 +53,8 @@ class Progress:
 def _add_scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help="preset name or path to a scenario TOML file")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE",
-                   help="override a field, e.g. --set controller.kind=centralized (repeatable)")
+                   help="override a field (repeatable), e.g. --set controller.kind=centralized; controller kinds: "
+                        "bargaining, centralized-bargaining, centralized, decentralized, linear-consensus")
     p.add_argument("--seed", type=int, default=None, help="seed of the network model (default: the scenario's)")
 
 
@@ -89,11 +90,12 @@ def _print_summary(sc, summary, m, out, as_json: bool, extra: dict | None = None
     print(f"  {sync}: final sync error {m['sync_error_final']:.3g} (initial {m['sync_error_initial']:.3g}), "
           f"agreement {f'at {agree:.1f} s' if agree is not None else 'never reached'}")
     if m["bargain_reached"] is not None:
-        print(f"  bargain {'reached' if m['bargain_reached'] else 'NOT reached'}; steps agreed "
+        verdict = {True: "reached", False: "NOT reached", None: "no verdict"}[m["bargain_reached"]]
+        print(f"  bargain {verdict}; vehicle-steps agreed "
               f"{m['agreed_steps']}, disagreement {m['disagreement_steps']}, fallback {m['fallback_steps']}")
     if m["max_kkt_residual"] is not None:
-        print(f"  certified: {m['certified_optimal_steps']} optimal, {m['certified_infeasible_steps']} infeasible "
-              f"bargains; max KKT residual {m['max_kkt_residual']:.1e}")
+        print(f"  certified vehicle-steps: {m['certified_optimal_steps']} optimal, {m['certified_infeasible_steps']} "
+              f"infeasible bargains; max KKT residual {m['max_kkt_residual']:.1e}")
     line = f"  solve p50 {m['solve_ms_p50']:.3f} ms, p99 {m['solve_ms_p99']:.3f} ms; deadline misses {m['deadline_misses']}"
     if m["min_gap_m"] is not None:
         line += f"; min gap {m['min_gap_m']:.2f} m; max speed {m['speed_max']:.2f} m/s"
@@ -323,11 +325,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("emulate", help="every node its own process on Zenoh, in real time or lockstep")
     _add_scenario_args(p)
-    p.add_argument("--clock", choices=["realtime", "lockstep"], default="realtime")
+    p.add_argument("--clock", choices=["realtime", "lockstep"], default="realtime",
+                   help="realtime: the plant ticks every dt of wall time (default); lockstep: a barrier per "
+                        "period in virtual time, deterministic, equal to simulate")
     p.add_argument("--out", help="MCAP log to write (default runs/<scenario>-<controller>-<run id>.mcap)")
     p.add_argument("--timeout", type=float, default=60.0, help="seconds any node may wait for a peer")
-    p.add_argument("--quiet", action="store_true")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(fn=cmd_emulate)
 
     p = sub.add_parser("node", help="one node of an emulation (what containers and other hosts run)")
@@ -390,8 +394,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE")
     p.add_argument("--instances", type=int, default=2000, help="bargaining instances to time")
     p.add_argument("--slsqp-instances", type=int, default=200, help="of which also solved by SLSQP")
-    p.add_argument("--json", action="store_true")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the figures as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress")
     p.set_defaults(fn=cmd_bench)
 
     p = sub.add_parser("presets", help="list the built-in scenarios")

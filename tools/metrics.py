@@ -18,6 +18,8 @@ norm `|x_i - x_j|` of the state difference.
 * `beta_final_ratio`: the largest `beta_i(end) / beta_i(0)`: near zero when the bargain
   ends in agreement (1e-10 on the paper presets), a sizeable fraction when the betas
   settle at the costs of a platoon that cannot agree.
+* `agreed_steps`, `disagreement_steps`, `fallback_steps`: counts of vehicle-steps (N
+  vehicles x steps) by status; the first two null for controllers without a bargain.
 * `certified_optimal_steps`, `certified_infeasible_steps`, `max_kkt_residual`: what the
   plans say shows each decision right (docs/design.md, "Exact decisions").
 * `tick_error_ms_*` (real time): how late the plant's ticks woke; `bus_latency_ms_*`
@@ -107,6 +109,7 @@ def compute_metrics(run: RunData) -> dict:
         else:
             bargain = False
     status = run.status
+    bargains = run.kind in ("bargaining", "centralized-bargaining")  # else no bargain to agree on
     gaps = run.gap[np.isfinite(run.gap)]
     return {
         "scenario": run.scenario.name,
@@ -130,8 +133,8 @@ def compute_metrics(run: RunData) -> dict:
         "solve_ms_p50": _pct(run.solve_ms, 50),
         "solve_ms_p99": _pct(run.solve_ms, 99),
         "fallback_steps": int((status == "fallback").sum()),
-        "disagreement_steps": int((status == "disagreement").sum()),
-        "agreed_steps": int((status == "agreed").sum()),
+        "disagreement_steps": int((status == "disagreement").sum()) if bargains else None,
+        "agreed_steps": int((status == "agreed").sum()) if bargains else None,
         "certified_optimal_steps": int((run.certificate == "optimal").sum()),
         "certified_infeasible_steps": int((run.certificate == "infeasible").sum()),
         "max_kkt_residual": float(np.nanmax(run.kkt_residual)) if np.isfinite(run.kkt_residual).any() else None,
