@@ -1,9 +1,15 @@
-"""Clarabel adapter: the log bargaining problem as a conic program (SPEC §3).
+"""The bargaining solve (SPEC §3): exact, certified, Clarabel as the last resort.
 
     max_z  sum_k lam_k log(beta_k - kappa_k(z))   s.t.  G z <= h
 
 with `kappa_k(z) = |R_k z + d_k|^2 + c_k + mu_k |E_k z + e_k|_1` (see `costs.LsqCost`).
-Epigraph form over `x = [z, s, t, l]`:
+`solve` finishes with the active-set method of `exact` from the previous plan shifted or
+the costs' centre when either lies in the log's domain (most steps: Newton on the log);
+otherwise the exact phase-one test decides whether the domain is empty, or gives the
+interior point to start from; Clarabel's conic program is the last resort. Every answer
+is certified by its KKT residual, or is a proof of infeasibility.
+
+Clarabel's program, in epigraph form over `x = [z, s, t, l]`:
 
     max sum_k lam_k s_k
     (s_k, 1, t_k) in K_exp                       i.e. s_k <= log t_k
@@ -11,14 +17,11 @@ Epigraph form over `x = [z, s, t, l]`:
                                                              R_k reduced to its thin QR)
     -l_k <= E_k z + e_k <= l_k,  G z <= h
 
-The quadratic constraint `|a|^2 <= q` is the cone `|((q-1)/2, a)| <= (q+1)/2`.
-
-Scaling: near convergence every cost tends to zero, and the betas of one problem can
-differ by orders of magnitude. Each term k is divided by its own `S_k = beta_k` (this adds
-`log S_k` to the objective and changes nothing else), and the decision is posed in
-`z' = z / sigma` with `sigma = sqrt(max_k S_k)`, so the solver sees numbers of order one
-however small the costs become. The structure (sparsity, cones) is built once per set of
-terms; each step rescales the values in place and replaces the right-hand side.
+The quadratic constraint `|a|^2 <= q` is the cone `|((q-1)/2, a)| <= (q+1)/2`. Each term k
+is divided by its own `S_k = beta_k` and the decision posed in `z' = z / sigma` with
+`sigma = sqrt(max_k S_k)`, so the solver sees numbers of order one however small the
+costs become. The structure is built once per set of terms; each step rescales the
+values in place and replaces the right-hand side.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .costs import Bounds, LsqCost
-from .exact import CERTIFIED, Costs, Lifted, NashProduct, Outcome, active_set, guess_active, kkt_residual
+from .exact import CERTIFIED, Costs, Lifted, NashProduct, Outcome, finish, kkt_residual, without_raising
 from .qp import QuadProgram
 
 
@@ -38,8 +41,9 @@ from .qp import QuadProgram
 class BargainResult:
     """Outcome of one bargaining solve: OPTIMAL (z certified by its KKT residual),
     INFEASIBLE (no point has every `kappa_k < beta_k`, shown by the exact test in
-    `detail`), or FAILED (neither could be shown). `finished`: Clarabel's own point was
-    not certified and the active-set finish (or the phase-one search) was needed."""
+    `detail`), or FAILED (neither could be shown). `finished`: more than Newton steps
+    from the start was needed (the active set changed, or the phase-one test or Clarabel
+    ran)."""
 
     outcome: Outcome
     z: np.ndarray | None
@@ -105,9 +109,8 @@ class BargainProgram:
             blk[2, t_col + k] = -1.0
             add(blk)
             cones.append(clarabel.ExponentialConeT())
-        stops = np.append(L.row_starts[1:], L.R_all.shape[0])
         for k, t in enumerate(terms):
-            Tk = L.R_all[L.row_starts[k] : stops[k]]
+            Tk = L.R_all[L.rows[k]]
             m = Tk.shape[0]
             blk = np.zeros((2 + m, nx))
             kind = np.zeros((2 + m, nx), dtype=int)
@@ -149,10 +152,8 @@ class BargainProgram:
         for k in range(self.K):
             b[row + 1] = 1.0
             row += 3
-        L = self.L
-        stops = np.append(L.row_starts[1:], L.R_all.shape[0])
         for k in range(self.K):
-            d = costs.d[L.row_starts[k] : stops[k]]
+            d = costs.d[self.L.rows[k]]
             slack = (betas[k] - costs.c[k]) / S[k]
             b[row] = (slack + 1.0) / 2.0
             b[row + 1] = (slack - 1.0) / 2.0
@@ -160,18 +161,12 @@ class BargainProgram:
             row += 2 + d.size
         return b
 
+    @without_raising(lambda detail: BargainResult(Outcome.FAILED, None, float("nan"), detail=detail))
     def solve(self, terms: list[LsqCost], betas: np.ndarray, bounds: Bounds, warm: np.ndarray | None = None) -> BargainResult:
         """The certified bargain, or a certified empty domain (see the module doc).
         `warm` (free moves, e.g. the previous plan's, shifted) is where the finish starts
         if it lies in the log's domain and the bounds; Clarabel runs only otherwise, or
         when that finish does not certify. A numerical error is FAILED, never raised."""
-        try:
-            with np.errstate(all="ignore"):
-                return self._solve(terms, betas, bounds, warm)
-        except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exn:
-            return BargainResult(Outcome.FAILED, None, float("nan"), detail=f"numerical error: {exn!r}")
-
-    def _solve(self, terms, betas, bounds, warm) -> BargainResult:
         betas = np.asarray(betas, dtype=float)
         L = self.L
         nash = NashProduct(Costs(L, terms), self.weights, betas)
@@ -208,7 +203,7 @@ class BargainProgram:
 
     def _finish(self, nash: NashProduct, b: np.ndarray, x0: np.ndarray) -> BargainResult:
         L = self.L
-        fin = active_set(nash, L.A, b, x0, guess_active(L.A, L.abs_A, b, x0))
+        fin = finish(nash, L, b, x0)
         res = kkt_residual(nash, L, b, fin)
         if res > CERTIFIED:
             return BargainResult(Outcome.FAILED, None, float("nan"), res, True,
@@ -223,7 +218,7 @@ class BargainProgram:
         (`max_theta g = min_x max_k v_k` for these convex costs). The exact test tries
         each `theta = e_k` (one cost alone cannot get below its beta), then searches
         theta. Returns an interior point, or the INFEASIBLE/FAILED result."""
-        K, L = len(terms), self.L
+        K = len(terms)
         S = np.abs(betas)
         qp = self._qp or QuadProgram(terms, bounds)
         self._qp = qp
@@ -258,7 +253,7 @@ class BargainProgram:
             if v is None:
                 break
             if np.all(v < 0):
-                return L.lift(terms, r.z)
+                return r.x
             worst = max(worst, g)
             if g > 0:
                 return BargainResult(Outcome.INFEASIBLE, None, float("nan"), detail=(

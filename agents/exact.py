@@ -21,6 +21,7 @@ of the magnitudes of the gradient's terms for stationarity). `CERTIFIED = 1e-9`.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from enum import Enum
 
@@ -73,6 +74,8 @@ class Lifted:
         self.R_all = np.vstack(Ts)
         self.abs_R_all = np.abs(self.R_all)
         self.row_starts = _starts([T.shape[0] for T in Ts])
+        self.row_sizes = np.array([T.shape[0] for T in Ts])
+        self.rows = [slice(a, a + n) for a, n in zip(self.row_starts, self.row_sizes)]  # term k's reduced rows
         self.full_R = np.vstack([t.R for t in terms])
         self.abs_full_R = np.abs(self.full_R)
         self.full_starts = _starts([t.R.shape[0] for t in terms])
@@ -95,6 +98,22 @@ class Lifted:
             if sl.stop > sl.start:
                 x[sl] = np.abs(t.E @ z + t.e)
         return x
+
+
+def without_raising(failed):
+    """Decorate a solve: a numerical error (an overflow at costs near the floating-point
+    floor, an SVD that does not converge) returns `failed(detail)` instead of raising, so
+    that a solver failure is a fallback, never a crash (SPEC §3)."""
+    def wrap(solve):
+        @functools.wraps(solve)
+        def guarded(*args, **kwargs):
+            try:
+                with np.errstate(all="ignore"):
+                    return solve(*args, **kwargs)
+            except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exn:
+                return failed(f"numerical error: {exn!r}")
+        return guarded
+    return wrap
 
 
 def _starts(sizes: list[int]) -> np.ndarray:
@@ -125,7 +144,7 @@ class Costs:
     def centre(self, weights: np.ndarray) -> np.ndarray:
         """The free moves minimising `sum_k w_k |R_k z + d_k|^2` (no bounds, no L1)."""
         L = self.L
-        sw = np.repeat(np.sqrt(weights), np.diff(np.append(L.row_starts, L.R_all.shape[0])))
+        sw = np.repeat(np.sqrt(weights), L.row_sizes)
         return np.linalg.lstsq(L.R_all * sw[:, None], -sw * self.d, rcond=None)[0]
 
     def values(self, x: np.ndarray) -> np.ndarray:
@@ -253,15 +272,27 @@ class Finish:
         return set(self.active) != set(self.initial)
 
 
-def guess_active(A: np.ndarray, abs_A: np.ndarray, b: np.ndarray, x: np.ndarray, rel: float = 1e-6) -> list[int]:
+def guess_active(lifted: Lifted, b: np.ndarray, x: np.ndarray, rel: float = 1e-6) -> list[int]:
     """Rows tight (or violated) at x to within `rel` of their size: the starting working set."""
-    size = abs_A @ np.abs(x) + np.abs(b)
-    return [int(i) for i in np.nonzero(b - A @ x <= rel * np.maximum(size, _TINY))[0]]
+    size = lifted.abs_A @ np.abs(x) + np.abs(b)
+    return [int(i) for i in np.nonzero(b - lifted.A @ x <= rel * np.maximum(size, _TINY))[0]]
 
 
-def active_set(obj, A: np.ndarray, b: np.ndarray, x0: np.ndarray, active: list[int], max_iter: int = 80) -> Finish:
-    """Primal active-set method from `x0` (in the objective's domain, feasible up to the
-    rows of `active`, which the first step makes tight).
+def finish(obj, lifted: Lifted, b: np.ndarray, x0: np.ndarray) -> Finish:
+    """`active_set` from x0, on the working set read off x0."""
+    return active_set(obj, lifted, b, x0, guess_active(lifted, b, x0))
+
+
+def _to_drop(lam: np.ndarray, row_norm: np.ndarray, W: list[int], tol: float) -> int | None:
+    """The working-set position of the most negative multiplier, None if none is."""
+    neg = lam * row_norm[W]
+    j = int(np.argmin(neg))
+    return None if neg[j] >= -tol else j
+
+
+def active_set(obj, lifted: Lifted, b: np.ndarray, x0: np.ndarray, active: list[int], max_iter: int = 80) -> Finish:
+    """Primal active-set method over `lifted.A x <= b` from `x0` (in the objective's
+    domain, feasible up to the rows of `active`, which the first step makes tight).
 
     Each iteration solves the KKT system of the working set W,
     `[H A_W'; A_W 0] [p; lam] = [-g; b_W - A_W x]`. Where the step vanishes (relative to
@@ -271,6 +302,7 @@ def active_set(obj, A: np.ndarray, b: np.ndarray, x0: np.ndarray, active: list[i
     with Armijo backtracking inside the domain otherwise, cut short by the first row it
     would cross, which joins W.
     """
+    A, row_norm = lifted.A, lifted.row_norm
     m = x0.size
     x = x0.copy()
     W = list(dict.fromkeys(active))
@@ -284,8 +316,6 @@ def active_set(obj, A: np.ndarray, b: np.ndarray, x0: np.ndarray, active: list[i
     f = obj.value(x)
     g, H, size = obj.derivatives(x, sizes=True)
     scale0 = max(float(np.max(size)), _TINY) if m else 1.0
-    row_norm = np.abs(A).max(axis=1)
-    at_optimum = False  # a quadratic's full step ended at the working set's optimum
     it = 0
     for it in range(1, max_iter + 1):
         if it > 1:
@@ -312,15 +342,11 @@ def active_set(obj, A: np.ndarray, b: np.ndarray, x0: np.ndarray, active: list[i
         p, lam = sol[:m], sol[m:]
         pmax = float(np.max(np.abs(p))) if m else 0.0
         on_W = not nW or float(np.max(np.abs(tight) / (np.abs(AW) @ np.abs(x) + np.abs(b[W]) + _TINY))) <= 1e-15
-        stationary = at_optimum or pmax <= 1e-15 * max(float(np.max(np.abs(x))), _TINY) or (
+        stationary = pmax <= 1e-15 * max(float(np.max(np.abs(x))), _TINY) or (
             on_W and float(np.max(np.abs(H @ p))) <= 1e-14 * scale0)
         if stationary:
-            at_optimum = False
-            if nW == 0:
-                break
-            neg = lam * row_norm[W]
-            j = int(np.argmin(neg))
-            if neg[j] >= -1e-13 * scale0:
+            j = _to_drop(lam, row_norm, W, 1e-13 * scale0) if nW else None
+            if j is None:
                 break
             W.pop(j)
             continue
@@ -355,16 +381,11 @@ def active_set(obj, A: np.ndarray, b: np.ndarray, x0: np.ndarray, active: list[i
                 blocked = True
         x = x + t * p
         if obj.quadratic:
-            at_optimum = not blocked  # lam of this solve are the new point's
-            if at_optimum and nW == 0:
-                break
-            if at_optimum:
-                neg = lam * row_norm[W]
-                j = int(np.argmin(neg))
-                if neg[j] >= -1e-13 * scale0:
+            if not blocked:  # at the working set's optimum: lam of this solve are the new point's
+                j = _to_drop(lam, row_norm, W, 1e-13 * scale0) if nW else None
+                if j is None:
                     break
                 W.pop(j)
-                at_optimum = False
         else:
             f = obj.value(x)
     else:

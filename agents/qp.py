@@ -24,7 +24,7 @@ import qpsolvers
 import scipy.sparse as sp
 
 from .costs import Bounds, LsqCost
-from .exact import CERTIFIED, Costs, Finish, Lifted, Outcome, WeightedSum, active_set, guess_active, kkt_residual
+from .exact import CERTIFIED, Costs, Finish, Lifted, Outcome, WeightedSum, finish, kkt_residual, without_raising
 
 QP_SOLVER = "clarabel"
 
@@ -56,6 +56,7 @@ class QuadProgram:
         self._unit = np.ones(len(terms))
         self._A = sp.csc_matrix(self.L.A)
 
+    @without_raising(lambda detail: QPResult(Outcome.FAILED, None, float("nan"), detail=detail))
     def solve(
         self, terms: list[LsqCost], bounds: Bounds, weights: np.ndarray | None = None,
         warm: np.ndarray | None = None,
@@ -64,13 +65,6 @@ class QuadProgram:
         plan's) is where the finish begins when the centre is outside the bounds; the
         solver runs only when neither finish certifies. A numerical error is FAILED,
         never raised."""
-        try:
-            with np.errstate(all="ignore"):
-                return self._solve(terms, bounds, weights, warm)
-        except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exn:
-            return QPResult(Outcome.FAILED, None, float("nan"), detail=f"numerical error: {exn!r}")
-
-    def _solve(self, terms, bounds, weights, warm) -> QPResult:
         w = self._unit if weights is None else np.asarray(weights, dtype=float)
         L = self.L
         costs = Costs(L, terms)
@@ -88,13 +82,13 @@ class QuadProgram:
         detail = ""
         for how, x0 in tries:
             if x0 is None:
-                x0, detail = self._clarabel(terms, w, b, xc)
+                x0, detail = self._clarabel(terms, obj, b, xc)
                 if x0 is None:
                     break
             if how == "centre" and L.m == L.n:  # no bound binds: the centre is the optimum
                 fin = Finish(x0, (), np.zeros(L.A.shape[0]), 0, True, ())
             else:
-                fin = active_set(obj, L.A, b, x0, guess_active(L.A, L.abs_A, b, x0))
+                fin = finish(obj, L, b, x0)
             res = kkt_residual(obj, L, b, fin)
             if res <= CERTIFIED:
                 z = fin.x[: self.n].copy()
@@ -102,19 +96,14 @@ class QuadProgram:
             detail = f"{how}: KKT residual {res:.2e} after {fin.iterations} iterations"
         return QPResult(Outcome.FAILED, None, float("nan"), detail=detail or "not certified")
 
-    def _clarabel(self, terms, w, b, xc) -> tuple[np.ndarray | None, str]:
-        """Clarabel's answer in the deviation from the centre, lifted back."""
+    def _clarabel(self, terms, obj: WeightedSum, b, xc) -> tuple[np.ndarray | None, str]:
+        """Clarabel's answer in the deviation y from the centre, `min y'Hy/2 + g'y` with
+        the objective's own Hessian and its gradient at the centre (~0 there; kept
+        exact), lifted back."""
         L = self.L
-        n = L.n
-        H = np.zeros((L.m, L.m))
-        H[:n, :n] = (w @ L.RtR_flat).reshape(n, n)
-        q = np.zeros(L.m)
-        zc = xc[:n]
-        for wk, t, sl in zip(w, terms, L.l_slices):
-            q[:n] += wk * 2.0 * (t.R.T @ (t.R @ zc + t.d))  # ~0 at the centre; kept exact
-            q[sl] = wk * t.lam
+        g, H, _ = obj.derivatives(xc)
         try:
-            problem = qpsolvers.Problem(sp.csc_matrix(H), q, self._A, b - L.A @ xc)
+            problem = qpsolvers.Problem(sp.csc_matrix(H), g, self._A, b - L.A @ xc)
             sol = qpsolvers.solve_problem(problem, solver=self.solver)
         except (KeyboardInterrupt, SystemExit):
             raise
@@ -122,4 +111,4 @@ class QuadProgram:
             return None, f"solver: {exn!r}"
         if sol.x is None or not np.all(np.isfinite(sol.x)):
             return None, "solver: no point"
-        return L.lift(terms, zc + np.asarray(sol.x[:n])), ""
+        return L.lift(terms, xc[: L.n] + np.asarray(sol.x[: L.n])), ""

@@ -97,14 +97,12 @@ def check(scenario: Scenario, run_id: str, messages, vehicle: int | None = None,
         update={"controller": scenario.controller.model_copy(update={"kind": kind})})
     platoon = build_platoon(sc)
     by_ref: dict[tuple[str, int], object] = {}
-    own: dict[int, list[Plan]] = {i: [] for i in range(sc.n_vehicles)}
+    plans_of: dict[int, list[Plan]] = {i: [] for i in range(sc.n_vehicles)}  # each vehicle's, in log order
     states_at: dict[tuple[int, int], PlantState] = {}
-    plans_of: dict[int, list[Plan]] = {i: [] for i in range(sc.n_vehicles)}
     for lm in messages:
         m = lm.msg
         if isinstance(m, Plan):
             by_ref[(lm.topic, m.header.seq)] = m
-            own[m.vehicle].append(m)
             plans_of[m.vehicle].append(m)
         elif isinstance(m, PlantState):
             by_ref[(lm.topic, m.header.seq)] = m
@@ -119,7 +117,7 @@ def check(scenario: Scenario, run_id: str, messages, vehicle: int | None = None,
         ctrl = make_controller(kind, platoon, i, sc.controller, VehicleModel(v.a1, v.a2, v.b1))
         reads = [j for j in (range(platoon.n) if central else platoon.reads(i)) if j != i]
         rep = VehicleReport(i)
-        recorded = sorted(own[i], key=lambda p: p.header.seq)
+        recorded = sorted(plans_of[i], key=lambda p: p.header.seq)
         mem = Memory()
         for n, p in enumerate(recorded):
             k = p.header.step
