@@ -88,7 +88,7 @@ class NodeRuntime:
             self.meta = msg
         start = msg.t0_unix if isinstance(msg, RunMeta) else (
             msg.start_t0 if isinstance(msg, Hello) and msg.header.sender == topics.COORDINATOR else None)
-        if start is not None and self.name != topics.COORDINATOR and (self.meta is not None or self.meta_seen):
+        if start is not None and self.name != topics.COORDINATOR and self.meta is not None:
             # the coordinator repeats its start (in its hellos) until every node acknowledges it
             first = not self.meta_seen
             self.meta_seen = True

@@ -127,31 +127,37 @@ def cmd_emulate(args) -> int:
 def cmd_node(args) -> int:
     """One node of an emulation. With COOPCRUISE_PROFILE=DIR set, the node writes its
     cProfile statistics to DIR/<role>[-<vehicle>].prof when it ends."""
-    from ..bus.runtime import NodeRuntime, NodeTimeout, RunAborted
-
     profile_dir = os.environ.get("COOPCRUISE_PROFILE")
     if not profile_dir:
-        import zenoh
-
-        try:
-            return _run_node(args)
-        except NodeTimeout as exn:  # a peer never came, or the coordinator gave up
-            print(f"coopcruise: {exn}", file=sys.stderr, flush=True)
-            if isinstance(exn, RunAborted):
-                NodeRuntime.linger_aborted()
-            return 1
-        except zenoh.ZError as exn:  # the router never came
-            print(f"coopcruise: node {args.role}: {str(exn).splitlines()[0]}", file=sys.stderr)
-            return 1
+        return _run_node_reporting(args)
     import cProfile
 
     prof = cProfile.Profile()
     try:
-        return prof.runcall(_run_node, args)
+        return prof.runcall(_run_node_reporting, args)
     finally:
         Path(profile_dir).mkdir(parents=True, exist_ok=True)
         suffix = f"-{args.vehicle}" if args.role == "agent" else ""
         prof.dump_stats(str(Path(profile_dir) / f"{args.role}{suffix}.prof"))
+
+
+def _run_node_reporting(args) -> int:
+    """The node, with a peer or router that never came, or a coordinator that gave up,
+    as one line and exit 1."""
+    import zenoh
+
+    from ..bus.runtime import NodeRuntime, NodeTimeout, RunAborted
+
+    try:
+        return _run_node(args)
+    except NodeTimeout as exn:
+        print(f"coopcruise: {exn}", file=sys.stderr, flush=True)
+        if isinstance(exn, RunAborted):
+            NodeRuntime.linger_aborted()
+        return 1
+    except zenoh.ZError as exn:  # the router never came
+        print(f"coopcruise: node {args.role}: {str(exn).splitlines()[0]}", file=sys.stderr)
+        return 1
 
 
 def _run_node(args) -> int:
