@@ -85,6 +85,8 @@ def coordinate(scenario: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc:
     _mesh(rt, rc, names, timeout, watch, interrupted)
     pids = {n: p for n, p in {**rt.peers_pids, NAME: os.getpid()}.items() if n in names}
     t0 = unix_now() + START_MARGIN_S if clock == "realtime" else 0.0
+    if clock == "realtime":
+        rc.set_origin(t0)  # its header times on the run's clock, like every node's
     meta = run_meta(scenario, run_id, "emulate", clock, names, pids, t0)
     rt.bus.publish(topics.meta(run_id), meta)
     rt.announce_start(t0, rc.now())

@@ -51,8 +51,14 @@ class MsgRef(_Msg):
     seq: int
 
 
+LOG_SCHEMA = 1
+"""Version of these message schemas, in every run/meta. A reader refuses a log of another
+version (one line) rather than misread it; raise it when a change breaks old readers."""
+
+
 class RunMeta(_Msg):
     header: Header
+    schema_version: int = Field(LOG_SCHEMA, description="version of the message schemas (LOG_SCHEMA)")
     scenario: dict = Field(description="the fully resolved scenario")
     seed: int
     engine: Literal["simulate", "emulate"]
@@ -61,6 +67,7 @@ class RunMeta(_Msg):
     nodes: list[str] = Field(default_factory=list, description="node names taking part")
     pids: dict[str, int] = Field(default_factory=dict, description="process id of each node")
     t0_unix: float = Field(0.0, description="wall-clock origin of header times (Unix s); 0 in virtual time")
+    replay_of: str | None = Field(None, description="a replayed run (replay --bus): the run id of the original")
 
 
 class PlantState(_Msg):

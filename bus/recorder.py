@@ -17,13 +17,19 @@ from typing import IO, Iterator
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
-from pydantic import BaseModel
+from pydantic import BaseModel, ValidationError
 
+from .messages import LOG_SCHEMA
 from .topics import model_for, schema_name
 
 
 class RecorderError(RuntimeError):
     pass
+
+
+class LogSchemaError(ValueError):
+    """A log written with other message schemas than these (its run/meta's schema_version),
+    or a message that does not match its topic's schema. The message is one line."""
 
 
 class McapRecorder:
@@ -126,12 +132,36 @@ def read_log(source: str | Path | IO[bytes], topics: list[str] | None = None,
             stream.seek(start)
             got = _salvage(stream, topics, on_truncated)
         for topic, message in got:
-            model = model_for(topic)
-            yield LoggedMessage(topic, message.log_time, model.model_validate_json(message.data),
-                                message.publish_time)
+            yield LoggedMessage(topic, message.log_time, _parse(topic, message.data), message.publish_time)
     finally:
         if isinstance(source, (str, Path)):
             stream.close()
+
+
+def _parse(topic: str, data: bytes) -> BaseModel:
+    model = model_for(topic)
+    if topic.endswith("/run/meta"):  # its version first: a newer log may not even parse
+        try:
+            version = json.loads(data).get("schema_version", 1)
+        except (ValueError, AttributeError):
+            version = None
+        if version != LOG_SCHEMA:
+            raise LogSchemaError(f"run/meta.schema_version: {version!r}: this coopcruise reads logs of "
+                                 f"schema version {LOG_SCHEMA} (written by coopcruise {_written_by(data)})")
+    try:
+        return model.model_validate_json(data)
+    except ValidationError as exn:
+        e = exn.errors()[0]
+        where = ".".join(str(p) for p in e["loc"]) or "(message)"
+        raise LogSchemaError(f"{topic}: {where}: {e['msg']} (not a {schema_name(model)} of schema version "
+                             f"{LOG_SCHEMA})") from None
+
+
+def _written_by(meta_json: bytes) -> str:
+    try:
+        return str(json.loads(meta_json).get("version", "unknown"))
+    except (ValueError, AttributeError):
+        return "unknown"
 
 
 def _salvage(stream: IO[bytes], topics, on_truncated) -> list:

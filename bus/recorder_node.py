@@ -2,9 +2,9 @@
 
 It subscribes to the run's whole key space, takes each message from a FIFO (never
 dropped), writes the bytes exactly as they crossed the bus, and finishes when every node
-named in run/meta has said `bye` and everything their byes list has arrived (or on
-SIGTERM / Ctrl-C: the file is finished either way, so an interrupted run leaves a
-readable log). Its own bye, once the file is complete, is the one message of a run that
+named in run/meta has said `bye` and everything their byes list has arrived (a replayed
+`simulate` log has no byes: it finishes at its run/end), or on SIGTERM / Ctrl-C (the file
+is finished either way, so an interrupted run leaves a readable log). Its own bye, once the file is complete, is the one message of a run that
 is not in the log: the coordinator waits for it.
 """
 
@@ -12,13 +12,14 @@ from __future__ import annotations
 
 import os
 import signal
+from dataclasses import replace
 from pathlib import Path
 
 import zenoh
 
 from . import topics
 from .clock import RunClock
-from .messages import Bye, RunMeta
+from .messages import Bye, RunEnd, RunMeta
 from .recorder import McapRecorder
 from .runtime import NodeRuntime, RunAborted
 from .zenoh_bus import ZenohBus, ZenohEndpoints, zenoh_config
@@ -33,6 +34,7 @@ class _Stop(Exception):
 def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float = 60.0,
          ready_file: str | None = None) -> int:
     def on_term(signum, frame):
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second one must not tear the file it is finishing
         raise _Stop()
 
     signal.signal(signal.SIGTERM, on_term)
@@ -56,11 +58,12 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
                         pending.append(inc)
                         return
                     realtime.append(inc.msg.clock == "realtime")
-                    if realtime[0]:
-                        rc.set_origin(inc.msg.t0_unix)  # receipt times on the run's clock from here on
-                    _write(rec, inc, realtime[0])
-                    for p in pending:
-                        _write(rec, p, realtime[0])
+                    shift = 0.0
+                    if realtime[0]:  # receipt times on the run's clock, those already taken too
+                        shift = rc.origin - inc.msg.t0_unix
+                        rc.set_origin(inc.msg.t0_unix)
+                    for p in (inc, *pending):
+                        _write(rec, replace(p, wall=p.wall + shift), realtime[0])
                     pending.clear()
                     return
                 _write(rec, inc, realtime[0])
@@ -96,11 +99,14 @@ def _record(rt: NodeRuntime, write, byes: dict, handshake) -> None:
     """Everything until every node of run/meta has said bye and what their byes list is in."""
     handshake()  # writes what it reads as it goes, run/meta included
     others = set(rt.meta.nodes) - {NAME}
+    one_process = rt.meta.engine == "simulate"  # a replayed simulate log: no byes, run/end is its last word
     while True:
         inc = rt.get(timeout=0.2)
         if inc is None:
             continue
         write(inc)
+        if one_process and isinstance(inc.msg, RunEnd):
+            return
         if isinstance(inc.msg, Bye):
             byes[inc.msg.header.sender] = inc.msg
         if others <= set(byes):

@@ -111,9 +111,11 @@ def cmd_emulate(args) -> int:
     from .runlog import load_run
 
     sc = load_scenario(args.scenario, args.overrides, args.seed)
+    view_port = _view_port(args)
     progress = None if args.quiet else Progress(sc.duration_s, sc.dt, False)
     try:
-        summary = emulate(sc, clock=args.clock, out=args.out, progress=progress, timeout=args.timeout)
+        summary = emulate(sc, clock=args.clock, out=args.out, progress=progress, timeout=args.timeout,
+                          view_port=view_port)
     except EmulationError as exn:
         print(f"coopcruise: emulate: {exn}", file=sys.stderr)
         return 1
@@ -122,6 +124,70 @@ def cmd_emulate(args) -> int:
              "real_time_factor": round(summary.steps * sc.dt / max(summary.run_s, 1e-9), 2)}
     _print_summary(sc, summary, m, summary.out, args.json, extra)
     return 0
+
+
+def _view_port(args) -> int | None:
+    """emulate --view: the live view's port, checked free before anything starts; its
+    line goes to stderr (stdout may be --json)."""
+    if not (args.view or args.view_port is not None):
+        return None
+    from .view import DEFAULT_PORT, connect_line, port_free
+
+    port = DEFAULT_PORT if args.view_port is None else args.view_port
+    if not 0 < port < 65536:
+        raise UsageError(f"emulate: --view-port {port}: a port number, 1..65535")
+    if not port_free(port):
+        raise UsageError(f"emulate: --view-port {port}: the port is in use")
+    print(connect_line(port), file=sys.stderr, flush=True)
+    return port
+
+
+def cmd_view(args) -> int:
+    """A log played to Foxglove, or a live run forwarded from Zenoh (tools/view.py)."""
+    import signal
+    import threading
+
+    from .view import FoxgloveView, ViewError, connect_line, layout_json, serve_live, serve_log
+
+    if args.layout is not None:
+        if args.log or args.run_id:
+            raise UsageError("view: --layout N prints the layout for N vehicles; it takes no log or run")
+        if args.layout < 1:
+            raise UsageError(f"view: --layout {args.layout}: a number of vehicles, at least 1")
+        sys.stdout.write(layout_json(args.layout))
+        return 0
+    run_id = args.run_id or (None if args.log else os.environ.get("COOPCRUISE_RUN_ID"))
+    if bool(args.log) == bool(run_id):
+        raise UsageError("view: give a log (RUN.mcap) or --run-id ID (env COOPCRUISE_RUN_ID), one of them")
+    if not args.speed > 0:
+        raise UsageError(f"view: --speed {args.speed}: must be positive")
+    if args.log:
+        from .runlog import read_run
+
+        msgs, meta, _sc = read_run(args.log)
+        name, then = f"coopcruise {meta.header.run_id}", "; playback starts when a client subscribes"
+    else:
+        from ..bus.zenoh_bus import endpoints_from_env
+
+        ep = endpoints_from_env(args.mode, args.connect, args.listen, args.zenoh_config)
+        if not (ep.connect or ep.listen or ep.config_file):
+            raise UsageError("view --run-id: say where the run is: --connect EP (a node or the router), "
+                             "--listen EP or --zenoh-config FILE (or their COOPCRUISE_ZENOH_* variables)")
+        name, then = f"coopcruise {run_id} (live)", ""
+    try:
+        view = FoxgloveView(args.port, args.host, name=name)
+    except ViewError as exn:
+        raise UsageError(str(exn)) from None
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda signum, frame: stop.set())
+    with view:
+        print(connect_line(view.port, then), flush=True)
+        try:
+            if args.log:
+                return serve_log(view, msgs, args.speed, args.exit_when_done, stop)
+            return serve_live(view, run_id, ep, stop)
+        except KeyboardInterrupt:  # Ctrl-C is how a view ends
+            return 0
 
 
 def cmd_node(args) -> int:
@@ -240,9 +306,12 @@ def cmd_replay(args) -> int:
     from .replay import check, format_report, plot_counterfactual
     from .runlog import read_run
 
-    if not args.check:
-        raise UsageError("replay: say what to do: --check (re-execute every decision against its recorded inputs)")
+    if args.check == args.bus:
+        raise UsageError("replay: say what to do: --check (re-execute every decision against its recorded inputs) "
+                         "or --bus (publish the run again on Zenoh)")
     msgs, meta, sc = read_run(args.log)
+    if args.bus:
+        return _replay_bus(args, msgs, meta)
     if args.vehicle is not None and not 0 <= args.vehicle < sc.n_vehicles:
         raise UsageError(f"replay: --vehicle {args.vehicle}: the run has vehicles 0..{sc.n_vehicles - 1}")
     rep = check(sc, meta.header.run_id, msgs, vehicle=args.vehicle, from_step=args.from_step, controller=args.controller)
@@ -261,6 +330,55 @@ def cmd_replay(args) -> int:
         if counterfactual:
             print(f"  plot: {out['plot']}")
     return 0 if counterfactual or rep.reproduced else 1
+
+
+def _replay_bus(args, msgs, meta) -> int:
+    import math
+
+    from ..bus.coordinator import new_run_id
+    from ..bus.zenoh_bus import endpoints_from_env
+    from .republish import ReplayTimeout, main as republish_main
+
+    try:
+        speed = math.inf if args.speed == "max" else float(args.speed)
+    except ValueError:
+        raise UsageError(f"replay: --speed {args.speed}: a factor (2 = twice the recorded pace) or max") from None
+    if not speed > 0:
+        raise UsageError(f"replay: --speed {args.speed}: must be positive")
+    run_id = args.run_id or new_run_id()
+    ep = endpoints_from_env(args.mode, args.connect, args.listen, args.zenoh_config)
+    progress = None if args.quiet else _Count("replay")
+    try:
+        done = republish_main(msgs, meta, run_id, ep, speed, tuple(args.wait_for), args.timeout, progress,
+                              log=lambda m: print(m, file=sys.stderr, flush=True))
+    except ReplayTimeout as exn:
+        print(f"coopcruise: {exn}", file=sys.stderr)
+        return 1
+    out = {"run_id": run_id, "replay_of": meta.header.run_id, "messages": done.messages,
+           "wall_s": round(done.wall_s, 3), "received_s": None if done.received_s is None else round(done.received_s, 3),
+           "messages_per_s": round(done.rate, 1), "max_late_s": round(done.late_s, 4)}
+    took = done.wall_s if done.received_s is None else done.received_s
+    print(json.dumps(out, indent=2) if args.json else
+          f"replayed {done.messages} messages of run {meta.header.run_id} as run {run_id} in {took:.2f} s "
+          f"({done.rate:.0f} messages/s{', all received by ' + ', '.join(args.wait_for) if args.wait_for else ''}; "
+          f"at most {done.late_s * 1e3:.1f} ms behind pace)")
+    return 0
+
+
+class _Count:
+    """n / total on stderr, a line per tenth when not on a terminal."""
+
+    def __init__(self, what: str):
+        self.what, self.tty, self._last = what, sys.stderr.isatty(), -1
+
+    def __call__(self, n: int, total: int) -> None:
+        tenth = (10 * n) // max(total, 1)
+        if not self.tty and tenth == self._last:
+            return
+        self._last = tenth
+        line = f"{self.what}: {n}/{total}"
+        sys.stderr.write(("\r" + line + ("\n" if n >= total else "")) if self.tty else line + "\n")
+        sys.stderr.flush()
 
 
 def cmd_metrics(args) -> int:
@@ -284,6 +402,16 @@ def cmd_plot(args) -> int:
             raise UsageError("plot: several logs need --compare (or plot them one at a time)")
         written = plot_run(runs[0], args.out)
     for p in written:
+        print(p)
+    return 0
+
+
+def cmd_export(args) -> int:
+    from .export import default_out_dir, tables, write_tables
+    from .runlog import read_run
+
+    msgs, _meta, _sc = read_run(args.log)
+    for p in write_tables(tables(msgs), args.out or default_out_dir(args.log), args.format):
         print(p)
     return 0
 
@@ -318,6 +446,23 @@ def cmd_scenario(args) -> int:
     return 0
 
 
+def cmd_sweep(args) -> int:
+    """The grid of --set value lists, every point and seed a run; exit 1 when a run failed
+    (it is recorded with its reason: a rerun of the same command redoes it)."""
+    from .sweep import SweepError, plan_sweep, run_sweep
+
+    try:
+        plan = plan_sweep(args.scenario, args.axes, seeds=args.seeds, engine=args.engine, clock=args.clock,
+                          force=args.force)
+        res = run_sweep(plan, args.out, jobs=args.jobs, scheduler=args.scheduler, timeout=args.timeout,
+                        quiet=args.quiet, force=args.force)
+    except SweepError as exn:
+        raise UsageError(f"sweep: {exn}") from None
+    print(f"sweep: {res.runs} runs: {res.ran} ran ({res.failed} failed), {res.skipped} done before; "
+          f"{res.wall_s:.1f} s; report: {res.report}")
+    return 1 if res.failed else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="coopcruise", description="Cooperative cruise control by Nash-bargaining MPC")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -338,7 +483,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout", type=float, default=60.0, help="seconds any node may wait for a peer")
     p.add_argument("--quiet", action="store_true", help="no progress")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--view", action="store_true", help="serve the run live to Foxglove (a `view --run-id` beside the nodes)")
+    p.add_argument("--view-port", type=int, help="the live view's WebSocket port (default 8765; implies --view)")
     p.set_defaults(fn=cmd_emulate)
+
+    p = sub.add_parser("view", help="serve a run to Foxglove over its WebSocket protocol: a log, or live from Zenoh")
+    p.add_argument("log", nargs="?", help="MCAP log to play (or --run-id for a live run)")
+    p.add_argument("--run-id", help="live: the run to follow on Zenoh, coopcruise/<run id>/** (env COOPCRUISE_RUN_ID)")
+    p.add_argument("--port", type=int, default=8765, help="WebSocket port (default 8765; 0 picks a free one)")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1; 0.0.0.0 for others)")
+    p.add_argument("--speed", type=float, default=1.0, help="log: play this many times faster than recorded")
+    p.add_argument("--exit-when-done", action="store_true", help="log: end once played instead of serving until Ctrl-C")
+    p.add_argument("--layout", type=int, metavar="N", help="print the Foxglove layout for N vehicles and exit")
+    p.add_argument("--mode", choices=["peer", "client"], help="live: Zenoh mode (env COOPCRUISE_ZENOH_MODE, default peer)")
+    p.add_argument("--connect", action="append", help="live: Zenoh endpoint to connect to (env COOPCRUISE_ZENOH_CONNECT)")
+    p.add_argument("--listen", action="append", help="live: Zenoh endpoint to listen on (env COOPCRUISE_ZENOH_LISTEN)")
+    p.add_argument("--zenoh-config", help="live: Zenoh JSON5 config file (env COOPCRUISE_ZENOH_CONFIG)")
+    p.set_defaults(fn=cmd_view)
 
     p = sub.add_parser("node", help="one node of an emulation (what containers and other hosts run)")
     p.add_argument("role", choices=["coordinator", "plant", "agent", "recorder"])
@@ -378,6 +539,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", choices=["bargaining", "centralized-bargaining", "centralized", "decentralized",
                                             "linear-consensus"], help="another controller on the same inputs (a counterfactual)")
     p.add_argument("--out", help="counterfactual: folder for the comparison plot (default: beside the log)")
+    p.add_argument("--bus", action="store_true", help="publish the recorded messages again on Zenoh, in log order, "
+                   "under a new run id whose run/meta names the original")
+    p.add_argument("--speed", default="1", help="bus: X times the recorded pace, or max (default 1)")
+    p.add_argument("--run-id", help="bus: the replay's run id (default: a new one)")
+    p.add_argument("--wait-for", action="append", default=[], metavar="NODE",
+                   help="bus: wait for this node's hello under the new run id first, and its bye at the end "
+                        "(e.g. recorder), repeatable")
+    p.add_argument("--mode", choices=["peer", "client"], help="bus: Zenoh mode (env COOPCRUISE_ZENOH_MODE, default peer)")
+    p.add_argument("--connect", action="append", help="bus: Zenoh endpoint to connect to (env COOPCRUISE_ZENOH_CONNECT)")
+    p.add_argument("--listen", action="append", help="bus: Zenoh endpoint to listen on (env COOPCRUISE_ZENOH_LISTEN)")
+    p.add_argument("--zenoh-config", help="bus: Zenoh JSON5 config file (env COOPCRUISE_ZENOH_CONFIG)")
+    p.add_argument("--timeout", type=float, default=60.0, help="bus: seconds to wait for the --wait-for nodes")
+    p.add_argument("--quiet", action="store_true", help="bus: no progress")
     p.add_argument("--json", action="store_true")
     p.set_defaults(fn=cmd_replay)
 
@@ -391,6 +565,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="folder for the PNG files")
     p.add_argument("--compare", action="store_true", help="several runs side by side")
     p.set_defaults(fn=cmd_plot)
+
+    p = sub.add_parser("export", help="a run's log as tables: states, commands, plans, network (CSV or Parquet)")
+    p.add_argument("log", help="the run's MCAP log")
+    p.add_argument("--format", choices=["csv", "parquet"], default="csv", help="file format (default csv)")
+    p.add_argument("--out", metavar="DIR", help="folder for states, commands, plans and network.<format> "
+                   "(default: beside the log, RUN-export/ for RUN.mcap)")
+    p.set_defaults(fn=cmd_export)
 
     p = sub.add_parser("bench", help="benchmarks that print figures")
     p.add_argument("what", choices=["solver", "emulate"])
@@ -410,6 +591,33 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("scenario", help="print a scenario fully resolved (after --set)")
     _add_scenario_args(p)
     p.set_defaults(fn=cmd_scenario)
+
+    p = sub.add_parser("sweep", help="run a grid of overrides (delay x jitter, loss, ...) and gather metrics, "
+                                     "heatmaps and a report")
+    p.add_argument("scenario", help="preset name or path to a scenario TOML file")
+    p.add_argument("--set", dest="axes", action="append", default=[], metavar="PATH=V1,V2,...",
+                   help="an axis of the grid (repeatable): a value list, or a range START:STOP:STEP with the stop "
+                        "included (network.v2v.delay_ms=0:200:50 is 0,50,100,150,200); one value is a fixed override")
+    p.add_argument("--seeds", type=int, default=1,
+                   help="network seeds per point: the point's scenario seed + 0..N-1 (default 1)")
+    p.add_argument("--engine", choices=["simulate", "emulate"], default="simulate",
+                   help="simulate: one process per run, virtual time (default); emulate: every node its own process")
+    p.add_argument("--clock", choices=["realtime", "lockstep"], default=None,
+                   help="with --engine emulate: realtime (default) or lockstep")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="runs at once on this machine (default: every core for simulate; a quarter of them for "
+                        "emulate, whose runs are each n_vehicles + 3 processes that must keep up with real time)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run on the Dask cluster at ADDRESS (tcp://HOST:8786) instead of the local pool; the logs "
+                        "come back to --out")
+    p.add_argument("--timeout", type=float, default=None,
+                   help="wall-time limit of one run in seconds (default 600 + its duration); past it the run fails")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="folder for the logs, metrics.csv, summary.csv, the figures and report.md")
+    p.add_argument("--force", action="store_true",
+                   help="run a grid of over 10,000 runs; replace another sweep in DIR")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(fn=cmd_sweep)
     return ap
 
 
@@ -425,6 +633,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("coopcruise: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `coopcruise ... | head`: the reader has what it wanted
+        sys.stderr.close()
+        return 0
 
 
 if __name__ == "__main__":

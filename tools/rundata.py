@@ -7,8 +7,59 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..bus.messages import Plan, PlantState, RunEnd, RunMeta, Tick
+from ..bus.messages import NetEvent, Plan, PlantState, RunEnd, RunMeta, Tick
 from ..scenarios.schema import Scenario
+
+
+@dataclass(frozen=True)
+class NetEvents:
+    """Every `NetEvent` of a run, in log order: what the network model did to one message
+    on its way to one receiver (one entry per message and receiver, on a non-ideal link)."""
+
+    step: np.ndarray  # (E,) int, the message's control step
+    t: np.ndarray  # (E,) when the message reached the receiver, before its delay (s)
+    topic: np.ndarray  # (E,) of str, the message's topic
+    sender: np.ndarray  # (E,) of str, the message's sender
+    seq: np.ndarray  # (E,) int, the message's sequence number on its topic
+    receiver: np.ndarray  # (E,) of str
+    link: np.ndarray  # (E,) of str: sensor, actuation, v2v
+    delay_ms: np.ndarray  # (E,) the delay it was given (ms), nan where dropped
+    dropped: np.ndarray  # (E,) bool
+
+    def __len__(self) -> int:
+        return len(self.step)
+
+    def links(self) -> list[tuple[str, str, str]]:
+        """The (sender, receiver, link class) of every link with an event, by link class
+        and then by node (agent/2 before agent/10)."""
+        found = set(zip(self.sender.tolist(), self.receiver.tolist(), self.link.tolist()))
+        return sorted(found, key=lambda srl: (srl[2], _node_key(srl[0]), _node_key(srl[1])))
+
+    def on(self, sender: str, receiver: str, link: str) -> np.ndarray:
+        """(E,) bool: the events of one link."""
+        return (self.sender == sender) & (self.receiver == receiver) & (self.link == link)
+
+
+def _node_key(name: str) -> tuple:
+    """plant, then agent/0, agent/1, ..., agent/10 (numbers compared as numbers)."""
+    head, _, tail = name.rpartition("/")
+    return (head, int(tail), "") if tail.isdigit() else (name, -1, name)
+
+
+def net_events(msgs: list) -> NetEvents:
+    """The `NetEvent`s among a run's logged messages (in log order), as columns."""
+    ev = [lm.msg for lm in msgs if isinstance(lm.msg, NetEvent)]
+
+    def col(get, dtype=object):
+        return np.array([get(e) for e in ev], dtype=dtype)
+
+    return NetEvents(
+        step=col(lambda e: e.header.step, np.int64), t=col(lambda e: e.header.t, float),
+        topic=col(lambda e: e.topic), sender=col(lambda e: e.msg_sender), seq=col(lambda e: e.msg_seq, np.int64),
+        receiver=col(lambda e: e.receiver), link=col(lambda e: e.link),
+        delay_ms=col(lambda e: np.nan if e.delay_ms is None else e.delay_ms, float),
+        dropped=col(lambda e: e.dropped, bool),
+    )
 
 
 @dataclass(frozen=True)
@@ -32,6 +83,7 @@ class RunData:
     end: RunEnd | None
     tick_error_ms: np.ndarray  # (ticks,) how late the plant woke (real time), else zeros
     latency_ms: np.ndarray  # send -> recorder receipt of every networked message (real time), else empty
+    net: NetEvents  # what the network model did to each message (empty on an ideal network)
 
     @property
     def kind(self) -> str:
@@ -87,4 +139,5 @@ def run_data(path: str, msgs: list, meta: RunMeta, scenario: Scenario) -> RunDat
         u=u[:T], psi=psi[:T], beta=beta[:T], status=status[:T], solve_ms=solve[:T],
         certificate=cert[:T], kkt_residual=kkt[:T],
         late=late, end=end, tick_error_ms=np.array(tick_err), latency_ms=np.array(latency),
+        net=net_events(msgs),
     )

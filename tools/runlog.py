@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from ..bus.messages import RunMeta
-from ..bus.recorder import read_log
+from ..bus.recorder import LogSchemaError, read_log
 from ..scenarios.load import validate
 from ..scenarios.schema import Scenario
 from .rundata import RunData, run_data
@@ -30,6 +30,8 @@ def read_run(path: str | Path, warn=_warn) -> tuple[list, RunMeta, Scenario]:
         msgs = list(read_log(path, on_truncated=lambda detail: warn(f"{path}: {detail}")))
     except FileNotFoundError as exn:
         raise LogError(f"{path}: no such file") from exn
+    except LogSchemaError as exn:
+        raise LogError(f"{path}: {exn}") from None
     except Exception as exn:  # noqa: BLE001 - any unreadable file becomes one line
         raise LogError(f"{path}: not a readable coopcruise MCAP log ({type(exn).__name__}: {exn})") from exn
     metas = [m.msg for m in msgs if isinstance(m.msg, RunMeta)]
