@@ -119,7 +119,9 @@ class _Children:
 
 
 def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None = None, run_id: str | None = None,
-            progress=None, timeout: float = 60.0) -> EmulateSummary:
+            progress=None, timeout: float = 60.0, view_port: int | None = None) -> EmulateSummary:
+    """Run `scenario` with every node its own process (see the module docstring). With
+    `view_port`, a `coopcruise view --run-id` child serves the run live to Foxglove there."""
     run_id = run_id or new_run_id()
     out = Path(out or Path("runs") / f"{scenario.name}-{scenario.controller.kind}-{run_id}.mcap").resolve()
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -153,6 +155,9 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                 ep.update({n: f"tcp/127.0.0.1:{p}" for n, p in zip(names, free_ports(len(names)))})
                 kids = _Children(tmpd)
                 try:
+                    if view_port is not None:  # a Zenoh peer of every node, not a node of the run's mesh
+                        kids.start("view", [*cli[:-1], "view", "--run-id", run_id, "--port", str(view_port),
+                                            *(a for n in names for a in ("--connect", ep[n]))])
                     summary = _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, ready,
                                       progress, timeout, interrupted, t_start)
                 except _StartFailed as exn:
