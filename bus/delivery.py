@@ -1,9 +1,14 @@
 """The network model as applied by a receiving node, one code path for every transport.
 
-A message physically reaches a node at `now` (virtual time in `simulate` and lockstep,
-run wall time in realtime); the network model then decides, from the message's identity
-alone, whether it is dropped and how much later it counts as arrived. Every decision on a
-non-ideal link becomes a `NetEvent`, so a log shows what the network did to each message.
+A message physically reaches a node at `received` (virtual time in `simulate` and
+lockstep, run wall time in realtime); the network model decides, from the message's
+identity alone, whether it is dropped and what delay it gets. It counts as arrived at its
+send time (its header's `t`) plus that delay: one that came in earlier is held until then,
+so the bus's own latency is not added to the model's; one that came in later (the bus was
+slower than the model) counts from its receipt, and the excess is logged (`late_ms`).
+In virtual time a message is received when it is sent, so the delay applied is the draw,
+exactly. Every decision on a non-ideal link becomes a `NetEvent`, so a log shows what the
+network did to each message.
 """
 
 from __future__ import annotations
@@ -51,19 +56,21 @@ class Receiver:
         self.network = network
         self._seq = 0
 
-    def receive(self, topic: str, msg, now: float) -> Arrival:
+    def receive(self, topic: str, msg, received: float) -> Arrival:
         kind = topic.rsplit("/", 1)[-1]
         h = msg.header
         if kind not in NETWORKED or h.sender in (topics.COORDINATOR, "recorder"):
-            return Arrival(now, None)
+            return Arrival(received, None)
         link = link_class(h.sender, self.name)
         if self.network.is_ideal(link):
-            return Arrival(now, None)
+            return Arrival(received, None)
         fate = self.network.deliver(link, node_id(h.sender), node_id(self.name), topic_kind(topic), h.seq)
+        due = h.t + fate.delay_s
+        late = 0.0 if fate.dropped else max(0.0, received - due)
         event = NetEvent(
-            header=Header(run_id=self.run_id, sender=f"{self.name}/net", seq=self._seq, step=h.step, t=now),
+            header=Header(run_id=self.run_id, sender=f"{self.name}/net", seq=self._seq, step=h.step, t=received),
             topic=topic, msg_sender=h.sender, msg_seq=h.seq, receiver=self.name, link=link,
-            delay_ms=None if fate.dropped else fate.delay_s * 1e3, dropped=fate.dropped,
+            delay_ms=None if fate.dropped else fate.delay_s * 1e3, dropped=fate.dropped, late_ms=late * 1e3,
         )
         self._seq += 1
-        return Arrival(None if fate.dropped else now + fate.delay_s, event)
+        return Arrival(None if fate.dropped else max(due, received), event)

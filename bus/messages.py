@@ -120,8 +120,11 @@ class NetEvent(_Msg):
     msg_seq: int
     receiver: str
     link: Literal["sensor", "actuation", "v2v"]
-    delay_ms: float | None
+    delay_ms: float | None = Field(description="the network model's delay: the message counts as arrived at its "
+                                   "send time plus this (null: dropped)")
     dropped: bool
+    late_ms: float = Field(0.0, description="real time: how much later than send time + delay it reached the "
+                           "receiver (the bus was slower than the model); it then counts from its receipt")
 
 
 class RunEnd(_Msg):

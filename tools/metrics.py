@@ -25,6 +25,10 @@ norm `|x_i - x_j|` of the state difference.
 * `tick_error_ms_*` (real time): how late the plant's ticks woke; `bus_latency_ms_*`
   (real time): from a state, command or plan header's send time to its receipt by the
   recorder, as MCAP log time minus publish time.
+* `delay_error_ms_<link>_p50/p99/max` (link: sensor, actuation, v2v): how much later
+  than its send time plus the network model's delay a delivered message reached its
+  receiver (real time, when the bus was slower than the model; 0 in virtual time and
+  lockstep, where the delay applied is the draw); null for an ideal link class.
 * `string_stability_gain`: the largest ratio `||e_ij||_2 / ||e_jm||_2` of position errors
   on consecutive edges `m -> j -> i` (the empirical L2 gain along the string), null when
   the graph has no two consecutive edges.
@@ -144,7 +148,22 @@ def compute_metrics(run: RunData) -> dict:
         "tick_error_ms_max": float(run.tick_error_ms.max()) if run.meta.clock == "realtime" and run.tick_error_ms.size else None,
         "bus_latency_ms_p50": _pct(run.latency_ms, 50),
         "bus_latency_ms_p99": _pct(run.latency_ms, 99),
+        **_delay_errors(run),
     }
+
+
+def _delay_errors(run: RunData) -> dict:
+    """Per link class, how far the applied delay exceeded the network model's draw (ms):
+    a message that the bus brought later than its send time plus its delay counts from
+    its receipt. Zero in virtual time; null for an ideal link class (no events)."""
+    out = {}
+    net = run.net
+    for link in ("sensor", "actuation", "v2v"):
+        late = net.late_ms[(net.link == link) & ~net.dropped] if len(net) else np.zeros(0)
+        for name, q in (("p50", 50), ("p99", 99)):
+            out[f"delay_error_ms_{link}_{name}"] = _pct(late, q)
+        out[f"delay_error_ms_{link}_max"] = float(late.max()) if late.size else None
+    return out
 
 
 def format_metrics(m: dict) -> str:

@@ -17,7 +17,7 @@ class NetEvents:
     on its way to one receiver (one entry per message and receiver, on a non-ideal link)."""
 
     step: np.ndarray  # (E,) int, the message's control step
-    t: np.ndarray  # (E,) when the message reached the receiver, before its delay (s)
+    t: np.ndarray  # (E,) when the message reached the receiver (s); it counts from send time + delay
     topic: np.ndarray  # (E,) of str, the message's topic
     sender: np.ndarray  # (E,) of str, the message's sender
     seq: np.ndarray  # (E,) int, the message's sequence number on its topic
@@ -25,6 +25,7 @@ class NetEvents:
     link: np.ndarray  # (E,) of str: sensor, actuation, v2v
     delay_ms: np.ndarray  # (E,) the delay it was given (ms), nan where dropped
     dropped: np.ndarray  # (E,) bool
+    late_ms: np.ndarray  # (E,) real time: receipt past send time + delay (ms), the applied delay's error
 
     def __len__(self) -> int:
         return len(self.step)
@@ -58,7 +59,7 @@ def net_events(msgs: list) -> NetEvents:
         topic=col(lambda e: e.topic), sender=col(lambda e: e.msg_sender), seq=col(lambda e: e.msg_seq, np.int64),
         receiver=col(lambda e: e.receiver), link=col(lambda e: e.link),
         delay_ms=col(lambda e: np.nan if e.delay_ms is None else e.delay_ms, float),
-        dropped=col(lambda e: e.dropped, bool),
+        dropped=col(lambda e: e.dropped, bool), late_ms=col(lambda e: e.late_ms, float),
     )
 
 
