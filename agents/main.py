@@ -12,31 +12,14 @@ once every message arriving at its instant is in, exactly as in `simulate`:
 
 from __future__ import annotations
 
-import heapq
-import itertools
-
 from ..bus import topics
 from ..bus.clock import RunClock, stopwatch
-from ..bus.memory import PRIORITY_COMPUTE, delivery_priority
+from ..bus.events import PRIORITY_COMPUTE, EventQueue, delivery_priority
 from ..bus.messages import ClockDone, ClockGo, Header, Plan, PlantState, RunEnd
 from ..bus.runtime import NodeRuntime, zenoh_node
 from ..bus.zenoh_bus import ZenohEndpoints
 from ..scenarios.schema import Scenario
 from .node import AgentNode, agent_name, window
-
-class _Events:
-    """The agent's own event queue, ordered as the in-memory bus orders it."""
-
-    def __init__(self) -> None:
-        self.heap: list = []
-        self.count = itertools.count()
-
-    def push(self, t: float, prio: int, item) -> None:
-        heapq.heappush(self.heap, (t, prio, next(self.count), item))
-
-    def pop_until(self, ok):
-        while self.heap and ok(self.heap[0][0]):
-            yield heapq.heappop(self.heap)
 
 
 def main(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float = 60.0) -> int:
@@ -68,17 +51,17 @@ class NoSuchVehicle(ValueError):
     """The run has no vehicle of that index (one line)."""
 
 
-def _ingest(ev: _Events, rt: NodeRuntime, inc, now: float) -> None:
+def _ingest(ev: EventQueue, rt: NodeRuntime, inc, now: float) -> None:
     if isinstance(inc.msg, (Plan, PlantState)):
         at = rt.arrival(inc, now)
         if at is not None:
             ev.push(at, delivery_priority(inc.topic), inc)
 
 
-def _run_events(node: AgentNode, ev: _Events, rt: NodeRuntime, ok, send_time=None, out=None) -> None:
+def _run_events(node: AgentNode, ev: EventQueue, rt: NodeRuntime, ok, send_time=None, out=None) -> None:
     """Process the queued events up to `ok`; what a step sends is published at once, or
     collected in `out` (lockstep: sent at the end of the window)."""
-    for t, _prio, _n, item in ev.pop_until(ok):
+    for t, item in ev.pop_until(ok):
         if item == "step":
             for topic, msg in node.step(send_time):
                 if out is None:
@@ -97,7 +80,7 @@ def _lockstep(node: AgentNode, rt: NodeRuntime, sc: Scenario, run_id: str, my_to
     run in virtual-time order; what they send goes out at the end: first the last command
     with `clock/done` riding on it (alone when there is none), listing all the agent has
     sent, this window's plans included, then the rest."""
-    ev = _Events()
+    ev = EventQueue()
     dt = sc.dt
     k_next = 0
     while True:
@@ -137,11 +120,12 @@ def _lockstep(node: AgentNode, rt: NodeRuntime, sc: Scenario, run_id: str, my_to
 
 
 def _realtime(node: AgentNode, rt: NodeRuntime, rc: RunClock) -> None:
-    ev = _Events()
+    ev = EventQueue()
     while True:
         now = rc.now()
         _run_events(node, ev, rt, lambda t: t <= now, send_time=rc.now)
-        wait = (ev.heap[0][0] - rc.now()) if ev.heap else 0.2
+        nxt = ev.next_time()
+        wait = (nxt - rc.now()) if nxt is not None else 0.2
         inc = rt.get(timeout=max(0.0, min(wait, 0.2)))
         if inc is None:
             continue

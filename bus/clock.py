@@ -2,7 +2,8 @@
 here; the core never reads a clock.
 
 * `stopwatch()`: a monotonic reading in seconds, for measuring compute time.
-* `VirtualClock` (in `bus.memory`) drives `simulate` and the lockstep emulator.
+* `VirtualClock` (in `bus.memory`) drives `simulate`; `RunClock` real time. Both have
+  `now()` (the `Clock` protocol of `bus.transport`).
 """
 
 from __future__ import annotations

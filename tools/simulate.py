@@ -11,7 +11,8 @@ from ..agents.platoon import build_platoon
 from ..bus import topics
 from ..bus.coordinator import new_run_id, run_meta
 from ..bus.clock import stopwatch
-from ..bus.memory import PRIORITY_COMPUTE, PRIORITY_TIMER, MemoryBus, VirtualClock
+from ..bus.events import PRIORITY_COMPUTE, PRIORITY_TIMER
+from ..bus.memory import MemoryBus, VirtualClock
 from ..bus.messages import Command, RunEnd
 from ..bus.network import NetworkModel
 from ..plant.node import PlantNode

@@ -1,0 +1,66 @@
+"""The one event order (bus.events) and the in-memory transport that drives simulate:
+(time, priority, insertion), deliveries before the timer before the steps."""
+
+from hypothesis import given, strategies as st
+
+from coopcruise.bus.clock import RunClock
+from coopcruise.bus.events import PRIORITY_COMPUTE, PRIORITY_TIMER, EventQueue, delivery_priority
+from coopcruise.bus.memory import MemoryBus, VirtualClock
+from coopcruise.bus.messages import Header, PlantState, Tick
+from coopcruise.bus.network import NetworkModel
+from coopcruise.bus.transport import Clock, Transport
+from coopcruise.scenarios.load import load_scenario
+
+events = st.lists(st.tuples(st.sampled_from([0.0, 0.1, 0.2, 0.30000000000000004]), st.integers(0, 4)), max_size=60)
+
+
+@given(events)
+def test_events_come_out_by_time_then_priority_then_insertion(evs):
+    q = EventQueue()
+    for n, (t, prio) in enumerate(evs):
+        q.push(t, prio, n)
+    got = [item for _t, item in q.pop_until(lambda t: True)]
+    assert got == [n for n, _ in sorted(enumerate(evs), key=lambda ne: (ne[1][0], ne[1][1], ne[0]))]
+
+
+@given(events, st.sampled_from([0.0, 0.1, 0.2]))
+def test_pop_until_stops_at_the_first_later_event_and_keeps_the_rest(evs, horizon):
+    q = EventQueue()
+    for n, (t, prio) in enumerate(evs):
+        q.push(t, prio, n)
+    first = [t for t, _ in q.pop_until(lambda t: t <= horizon)]
+    assert all(t <= horizon for t in first) and len(first) == sum(t <= horizon for t, _ in evs)
+    assert q.next_time() is None or q.next_time() > horizon
+    assert len(q) == len(evs) - len(first)
+
+
+def test_an_event_pushed_while_popping_takes_its_place():
+    q = EventQueue()
+    q.push(1.0, PRIORITY_COMPUTE, "step")
+    q.push(1.0, delivery_priority("x/plan"), "plan")
+    out = []
+    for t, item in q.pop_until(lambda t: t <= 1.0):
+        out.append(item)
+        if item == "plan":
+            q.push(1.0, PRIORITY_TIMER, "timer")  # before the step of the same instant
+    assert out == ["plan", "timer", "step"]
+
+
+def test_the_memory_bus_delivers_at_arrival_in_the_event_order():
+    """A state behind a 40 ms sensor link and a tick (never networked) sent after it: each
+    reaches its subscriber at its arrival in virtual time, the tick first; the recorder
+    sees both messages and the state's network event."""
+    sc = load_scenario("paper-emu-nonsymmetric", ["network.sensor.delay_ms=40"])
+    clock = VirtualClock()
+    logged, got = [], []
+    bus = MemoryBus("r", clock, NetworkModel(sc.network, sc.seed), lambda t, m: logged.append(t.split("/", 2)[2]))
+    assert isinstance(bus, Transport) and isinstance(clock, Clock) and isinstance(RunClock(), Clock)
+    bus.subscribe("coopcruise/r/plant/1/state", "agent/1", lambda t, m, at: got.append(("state", at, clock.now())))
+    bus.subscribe("coopcruise/r/plant/tick", "agent/2", lambda t, m, at: got.append(("tick", at, clock.now())))
+    h = Header(run_id="r", sender="plant", seq=0, step=0, t=0.0)
+    bus.publish("coopcruise/r/plant/1/state", PlantState(header=h, vehicle=1, x=(0.0, 0.0), u_applied=0.0,
+                                                        speed=25.0, gap=20.0))
+    bus.publish("coopcruise/r/plant/tick", Tick(header=h, late=[]))
+    clock.run(until=lambda: False)
+    assert got == [("tick", 0.0, 0.0), ("state", 0.04, 0.04)]
+    assert logged == ["plant/1/state", "net/agent/1/events", "plant/tick"]
