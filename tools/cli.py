@@ -147,7 +147,9 @@ def cmd_view(args) -> int:
     import signal
     import threading
 
-    from .view import FoxgloveView, ViewError, connect_line, layout_json, serve_live, serve_log
+    import zenoh
+
+    from .view import FoxgloveView, ViewError, connect_line, layout_json, log_topics, serve_live, serve_log
 
     if args.layout is not None:
         if args.log or args.run_id:
@@ -165,7 +167,8 @@ def cmd_view(args) -> int:
         from .runlog import read_run
 
         msgs, meta, _sc = read_run(args.log)
-        name, then = f"coopcruise {meta.header.run_id}", "; playback starts when a client subscribes"
+        name, then, channels = f"coopcruise {meta.header.run_id}", "; playback starts when a client subscribes", \
+            log_topics(msgs)
     else:
         from ..bus.zenoh_bus import endpoints_from_env
 
@@ -173,9 +176,9 @@ def cmd_view(args) -> int:
         if not (ep.connect or ep.listen or ep.config_file):
             raise UsageError("view --run-id: say where the run is: --connect EP (a node or the router), "
                              "--listen EP or --zenoh-config FILE (or their COOPCRUISE_ZENOH_* variables)")
-        name, then = f"coopcruise {run_id} (live)", ""
+        name, then, channels = f"coopcruise {run_id} (live)", "", []
     try:
-        view = FoxgloveView(args.port, args.host, name=name)
+        view = FoxgloveView(args.port, args.host, name=name, topics=channels)
     except ViewError as exn:
         raise UsageError(str(exn)) from None
     stop = threading.Event()
@@ -188,6 +191,9 @@ def cmd_view(args) -> int:
             return serve_live(view, run_id, ep, stop)
         except KeyboardInterrupt:  # Ctrl-C is how a view ends
             return 0
+        except zenoh.ZError as exn:  # the router never came
+            print(f"coopcruise: view: {str(exn).splitlines()[0]}", file=sys.stderr)
+            return 1
 
 
 def cmd_node(args) -> int:
