@@ -148,7 +148,7 @@ def main(scenario: Scenario, run_id: str, clock: str, endpoints: ZenohEndpoints,
     """The coordinator as a node: 0 when the run completed and the recorder has the log,
     1 otherwise (with one line saying why)."""
     names = node_names(scenario.n_vehicles)
-    with zenoh.open(zenoh_config(endpoints)) as session:
+    with zenoh.open(zenoh_config(endpoints, NAME)) as session:
         rc = RunClock()
         bus = ZenohBus(session, rc.now)
         for key in keys(run_id, False):
@@ -184,7 +184,7 @@ def abort(run_id: str, endpoints: ZenohEndpoints, reason: str, repeat_s: float =
     so that nodes still connecting hear it too."""
     from .clock import sleep
 
-    with zenoh.open(zenoh_config(endpoints)) as session:
+    with zenoh.open(zenoh_config(endpoints, NAME)) as session:
         rc = RunClock()
         rt = NodeRuntime(ZenohBus(session, rc.now), run_id, NAME, None, os.getpid())
         t = stopwatch()

@@ -167,6 +167,8 @@ class Bye(_Msg):
     header: Header
     sent: dict[str, int]
     reason: str = "done"
+    rejected: dict[str, int] = Field(default_factory=dict, description="messages this node dropped on receipt, "
+                                     "by reason (sender does not own the topic, another run)")
 
 
 MESSAGE_TYPES = (RunMeta, PlantState, Command, Plan, Tick, NetEvent, RunEnd, Hello, ClockGo, ClockDone, Bye)

@@ -38,7 +38,7 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
         raise _Stop()
 
     signal.signal(signal.SIGTERM, on_term)
-    with zenoh.open(zenoh_config(endpoints)) as session:
+    with zenoh.open(zenoh_config(endpoints, NAME)) as session:
         rc = RunClock()
         bus = ZenohBus(session, rc.now)
         bus.subscribe(topics.everything(run_id))

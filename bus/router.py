@@ -14,6 +14,7 @@ import signal
 import zenoh
 
 from . import topics
+from .access import ROUTER, zenoh_auth
 from .clock import sleep, stopwatch
 from .runtime import ABORT_LINGER_S, LINGER_AFTER_S, _closing
 from .zenoh_bus import ZenohBus
@@ -23,7 +24,9 @@ class _Stop(Exception):
     pass
 
 
-def main(listen: list[str], run_id: str | None = None, log=print) -> int:
+def main(listen: list[str], run_id: str | None = None, log=print, keys: str | None = None) -> int:
+    """With a keys folder (bus.access) the router checks every client's password against
+    its dictionary and applies the access rules to what they publish."""
     def on_term(signum, frame):
         raise _Stop()
 
@@ -32,9 +35,13 @@ def main(listen: list[str], run_id: str | None = None, log=print) -> int:
     conf.insert_json5("mode", '"router"')
     conf.insert_json5("listen/endpoints", json.dumps(listen))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    if keys:
+        for path, value in zenoh_auth(keys, ROUTER).items():
+            conf.insert_json5(path, value)
     try:
         with zenoh.open(conf) as session:
-            log(f"router: listening on {', '.join(listen)}" + (f", until run {run_id} ends" if run_id else ""))
+            log(f"router: listening on {', '.join(listen)}" + (f", until run {run_id} ends" if run_id else "")
+                + (" (authenticated, access rules on)" if keys else ""))
             if not run_id:
                 while True:
                     signal.pause()

@@ -77,6 +77,8 @@ class NodeRuntime:
         self._last_ack = -1.0
         self.start_t0: float | None = None  # launcher: the start it announces in its hellos
         self._started: set[str] = set()
+        self._root = topics.root(run_id) + "/"
+        self.rejected: dict[str, int] = {}  # reason -> messages dropped on decoding (reported in the bye)
 
     # -- receiving -------------------------------------------------------------------
     def _decode(self, raw) -> Incoming | None:
@@ -84,6 +86,10 @@ class NodeRuntime:
             msg = self.bus.decode(raw.topic, raw.payload)
         except (KeyError, ValueError):
             return None  # not a coopcruise message: ignore
+        verdict = self._reject(raw.topic, msg)
+        if verdict is not None:
+            self.rejected[verdict] = self.rejected.get(verdict, 0) + 1
+            return None
         if isinstance(msg, RunMeta) and self.meta is None and msg.header.sender == topics.COORDINATOR:
             self.meta = msg
         start = msg.t0_unix if isinstance(msg, RunMeta) else (
@@ -155,6 +161,19 @@ class NodeRuntime:
                 sink(inc)
             elif self.bus.now() > deadline:
                 raise NodeTimeout(f"{self.name}: still waiting after {timeout:.0f} s {what()}".rstrip())
+
+    def _reject(self, topic: str, msg) -> str | None:
+        """Why a decoded message is not taken (None: it is): the application's own check of
+        who may say what (bus.access states the rules; Zenoh enforces them where it has
+        the keys)."""
+        h = msg.header
+        if h.run_id != self.run_id or not topic.startswith(self._root):
+            return "another run"
+        if h.sender != topics.owner(topic):
+            return "sender does not own the topic"
+        if getattr(msg, "vehicle", None) is not None and msg.vehicle != topics.vehicle_of(topic):
+            return "vehicle does not match the topic"
+        return None
 
     # -- the network model at this end --------------------------------------------------
     def arrival(self, inc: Incoming, now: float) -> float | None:
@@ -261,7 +280,7 @@ class NodeRuntime:
         topic = topics.bye(self.run_id, self.name)
         sent = dict(self.bus.sent)
         h = Header(run_id=self.run_id, sender=self.name, seq=0, step=0, t=max(t, 0.0))
-        self.bus.publish(topic, Bye(header=h, sent=sent, reason=reason))
+        self.bus.publish(topic, Bye(header=h, sent=sent, reason=reason, rejected=dict(self.rejected)))
 
 
 @contextmanager
@@ -270,7 +289,7 @@ def zenoh_node(endpoints: ZenohEndpoints, run_id: str, name: str, keys_for, time
     handshake) and the scenario it sends in run/meta, subscribe to what `keys_for(meta)`
     asks for, apply the scenario's network model at this end, then acknowledge the start.
     Yields the `NodeRuntime`, the node's `RunClock` and the `RunMeta`."""
-    with zenoh.open(zenoh_config(endpoints)) as session:
+    with zenoh.open(zenoh_config(endpoints, name)) as session:
         rc = RunClock()
         bus = ZenohBus(session, rc.now)
         for key in (topics.run_topics(run_id), topics.nodes(run_id)):

@@ -82,6 +82,63 @@ def everything(run_id: str) -> str:
     return f"{root(run_id)}/**"
 
 
+def agent(i: int) -> str:
+    """The node name of vehicle i's agent."""
+    return f"agent/{i}"
+
+
+PLANT = "plant"
+RECORDER = "recorder"
+
+
+def owned(name: str, run_id: str = "*") -> list[str]:
+    """The key expressions only node `name` may publish on (`run_id` "*": any run). The
+    plant owns the states, the ticks, the lockstep go and run/end (its last word); the
+    coordinator run/meta; agent i its vehicle's command and plan and its lockstep done;
+    every node its own hello and bye and the network events of what it received."""
+    mine = [f"{root(run_id)}/node/{name}/**", f"{net_events(run_id, name)}"]
+    if name == PLANT:
+        return [*mine, f"{root(run_id)}/plant/**", go(run_id), end(run_id)]
+    if name == COORDINATOR:
+        return [*mine, meta(run_id)]
+    if name.startswith("agent/"):
+        i = int(name.split("/", 1)[1])
+        return [*mine, f"{root(run_id)}/vehicle/{i}/**", done(run_id, name)]
+    return mine
+
+
+_OWNER = [
+    (re.compile(r"/plant/(\d+/state|tick)$"), lambda m: PLANT),
+    (re.compile(r"/(clock/go|run/end)$"), lambda m: PLANT),
+    (re.compile(r"/run/meta$"), lambda m: COORDINATOR),
+    (re.compile(r"/vehicle/(\d+)/(command|plan)$"), lambda m: agent(int(m.group(1)))),
+    (re.compile(r"/clock/done/(.+)$"), lambda m: m.group(1)),
+    (re.compile(r"/node/(.+)/(hello|bye)$"), lambda m: m.group(1)),
+    (re.compile(r"/net/(.+)/events$"), lambda m: f"{m.group(1)}/net"),
+]
+
+
+@functools.lru_cache(maxsize=4096)
+def owner(topic: str) -> str | None:
+    """The header sender a message on `topic` must carry (None for an unknown topic); a
+    network event's sender is its receiver's name plus `/net`."""
+    for pattern, who in _OWNER:
+        hit = pattern.search(topic)
+        if hit:
+            return who(hit)
+    return None
+
+
+_VEHICLE = re.compile(r"/(?:plant/(\d+)/state|vehicle/(\d+)/(?:command|plan))$")
+
+
+@functools.lru_cache(maxsize=4096)
+def vehicle_of(topic: str) -> int | None:
+    """The vehicle a state, command or plan topic is about (None for other topics)."""
+    hit = _VEHICLE.search(topic)
+    return None if hit is None else int(hit.group(1) or hit.group(2))
+
+
 _KINDS = [
     (re.compile(r"/run/meta$"), m.RunMeta),
     (re.compile(r"/run/end$"), m.RunEnd),

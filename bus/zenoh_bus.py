@@ -5,7 +5,11 @@ launcher gives every node its own port and each node connects to the ones starte
 it: one link per pair, gossip off). For containers and several hosts
 the mode and endpoints come from a Zenoh config file or the environment:
 
-* `COOPCRUISE_ZENOH_CONFIG`: a Zenoh JSON5 config file (then nothing else is changed),
+* `COOPCRUISE_ZENOH_CONFIG`: a Zenoh JSON5 config file (then nothing else is changed but
+  the authentication),
+* `COOPCRUISE_ZENOH_KEYS`: a keys folder (`coopcruise keys`): the node authenticates as
+  itself, and where the folder holds the dictionary it checks its peers and applies the
+  access rules (`bus.access`),
 * `COOPCRUISE_ZENOH_MODE` (`peer` or `client`), `COOPCRUISE_ZENOH_CONNECT` and
   `COOPCRUISE_ZENOH_LISTEN` (comma-separated endpoints such as `tcp/router:7447`),
   `COOPCRUISE_ZENOH_GOSSIP=0` to turn gossip scouting off (the launcher's explicit mesh).
@@ -25,6 +29,7 @@ import zenoh
 
 from pydantic import BaseModel
 
+from .access import zenoh_auth
 from .messages import ClockDone, ClockGo
 from .topics import model_for
 
@@ -38,11 +43,12 @@ class ZenohEndpoints:
     listen: tuple[str, ...] = ()
     config_file: str | None = None
     gossip: bool = True
+    keys: str | None = None  # a keys folder (bus.access): authenticate as the node, check the others
 
 
 def endpoints_from_env(
     mode: str | None = None, connect: list[str] | None = None, listen: list[str] | None = None,
-    config_file: str | None = None,
+    config_file: str | None = None, keys: str | None = None,
 ) -> ZenohEndpoints:
     env = os.environ
 
@@ -55,10 +61,21 @@ def endpoints_from_env(
         listen=tuple(listen) if listen else split(env.get("COOPCRUISE_ZENOH_LISTEN")),
         config_file=config_file or env.get("COOPCRUISE_ZENOH_CONFIG"),
         gossip=env.get("COOPCRUISE_ZENOH_GOSSIP", "1") != "0",
+        keys=keys or env.get("COOPCRUISE_ZENOH_KEYS") or None,
     )
 
 
-def zenoh_config(ep: ZenohEndpoints) -> zenoh.Config:
+def zenoh_config(ep: ZenohEndpoints, name: str | None = None) -> zenoh.Config:
+    """The session's config; with a keys folder, node `name` authenticates as itself and
+    (holding the dictionary) checks its peers and applies the access rules (bus.access)."""
+    conf = _config(ep)
+    if ep.keys and name:
+        for path, value in zenoh_auth(ep.keys, name).items():
+            conf.insert_json5(path, value)
+    return conf
+
+
+def _config(ep: ZenohEndpoints) -> zenoh.Config:
     if ep.config_file:
         return zenoh.Config.from_file(ep.config_file)
     conf = zenoh.Config()

@@ -6,6 +6,9 @@ started. The children get no scenario: they run the one the coordinator sends.
 * No router or other service: every node (the launcher's coordinator too) listens on its
   own free loopback port and connects to all the others, in peer mode, multicast
   scouting off.
+* Identities: every node authenticates with credentials made for this run (a private
+  folder of the launcher's), checks its peers against them and applies the access rules
+  of `bus.access`; a process without them cannot join.
 * Supervision: a child that dies is reported by name with its exit status and the others
   are stopped; Ctrl-C or SIGTERM stops them all cleanly (the recorder finishes the MCAP
   file); every child gets SIGTERM from the kernel if the launcher itself dies.
@@ -26,6 +29,7 @@ from pathlib import Path
 import zenoh
 
 from ..agents.node import agent_name
+from ..bus.access import roles, write_keys
 from ..bus.clock import RunClock, sleep, stopwatch
 from ..bus.coordinator import NAME, RunFailed, StartFailed, coordinate, keys, new_run_id, node_names
 from ..bus.runtime import NodeRuntime
@@ -63,13 +67,17 @@ def _die_with_parent() -> None:
 
 
 class _Children:
-    def __init__(self, logdir: Path):
+    def __init__(self, logdir: Path, keys: Path | None = None):
         self.logdir = logdir
+        self.keys = keys
         self.procs: dict[str, subprocess.Popen] = {}
 
     def start(self, name: str, argv: list[str], nice: int = 0) -> None:
         log = (self.logdir / (name.replace("/", "-") + ".log")).open("wb")
         env = {**os.environ, "COOPCRUISE_ZENOH_GOSSIP": "0"}
+        env.pop("COOPCRUISE_ZENOH_KEYS", None)
+        if self.keys is not None:
+            env["COOPCRUISE_ZENOH_KEYS"] = str(self.keys)
 
         def setup() -> None:
             _die_with_parent()
@@ -119,9 +127,12 @@ class _Children:
 
 
 def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None = None, run_id: str | None = None,
-            progress=None, timeout: float = 60.0, view_port: int | None = None) -> EmulateSummary:
+            progress=None, timeout: float = 60.0, view_port: int | None = None,
+            keys: str | Path | bool = True) -> EmulateSummary:
     """Run `scenario` with every node its own process (see the module docstring). With
-    `view_port`, a `coopcruise view --run-id` child serves the run live to Foxglove there."""
+    `view_port`, a `coopcruise view --run-id` child serves the run live to Foxglove there.
+    `keys`: True, fresh credentials and access rules for this run (bus.access); a folder,
+    those; False, none (any process on the bus may join and publish)."""
     run_id = run_id or new_run_id()
     out = Path(out or Path("runs") / f"{scenario.name}-{scenario.controller.kind}-{run_id}.mcap").resolve()
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -129,6 +140,10 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
     with tempfile.TemporaryDirectory(prefix="coopcruise-") as tmp:
         tmpd = Path(tmp)
         names = node_names(scenario.n_vehicles)
+        if keys is True:
+            key_dir = write_keys(tmpd / "keys", roles(scenario.n_vehicles))
+        else:
+            key_dir = Path(keys).resolve() if keys else None
         # an explicit full mesh on loopback: every node listens on its own port (fresh ones
         # for every launch attempt) and connects to the nodes started before it
         ep: dict[str, str] = {}
@@ -153,13 +168,13 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
         try:
             for attempt in range(1, START_ATTEMPTS + 1):
                 ep.update({n: f"tcp/127.0.0.1:{p}" for n, p in zip(names, free_ports(len(names)))})
-                kids = _Children(tmpd)
+                kids = _Children(tmpd, key_dir)
                 try:
                     if view_port is not None:  # a Zenoh peer of every node, not a node of the run's mesh
                         kids.start("view", [*cli[:-1], "view", "--run-id", run_id, "--port", str(view_port),
                                             *(a for n in names for a in ("--connect", ep[n]))])
                     summary = _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, ready,
-                                      progress, timeout, interrupted, t_start)
+                                      progress, timeout, interrupted, t_start, key_dir)
                 except _StartFailed as exn:
                     kids.stop_all()
                     kept = _keep_logs(tmpd, out.with_suffix(".logs") / f"attempt-{attempt}")
@@ -184,15 +199,15 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
 
 
 def _keep_logs(tmpd: Path, dest: Path) -> Path:
-    """Copy the children's output (not the scenario file or the ready flag) to `dest`."""
-    shutil.copytree(tmpd, dest, dirs_exist_ok=True, ignore=shutil.ignore_patterns("*.json", "*.ready"))
+    """Copy the children's output (not the scenario file, the ready flag or the keys) to `dest`."""
+    shutil.copytree(tmpd, dest, dirs_exist_ok=True, ignore=shutil.ignore_patterns("*.json", "*.ready", "keys"))
     return dest
 
 
 def _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, ready, progress, timeout,
-            interrupted, t_start) -> EmulateSummary:
-    mine = ZenohEndpoints(mode="peer", listen=(ep[NAME],), gossip=False)
-    with zenoh.open(zenoh_config(mine)) as session:  # listening before any child starts
+            interrupted, t_start, key_dir) -> EmulateSummary:
+    mine = ZenohEndpoints(mode="peer", listen=(ep[NAME],), gossip=False, keys=str(key_dir) if key_dir else None)
+    with zenoh.open(zenoh_config(mine, NAME)) as session:  # listening before any child starts
         rc = RunClock()
         bus = ZenohBus(session, rc.now)
         for key in keys(run_id, progress is not None):  # the ticks only to show progress

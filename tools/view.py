@@ -33,6 +33,7 @@ import zenoh
 from foxglove.websocket import ServerListener
 from pydantic import BaseModel
 
+from ..bus.access import OBSERVER
 from ..bus import topics
 from ..bus.clock import RunClock, sleep, stopwatch
 from ..bus.messages import Bye, RunEnd, RunMeta
@@ -213,7 +214,7 @@ def serve_live(view: FoxgloveView, run_id: str, endpoints: ZenohEndpoints, stop:
     """Forward every message of run `run_id` from Zenoh to the view until the run is over
     (see the module docstring) or `stop` is set."""
     stop = stop or threading.Event()
-    with zenoh.open(zenoh_config(endpoints)) as session:
+    with zenoh.open(zenoh_config(endpoints, OBSERVER)) as session:
         bus = ZenohBus(session, RunClock().now)
         bus.subscribe(topics.everything(run_id))
         deadline = None  # stopwatch reading at which the view ends

@@ -1,0 +1,208 @@
+"""Trust on the bus: generated identities and access rules, enforced by Zenoh (a wrong
+identity cannot connect, another vehicle's key expressions are denied) and checked by
+every node (a message whose sender does not own its topic is dropped and counted)."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from coopcruise.bus import access, topics
+from coopcruise.bus.messages import Command, Header, PlantState
+from coopcruise.bus.runtime import NodeRuntime
+from coopcruise.bus.zenoh_bus import ZenohBus, ZenohEndpoints, free_ports, zenoh_config
+from coopcruise.scenarios.load import load_scenario
+from coopcruise.tools.emulate import emulate
+
+from runs import run_log, same_run
+
+RUN = "r1"
+
+
+def sample_topics(n):
+    """One topic of every kind a run has, for an n-vehicle run."""
+    out = [topics.meta(RUN), topics.end(RUN), topics.tick(RUN), topics.go(RUN)]
+    for name in ["coordinator", "recorder", "plant", *(topics.agent(i) for i in range(n))]:
+        out += [topics.hello(RUN, name), topics.bye(RUN, name), topics.net_events(RUN, name)]
+    for i in range(n):
+        out += [topics.state(RUN, i), topics.command(RUN, i), topics.plan(RUN, i), topics.done(RUN, topics.agent(i))]
+    return out
+
+
+@pytest.mark.parametrize("n", [1, 4, 11])
+def test_the_rules_let_each_role_publish_exactly_what_it_owns(n):
+    """Generated from the roles, read back by an independent matcher: a role may put on a
+    topic iff the decoding check (topics.owner, written separately as patterns) names it."""
+    rules = access.acl(access.roles(n))
+    for topic in sample_topics(n):
+        owner = topics.owner(topic)
+        owner = owner[: -len("/net")] if owner.endswith("/net") else owner  # a node publishes its own net events
+        for role in access.roles(n):
+            assert access.allowed(rules, role, topic) == (role == owner), (role, topic)
+
+
+def test_keys_are_private_and_fresh(tmp_path):
+    a = access.write_keys(tmp_path / "a", access.roles(2))
+    b = access.write_keys(tmp_path / "b", access.roles(2))
+    assert oct(a.stat().st_mode & 0o777) == "0o700"
+    assert all(oct(f.stat().st_mode & 0o777) == "0o600" for f in a.iterdir())
+    assert (a / "credentials.txt").read_text() != (b / "credentials.txt").read_text()
+    assert {ln.split(":")[0] for ln in (a / "credentials.txt").read_text().split()} == {
+        access.user(r) for r in access.roles(2)}
+
+
+def _session(port, keys, name, mode="client"):
+    ep = ZenohEndpoints(mode=mode, connect=(f"tcp/127.0.0.1:{port}",), gossip=False, keys=str(keys) if keys else None)
+    conf = zenoh_config(ep, name)
+    conf.insert_json5("connect/timeout_ms", '{"client": 2000}')  # a refused client gives up soon
+    return zenoh.open(conf)
+
+
+def _command(vehicle, sender, seq=0):
+    return Command(header=Header(run_id=RUN, sender=sender, seq=seq, step=seq, t=0.0), vehicle=vehicle, u=9.0)
+
+
+@pytest.mark.parametrize("mode", ["client", "peer"])
+def test_zenoh_denies_another_vehicles_keys_and_refuses_a_wrong_identity(tmp_path, mode):
+    keys = access.write_keys(tmp_path / "keys", access.roles(3))
+    port = free_ports(1)[0]
+    plant_ep = ZenohEndpoints(mode="peer", listen=(f"tcp/127.0.0.1:{port}",), gossip=False, keys=str(keys))
+    got = []
+    with zenoh.open(zenoh_config(plant_ep, "plant")) as plant:
+        plant.declare_subscriber(f"coopcruise/{RUN}/**", lambda s: got.append((str(s.key_expr), s.payload.to_bytes())))
+        for who in ("agent/1", "agent/2"):  # each puts on both vehicles' command topics
+            with _session(port, keys, who, mode) as s:
+                time.sleep(0.5)
+                for i in (1, 2):
+                    s.put(topics.command(RUN, i), _command(i, who).model_dump_json())
+                time.sleep(0.3)
+        # a wrong password, and no credentials at all: no connection
+        stolen = tmp_path / "stolen"
+        stolen.mkdir()
+        (stolen / "agent-1.json").write_text(json.dumps({"user": "agent-1", "password": "guess"}))
+        for k in (stolen, None):
+            if mode == "client":
+                with pytest.raises(zenoh.ZError):
+                    _session(port, k, "agent/1", "client")
+            else:
+                with _session(port, k, "agent/1", "peer") as s:
+                    time.sleep(0.5)
+                    assert list(s.info.peers_zid()) == []
+                    s.put(topics.command(RUN, 1), _command(1, "agent/1").model_dump_json())
+        time.sleep(0.3)
+    assert [(t.split("/", 2)[2], json.loads(p)["header"]["sender"]) for t, p in got] == [
+        ("vehicle/1/command", "agent/1"), ("vehicle/2/command", "agent/2")]
+
+
+def test_a_node_drops_and_counts_a_message_whose_sender_does_not_own_its_topic():
+    port = free_ports(1)[0]
+    a = zenoh.open(zenoh_config(ZenohEndpoints(listen=(f"tcp/127.0.0.1:{port}",), gossip=False)))
+    b = zenoh.open(zenoh_config(ZenohEndpoints(connect=(f"tcp/127.0.0.1:{port}",), gossip=False)))
+    try:
+        bus = ZenohBus(a, time.monotonic)
+        bus.subscribe(f"coopcruise/{RUN}/**")
+        bus.subscribe("coopcruise/r2/**")
+        rt = NodeRuntime(bus, RUN, "plant", None, os.getpid())
+        time.sleep(0.5)
+        state = PlantState(header=Header(run_id=RUN, sender="plant", seq=0, step=0, t=0.0), vehicle=1, x=(0.0, 0.0),
+                           u_applied=0.0, speed=25.0, gap=20.0)
+        bad = [(topics.command(RUN, 1), _command(1, "agent/2")),  # agent 2 speaking for vehicle 1
+               (topics.command(RUN, 2), _command(1, "agent/2")),  # vehicle 1's command on agent 2's topic
+               (topics.state(RUN, 1), state.model_copy(update={"header": state.header.model_copy(update={"sender": "agent/1"})})),
+               (topics.command("r2", 1), _command(1, "agent/1").model_copy(update={"header": Header(
+                   run_id="r2", sender="agent/1", seq=0, step=0, t=0.0)}))]
+        good = [(topics.command(RUN, 1), _command(1, "agent/1")), (topics.state(RUN, 1), state)]
+        for topic, msg in bad + good:
+            b.put(topic, msg.model_dump_json())
+        taken = []
+        deadline = time.monotonic() + 5
+        while len(taken) < len(good) and time.monotonic() < deadline:
+            inc = rt.get(timeout=0.1)
+            if inc is not None:
+                taken.append((inc.topic, inc.msg))
+        time.sleep(0.2)
+        assert rt.drain() == [] and taken == good
+        assert rt.rejected == {"sender does not own the topic": 2, "vehicle does not match the topic": 1,
+                               "another run": 1}
+    finally:
+        b.close()
+        a.close()
+
+
+INTRUDER = textwrap.dedent("""
+    import json, sys, time, zenoh
+    from coopcruise.bus import topics
+    from coopcruise.bus.messages import Command, Header
+    from coopcruise.bus.zenoh_bus import ZenohEndpoints, zenoh_config
+    endpoint, keys, name, run_id, seconds = sys.argv[1:6]
+    ep = ZenohEndpoints(mode="client", connect=(endpoint,), gossip=False, keys=keys or None)
+    conf = zenoh_config(ep, name)
+    conf.insert_json5("connect/timeout_ms", '{"client": 10000}')  # the plant may still be starting
+    try:
+        s = zenoh.open(conf)
+    except zenoh.ZError:
+        print("refused"); sys.exit(0)
+    n, t0 = 0, time.monotonic()
+    while time.monotonic() - t0 < float(seconds):
+        for step in range(0, 400):  # vehicle 1 told to brake hard at every step
+            h = Header(run_id=run_id, sender="agent/1", seq=10_000 + n, step=step, t=step * 0.1)
+            s.put(topics.command(run_id, 1), Command(header=h, vehicle=1, u=-30.0).model_dump_json())
+            n += 1
+        time.sleep(0.01)
+    print(f"sent {n}")
+""")
+
+
+def _plant_endpoint(run_id, timeout=30.0):
+    """What an intruder on the host can see: the plant's listening endpoint, from its
+    command line."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        for pid in os.listdir("/proc"):
+            try:
+                argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+            except (OSError, ValueError):
+                continue
+            if b"plant" in argv and run_id.encode() in argv and b"--listen" in argv:
+                return argv[argv.index(b"--listen") + 1].decode()
+        time.sleep(0.05)
+    raise AssertionError("no plant process")
+
+
+@pytest.mark.slow
+def test_intruders_do_not_change_a_lockstep_run(tmp_path):
+    """Agent 2's credentials publishing vehicle 1's commands, and a stranger with a wrong
+    password, during a lockstep run: its states equal simulate's bit for bit."""
+    keys = access.write_keys(tmp_path / "keys", access.roles(4))
+    stolen = tmp_path / "stolen"
+    stolen.mkdir()
+    (stolen / "agent-2.json").write_text((keys / "agent-2.json").read_text())  # agent 2's own credentials only
+    (stolen / "agent-1.json").write_text(json.dumps({"user": "agent-1", "password": "guess"}))
+    over = ["duration_s=8"]
+    sc = load_scenario("paper-emu-nonsymmetric", over)
+    run_id = "intruded"
+    reports = {}
+
+    def intrude():
+        ep = _plant_endpoint(run_id)
+        for who in ("agent/2", "agent/1"):
+            r = subprocess.run([sys.executable, "-c", INTRUDER, ep, str(stolen), who, run_id, "3"],
+                               capture_output=True, text=True, timeout=60)
+            reports[who] = r.stdout.strip() or r.stderr[-300:]
+
+    t = threading.Thread(target=intrude)
+    t.start()
+    out = tmp_path / "run.mcap"
+    s = emulate(sc, clock="lockstep", out=out, run_id=run_id, timeout=30, keys=keys)
+    t.join()
+    assert s.reason == "completed"
+    assert reports["agent/2"].startswith("sent ") and int(reports["agent/2"].split()[1]) > 1000, reports
+    assert reports["agent/1"] == "refused", reports
+    same_run(run_log("paper-emu-nonsymmetric", *over), out)
