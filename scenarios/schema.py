@@ -7,6 +7,7 @@ Units: seconds, metres, m/s, milliseconds where the name says `_ms`.
 
 from __future__ import annotations
 
+import math
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -128,11 +129,30 @@ class Network(_Strict):
 
 
 class Leader(_Strict):
-    """Reference for the pinned leader: piecewise-constant speed deviation
-    `[[t_s, dv_mps], ...]` from the cruise speed; position reference is its integral.
-    Empty: hold the cruise slot (x_ref = 0)."""
+    """Reference for the pinned leader: its speed deviation `dv(t)` from the cruise speed,
+    given by breakpoints `[[t_s, dv_mps], ...]` at strictly increasing times `t_s >= 0`;
+    `dv = 0` before the first breakpoint and the last value holds after the last one.
+    `interpolation`: `step` holds each breakpoint's value until the next (piecewise
+    constant), `linear` ramps linearly from one breakpoint to the next. The position
+    reference is the integral of `dv` from t = 0 (scenarios/reference.py). Empty: hold the
+    cruise slot (x_ref = 0). Example, a 5 m/s drop over 2 s at 10 s:
+    `profile = [[10, 0], [12, -5]]`, `interpolation = "linear"`."""
 
     profile: tuple[tuple[float, float], ...] = ()
+    interpolation: Literal["step", "linear"] = "step"
+
+    @model_validator(mode="after")
+    def _check(self) -> "Leader":
+        for k, (t, dv) in enumerate(self.profile):
+            if not (math.isfinite(t) and math.isfinite(dv)):
+                raise ValueError(f"profile: breakpoint {k} is not finite ({t}, {dv})")
+            if t < 0:
+                raise ValueError(f"profile: breakpoint {k} is at a negative time ({t:g} s)")
+            if k > 0 and t <= self.profile[k - 1][0]:
+                raise ValueError(
+                    f"profile: breakpoint times must be strictly increasing ({t:g} s after {self.profile[k - 1][0]:g} s)"
+                )
+        return self
 
 
 class Scenario(_Strict):
@@ -177,6 +197,12 @@ class Scenario(_Strict):
         missing = sorted(set(range(n)) - reached)
         if missing:
             raise ValueError(f"graph.edges: vehicles {missing} are not reached from the leader")
+        for t, dv in self.leader.profile:
+            if not self.speed_min <= self.cruise_speed + dv <= self.speed_max:
+                raise ValueError(
+                    f"leader.profile: reference speed {self.cruise_speed + dv:g} m/s at {t:g} s lies outside "
+                    f"[speed_min, speed_max] = [{self.speed_min:g}, {self.speed_max:g}] m/s"
+                )
         c = self.controller
         if c.beta0 is not None and len(c.beta0) != n:
             raise ValueError("controller.beta0: need one value per vehicle")

@@ -8,16 +8,21 @@ norm `|x_i - x_j|` of the state difference.
   when the log has none (the run was stopped, or its writer killed). Such a run gets no
   verdict: `synchronized` and `bargain_reached` are null.
 * `sync_error_final`: max over edges and over the last 10% of the run.
-* `synchronized`: the run completed and `sync_error_final < 5%` of the initial spread
-  (the largest edge error at t = 0).
+* `sync_error_peak`: the largest edge error over the run: the initial spread (the largest
+  edge error at t = 0, `sync_error_initial`) on the paper presets, where the errors start
+  at their largest; the transient's peak on a run that starts in formation (leader-brake).
+* `synchronized`: the run completed and `sync_error_final <= 5%` of `sync_error_peak`.
 * `agreement_time_s`: the first time from which the largest edge error stays below
   `controller.agreement_delta` to the end (the paper's Algorithm 1 test), else null.
 * `bargain_reached`: every beta's step-to-step change over the last 10% of the run stays
-  below `controller.bargain_tol` times the largest initial beta (relative to the initial
-  scale: beta itself tends to zero); null for controllers without a disagreement point.
+  below `controller.bargain_tol` times the largest beta of the run (relative to the run's
+  scale: beta itself tends to zero; the largest is the initial one on the paper presets,
+  while a run that starts in formation starts from beta = eps_abs); null for controllers
+  without a disagreement point.
 * `beta_final_ratio`: the largest `beta_i(end) / beta_i(0)`: near zero when the bargain
   ends in agreement (1e-10 on the paper presets), a sizeable fraction when the betas
-  settle at the costs of a platoon that cannot agree.
+  settle at the costs of a platoon that cannot agree (meaningless on a run that starts in
+  formation, where beta_i(0) is eps_abs).
 * `agreed_steps`, `disagreement_steps`, `fallback_steps`: counts of vehicle-steps (N
   vehicles x steps) by status; the first two null for controllers without a bargain.
 * `certified_optimal_steps`, `certified_infeasible_steps`, `max_kkt_residual`: what the
@@ -30,11 +35,41 @@ norm `|x_i - x_j|` of the state difference.
   receiver (real time, when the bus was slower than the model; 0 in virtual time and
   lockstep, where the delay applied is the draw); null for an ideal link class.
 * `string_stability_gain`: the largest ratio `||e_ij||_2 / ||e_jm||_2` of position errors
-  on consecutive edges `m -> j -> i` (the empirical L2 gain along the string), null when
-  the graph has no two consecutive edges.
+  on consecutive edges `m -> j -> i` of the graph, the leader's edge measured against its
+  reference; null when the graph has no two consecutive edges. Superseded by the figures
+  below (it divides the first follower's error by the leader's tracking error, so it is
+  above 1 in every run); kept for sweeps that plot it.
+
+String stability, as CACC work measures it (Ploeg et al., "Lp string stability of
+cascaded systems", IEEE TCST 2014; Naus et al., IEEE TVT 2010). Vehicle i follows vehicle
+i - 1 on the road (the order of `vehicles`, whatever the communication graph). Its spacing
+error, in the state's units (m),
+
+    e_i(t) = s_{i-1}(t) - s_i(t) = gap_i(t) - spacing_m          (i >= 1)
+
+is positive when the gap is larger than desired. The leader's entry is its position error
+against its reference, `e_0 = s_ref - s_0` (the spacing error to a virtual vehicle driving
+the reference one slot ahead); it is reported but enters no ratio: as in that literature,
+the first follower's error is the string's response to the leader's manoeuvre, and the
+ratios run from vehicle 2 on.
+
+* `spacing_error_peak_m` (per vehicle): `max_t |e_i(t)|` (m).
+* `spacing_error_l2` (per vehicle): `sqrt(dt sum_k e_i(t_k)^2)` over every logged state
+  (m s^0.5), the discrete L2 norm.
+* `string_gain_peak`, `string_gain_l2` (per vehicle, null for vehicles 0 and 1): the
+  ratios `peak_i / peak_{i-1}` and `l2_i / l2_{i-1}`; null where the predecessor's norm is 0.
+* `string_gain_peak_max`, `string_gain_l2_max`: the largest of those ratios (null with
+  fewer than 3 vehicles or no defined ratio): the scalars a sweep plots.
+* `string_stable`: every ratio at most 1, i.e. `peak_i <= peak_{i-1}` and `l2_i <= l2_{i-1}`
+  for every i >= 2 (a follower with an error behind a predecessor without one is not
+  string stable); null with fewer than 3 vehicles or when the run did not finish.
+
+Only logged states with every vehicle's state finite enter these norms.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -74,6 +109,60 @@ def _string_gain(run: RunData) -> float | None:
     return max(gains) if gains else None
 
 
+def spacing_errors(run: RunData) -> np.ndarray:
+    """`(T, N)` spacing errors (m): `e_0 = s_ref - s_0`, `e_i = s_{i-1} - s_i` for i >= 1."""
+    s = run.x[:, :, 0]
+    ahead = np.concatenate([reference(run.scenario, run.t)[:, :1], s[:, :-1]], axis=1)
+    return ahead - s
+
+
+@dataclass(frozen=True)
+class StringStability:
+    """Per-vehicle spacing-error norms and their ratios along the string (module docstring)."""
+
+    peak: tuple[float, ...]  # (N,) max |e_i| (m)
+    l2: tuple[float, ...]  # (N,) sqrt(dt sum e_i^2) (m s^0.5)
+    gain_peak: tuple[float | None, ...]  # (N,) peak_i / peak_{i-1}, None for i < 2 or a zero predecessor
+    gain_l2: tuple[float | None, ...]  # (N,) l2_i / l2_{i-1}, likewise
+    stable: bool | None  # every ratio <= 1; None with fewer than 3 vehicles
+
+    @property
+    def gain_peak_max(self) -> float | None:
+        return _max_defined(self.gain_peak)
+
+    @property
+    def gain_l2_max(self) -> float | None:
+        return _max_defined(self.gain_l2)
+
+
+def _max_defined(values: tuple[float | None, ...]) -> float | None:
+    defined = [v for v in values if v is not None]
+    return max(defined) if defined else None
+
+
+def _ratios(norms: np.ndarray) -> tuple[float | None, ...]:
+    return tuple(
+        None if i < 2 or norms[i - 1] == 0 else float(norms[i] / norms[i - 1]) for i in range(len(norms))
+    )
+
+
+def string_stability(run: RunData) -> StringStability:
+    """Peak and L2 norms of every vehicle's spacing error and their ratios to the
+    predecessor's (vehicle i against i - 1, i >= 2)."""
+    e = spacing_errors(run)
+    e = e[np.all(np.isfinite(e), axis=1)]
+    n = e.shape[1]
+    peak = np.max(np.abs(e), axis=0) if len(e) else np.zeros(n)
+    l2 = np.sqrt(run.scenario.dt * np.sum(e**2, axis=0))
+    stable = None
+    if n >= 3 and len(e):
+        stable = bool(np.all(peak[2:] <= peak[1:-1]) and np.all(l2[2:] <= l2[1:-1]))
+    return StringStability(
+        peak=tuple(map(float, peak)), l2=tuple(map(float, l2)),
+        gain_peak=_ratios(peak), gain_l2=_ratios(l2), stable=stable,
+    )
+
+
 def _pct(a: np.ndarray, q: float) -> float | None:
     a = a[np.isfinite(a)]
     return float(np.percentile(a, q)) if a.size else None
@@ -91,6 +180,7 @@ def compute_metrics(run: RunData) -> dict:
     worst = np.nanmax(err, axis=1)
     tail = max(1, int(np.ceil(0.1 * T)))
     spread0 = float(worst[0])
+    peak = float(np.nanmax(worst))
     final = float(np.nanmax(worst[-tail:]))
     below = worst < c.agreement_delta
     agreement = None
@@ -106,7 +196,7 @@ def compute_metrics(run: RunData) -> dict:
         b = betas[np.all(np.isfinite(betas), axis=1)]
         if completed and len(b) > 2:
             btail = b[-max(2, int(np.ceil(0.1 * len(b)))):]
-            scale = float(np.max(np.abs(b[0])))
+            scale = float(np.max(np.abs(b)))
             bargain = bool(np.max(np.abs(np.diff(btail, axis=0))) <= c.bargain_tol * scale)
         if len(b):
             beta_ratio = float(np.max(np.abs(b[-1]) / np.maximum(np.abs(b[0]), 1e-300)))
@@ -115,6 +205,7 @@ def compute_metrics(run: RunData) -> dict:
     status = run.status
     bargains = run.kind in ("bargaining", "centralized-bargaining")  # else no bargain to agree on
     gaps = run.gap[np.isfinite(run.gap)]
+    ss = string_stability(run)
     return {
         "scenario": run.scenario.name,
         "controller": run.kind,
@@ -123,14 +214,22 @@ def compute_metrics(run: RunData) -> dict:
         "completed": completed,
         "diverged": diverged,
         "end_reason": run.end.reason if run.end else "interrupted",
-        "synchronized": bool(completed and final < 0.05 * spread0) if finished else None,
+        "synchronized": bool(completed and final <= 0.05 * peak) if finished else None,
         "agreement_time_s": agreement,
         "sync_error_initial": spread0,
         "sync_error_final": final,
+        "sync_error_peak": peak,
         "sync_error_rms": float(np.sqrt(np.nanmean(err**2))),
         "bargain_reached": bargain if finished else None,
         "beta_final_ratio": beta_ratio,
         "string_stability_gain": _string_gain(run),
+        "string_stable": ss.stable if finished else None,
+        "string_gain_peak_max": ss.gain_peak_max,
+        "string_gain_l2_max": ss.gain_l2_max,
+        "spacing_error_peak_m": list(ss.peak),
+        "spacing_error_l2": list(ss.l2),
+        "string_gain_peak": list(ss.gain_peak),
+        "string_gain_l2": list(ss.gain_l2),
         "min_gap_m": float(gaps.min()) if gaps.size else None,
         "speed_max": float(np.nanmax(run.speed)),
         "deadline_misses": int(run.late),
@@ -170,7 +269,13 @@ def format_metrics(m: dict) -> str:
     width = max(len(k) for k in m)
     lines = []
     for k, v in m.items():
-        if isinstance(v, float):
-            v = f"{v:.6g}"
-        lines.append(f"{k:<{width}}  {v}")
+        lines.append(f"{k:<{width}}  {_fmt(v)}")
     return "\n".join(lines)
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    if isinstance(v, list):  # per-vehicle figures
+        return "[" + ", ".join("null" if x is None else _fmt(x) for x in v) + "]"
+    return str(v)
