@@ -11,6 +11,10 @@
 #   COOPCRUISE_RUN_ID      the run's id (./dev compose makes a fresh one per run)
 #   COOPCRUISE_BASE_IMAGE  image to build from (default python:3.11-slim; ./dev compose makes a
 #                          local one from Debian's packages where none can be pulled)
+#   COOPCRUISE_KEYS        the keys folder (default ./keys; `coopcruise keys --out keys`
+#                          makes it, ./dev compose does when it is missing; never commit it):
+#                          the router gets all of it (the dictionary and the access rules),
+#                          every other node only its own credentials
 # The log lands in ./runs/compose/<start time>-<run id>.mcap. `up` returns when the run
 # ends; `docker-compose up --exit-code-from coordinator` also exits with the run's status
 # (0 completed, 1 failed, 2 a bad scenario), as `./dev compose` does.
@@ -30,6 +34,7 @@ x-node: &node
     COOPCRUISE_ZENOH_MODE: client
     COOPCRUISE_ZENOH_CONNECT: tcp/router:7447  # clients retry until the router listens
     COOPCRUISE_LINGER: "1"  # nodes wait for the coordinator's last word: it exits first
+    COOPCRUISE_ZENOH_KEYS: /keys
   depends_on: [router]
 
 services:
@@ -37,6 +42,7 @@ services:
     <<: *node
     command: [router, --listen, "tcp/0.0.0.0:7447", --exit-after-run]
     depends_on: []
+    volumes: ["${COOPCRUISE_KEYS:-./keys}:/keys:ro"]
 
   coordinator:
     <<: *node
@@ -47,29 +53,34 @@ services:
       COOPCRUISE_SET: "${COOPCRUISE_SET:-}"
       COOPCRUISE_CLOCK: ${COOPCRUISE_CLOCK:-realtime}
       COOPCRUISE_SEED: ${COOPCRUISE_SEED:-}
-    volumes: [./scenarios:/work/scenarios:ro]
+    volumes: [./scenarios:/work/scenarios:ro, "${COOPCRUISE_KEYS:-./keys}/coordinator.json:/keys/coordinator.json:ro"]
 
   plant:
     <<: *node
     command: [node, plant]
+    volumes: ["${COOPCRUISE_KEYS:-./keys}/plant.json:/keys/plant.json:ro"]
 
   agent-0:
     <<: *node
     command: [node, agent, --vehicle, "0"]
+    volumes: ["${COOPCRUISE_KEYS:-./keys}/agent-0.json:/keys/agent-0.json:ro"]
 
   agent-1:
     <<: *node
     command: [node, agent, --vehicle, "1"]
+    volumes: ["${COOPCRUISE_KEYS:-./keys}/agent-1.json:/keys/agent-1.json:ro"]
 
   agent-2:
     <<: *node
     command: [node, agent, --vehicle, "2"]
+    volumes: ["${COOPCRUISE_KEYS:-./keys}/agent-2.json:/keys/agent-2.json:ro"]
 
   agent-3:
     <<: *node
     command: [node, agent, --vehicle, "3"]
+    volumes: ["${COOPCRUISE_KEYS:-./keys}/agent-3.json:/keys/agent-3.json:ro"]
 
   recorder:
     <<: *node
     command: [node, recorder, --out-dir, /runs]
-    volumes: [./runs/compose:/runs]
+    volumes: [./runs/compose:/runs, "${COOPCRUISE_KEYS:-./keys}/recorder.json:/keys/recorder.json:ro"]

@@ -206,3 +206,40 @@ def test_intruders_do_not_change_a_lockstep_run(tmp_path):
     assert reports["agent/2"].startswith("sent ") and int(reports["agent/2"].split()[1]) > 1000, reports
     assert reports["agent/1"] == "refused", reports
     same_run(run_log("paper-emu-nonsymmetric", *over), out)
+
+
+def test_the_compose_router_authenticates_clients_and_applies_the_rules(tmp_path):
+    """The compose topology: a `coopcruise router` holding the keys folder, nodes as
+    clients holding only their own credentials."""
+    keys = access.write_keys(tmp_path / "keys", access.roles(3))
+    own = {}
+    for name in ("recorder", "agent/1", "agent/2"):
+        d = tmp_path / access.user(name)
+        d.mkdir()
+        (d / f"{access.user(name)}.json").write_text((keys / f"{access.user(name)}.json").read_text())
+        own[name] = d
+    port = free_ports(1)[0]
+    router = subprocess.Popen([sys.executable, "-m", "coopcruise.tools.cli", "router", "--listen",
+                               f"tcp/127.0.0.1:{port}", "--zenoh-keys", str(keys)], stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True)
+    got = []
+    try:
+        assert "access rules on" in router.stdout.readline()
+        with _session(port, own["recorder"], "recorder") as rec:
+            rec.declare_subscriber(f"coopcruise/{RUN}/**", lambda s: got.append(
+                (str(s.key_expr).split("/", 2)[2], json.loads(s.payload.to_bytes())["header"]["sender"])))
+            for who in ("agent/1", "agent/2"):
+                with _session(port, own[who], who) as s:
+                    time.sleep(0.5)
+                    for i in (1, 2):
+                        s.put(topics.command(RUN, i), _command(i, who).model_dump_json())
+                    time.sleep(0.3)
+            with pytest.raises(zenoh.ZError):  # agent 1's name with agent 2's password
+                (own["agent/2"] / "agent-1.json").write_text(json.dumps(
+                    {"user": "agent-1", "password": json.loads((keys / "agent-2.json").read_text())["password"]}))
+                _session(port, own["agent/2"], "agent/1")
+            time.sleep(0.3)
+    finally:
+        router.terminate()
+        router.wait(timeout=10)
+    assert got == [("vehicle/1/command", "agent/1"), ("vehicle/2/command", "agent/2")]

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from coopcruise.bus.access import roles, write_keys
+
 from coopcruise.bus.messages import Command, Plan, PlantState, RunMeta
 from coopcruise.bus.recorder import read_log
 from coopcruise.tools.metrics import compute_metrics
@@ -68,7 +70,9 @@ class Stack:
         shutil.copy(ROOT / "docker-compose.yml", tmp_path / "docker-compose.yml")
         (tmp_path / "scenarios").mkdir()
         (tmp_path / "runs" / "compose").mkdir(parents=True)
+        self.keys = write_keys(tmp_path / "keys", roles(4))  # what `coopcruise keys --out keys` makes
         self.env = {**os.environ, "COOPCRUISE_RUN_ID": self.project, **env}
+        self.env.pop("COOPCRUISE_KEYS", None)
 
     def cmd(self, *args) -> list[str]:
         return [*COMPOSE, "-p", self.project, *args]

@@ -115,7 +115,7 @@ def cmd_emulate(args) -> int:
     progress = None if args.quiet else Progress(sc.duration_s, sc.dt, False)
     try:
         summary = emulate(sc, clock=args.clock, out=args.out, progress=progress, timeout=args.timeout,
-                          view_port=view_port)
+                          view_port=view_port, keys=args.keys or not args.no_auth)
     except EmulationError as exn:
         print(f"coopcruise: emulate: {exn}", file=sys.stderr)
         return 1
@@ -172,7 +172,7 @@ def cmd_view(args) -> int:
     else:
         from ..bus.zenoh_bus import endpoints_from_env
 
-        ep = endpoints_from_env(args.mode, args.connect, args.listen, args.zenoh_config)
+        ep = endpoints_from_env(args.mode, args.connect, args.listen, args.zenoh_config, args.zenoh_keys)
         if not (ep.connect or ep.listen or ep.config_file):
             raise UsageError("view --run-id: say where the run is: --connect EP (a node or the router), "
                              "--listen EP or --zenoh-config FILE (or their COOPCRUISE_ZENOH_* variables)")
@@ -237,7 +237,7 @@ def _run_node(args) -> int:
 
     from ..bus.zenoh_bus import endpoints_from_env
 
-    ep = endpoints_from_env(args.mode, args.connect, args.listen, args.zenoh_config)
+    ep = endpoints_from_env(args.mode, args.connect, args.listen, args.zenoh_config, args.zenoh_keys)
     zenoh.try_init_log_from_env()  # Zenoh's own log on stderr when RUST_LOG asks for it
     run_id = args.run_id or os.environ.get("COOPCRUISE_RUN_ID")
     if not run_id:
@@ -297,7 +297,24 @@ def cmd_router(args) -> int:
     run_id = args.run_id or (os.environ.get("COOPCRUISE_RUN_ID") if args.exit_after_run else None)
     if args.exit_after_run and not run_id:
         raise UsageError("router: --exit-after-run needs --run-id or COOPCRUISE_RUN_ID")
-    return router_main(args.listen or ["tcp/0.0.0.0:7447"], run_id, log=lambda m: print(m, flush=True))
+    keys = args.zenoh_keys or os.environ.get("COOPCRUISE_ZENOH_KEYS") or None
+    return router_main(args.listen or ["tcp/0.0.0.0:7447"], run_id, log=lambda m: print(m, flush=True), keys=keys)
+
+
+def cmd_keys(args) -> int:
+    from ..bus.access import roles, write_keys
+
+    if args.vehicles is not None and args.scenario:
+        raise UsageError("keys: a scenario or --vehicles, not both")
+    n = args.vehicles if args.vehicles is not None else load_scenario(args.scenario or "paper-emu-nonsymmetric").n_vehicles
+    if n < 1:
+        raise UsageError(f"keys: --vehicles {n}: at least 1")
+    out = Path(args.out)
+    if out.exists() and any(out.iterdir()) and not args.force:
+        raise UsageError(f"keys: {out}: not empty (--force replaces its keys)")
+    write_keys(out, roles(n))
+    print(f"{out}: credentials and access rules for {', '.join(roles(n))} (keep this folder private)")
+    return 0
 
 
 def cmd_compose(args) -> int:
@@ -491,6 +508,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--view", action="store_true", help="serve the run live to Foxglove (a `view --run-id` beside the nodes)")
     p.add_argument("--view-port", type=int, help="the live view's WebSocket port (default 8765; implies --view)")
+    p.add_argument("--keys", metavar="DIR", help="the nodes' credentials and access rules (coopcruise keys; "
+                   "default: fresh ones for this run)")
+    p.add_argument("--no-auth", action="store_true", help="no credentials, no access rules: any process on the "
+                   "bus may join and publish")
     p.set_defaults(fn=cmd_emulate)
 
     p = sub.add_parser("view", help="serve a run to Foxglove over its WebSocket protocol: a log, or live from Zenoh")
@@ -505,6 +526,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", action="append", help="live: Zenoh endpoint to connect to (env COOPCRUISE_ZENOH_CONNECT)")
     p.add_argument("--listen", action="append", help="live: Zenoh endpoint to listen on (env COOPCRUISE_ZENOH_LISTEN)")
     p.add_argument("--zenoh-config", help="live: Zenoh JSON5 config file (env COOPCRUISE_ZENOH_CONFIG)")
+    p.add_argument("--zenoh-keys", metavar="DIR", help="live: a keys folder (coopcruise keys): connect as the view "
+                   "(env COOPCRUISE_ZENOH_KEYS)")
     p.set_defaults(fn=cmd_view)
 
     p = sub.add_parser("node", help="one node of an emulation (what containers and other hosts run)")
@@ -521,6 +544,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (env COOPCRUISE_ZENOH_CONNECT)")
     p.add_argument("--listen", action="append", help="Zenoh endpoint to listen on (env COOPCRUISE_ZENOH_LISTEN)")
     p.add_argument("--zenoh-config", help="Zenoh JSON5 config file (env COOPCRUISE_ZENOH_CONFIG)")
+    p.add_argument("--zenoh-keys", metavar="DIR", help="a keys folder (coopcruise keys): authenticate as this node "
+                   "and, holding the dictionary, check the others and apply the access rules (env COOPCRUISE_ZENOH_KEYS)")
     p.add_argument("--out", help="recorder: the MCAP file (default runs/<run id>.mcap)")
     p.add_argument("--out-dir", help="recorder: a folder for <start time>-<run id>.mcap")
     p.add_argument("--ready-file", help="recorder: file written once it listens")
@@ -531,7 +556,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--listen", action="append", help="endpoint to listen on (default tcp/0.0.0.0:7447)")
     p.add_argument("--run-id", help="end with this run (env COOPCRUISE_RUN_ID when --exit-after-run)")
     p.add_argument("--exit-after-run", action="store_true", help="end with the run of COOPCRUISE_RUN_ID")
+    p.add_argument("--zenoh-keys", metavar="DIR", help="a keys folder (coopcruise keys): check every client's "
+                   "password and apply the access rules (env COOPCRUISE_ZENOH_KEYS)")
     p.set_defaults(fn=cmd_router)
+
+    p = sub.add_parser("keys", help="per-node credentials and access rules for a run's roles (compose, several hosts)")
+    p.add_argument("scenario", nargs="?", help="preset or scenario file, for its number of vehicles "
+                   "(default paper-emu-nonsymmetric)")
+    p.add_argument("--vehicles", type=int, help="the number of vehicles instead of a scenario")
+    p.add_argument("--out", required=True, help="folder to write (private; never commit it)")
+    p.add_argument("--force", action="store_true", help="replace the keys in a folder that has some")
+    p.set_defaults(fn=cmd_keys)
 
     p = sub.add_parser("compose", help="print a docker-compose file for a scenario (one agent service per vehicle)")
     _add_scenario_args(p)
@@ -628,12 +663,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from ..bus.access import KeysError
     from .runlog import LogError
 
     args = build_parser().parse_args(argv)
     try:
         return args.fn(args)
-    except (ScenarioError, LogError, UsageError) as exn:
+    except (ScenarioError, LogError, UsageError, KeysError) as exn:
         print(f"coopcruise: {exn}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

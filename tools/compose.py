@@ -5,7 +5,8 @@ four-node bench (`paper-emu-nonsymmetric`); a test keeps the two the same.
 Every service runs the one node image (`build:` and `image:` on each, from one YAML
 anchor: docker-compose 1.29 would otherwise try to pull an image it has not built). The
 nodes are Zenoh clients of the `router` service; only the coordinator knows the
-scenario, and sends it in run/meta.
+scenario, and sends it in run/meta. Every node authenticates as itself; the router alone
+holds the dictionary and applies the access rules (bus.access).
 """
 
 from __future__ import annotations
@@ -33,10 +34,19 @@ HEADER = """\
 #   COOPCRUISE_RUN_ID      the run's id (./dev compose makes a fresh one per run)
 #   COOPCRUISE_BASE_IMAGE  image to build from (default {base}; ./dev compose makes a
 #                          local one from Debian's packages where none can be pulled)
+#   COOPCRUISE_KEYS        the keys folder (default ./keys; `coopcruise keys --out keys`
+#                          makes it, ./dev compose does when it is missing; never commit it):
+#                          the router gets all of it (the dictionary and the access rules),
+#                          every other node only its own credentials
 # The log lands in ./runs/compose/<start time>-<run id>.mcap. `up` returns when the run
 # ends; `docker-compose up --exit-code-from coordinator` also exits with the run's status
 # (0 completed, 1 failed, 2 a bad scenario), as `./dev compose` does.
 """
+
+
+def _own(user: str) -> str:
+    """One node's own credentials, mounted read-only (a client needs no one else's)."""
+    return f'"${{COOPCRUISE_KEYS:-./keys}}/{user}.json:/keys/{user}.json:ro"'
 
 
 def compose_file(scenario: Scenario, source: str, overrides: list[str], seed: int | None) -> str:
@@ -67,6 +77,7 @@ def compose_file(scenario: Scenario, source: str, overrides: list[str], seed: in
         "    COOPCRUISE_ZENOH_MODE: client",
         f"    COOPCRUISE_ZENOH_CONNECT: tcp/router:{ROUTER_PORT}  # clients retry until the router listens",
         '    COOPCRUISE_LINGER: "1"  # nodes wait for the coordinator\'s last word: it exits first',
+        "    COOPCRUISE_ZENOH_KEYS: /keys",
         "  depends_on: [router]",
         "",
         "services:",
@@ -74,6 +85,7 @@ def compose_file(scenario: Scenario, source: str, overrides: list[str], seed: in
         "    <<: *node",
         f'    command: [router, --listen, "tcp/0.0.0.0:{ROUTER_PORT}", --exit-after-run]',
         "    depends_on: []",
+        '    volumes: ["${COOPCRUISE_KEYS:-./keys}:/keys:ro"]',
         "",
         "  coordinator:",
         "    <<: *node",
@@ -84,19 +96,21 @@ def compose_file(scenario: Scenario, source: str, overrides: list[str], seed: in
         f"      COOPCRUISE_SET: {q('${COOPCRUISE_SET:-' + ' '.join(overrides) + '}')}",
         "      COOPCRUISE_CLOCK: ${COOPCRUISE_CLOCK:-realtime}",
         f"      COOPCRUISE_SEED: ${{COOPCRUISE_SEED:-{'' if seed is None else seed}}}",
-        "    volumes: [./scenarios:/work/scenarios:ro]",
+        f"    volumes: [./scenarios:/work/scenarios:ro, {_own('coordinator')}]",
         "",
         "  plant:",
         "    <<: *node",
         "    command: [node, plant]",
+        f"    volumes: [{_own('plant')}]",
         "",
     ]
     for i in range(scenario.n_vehicles):
-        lines += [f"  agent-{i}:", "    <<: *node", f'    command: [node, agent, --vehicle, "{i}"]', ""]
+        lines += [f"  agent-{i}:", "    <<: *node", f'    command: [node, agent, --vehicle, "{i}"]',
+                  f"    volumes: [{_own(f'agent-{i}')}]", ""]
     lines += [
         "  recorder:",
         "    <<: *node",
         "    command: [node, recorder, --out-dir, /runs]",
-        "    volumes: [./runs/compose:/runs]",
+        f"    volumes: [./runs/compose:/runs, {_own('recorder')}]",
     ]
     return "\n".join(lines) + "\n"
