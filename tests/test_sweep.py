@@ -1,0 +1,324 @@
+"""`coopcruise sweep`: the grid, its bad inputs (one line, exit 2, before any run), the
+folder it writes, resume, and the same metrics from simulate, a lockstep emulation and a
+Dask cluster of separate processes."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from coopcruise.tools import cli
+from coopcruise.tools.metrics import compute_metrics
+from coopcruise.tools.runlog import load_run
+from coopcruise.tools.sweep import (
+    TIMING_COLUMNS, Grid, SweepError, axis_label, parse_grid, plan_sweep, plot_sweep, summarize,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+PNG = b"\x89PNG\r\n\x1a\n"
+# 15 s of paper-emu-nonsymmetric: the platoon agrees at 0 and 2000 ms of v2v delay, not at 4000
+DELAY_GRID = ["--set", "duration_s=15", "--set", "network.v2v.delay_ms=0:4000:2000"]
+# the engines differ in these and in nothing else
+NOT_COMPARED = {*TIMING_COLUMNS, "engine", "clock"}
+
+
+def sweep(*args: str) -> int:
+    return cli.main(["sweep", "paper-emu-nonsymmetric", *args])
+
+
+def read_csv(path: Path) -> list[dict]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def comparable(rows: list[dict]) -> list[dict]:
+    return [{k: v for k, v in r.items() if k not in NOT_COMPARED} for r in rows]
+
+
+# ----------------------------------------------------------------------------- the grid
+
+def test_ranges_include_the_stop_and_keep_their_type():
+    g = parse_grid(["network.v2v.delay_ms=0:200:50", "network.v2v.loss=0:0.3:0.1", "network.v2v.jitter_ms=0:10:4"])
+    assert [a.values for a in g.axes] == [(0, 50, 100, 150, 200), (0.0, 0.1, 0.2, 0.3), (0, 4, 8)]
+    assert all(type(v) is int for v in g.axes[0].values) and all(type(v) is float for v in g.axes[1].values)
+    assert g.n_points == 5 * 4 * 3 and g.n_runs == 60
+
+
+def test_value_lists_are_json_items_and_name_the_runs():
+    g = parse_grid(["controller.kind=bargaining,centralized", "vehicles.2.x0=[1,0.5],[-1, 2]", "duration_s=15",
+                    "network.v2v.distribution=uniform,pareto,0:1:1"], seeds=2)
+    assert g.axes[0].values == ("bargaining", "centralized")
+    assert g.axes[1].values == ([1, 0.5], [-1, 2])
+    assert g.axes[2].values == (15,) and g.varying == (0, 1, 3)
+    assert g.axes[3].values == ("uniform", "pareto", 0, 1)
+    first = g.points()[0]
+    assert g.assignments(first) == ["controller.kind=bargaining", "vehicles.2.x0=[1,0.5]", "duration_s=15",
+                                    "network.v2v.distribution=uniform"]
+    assert g.run_name(first, 3) == "controller.kind=bargaining_vehicles.2.x0=-1-0.5-_network.v2v.distribution=uniform_seed=3"
+
+
+def test_seeds_are_the_scenario_seed_and_the_next_ones():
+    plan = plan_sweep("paper-emu-nonsymmetric", ["seed=7", "network.v2v.delay_ms=0,150"], seeds=3)
+    assert [(r.values[1], r.seed) for r in plan.runs] == [(0, 7), (0, 8), (0, 9), (150, 7), (150, 8), (150, 9)]
+    assert all(r.scenario["seed"] == r.seed for r in plan.runs)
+    assert len({r.key for r in plan.runs}) == len({r.name for r in plan.runs}) == 6
+
+
+def test_over_ten_thousand_runs_needs_force():
+    with pytest.raises(SweepError, match="10,201 runs"):
+        parse_grid(["network.v2v.delay_ms=0:100:1", "network.v2v.jitter_ms=0:100:1"])
+    assert parse_grid(["network.v2v.delay_ms=0:100:1", "network.v2v.jitter_ms=0:100:1"], force=True).n_runs == 10_201
+    assert parse_grid(["network.v2v.delay_ms=0:99:1", "network.v2v.jitter_ms=0:99:1"]).n_runs == 10_000
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--set", "network.v2v.delay_mss=0,100"], "network.v2v.delay_mss: unknown field"),
+    (["--set", "network.v2v.delay_ms=0,fast"], "network.v2v.delay_ms: Input should be a valid number"),
+    (["--set", "network.v2v.loss=0,1.5"], "network.v2v.loss: must lie in [0, 1)"),
+    (["--set", "controller.kind=bargaining,fancy"], "controller.kind: Input should be"),
+    (["--set", "network.v2v.delay_ms="], "empty value list"),
+    (["--set", "network.v2v.delay_ms=0,,100"], "an empty item"),
+    (["--set", "network.v2v.delay_ms=200:0:50"], "the range '200:0:50' is empty"),
+    (["--set", "network.v2v.delay_ms=0:200:0"], "must not be zero"),
+    (["--set", "network.v2v.delay_ms=0:200"], "a range is start:stop:step"),
+    (["--set", "network.v2v.delay_ms=0:100:1", "--set", "network.v2v.jitter_ms=0:100:1"], "pass --force"),
+    (["--set", "network.v2v.delay_ms=0,1", "--set", "network.v2v.delay_ms=2"], "given twice"),
+    (["--set", "network.v2v.delay_ms=0,1", "--seeds", "0"], "at least one seed"),
+    (["--set", "network.v2v.delay_ms=0,1", "--clock", "lockstep"], "--clock is for --engine emulate"),
+    (["--set", "network.v2v.delay_ms=0,1", "--jobs", "2", "--scheduler", "tcp://127.0.0.1:1"], "--jobs is for"),
+])
+def test_bad_input_is_one_line_exit_2_before_any_run(tmp_path, capsys, monkeypatch, args, says):
+    def no_run(*a, **k):
+        raise AssertionError("a run started")
+
+    monkeypatch.setattr("coopcruise.tools.sweep.run_local", no_run)
+    monkeypatch.setattr("coopcruise.tools.sweep.run_dask", no_run)
+    out = tmp_path / "out"
+    assert sweep(*args, "--out", str(out)) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("coopcruise: ") and err.count("\n") == 1 and says in err, err
+    assert not any(out.glob("*.mcap")) and not (out / "metrics.csv").exists()
+
+
+def test_axis_labels_name_the_override_and_its_unit():
+    assert axis_label("network.v2v.delay_ms") == "v2v delay (ms)"
+    assert axis_label("network.sensor.jitter_ms") == "sensor jitter (ms)"
+    assert axis_label("network.actuation.loss") == "actuation loss (drop probability)"
+    assert axis_label("controller.mu") == "mu"
+    assert axis_label("controller.kind") == "controller kind"
+    assert axis_label("duration_s") == "duration (s)"
+    assert axis_label("spacing_m") == "spacing (m)"
+    assert axis_label("vehicles.2.a1") == "vehicle 2 a1"
+
+
+def test_summary_is_mean_and_std_over_the_seeds_of_the_runs_that_completed(tmp_path):
+    plan = plan_sweep("paper-emu-nonsymmetric", ["network.v2v.delay_ms=0,100", "network.v2v.jitter_ms=0,5"], seeds=2)
+    records = {}
+    for r in plan.runs:
+        x = 1.0 + r.values[0] / 100 + r.values[1] + r.seed  # seeds 0 and 1: mean x + 0.5, std 0.5
+        m = {"synchronized": r.values[0] == 0, "sync_error_rms": x, "agreement_time_s": None, "min_gap_m": 10.0,
+             "disagreement_steps": 3, "string_stability_gain": 1.5, "end_reason": "completed"}
+        failed = r.values == (100, 5) and r.seed == 1
+        records[r.key] = {"status": "failed" if failed else "ok", "metrics": m, "wall_s": 0.5}
+    header, rows = summarize(plan.grid, plan.runs, records)
+    assert "end_reason_mean" not in header and "agreement_time_s_mean" in header
+    by = {(row["network.v2v.delay_ms"], row["network.v2v.jitter_ms"]): row for row in rows}
+    assert by[(0, 0)]["sync_error_rms_mean"] == pytest.approx(1.5) and by[(0, 0)]["sync_error_rms_std"] == 0.5
+    assert by[(0, 5)]["synchronized_mean"] == 1.0 and by[(100, 0)]["synchronized_mean"] == 0.0
+    assert by[(100, 5)]["failed"] == 1 and by[(100, 5)]["sync_error_rms_std"] == 0.0  # the one that completed
+    assert by[(0, 0)]["agreement_time_s_mean"] is None
+    written = plot_sweep(plan.grid, rows, tmp_path)
+    assert sorted(p.name for p in written) == sorted(f"{k}.png" for k in (
+        "sync_error_rms", "agreement_time_s", "string_stability_gain", "disagreement_steps", "min_gap_m"))
+    assert all(p.read_bytes()[:8] == PNG for p in written)
+    assert plot_sweep(Grid(plan.grid.axes[:0]), rows[:1], tmp_path / "none") == []  # one point: nothing to draw
+
+
+def test_the_dask_compose_file_starts_a_scheduler_and_two_workers_from_the_node_image():
+    doc = yaml.safe_load((ROOT / "docker-compose.dask.yml").read_text())
+    svc = doc["services"]
+    assert {s["image"] for s in svc.values()} == {"coopcruise-node:latest"}
+    assert svc["scheduler"]["entrypoint"] == ["dask"] and svc["scheduler"]["command"][0] == "scheduler"
+    assert "8786:8786" in svc["scheduler"]["ports"]
+    workers = [s for s in svc.values() if s["command"][0] == "worker"]
+    assert len(workers) == 2 and all("tcp://scheduler:8786" in w["command"] for w in workers)
+
+
+# ----------------------------------------------------------------------------- whole sweeps
+
+@pytest.fixture(scope="module")
+def delay_sweep(tmp_path_factory):
+    """The delay grid, simulated once on a pool of two (shared by the engine and Dask tests)."""
+    out = tmp_path_factory.mktemp("sweep") / "delay"
+    code = sweep(*DELAY_GRID, "--jobs", "2", "--quiet", "--out", str(out))
+    return code, out
+
+
+@pytest.mark.slow
+def test_delay_sweep_shows_the_error_grow_and_the_agreement_break(delay_sweep):
+    code, out = delay_sweep
+    assert code == 0
+    rows = read_csv(out / "metrics.csv")
+    assert [r["network.v2v.delay_ms"] for r in rows] == ["0", "2000", "4000"]
+    assert [r["status"] for r in rows] == ["ok"] * 3 and {r["seed"] for r in rows} == {"0"}
+    err = [float(r["sync_error_rms"]) for r in rows]
+    assert err[0] < err[1] < err[2]
+    assert [r["synchronized"] for r in rows] == ["True", "True", "False"]
+    assert [r["bargain_reached"] for r in rows] == ["True", "True", "False"]
+    assert rows[2]["agreement_time_s"] == "" and float(rows[0]["agreement_time_s"]) < float(rows[1]["agreement_time_s"])
+    # every row is `coopcruise metrics` of its log
+    m = compute_metrics(load_run(out / rows[1]["log"]))
+    assert rows[1]["log"] == "network.v2v.delay_ms=2000_seed=0.mcap"
+    assert float(rows[1]["sync_error_rms"]) == m["sync_error_rms"] and rows[1]["min_gap_m"] == repr(m["min_gap_m"])
+    summary = read_csv(out / "summary.csv")
+    assert [s["synchronized_mean"] for s in summary] == ["1.0", "1.0", "0.0"] and summary[0]["runs"] == "1"
+    for name in ("sync_error_rms", "agreement_time_s", "string_stability_gain", "disagreement_steps", "min_gap_m",
+                 "string_gain_l2_max"):
+        assert (out / f"{name}.png").read_bytes()[:8] == PNG
+    assert json.loads(rows[0]["spacing_error_l2"])[0] >= 0  # per-vehicle figures as JSON lists
+    report = (out / "report.md").read_text()
+    assert ("coopcruise sweep paper-emu-nonsymmetric --set duration_s=15 --set network.v2v.delay_ms=0:4000:2000 "
+            f"--out {out}") in report
+    assert "Not synchronized (in a seed or more): `network.v2v.delay_ms=4000`" in report
+    assert "| v2v delay (ms) |" in report and "![sync_error_rms](sync_error_rms.png)" in report
+    manifest = json.loads((out / "sweep.json").read_text())
+    assert manifest["axes"] == [["duration_s", [15]], ["network.v2v.delay_ms", [0, 2000, 4000]]]
+
+
+@pytest.mark.slow
+def test_a_lockstep_emulation_gives_the_same_metrics_as_simulate(delay_sweep, tmp_path):
+    code, sim = delay_sweep
+    assert code == 0
+    out = tmp_path / "emu"
+    assert sweep(*DELAY_GRID, "--engine", "emulate", "--clock", "lockstep", "--jobs", "1", "--quiet",
+                 "--out", str(out)) == 0
+    emu, ref = read_csv(out / "metrics.csv"), read_csv(sim / "metrics.csv")
+    assert {r["engine"] for r in emu} == {"emulate"} and {r["clock"] for r in emu} == {"lockstep"}
+    assert comparable(emu) == comparable(ref)
+
+
+@pytest.mark.slow
+def test_a_rerun_skips_the_runs_done_and_redoes_the_failed_ones(tmp_path, capsys):
+    # sensor delay 200 ms drives the platoon past a tight divergence bound: that run fails
+    grid = ["--set", "duration_s=5", "--set", "divergence_bound=20", "--set", "network.sensor.delay_ms=0,200",
+            "--jobs", "2", "--out", str(tmp_path)]
+    assert sweep(*grid) == 1
+    cap = capsys.readouterr()
+    assert "2 ran (1 failed), 0 done before" in cap.out
+    assert "2/2 runs  1 failed" in cap.err and "ETA" in cap.err  # the progress bar
+    rows = read_csv(tmp_path / "metrics.csv")
+    assert [r["status"] for r in rows] == ["ok", "failed"]
+    assert rows[1]["reason"].startswith("diverged: ") and rows[1]["end_reason"] == "diverged"
+    ok, bad = (tmp_path / r["log"] for r in rows)
+    before = ok.stat().st_mtime_ns, bad.stat().st_mtime_ns
+    assert "Failed runs" in (tmp_path / "report.md").read_text()
+
+    assert sweep(*grid, "--quiet") == 1
+    cap = capsys.readouterr()
+    assert "1 ran (1 failed), 1 done before" in cap.out and cap.err == ""  # --quiet: no progress
+    assert ok.stat().st_mtime_ns == before[0] and bad.stat().st_mtime_ns > before[1]
+    assert len(read_csv(tmp_path / "metrics.csv")) == 2  # one row per run, the last attempt's
+    assert len((tmp_path / "runs.jsonl").read_text().splitlines()) == 3
+
+
+@pytest.mark.slow
+def test_a_run_past_its_time_limit_fails_and_is_redone(tmp_path, capsys):
+    grid = ["--set", "duration_s=3", "--set", "network.v2v.delay_ms=0,150", "--jobs", "1", "--quiet",
+            "--out", str(tmp_path)]
+    assert sweep(*grid, "--timeout", "0.01") == 1
+    rows = read_csv(tmp_path / "metrics.csv")
+    assert [r["status"] for r in rows] == ["failed", "failed"]
+    assert all(r["reason"].startswith("timeout: not finished after 0.01 s") for r in rows)
+    assert sweep(*grid) == 0  # the time limit is no part of the grid: the same sweep, resumed
+    assert "2 ran (0 failed), 0 done before" in capsys.readouterr().out
+    assert [r["status"] for r in read_csv(tmp_path / "metrics.csv")] == ["ok", "ok"]
+
+
+@pytest.mark.slow
+def test_another_grid_in_the_same_folder_is_refused_unless_forced(tmp_path, capsys):
+    first = ["--set", "duration_s=0.5", "--set", "network.v2v.delay_ms=0,150", "--jobs", "1", "--quiet"]
+    assert sweep(*first, "--out", str(tmp_path)) == 0
+    capsys.readouterr()
+    kept = (tmp_path / "metrics.csv").read_text()
+    for other in (["--set", "duration_s=0.5", "--set", "network.v2v.delay_ms=0,300"],
+                  ["--set", "duration_s=0.5", "--set", "network.v2v.delay_ms=0,150", "--seeds", "2"],
+                  ["--set", "duration_s=0.5", "--set", "network.v2v.delay_ms=0,150", "--engine", "emulate"]):
+        assert sweep(*other, "--jobs", "1", "--quiet", "--out", str(tmp_path)) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "holds another sweep" in err and "--force" in err, err
+    assert (tmp_path / "metrics.csv").read_text() == kept
+    # the same grid spelt another way is the same sweep
+    assert sweep("--set", "duration_s=0.5", "--set", "network.v2v.delay_ms=0:150:150", "--jobs", "1", "--quiet",
+                 "--out", str(tmp_path)) == 0
+    assert "0 ran (0 failed), 2 done before" in capsys.readouterr().out
+    # forced: the runs of the new grid that were done are kept, the others' logs go
+    assert sweep("--set", "duration_s=0.5", "--set", "network.v2v.delay_ms=0,300", "--jobs", "1", "--quiet",
+                 "--force", "--out", str(tmp_path)) == 0
+    assert "1 ran (0 failed), 1 done before" in capsys.readouterr().out
+    assert sorted(p.name for p in tmp_path.glob("*.mcap")) == ["network.v2v.delay_ms=0_seed=0.mcap",
+                                                               "network.v2v.delay_ms=300_seed=0.mcap"]
+    assert [r["network.v2v.delay_ms"] for r in read_csv(tmp_path / "metrics.csv")] == ["0", "300"]
+
+
+def _dask_cli(role: str) -> list[str]:
+    exe = Path(sys.executable).parent / "dask"
+    return [str(exe), role] if exe.exists() else [sys.executable, "-m", f"distributed.cli.dask_{role}"]
+
+
+@pytest.fixture
+def dask_cluster(tmp_path):
+    """A Dask scheduler and two workers, each a process of its own on loopback; every one
+    of them is stopped at the end."""
+    from distributed import Client
+
+    info = tmp_path / "scheduler.json"
+    procs = [subprocess.Popen([*_dask_cli("scheduler"), "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                               "--scheduler-file", str(info)], cwd=tmp_path,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        for i in range(2):
+            procs.append(subprocess.Popen([*_dask_cli("worker"), "--scheduler-file", str(info), "--nthreads", "1",
+                                           "--no-nanny", "--no-dashboard", "--name", f"w{i}", "--local-directory",
+                                           str(tmp_path / f"w{i}")], cwd=tmp_path,
+                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        with Client(scheduler_file=str(info), timeout=60, set_as_default=False) as client:
+            client.wait_for_workers(2, timeout=120)
+            assert len(client.scheduler_info()["workers"]) == 2
+        address = json.loads(info.read_text())["address"]
+        yield address, procs
+    finally:  # the workers first: one that loses its scheduler waits to reconnect
+        for p in reversed(procs):
+            p.terminate()
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+@pytest.mark.slow
+def test_a_dask_cluster_gives_the_same_metrics_as_the_local_pool(delay_sweep, dask_cluster, tmp_path):
+    code, local = delay_sweep
+    assert code == 0
+    address, procs = dask_cluster
+    out = tmp_path / "dask"
+    assert sweep(*DELAY_GRID, "--scheduler", address, "--quiet", "--out", str(out)) == 0
+    assert all(p.poll() is None for p in procs)  # the cluster ran it, and is still up
+    assert comparable(read_csv(out / "metrics.csv")) == comparable(read_csv(local / "metrics.csv"))
+    for row in read_csv(out / "metrics.csv"):  # the logs came back
+        assert math.isclose(compute_metrics(load_run(out / row["log"]))["sync_error_rms"], float(row["sync_error_rms"]))
+    assert "the Dask cluster at tcp://127.0.0.1:" in (out / "report.md").read_text()
+
+
+def test_no_scheduler_at_the_address_is_one_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr("coopcruise.tools.sweep.DASK_CONNECT_S", 1.0)
+    assert sweep("--set", "duration_s=0.5", "--scheduler", "tcp://127.0.0.1:9", "--out", str(tmp_path)) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--scheduler tcp://127.0.0.1:9: cannot connect" in err, err
