@@ -173,11 +173,15 @@ class BargainProgram:
         b = L.b(terms, bounds)
         start = None
         costs = nash.costs
-        for z0 in (warm, costs.centre(1.0 / np.abs(betas))):
-            if z0 is None:
-                continue
+
+        def starts():  # the centre's least squares only when the warm start did not finish
+            if warm is not None:
+                yield warm
+            yield costs.centre(1.0 / np.abs(betas))
+
+        for z0 in starts():
             x0 = L.lift(terms, np.asarray(z0, dtype=float))
-            if np.all(L.A @ x0 <= b):
+            if (L.A @ x0 <= b).all():
                 start = x0
                 if nash.in_domain(x0):
                     got = self._finish(nash, b, x0)
@@ -241,7 +245,7 @@ class BargainProgram:
             if g >= 0:
                 return BargainResult(Outcome.INFEASIBLE, None, float("nan"), detail=(
                     f"term {k}: beta {betas[k]:.6g} <= min kappa {betas[k] + g * S[k]:.6g}"))
-            if np.all(v < 0):
+            if (v < 0).all():
                 return r.x
             x = r.z
             worst = max(worst, g)
@@ -252,7 +256,7 @@ class BargainProgram:
             r, v, g = trial(theta, x)
             if v is None:
                 break
-            if np.all(v < 0):
+            if (v < 0).all():
                 return r.x
             worst = max(worst, g)
             if g > 0:

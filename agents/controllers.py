@@ -187,12 +187,17 @@ class BaseController:
         X = (self.pred.Phi @ inp.x + self.pred.G @ U).reshape(-1, 2)
         return U, X
 
-    def _finish(self, inp, memory, U, X, status, beta=None, betas=None, psi=None, cert: Certified | None = None):
+    def _psi(self, inp, U, X, psi=None) -> float:
+        """The realised local cost: `psi` where the solve gave it, else from the trajectories."""
         if psi is None:
             psi = psi_value(
                 X, U, self._neighbours(self.i, inp.plans), self.platoon.pinned[self.i],
                 inp.Xref, self.platoon.weights,
             )
+        return float(psi)
+
+    def _finish(self, inp, memory, U, X, status, beta=None, betas=None, psi=None, cert: Certified | None = None):
+        psi = self._psi(inp, U, X, psi)
         mem = replace(memory, plan_u=U, plan_x=X, plan_step=inp.step, beta=beta, betas=betas)
         return Decision(
             u=float(U[0]), plan_u=U, plan_x=X, beta=beta, psi=float(psi), status=status,
@@ -255,6 +260,10 @@ class Bargaining(BaseController):
 
     kind = "bargaining"
 
+    def __init__(self, platoon: Platoon, i: int, config: ControllerConfig):
+        super().__init__(platoon, i, config)
+        self._affected = tuple((r, platoon.w(r, i)) for r in platoon.affected_by(i))  # (r, w_ri), r in B_i \ {i}
+
     def _rest(self, r: int, inp: StepInputs) -> float:
         """Every term of psi_r that does not involve i, on the latest plans."""
         pv = inp.plans[r]
@@ -274,12 +283,12 @@ class Bargaining(BaseController):
             beta = c.beta0[self.i] if c.beta0 else initial_beta(psi_dec, c.rho, c.eps_abs)
             memory = replace(memory, beta=beta, cost_scale=max(psi_dec, c.eps_abs))
         terms, betas, key = [own], [memory.beta], [self.i]
-        for r in pl.affected_by(self.i):
+        for r, w_ri in self._affected:
             view = inp.plans[r]
             if view.beta is None:
                 continue  # r's disagreement point is not known yet
             X_r = view.X
-            terms.append(neighbour_cost(self.pred, inp.x, pl.w(r, self.i), X_r, self._rest(r, inp), pl.weights))
+            terms.append(neighbour_cost(self.pred, inp.x, w_ri, X_r, self._rest(r, inp), pl.weights))
             betas.append(view.beta)
             key.append(r)
         betas_arr = np.array(betas)
@@ -292,9 +301,9 @@ class Bargaining(BaseController):
         else:
             U, X = self._from_moves(inp.x, cert.z)
             psi = own.value(cert.z)
-        d = self._finish(inp, memory, U, X, cert.status, psi=psi, cert=cert)
-        beta = self._update(memory.beta, d.psi)
-        return replace(d, beta=beta, memory=replace(d.memory, beta=beta))
+        psi = self._psi(inp, U, X, psi)
+        beta = self._update(memory.beta, psi)
+        return self._finish(inp, memory, U, X, cert.status, beta=beta, psi=psi, cert=cert)
 
 
 class Centralized(BaseController):

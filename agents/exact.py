@@ -22,6 +22,7 @@ of the magnitudes of the gradient's terms for stationarity). `CERTIFIED = 1e-9`.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 from enum import Enum
 
@@ -100,6 +101,22 @@ class Lifted:
         return x
 
 
+try:  # the kernel behind np.linalg.solve(a, b) for a vector b (numpy >= 1.8 has it here)
+    from numpy.linalg._umath_linalg import solve1 as _solve1
+except ImportError:  # pragma: no cover - another numpy layout: the public function
+    _solve1 = None
+
+
+def _lin_solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """`np.linalg.solve(a, b)` for a square float64 `a` and a vector `b`: the same LAPACK
+    call and so the same numbers, without the per-call checks that cost more than the
+    solve at these sizes (5 x 5 to 30 x 30). A singular `a` gives NaNs where
+    np.linalg.solve raises: both callers take a non-finite step as a failed solve."""
+    if _solve1 is None:
+        return np.linalg.solve(a, b)
+    return _solve1(a, b, signature="dd->d")
+
+
 def without_raising(failed):
     """Decorate a solve: a numerical error (an overflow at costs near the floating-point
     floor, an SVD that does not converge) returns `failed(detail)` instead of raising, so
@@ -171,13 +188,11 @@ class Costs:
         n, z = L.n, x[: L.n]
         r = R @ z + d
         kap = np.add.reduceat(r * r, starts) + c
-        g = np.zeros((self.K, L.m))
-        g[:, :n] = 2.0 * np.add.reduceat(R * r[:, None], starts, axis=0)
+        g = _widen(2.0 * np.add.reduceat(R * r[:, None], starts, axis=0), L.m)
         s = None
         if sizes:
             rs = abs_R @ np.abs(z) + np.abs(d)
-            s = np.zeros((self.K, L.m))
-            s[:, :n] = 2.0 * np.add.reduceat(abs_R * rs[:, None], starts, axis=0)
+            s = _widen(2.0 * np.add.reduceat(abs_R * rs[:, None], starts, axis=0), L.m)
         if L.m > n:
             kap += L.lam * np.bincount(L.l_owner, weights=x[n:], minlength=self.K)
             cols = np.arange(n, L.m)
@@ -194,6 +209,15 @@ class Costs:
         H = np.zeros((L.m, L.m))
         H[: L.n, : L.n] = Hz
         return H
+
+
+def _widen(gz: np.ndarray, m: int) -> np.ndarray:
+    """(K, n) gradients over z as (K, m) over `[z, l]` (zero in the slack columns)."""
+    if gz.shape[1] == m:
+        return gz
+    g = np.zeros((gz.shape[0], m))
+    g[:, : gz.shape[1]] = gz
+    return g
 
 
 class WeightedSum:
@@ -229,25 +253,26 @@ class NashProduct:
         self.w = np.asarray(weights, dtype=float)
         self.betas = np.asarray(betas, dtype=float)
         self.sc_weight = float(np.min(self.w))  # f / min(w) is self-concordant
+        self._sqrt_w = np.sqrt(self.w)
 
     def slack(self, x: np.ndarray) -> np.ndarray:
         return self.betas - self.costs.values(x)
 
     def in_domain(self, x: np.ndarray) -> bool:
-        return bool(np.all(self.slack(x) > 0))
+        return bool((self.slack(x) > 0).all())
 
     def value(self, x: np.ndarray) -> float:
         s = self.slack(x)
-        return float(-self.w @ np.log(s)) if np.all(s > 0) else np.inf
+        return float(-self.w @ np.log(s)) if (s > 0).all() else np.inf
 
     def derivatives(self, x: np.ndarray, sizes: bool = False, full: bool = False):
         kap, g_k, sz_k = self.costs.evaluate_full(x) if full else self.costs.evaluate(x, sizes)
         s = self.betas - kap
-        if full and not np.all(s > 0):
+        if full and not (s > 0).all():
             return None, None, None
         coef = self.w / s
         g = coef @ g_k
-        v = g_k * (np.sqrt(self.w) / s)[:, None]  # (w / s^2) g g' without forming s^2
+        v = g_k * (self._sqrt_w / s)[:, None]  # (w / s^2) g g' without forming s^2
         H = self.costs.hessian(coef) + v.T @ v
         size = None
         if sizes or full:
@@ -310,12 +335,12 @@ def active_set(obj, lifted: Lifted, b: np.ndarray, x0: np.ndarray, active: list[
     if not obj.quadratic and not W and m == obj.costs.L.n:
         # most bargains: no bound binds. Newton on the log alone, then check the bounds
         free = _newton_free(obj, x)
-        if free is not None and np.all(A @ free[0] <= b):
+        if free is not None and (A @ free[0] <= b).all():
             return Finish(free[0], (), np.zeros(A.shape[0]), free[1], True, initial)
     lam = np.zeros(0)
     f = obj.value(x)
     g, H, size = obj.derivatives(x, sizes=True)
-    scale0 = max(float(np.max(size)), _TINY) if m else 1.0
+    scale0 = max(float(size.max()), _TINY) if m else 1.0
     it = 0
     for it in range(1, max_iter + 1):
         if it > 1:
@@ -328,11 +353,11 @@ def active_set(obj, lifted: Lifted, b: np.ndarray, x0: np.ndarray, active: list[
         K[m:, :m] = AW
         tight = b[W] - AW @ x
         rhs = np.concatenate([-g, tight])
-        if not (np.all(np.isfinite(K)) and np.all(np.isfinite(rhs))):
+        if not (np.isfinite(K).all() and np.isfinite(rhs).all()):
             return _finish(A, x, W, lam, it, False, initial)  # over- or underflow: no finish
         try:
-            sol = np.linalg.solve(K, rhs)
-            if not np.all(np.isfinite(sol)):
+            sol = _lin_solve(K, rhs)
+            if not np.isfinite(sol).all():
                 raise np.linalg.LinAlgError
         except np.linalg.LinAlgError:
             try:
@@ -340,10 +365,10 @@ def active_set(obj, lifted: Lifted, b: np.ndarray, x0: np.ndarray, active: list[
             except np.linalg.LinAlgError:
                 return _finish(A, x, W, lam, it, False, initial)
         p, lam = sol[:m], sol[m:]
-        pmax = float(np.max(np.abs(p))) if m else 0.0
-        on_W = not nW or float(np.max(np.abs(tight) / (np.abs(AW) @ np.abs(x) + np.abs(b[W]) + _TINY))) <= 1e-15
-        stationary = pmax <= 1e-15 * max(float(np.max(np.abs(x))), _TINY) or (
-            on_W and float(np.max(np.abs(H @ p))) <= 1e-14 * scale0)
+        pmax = float(np.abs(p).max()) if m else 0.0
+        on_W = not nW or float((np.abs(tight) / (np.abs(AW) @ np.abs(x) + np.abs(b[W]) + _TINY)).max()) <= 1e-15
+        stationary = pmax <= 1e-15 * max(float(np.abs(x).max()), _TINY) or (
+            on_W and float(np.abs(H @ p).max()) <= 1e-14 * scale0)
         if stationary:
             j = _to_drop(lam, row_norm, W, 1e-13 * scale0) if nW else None
             if j is None:
@@ -371,7 +396,7 @@ def active_set(obj, lifted: Lifted, b: np.ndarray, x0: np.ndarray, active: list[
         inW[W] = True
         block = (~inW) & (Ap > 0)
         blocked = False
-        if np.any(block):
+        if block.any():
             ratios = np.full(A.shape[0], np.inf)
             ratios[block] = np.maximum(slack[block], 0.0) / Ap[block]
             j = int(np.argmin(ratios))
@@ -400,14 +425,14 @@ def _newton_free(obj, x: np.ndarray, max_iter: int = 60) -> tuple[np.ndarray, in
     one is below 1e-28). None if it does not converge."""
     for it in range(1, max_iter + 1):
         g, H, _ = obj.derivatives(x)
-        if not (np.all(np.isfinite(H)) and np.all(np.isfinite(g))):
+        if not (np.isfinite(H).all() and np.isfinite(g).all()):
             return None
         try:
-            p = np.linalg.solve(H, -g)
+            p = _lin_solve(H, -g)
         except np.linalg.LinAlgError:
             return None
         dec2 = -float(g @ p) / obj.sc_weight
-        if not np.isfinite(dec2) or dec2 < 0:
+        if not math.isfinite(dec2) or dec2 < 0:
             return None
         if dec2 <= 1e-28:
             return x, it
@@ -441,12 +466,12 @@ def kkt_residual(obj, lifted: Lifted, b: np.ndarray, fin: Finish) -> float:
     if g is None:
         return np.inf  # outside the log's domain
     scale = size + aA.T @ np.abs(lam)
-    smax = max(float(np.max(scale)), _TINY)
+    smax = max(float(scale.max()), _TINY)
     stat = np.abs(g + A.T @ lam) / np.maximum(scale, 1e-14 * smax)
     rows = np.maximum(aA @ np.abs(x) + np.abs(b), _TINY)
     gap = (A @ x - b) / rows
-    primal = max(float(np.max(gap, initial=0.0)), 0.0)
+    primal = max(float(gap.max(initial=0.0)), 0.0)
     on = lam != 0
-    compl = float(np.max(np.abs(gap[on]), initial=0.0))
-    dual = max(float(np.max(-lam * lifted.row_norm, initial=0.0)) / smax, 0.0)
-    return max(float(np.max(stat, initial=0.0)), primal, compl, dual)
+    compl = float(np.abs(gap[on]).max(initial=0.0))
+    dual = max(float((-lam * lifted.row_norm).max(initial=0.0)) / smax, 0.0)
+    return max(float(stat.max(initial=0.0)), primal, compl, dual)

@@ -15,7 +15,7 @@ earlier sampling window than T (so a lockstep barrier per window has delivered i
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -152,18 +152,20 @@ class AgentNode:
         inputs = decision_inputs(self.sc, self.platoon, self.i, k, x, plans, states, mem)
         t0 = self.stopwatch() if self.stopwatch else 0.0
         d = self.controller.decide(inputs, mem)
-        if self.stopwatch:
-            d = replace(d, solve_ms=1e3 * (self.stopwatch() - t0))
+        solve_ms = 1e3 * (self.stopwatch() - t0) if self.stopwatch else d.solve_ms
         self.memory = d.memory
         header = Header(run_id=self.run_id, sender=self.name, seq=self.seq, step=k, t=send_time() if send_time else T)
         self.seq += 1
         cmd = Command(header=header, vehicle=self.i, u=d.u)
         m = d.memory
+        # tolist() gives the same Python floats as float() per entry, without a numpy
+        # scalar per entry
         plan = Plan(
-            header=header, vehicle=self.i, x_measured=(float(x[0]), float(x[1])),
-            plan_u=[float(v) for v in d.plan_u], plan_x=[(float(a), float(b)) for a, b in d.plan_x],
+            header=header, vehicle=self.i, x_measured=st.x,
+            plan_u=np.asarray(d.plan_u, dtype=float).tolist(),
+            plan_x=[(a, b) for a, b in np.asarray(d.plan_x, dtype=float).tolist()],
             beta=d.beta, psi=d.psi, status=d.status, certificate=d.certificate,
-            kkt_residual=d.kkt_residual, detail=d.detail, solve_ms=d.solve_ms, used=used,
+            kkt_residual=d.kkt_residual, detail=d.detail, solve_ms=solve_ms, used=used,
             controller=self.controller.kind, cost_scale=m.cost_scale,
             betas=None if m.betas is None else [float(b) for b in m.betas],
         )

@@ -72,11 +72,11 @@ class QuadProgram:
         b = L.b(terms, bounds)
         xc = L.lift(terms, costs.centre(w))
         tries = []
-        if np.all(L.A @ xc <= b):
+        if (L.A @ xc <= b).all():
             tries.append(("centre", xc))
         elif warm is not None:
             x0 = L.lift(terms, np.asarray(warm, dtype=float))
-            if np.all(L.A @ x0 <= b):
+            if (L.A @ x0 <= b).all():
                 tries.append(("warm", x0))
         tries.append(("solver", None))
         detail = ""

@@ -55,20 +55,31 @@ class Receiver:
         self.name = name
         self.network = network
         self._seq = 0
+        self._net_sender = f"{name}/net"
+        self._routes: dict[tuple[str, str], tuple | None] = {}
+
+    def _route(self, topic: str, sender: str) -> tuple | None:
+        """What the network model needs of a (topic, sender) pair, None where the model
+        leaves its messages alone: (link, sender id, receiver id, topic kind)."""
+        key = (topic, sender)
+        if key not in self._routes:
+            kind = topic.rsplit("/", 1)[-1]
+            link = link_class(sender, self.name)
+            ideal = kind not in NETWORKED or sender in (topics.COORDINATOR, "recorder") or self.network.is_ideal(link)
+            self._routes[key] = None if ideal else (link, node_id(sender), node_id(self.name), topic_kind(topic))
+        return self._routes[key]
 
     def receive(self, topic: str, msg, received: float) -> Arrival:
-        kind = topic.rsplit("/", 1)[-1]
         h = msg.header
-        if kind not in NETWORKED or h.sender in (topics.COORDINATOR, "recorder"):
+        route = self._route(topic, h.sender)
+        if route is None:
             return Arrival(received, None)
-        link = link_class(h.sender, self.name)
-        if self.network.is_ideal(link):
-            return Arrival(received, None)
-        fate = self.network.deliver(link, node_id(h.sender), node_id(self.name), topic_kind(topic), h.seq)
+        link, sender_id, receiver_id, kind = route
+        fate = self.network.deliver(link, sender_id, receiver_id, kind, h.seq)
         due = h.t + fate.delay_s
         late = 0.0 if fate.dropped else max(0.0, received - due)
         event = NetEvent(
-            header=Header(run_id=self.run_id, sender=f"{self.name}/net", seq=self._seq, step=h.step, t=received),
+            header=Header(run_id=self.run_id, sender=self._net_sender, seq=self._seq, step=h.step, t=received),
             topic=topic, msg_sender=h.sender, msg_seq=h.seq, receiver=self.name, link=link,
             delay_ms=None if fate.dropped else fate.delay_s * 1e3, dropped=fate.dropped, late_ms=late * 1e3,
         )

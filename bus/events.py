@@ -37,6 +37,13 @@ class EventQueue(Generic[Item]):
         """The time of the next event (None when there is none)."""
         return self._heap[0][0] if self._heap else None
 
+    def pop(self) -> tuple[float, Item] | None:
+        """(time, item) of the next event, removed; None when there is none."""
+        if not self._heap:
+            return None
+        t, _prio, _n, item = heapq.heappop(self._heap)
+        return t, item
+
     def pop_until(self, ok: Callable[[float], bool]) -> Iterator[tuple[float, Item]]:
         """(time, item) of every event whose time satisfies `ok`, in order; events pushed
         meanwhile take their place in the order."""

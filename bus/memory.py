@@ -37,8 +37,9 @@ class VirtualClock:
         self._events.push(t, priority, fn)
 
     def run(self, until: Callable[[], bool]) -> None:
+        pop = self._events.pop
         while not until():
-            got = next(self._events.pop_until(lambda t: True), None)
+            got = pop()
             if got is None:
                 return
             self._now, fn = got

@@ -72,7 +72,8 @@ class McapRecorder:
         cid = self._channel(topic, type(msg))
         t = msg.header.t if log_time_s is None else log_time_s
         ns = max(0, int(round(t * 1e9)))
-        self._writer.add_message(cid, log_time=ns, data=msg.model_dump_json().encode(), publish_time=ns, sequence=self._seq)
+        data = msg.__pydantic_serializer__.to_json(msg)  # model_dump_json()'s bytes, not decoded to str
+        self._writer.add_message(cid, log_time=ns, data=data, publish_time=ns, sequence=self._seq)
         self._seq += 1
         self.count += 1
 
@@ -122,9 +123,7 @@ def read_log(source: str | Path | IO[bytes], topics: list[str] | None = None,
     try:
         start = stream.tell()
         try:
-            reader = make_reader(stream)
-            got = [(channel.topic, message) for _s, channel, message in
-                   reader.iter_messages(topics=topics, log_time_order=True)]
+            got = _in_log_time_order(make_reader(stream), topics)
         except Exception:  # noqa: BLE001 - is it a torn MCAP file, or not one at all?
             stream.seek(start)
             if on_truncated is None or stream.read(len(MAGIC)) != MAGIC:
@@ -136,6 +135,21 @@ def read_log(source: str | Path | IO[bytes], topics: list[str] | None = None,
     finally:
         if isinstance(source, (str, Path)):
             stream.close()
+
+
+def _in_log_time_order(reader, topics) -> list:
+    """(topic, record) of the messages in the reader's log-time order: by log time, ties in
+    file order. Read in file order and sorted stably where the chunks are in file order
+    (every log this recorder writes), which is that same order without the reader's
+    per-message heap."""
+    summary = reader.get_summary()
+    offsets = [c.chunk_start_offset for c in summary.chunk_indexes] if summary is not None else []
+    in_order = bool(offsets) and all(a < b for a, b in zip(offsets, offsets[1:]))
+    got = [(channel.topic, message) for _s, channel, message in
+           reader.iter_messages(topics=topics, log_time_order=not in_order)]
+    if in_order:
+        got.sort(key=lambda tm: tm[1].log_time)
+    return got
 
 
 def _parse(topic: str, data: bytes) -> BaseModel:

@@ -56,6 +56,18 @@ def test_bench_solver_on_real_instances():
     assert b["max_objective_gap"] <= 1e-6  # SLSQP never finds a better bargain
 
 
+def test_bench_simulate_splits_the_step():
+    r = cli("bench", "simulate", "--set", "duration_s=2", "--set", "network.v2v.delay_ms=100",
+            "--set", "network.v2v.jitter_ms=20", "--repeat", "2", "--json", "--quiet")
+    assert r.returncode == 0, r.stderr
+    b = json.loads(r.stdout)
+    assert b["scenario"] == "paper-emu-nonsymmetric" and b["steps"] == 20 and b["repeat"] == 2
+    assert b["deliveries_drawn"] == 20 * 6  # every v2v plan of the chain, one draw per reader
+    parts = ("decide_ms", "record_ms", "network_ms", "other_ms")
+    assert b["step_ms"] == pytest.approx(sum(b[k] for k in parts)) and 0 < b["solve_ms"] <= b["decide_ms"]
+    assert cli("bench", "simulate", "--repeat", "0").returncode == 2
+
+
 def test_node_roles_other_than_the_coordinator_take_no_scenario():
     r = cli("node", "agent", "paper-emu-nonsymmetric", "--run-id", "x", "--vehicle", "1")
     assert r.returncode == 2 and "runs the one the coordinator sends" in r.stderr and "Traceback" not in r.stderr

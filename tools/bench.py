@@ -230,3 +230,92 @@ def bench_emulate(scenario: Scenario, clock: str, progress=None) -> dict:
         **{k: m[k] for k in keys},
         "machine": f"{platform.machine()}, {_cores()} cores, Python {platform.python_version()}",
     }
+
+
+def bench_simulate(scenario: Scenario, repeat: int = 3, progress=None) -> dict:
+    """`coopcruise bench simulate`: one scenario simulated `repeat` times, each run recorded
+    to an MCAP file as `coopcruise simulate` and a sweep point do, then read back with
+    its metrics. Figures are medians over the runs (the spread is in `run_wall_s_range`).
+
+    Per control step (all vehicles of the platoon) the wall time splits into the
+    controllers' decisions (`decide_ms`: the certified solves, `solve_ms`, and the costs,
+    bounds and plans around them), the recording (`record_ms`: JSON and MCAP), the
+    network model's draws (`network_ms`, timed again afterwards on the run's own
+    deliveries, read from its network events) and the rest (`other_ms`: message objects,
+    the in-memory bus and event queue, the plant, gathering each step's inputs)."""
+    import tempfile
+    from pathlib import Path
+
+    from ..bus.delivery import node_id, topic_kind
+    from ..bus.messages import NetEvent
+    from ..bus.network import NetworkModel
+    from ..bus.recorder import McapRecorder, read_log
+    from .metrics import compute_metrics
+    from .runlog import load_run
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "bench.mcap"
+        for k in range(repeat):
+            acc = {"decide": 0.0, "solve": 0.0, "record": 0.0}
+
+            def timed(fn, key):
+                def run(*args, **kwargs):
+                    t0 = stopwatch()
+                    try:
+                        return fn(*args, **kwargs)
+                    finally:
+                        acc[key] += stopwatch() - t0
+                return run
+
+            def hook(agent) -> None:
+                c = agent.controller
+                c.decide = timed(c.decide, "decide")
+                c._solve_bargain = timed(c._solve_bargain, "solve")
+                c._solve_qp = timed(c._solve_qp, "solve")
+
+            with McapRecorder.to_path(out) as rec:
+                summary = simulate(scenario, timed(rec.write, "record"), agent_hook=hook)
+            t0 = stopwatch()
+            run = load_run(out)
+            compute_metrics(run)
+            read_s = stopwatch() - t0
+            rows.append((summary.wall_s, acc, read_s, summary))
+            if progress:
+                progress(f"run {k + 1}/{repeat}: {summary.wall_s:.2f} s")
+        # the network model's share: every delivery of the last run drawn again
+        events = [m.msg for m in read_log(out) if isinstance(m.msg, NetEvent)]
+    net = NetworkModel(scenario.network, scenario.seed)
+    args = [(e.link, node_id(e.msg_sender), node_id(e.receiver), topic_kind(e.topic), e.msg_seq) for e in events]
+    t0 = stopwatch()
+    for a in args:
+        net.deliver(*a)
+    network_s = stopwatch() - t0
+    summary = rows[-1][3]
+    n = max(summary.steps, 1)
+    walls = [r[0] for r in rows]
+    med = lambda xs: float(np.median(xs))  # noqa: E731
+    per_step = lambda key: 1e3 * med([r[1][key] for r in rows]) / n  # noqa: E731
+    step_ms = 1e3 * med(walls) / n
+    network_ms = 1e3 * network_s / n
+    return {
+        "scenario": scenario.name,
+        "controller": scenario.controller.kind,
+        "n_vehicles": scenario.n_vehicles,
+        "duration_s": scenario.duration_s,
+        "steps": summary.steps,
+        "messages": summary.messages,
+        "deliveries_drawn": len(args),
+        "repeat": repeat,
+        "run_wall_s": med(walls),
+        "run_wall_s_range": [round(min(walls), 3), round(max(walls), 3)],
+        "real_time_factor": scenario.duration_s / med(walls) if med(walls) > 0 else None,
+        "step_ms": step_ms,
+        "decide_ms": per_step("decide"),
+        "solve_ms": per_step("solve"),
+        "record_ms": per_step("record"),
+        "network_ms": network_ms,
+        "other_ms": step_ms - per_step("decide") - per_step("record") - network_ms,
+        "read_and_metrics_s": med([r[2] for r in rows]),
+        "machine": f"{platform.machine()}, {_cores()} cores, Python {platform.python_version()}",
+    }

@@ -440,8 +440,15 @@ def cmd_export(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from .bench import bench_emulate, bench_solver, format_bench, platoon_of
+    from .bench import bench_emulate, bench_simulate, bench_solver, format_bench, platoon_of
 
+    if args.what == "simulate":
+        if args.repeat < 1:
+            raise UsageError(f"bench: --repeat {args.repeat}: at least 1")
+        sc = load_scenario(args.scenario or "paper-emu-nonsymmetric", args.overrides, None)
+        res = bench_simulate(sc, repeat=args.repeat, progress=None if args.quiet else lambda s: print(s, file=sys.stderr))
+        print(json.dumps(res, indent=2) if args.json else format_bench(res))
+        return 0
     if args.what == "emulate":
         sc = load_scenario(args.scenario or "paper-emu-nonsymmetric", args.overrides, None)
         if args.vehicles:
@@ -615,13 +622,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_export)
 
     p = sub.add_parser("bench", help="benchmarks that print figures")
-    p.add_argument("what", choices=["solver", "emulate"])
-    p.add_argument("--scenario", default=None, help="solver: paper-sim-nonsymmetric; emulate: paper-emu-nonsymmetric")
+    p.add_argument("what", choices=["solver", "emulate", "simulate"])
+    p.add_argument("--scenario", default=None,
+                   help="solver: paper-sim-nonsymmetric; emulate and simulate: paper-emu-nonsymmetric")
     p.add_argument("--clock", choices=["realtime", "lockstep"], default="realtime", help="emulate: the clock")
     p.add_argument("--vehicles", type=int, help="emulate: an N-vehicle chain of Table 1's vehicles instead")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE")
     p.add_argument("--instances", type=int, default=2000, help="bargaining instances to time")
     p.add_argument("--slsqp-instances", type=int, default=200, help="of which also solved by SLSQP")
+    p.add_argument("--repeat", type=int, default=3, help="simulate: runs to take the median of")
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress")
     p.set_defaults(fn=cmd_bench)
