@@ -16,6 +16,7 @@ topic named in `bus.topics`. Who publishes / who reads:
 | ClockGo     | clock/go                 | plant (lockstep)  | agents: window k may run         |
 | ClockDone   | clock/done/<name>        | agent (lockstep)  | plant: the agent finished window k |
 | Bye         | node/<name>/bye          | every Zenoh node  | recorder, coordinator, router    |
+| Diagnostics | node/<name>/diagnostics  | a node that dropped messages | recorder (the log), metrics |
 
 The lockstep barriers mostly ride on other messages as the Zenoh put's attachment (not
 logged, not part of the payload): `clock/go` for window k on every state of step k,
@@ -171,4 +172,14 @@ class Bye(_Msg):
                                      "by reason (sender does not own the topic, another run)")
 
 
-MESSAGE_TYPES = (RunMeta, PlantState, Command, Plan, Tick, NetEvent, RunEnd, Hello, ClockGo, ClockDone, Bye)
+class Diagnostics(_Msg):
+    """What a node dropped on receipt so far, by reason (not JSON, does not match its
+    schema, a number that is not finite, another run, sender does not own the topic,
+    vehicle does not match the topic, old sequence number, unknown topic); sent when it
+    changes, at most once a second, and before the node's bye."""
+
+    header: Header
+    rejected: dict[str, int]
+
+
+MESSAGE_TYPES = (RunMeta, PlantState, Command, Plan, Tick, NetEvent, RunEnd, Hello, ClockGo, ClockDone, Bye, Diagnostics)

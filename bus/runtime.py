@@ -7,6 +7,7 @@ A node's main owns a `NodeRuntime`; the node itself (plant, agent) stays a step 
 
 from __future__ import annotations
 
+import math
 import os
 import queue
 from collections import deque
@@ -14,12 +15,12 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 
 import zenoh
-from pydantic import BaseModel
+from pydantic import BaseModel, ValidationError
 
 from . import topics
 from .clock import RunClock, sleep
 from .delivery import Receiver
-from .messages import Bye, Header, Hello, RunMeta
+from .messages import Bye, Diagnostics, Header, Hello, RunMeta
 from .network import NetworkModel
 from .zenoh_bus import ZenohBus, ZenohEndpoints, decode_barrier, zenoh_config
 from ..scenarios.load import validate
@@ -46,6 +47,22 @@ def _closing(msg) -> bool:
 CLOSED = "closed"  # the coordinator's reason once the recorder has the whole log
 LINGER_AFTER_S = 1.0
 ABORT_LINGER_S = 6.0  # longer than a failing coordinator repeats its last word
+
+
+DIAGNOSTICS_S = 1.0  # a node reports what it dropped at most this often
+
+
+def _finite(value) -> bool:
+    """Every number in a message (its fields, their lists and tuples) is finite."""
+    if isinstance(value, float):
+        return math.isfinite(value)
+    if isinstance(value, BaseModel):
+        return all(_finite(v) for v in value.__dict__.values())
+    if isinstance(value, (list, tuple)):
+        return all(_finite(v) for v in value)
+    if isinstance(value, dict):
+        return all(_finite(v) for v in value.values())
+    return True
 
 
 @dataclass(frozen=True)
@@ -79,17 +96,22 @@ class NodeRuntime:
         self._started: set[str] = set()
         self._root = topics.root(run_id) + "/"
         self.rejected: dict[str, int] = {}  # reason -> messages dropped on decoding (reported in the bye)
+        self._diag_t = -DIAGNOSTICS_S
+        self._diag_seq = 0
+        self._bye_seq = 0
 
     # -- receiving -------------------------------------------------------------------
     def _decode(self, raw) -> Incoming | None:
         try:
             msg = self.bus.decode(raw.topic, raw.payload)
-        except (KeyError, ValueError):
-            return None  # not a coopcruise message: ignore
+        except KeyError:
+            return self._drop("unknown topic", raw.wall)
+        except ValidationError as exn:
+            json_broken = any(e["type"] == "json_invalid" for e in exn.errors())
+            return self._drop("not JSON" if json_broken else "does not match its schema", raw.wall)
         verdict = self._reject(raw.topic, msg)
         if verdict is not None:
-            self.rejected[verdict] = self.rejected.get(verdict, 0) + 1
-            return None
+            return self._drop(verdict, raw.wall)
         if isinstance(msg, RunMeta) and self.meta is None and msg.header.sender == topics.COORDINATOR:
             self.meta = msg
         start = msg.t0_unix if isinstance(msg, RunMeta) else (
@@ -105,8 +127,9 @@ class NodeRuntime:
             if not first and isinstance(msg, RunMeta):
                 return None
         seq = msg.header.seq
-        if seq > self.seen.get(raw.topic, -1):
-            self.seen[raw.topic] = seq
+        if seq <= self.seen.get(raw.topic, -1):  # one sender per topic, in order: a repeat or a stale copy
+            return self._drop("old sequence number", raw.wall)
+        self.seen[raw.topic] = seq
         barrier = decode_barrier(raw.attachment) if raw.attachment else None
         return Incoming(raw.topic, msg, raw.wall, raw.payload, barrier)
 
@@ -162,6 +185,21 @@ class NodeRuntime:
             elif self.bus.now() > deadline:
                 raise NodeTimeout(f"{self.name}: still waiting after {timeout:.0f} s {what()}".rstrip())
 
+    def _drop(self, reason: str, now: float) -> None:
+        """Count a message not taken; say so on the diagnostics topic (at most every
+        DIAGNOSTICS_S, and in the bye)."""
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+        if now - self._diag_t >= DIAGNOSTICS_S:
+            self._diag_t = now
+            self.report(now)
+        return None
+
+    def report(self, t: float) -> None:
+        """Publish what this node has dropped so far, by reason."""
+        h = Header(run_id=self.run_id, sender=self.name, seq=self._diag_seq, step=0, t=max(t, 0.0))
+        self._diag_seq += 1
+        self.bus.publish(topics.diagnostics(self.run_id, self.name), Diagnostics(header=h, rejected=dict(self.rejected)))
+
     def _reject(self, topic: str, msg) -> str | None:
         """Why a decoded message is not taken (None: it is): the application's own check of
         who may say what (bus.access states the rules; Zenoh enforces them where it has
@@ -173,6 +211,8 @@ class NodeRuntime:
             return "sender does not own the topic"
         if getattr(msg, "vehicle", None) is not None and msg.vehicle != topics.vehicle_of(topic):
             return "vehicle does not match the topic"
+        if not _finite(msg):
+            return "a number that is not finite"
         return None
 
     # -- the network model at this end --------------------------------------------------
@@ -279,7 +319,10 @@ class NodeRuntime:
     def bye(self, t: float, reason: str = "done") -> None:
         topic = topics.bye(self.run_id, self.name)
         sent = dict(self.bus.sent)
-        h = Header(run_id=self.run_id, sender=self.name, seq=0, step=0, t=max(t, 0.0))
+        h = Header(run_id=self.run_id, sender=self.name, seq=self._bye_seq, step=0, t=max(t, 0.0))
+        self._bye_seq += 1
+        if self.rejected:
+            self.report(t)
         self.bus.publish(topic, Bye(header=h, sent=sent, reason=reason, rejected=dict(self.rejected)))
 
 

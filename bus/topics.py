@@ -54,6 +54,10 @@ def bye(run_id: str, name: str) -> str:
     return f"{root(run_id)}/node/{name}/bye"
 
 
+def diagnostics(run_id: str, name: str) -> str:
+    return f"{root(run_id)}/node/{name}/diagnostics"
+
+
 def run_topics(run_id: str) -> str:
     """Key expression matching run/meta and run/end."""
     return f"{root(run_id)}/run/*"
@@ -113,7 +117,7 @@ _OWNER = [
     (re.compile(r"/run/meta$"), lambda m: COORDINATOR),
     (re.compile(r"/vehicle/(\d+)/(command|plan)$"), lambda m: agent(int(m.group(1)))),
     (re.compile(r"/clock/done/(.+)$"), lambda m: m.group(1)),
-    (re.compile(r"/node/(.+)/(hello|bye)$"), lambda m: m.group(1)),
+    (re.compile(r"/node/(.+)/(hello|bye|diagnostics)$"), lambda m: m.group(1)),
     (re.compile(r"/net/(.+)/events$"), lambda m: f"{m.group(1)}/net"),
 ]
 
@@ -149,6 +153,7 @@ _KINDS = [
     (re.compile(r"/net/.+/events$"), m.NetEvent),
     (re.compile(r"/node/.+/hello$"), m.Hello),
     (re.compile(r"/node/.+/bye$"), m.Bye),
+    (re.compile(r"/node/.+/diagnostics$"), m.Diagnostics),
     (re.compile(r"/clock/go$"), m.ClockGo),
     (re.compile(r"/clock/done/.+$"), m.ClockDone),
 ]
