@@ -120,15 +120,26 @@ def _lockstep(node: AgentNode, rt: NodeRuntime, sc: Scenario, run_id: str, my_to
 
 
 def _realtime(node: AgentNode, rt: NodeRuntime, rc: RunClock) -> None:
+    """Events when their time comes, until run/end; or until `faults.plant_silence_periods`
+    periods pass without any state (the plant is gone): then the agent stops commanding."""
     ev = EventQueue()
+    sc = node.sc
+    silence = sc.faults.plant_silence_periods * sc.dt
+    last_state = None  # the silence counts from the first state (the plant may start late)
     while True:
         now = rc.now()
         _run_events(node, ev, rt, lambda t: t <= now, send_time=rc.now)
+        if last_state is not None and now - last_state > silence:
+            print(f"{node.name}: no state for {sc.faults.plant_silence_periods} periods "
+                  f"({silence:.1f} s): the plant is gone; stopping", flush=True)
+            return
         nxt = ev.next_time()
         wait = (nxt - rc.now()) if nxt is not None else 0.2
-        inc = rt.get(timeout=max(0.0, min(wait, 0.2)))
+        inc = rt.get(timeout=max(0.0, min(wait, 0.2, silence)))
         if inc is None:
             continue
         if isinstance(inc.msg, RunEnd):
             return
+        if isinstance(inc.msg, PlantState):
+            last_state = inc.wall if last_state is None else max(last_state, inc.wall)
         _ingest(ev, rt, inc, inc.wall)

@@ -78,6 +78,9 @@ class PlantState(_Msg):
     u_applied: float = Field(description="input in force at the end of the last period")
     speed: float = Field(description="absolute speed (m/s)")
     gap: float | None = Field(description="distance to the vehicle ahead (m); null for vehicle 0")
+    fallback: Literal["hold", "coast", "brake"] | None = Field(
+        None, description="the plant's fallback input was in force over the last period: the vehicle's "
+        "commands had stopped (faults.fallback)")
 
 
 class Command(_Msg):

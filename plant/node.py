@@ -5,7 +5,9 @@ every command as it arrives (with its arrival time), and `end_period(k)` at `t_{
 each returns the messages to publish. Inside a period the plant integrates piecewise: the
 input in force until a command's arrival instant, the new one after it (SPEC §1). A
 vehicle whose command for period k has not arrived by `t_{k+1}` is late (a deadline
-miss); it keeps the last input.
+miss); it keeps the last input. One whose commands have stopped for
+`faults.fallback_after_periods` periods (its controller died) gets the fallback input:
+hold the last, coast (zero input), or brake at `faults.brake_decel`; its state says which.
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ class PlantNode:
         self.u = np.zeros(n)
         self.u_step = np.full(n, -1)  # step of the command in force
         self.pending: list[list[_Pending]] = [[] for _ in range(n)]
+        self.fallback: list[str | None] = [None] * n  # the fallback in force over the last period
         self.k = 0
         self.done = False
         self._tick_seq = 0
@@ -55,7 +58,7 @@ class PlantNode:
             gap = None if i == 0 else float(self.x[i - 1, 0] - s + sp)
             msg = PlantState(
                 header=self._header(self.k, self.k, t), vehicle=i, x=(float(s), float(v)),
-                u_applied=float(self.u[i]), speed=float(vc + v), gap=gap,
+                u_applied=float(self.u[i]), speed=float(vc + v), gap=gap, fallback=self.fallback[i],
             )
             out.append((topics.state(self.run_id, i), msg))
         return out
@@ -65,6 +68,14 @@ class PlantNode:
 
     def on_command(self, cmd: Command, arrival: float) -> None:
         self.pending[cmd.vehicle].append(_Pending(arrival, cmd.header.step, cmd.u))
+
+    def _fallback_input(self, i: int) -> float:
+        f = self.sc.faults
+        if f.fallback == "coast":
+            return 0.0
+        if f.fallback == "brake":  # b1 u = -decel
+            return max(-self.sc.u_max, -f.brake_decel / self.models[i].b1)
+        return float(self.u[i])
 
     def end_period(self) -> list[tuple[str, object]]:
         """Integrate period k over `[t_k, t_{k+1})` and publish the states of step k+1."""
@@ -86,9 +97,15 @@ class PlantNode:
                 pieces.append((at - cursor, self.u[i]))
                 cursor = at
                 self.u[i], self.u_step[i] = p.u, p.step
-            pieces.append((t1 - cursor, self.u[i]))
             if self.u_step[i] < k:
                 late.append(i)
+            self.fallback[i] = None
+            if self.u_step[i] <= k - self.sc.faults.fallback_after_periods:  # its controller is silent
+                self.fallback[i] = self.sc.faults.fallback
+                self.u[i] = self._fallback_input(i)
+                pieces.append((t1 - cursor, self.u[i]))
+            else:
+                pieces.append((t1 - cursor, self.u[i]))
             try:
                 new_x[i] = integrate_period(self.models[i], self.x[i], pieces, self.f[i])
             except (ArithmeticError, np.linalg.LinAlgError) as exn:

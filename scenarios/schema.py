@@ -155,6 +155,21 @@ class Leader(_Strict):
         return self
 
 
+class Faults(_Strict):
+    """What the nodes do when another node stops answering (a controller that reboots, a
+    plant that dies)."""
+
+    fallback: Literal["hold", "coast", "brake"] = Field(
+        "hold", description="the plant's input for a vehicle without a fresh command: hold the last, coast (0), "
+        "or brake at brake_decel")
+    fallback_after_periods: int = Field(3, ge=1, description="periods without a fresh command before the fallback")
+    brake_decel: float = Field(3.0, gt=0, description="deceleration of the brake fallback (m/s^2)")
+    plant_silence_periods: int = Field(10, ge=1, description="an agent stops once this many periods pass "
+                                       "without a state (real time): the plant is gone")
+    lockstep_dead_s: float = Field(5.0, gt=0, description="lockstep: an agent whose window is not done after "
+                                   "this many seconds of wall time is dead; the barrier goes on without it")
+
+
 class Scenario(_Strict):
     name: str = "custom"
     dt: float = Field(0.1, description="sampling period (s)")
@@ -171,6 +186,7 @@ class Scenario(_Strict):
     graph: Graph
     network: Network = Network()
     leader: Leader = Leader()
+    faults: Faults = Faults()
 
     @model_validator(mode="after")
     def _check(self) -> "Scenario":

@@ -185,6 +185,10 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                     ready.unlink(missing_ok=True)
                     continue
                 except BaseException:
+                    bad = kids.failed()
+                    if bad is not None and bad[0] == "plant" and clock == "realtime":
+                        # the agents notice the silence and stop by themselves (faults.plant_silence_periods)
+                        kids.wait_all(scenario.faults.plant_silence_periods * scenario.dt + 2.0)
                     kids.stop_all()
                     _keep_logs(tmpd, out.with_suffix(".logs"))  # for whoever looks into it
                     raise

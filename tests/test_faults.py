@@ -1,0 +1,103 @@
+"""Faults the run survives: a controller that goes silent gets the plant's fallback input
+(logged on its state); a plant that dies is noticed by the agents, which stop, and named
+by the launcher with its exit status, the log readable up to the failure."""
+
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from coopcruise.bus.messages import Command, PlantState
+from coopcruise.bus.recorder import McapRecorder, read_log
+from coopcruise.scenarios.load import load_scenario
+from coopcruise.tools.emulate import EmulationError, emulate
+from coopcruise.tools.simulate import simulate
+
+SILENT_FROM = 30
+
+
+def _silenced(tmp_path, fallback):
+    """A run in which vehicle 2's controller stops at step SILENT_FROM (it sends nothing more)."""
+    sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=6", f"faults.fallback={fallback}",
+                                                   "faults.brake_decel=2.5"])
+
+    def hook(agent):
+        if agent.i == 2:
+            step = agent.step
+            agent.step = lambda *a, **k: [] if agent.pending is not None and \
+                agent.pending.msg.header.step >= SILENT_FROM else step(*a, **k)
+
+    log = tmp_path / f"{fallback}.mcap"
+    with McapRecorder.to_path(log) as rec:
+        simulate(sc, rec.write, agent_hook=hook)
+    states = [lm.msg for lm in read_log(log) if isinstance(lm.msg, PlantState) and lm.msg.vehicle == 2]
+    last_u = [lm.msg.u for lm in read_log(log) if isinstance(lm.msg, Command) and lm.msg.vehicle == 2][-1]
+    return sc, states, last_u
+
+
+@pytest.mark.parametrize("fallback", ["hold", "coast", "brake"])
+def test_a_silent_controller_gets_the_fallback_input_after_the_set_periods(tmp_path, fallback):
+    sc, states, last_u = _silenced(tmp_path, fallback)
+    after = sc.faults.fallback_after_periods
+    by_step = {s.header.step: s for s in states}
+    # the state of step k reports the period [k-1, k): its command was for step k-1
+    assert all(by_step[k].fallback is None for k in range(1, SILENT_FROM + after))
+    on = [by_step[k] for k in range(SILENT_FROM + after, sc.n_steps + 1)]
+    assert on and all(s.fallback == fallback for s in on)
+    b1 = sc.vehicles[2].b1
+    expected = {"hold": last_u, "coast": 0.0, "brake": -2.5 / b1}[fallback]
+    assert all(s.u_applied == expected for s in on)
+
+
+def test_the_fallback_is_on_the_state_of_that_vehicle_only(tmp_path):
+    sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=6"])
+    log = tmp_path / "ok.mcap"
+    with McapRecorder.to_path(log) as rec:
+        simulate(sc, rec.write)
+    assert not any(lm.msg.fallback for lm in read_log(log) if isinstance(lm.msg, PlantState))
+
+
+def _pid_of(role, run_id, timeout=30.0):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        for pid in os.listdir("/proc"):
+            try:
+                argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+            except (OSError, ValueError):
+                continue
+            if b"node" in argv and role.encode() in argv and run_id.encode() in argv:
+                return int(pid)
+        time.sleep(0.05)
+    raise AssertionError(f"no {role} process")
+
+
+@pytest.mark.slow
+def test_a_dead_plant_is_noticed_named_and_the_log_kept(tmp_path):
+    sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=30"])
+    run_id = "plantdies"
+    out = tmp_path / "run.mcap"
+
+    def kill_at_step_20():
+        pid = _pid_of("plant", run_id)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            if out.exists() and out.stat().st_size > 200_000:  # some steps in
+                break
+            time.sleep(0.05)
+        time.sleep(2.0)
+        os.kill(pid, signal.SIGKILL)
+
+    t = threading.Thread(target=kill_at_step_20)
+    t.start()
+    with pytest.raises(EmulationError, match=r"plant exited with status -9"):
+        emulate(sc, clock="realtime", out=out, run_id=run_id, timeout=20)
+    t.join()
+    states = [lm.msg for lm in read_log(out, on_truncated=lambda d: None) if isinstance(lm.msg, PlantState)]
+    assert 10 < max(s.header.step for s in states) < sc.n_steps
+    logs = out.with_suffix(".logs")
+    for i in range(sc.n_vehicles):
+        assert "the plant is gone; stopping" in (logs / f"agent-{i}.log").read_text()
