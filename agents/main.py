@@ -16,14 +16,17 @@ from ..bus import topics
 from ..bus.clock import RunClock, stopwatch
 from ..bus.events import PRIORITY_COMPUTE, EventQueue, delivery_priority
 from ..bus.messages import ClockDone, ClockGo, Header, Plan, PlantState, RunEnd
-from ..bus.runtime import NodeRuntime, zenoh_node
+from ..bus.runtime import NodeRuntime, NodeTimeout, zenoh_node
 from ..bus.zenoh_bus import ZenohEndpoints
 from ..scenarios.schema import Scenario
 from .node import AgentNode, agent_name, window
 
 
-def main(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float = 60.0) -> int:
-    """Vehicle `vehicle`'s controller in the run that the coordinator's run/meta describes."""
+def main(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float = 60.0, rejoin: bool = False) -> int:
+    """Vehicle `vehicle`'s controller in the run that the coordinator's run/meta describes;
+    with `rejoin`, in a run that is already going (after a restart)."""
+    if rejoin:
+        return _rejoin(run_id, vehicle, endpoints, timeout)
     name = agent_name(vehicle)
     found: dict = {}
 
@@ -143,3 +146,52 @@ def _realtime(node: AgentNode, rt: NodeRuntime, rc: RunClock) -> None:
         if isinstance(inc.msg, PlantState):
             last_state = inc.wall if last_state is None else max(last_state, inc.wall)
         _ingest(ev, rt, inc, inc.wall)
+
+
+def _rejoin(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float) -> int:
+    """A restarted controller back in its running run (real time): the scenario, its own
+    last plan (memory and sequence numbers) and its last network event come from the run's
+    catch-up store (bus.catchup); its partners' plans come with their next step."""
+    import os
+
+    import zenoh
+
+    from ..bus.catchup import fetch
+    from ..bus.delivery import Receiver
+    from ..bus.messages import NetEvent, RunMeta
+    from ..bus.network import NetworkModel
+    from ..bus.zenoh_bus import ZenohBus, zenoh_config
+    from ..scenarios.load import validate
+
+    name = agent_name(vehicle)
+    with zenoh.open(zenoh_config(endpoints, name)) as session:
+        rc = RunClock()
+        bus = ZenohBus(session, rc.now)
+        raw = None
+        deadline = stopwatch() + timeout
+        while raw is None and stopwatch() < deadline:  # the links come back within a few retries
+            raw = fetch(session, topics.meta(run_id), 1.0)
+        if raw is None:
+            raise NodeTimeout(f"{name}: rejoin: no run/meta of run {run_id} after {timeout:.0f} s")
+        meta = RunMeta.model_validate_json(raw)
+        if meta.clock != "realtime":
+            raise NodeTimeout(f"{name}: rejoin: only a real-time run can be rejoined ({meta.clock})")
+        sc = validate(meta.scenario, "run/meta.scenario")
+        node = AgentNode(sc, vehicle, run_id, stopwatch=stopwatch)
+        for key in [*node.subscriptions(), topics.end(run_id)]:
+            bus.subscribe(key)
+        last = fetch(session, topics.plan(run_id, vehicle), 2.0)
+        if last is not None:
+            node.resume(Plan.model_validate_json(last))
+        ev = fetch(session, topics.net_events(run_id, name), 2.0)
+        seq = NetEvent.model_validate_json(ev).header.seq + 1 if ev is not None else 0
+        rt = NodeRuntime(bus, run_id, name, None, os.getpid())
+        rt.receiver = Receiver(run_id, name, NetworkModel(sc.network, sc.seed), seq=seq)
+        rc.set_origin(meta.t0_unix)
+        print(f"{name}: rejoined run {run_id} at t={rc.now():.1f} s, after step {node.last_step}", flush=True)
+        try:
+            _realtime(node, rt, rc)
+        finally:
+            rt.bye(rc.now())
+        bus.close()
+    return 0

@@ -77,6 +77,13 @@ class AgentNode:
         self.pending: _Heard | None = None
         self.stopwatch = stopwatch
 
+    def resume(self, plan: Plan) -> None:
+        """Go on from this vehicle's last plan of the run (a controller that rejoins after a
+        restart): its memory, its next sequence number, the steps already decided."""
+        self.memory = memory_from_plan(plan)
+        self.seq = plan.header.seq + 1
+        self.last_step = plan.header.step
+
     def subscriptions(self) -> list[str]:
         subs = [topics.state(self.run_id, self.i)]
         if self.central:

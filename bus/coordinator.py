@@ -10,6 +10,7 @@ containers it is a service like the others. It
    what that scenario needs: every other node runs the scenario it receives here, so none
    needs a scenario file and none can run a different one),
 3. waits for `run/end` (the plant's last word), says its bye, and
+   While the run goes, it serves what a restarted node needs to rejoin (bus.catchup).
 4. as a node of its own, waits for the recorder's bye (the log is complete) and says its
    last word, a bye saying `closed` (or `failed: ...`), which ends the router and the
    nodes that linger for it in containers.
@@ -26,6 +27,7 @@ from dataclasses import dataclass, field
 import zenoh
 
 from . import topics
+from .catchup import CatchUp
 from .clock import RunClock, stopwatch, unix_now
 from .messages import Bye, Header, Hello, RunEnd, RunMeta, Tick
 from .runtime import CLOSED, NodeRuntime, NodeTimeout
@@ -89,37 +91,43 @@ def coordinate(scenario: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc:
         rc.set_origin(t0)  # its header times on the run's clock, like every node's
     meta = run_meta(scenario, run_id, "emulate", clock, names, pids, t0)
     rt.bus.publish(topics.meta(run_id), meta)
-    rt.announce_start(t0, rc.now())
-    started = stopwatch()
-    others = set(names) - {NAME}
-    last = started
-    end: RunEnd | None = None
-    n = scenario.n_steps
-    while end is None:
-        all_started = others <= rt.started_nodes()
-        if not all_started and stopwatch() - last > 0.1:  # run/meta and the start, again
-            rt.bus.publish(topics.meta(run_id), meta)
-            rt.announce_start(t0, rc.now())
-            last = stopwatch()
-        if not all_started and stopwatch() - started > START_ACK_S:
-            raise StartFailed(f"no start acknowledged by {sorted(others - rt.started_nodes())}")
-        if interrupted():
-            raise KeyboardInterrupt
-        watch(RunFailed if all_started else StartFailed)
-        inc = rt.get(timeout=0.2)
-        if inc is None:
-            if all_started and stopwatch() - started > timeout + scenario.duration_s * (2 if clock == "realtime" else 50):
-                raise RunFailed(f"no run/end after {stopwatch() - started:.0f} s")
-            continue
-        if isinstance(inc.msg, Hello):
-            rt.note_hello(inc.msg)
-        elif isinstance(inc.msg, Tick) and progress:
-            progress(inc.msg.header.step + 1, n)
-        elif isinstance(inc.msg, RunEnd):
-            end = inc.msg
-    ended = stopwatch()
-    rt.bye(rc.now() if clock == "realtime" else end.header.t)
-    return RunOutcome(end=end, startup_s=started - t_start, run_s=ended - started, pids=pids)
+    # real time: what a restarted node needs to rejoin the running run
+    catch_up = CatchUp(rt.bus.session, run_id, meta.model_dump_json().encode()) if clock == "realtime" else None
+    try:
+        rt.announce_start(t0, rc.now())
+        started = stopwatch()
+        others = set(names) - {NAME}
+        last = started
+        end: RunEnd | None = None
+        n = scenario.n_steps
+        while end is None:
+            all_started = others <= rt.started_nodes()
+            if not all_started and stopwatch() - last > 0.1:  # run/meta and the start, again
+                rt.bus.publish(topics.meta(run_id), meta)
+                rt.announce_start(t0, rc.now())
+                last = stopwatch()
+            if not all_started and stopwatch() - started > START_ACK_S:
+                raise StartFailed(f"no start acknowledged by {sorted(others - rt.started_nodes())}")
+            if interrupted():
+                raise KeyboardInterrupt
+            watch(RunFailed if all_started else StartFailed)
+            inc = rt.get(timeout=0.2)
+            if inc is None:
+                if all_started and stopwatch() - started > timeout + scenario.duration_s * (2 if clock == "realtime" else 50):
+                    raise RunFailed(f"no run/end after {stopwatch() - started:.0f} s")
+                continue
+            if isinstance(inc.msg, Hello):
+                rt.note_hello(inc.msg)
+            elif isinstance(inc.msg, Tick) and progress:
+                progress(inc.msg.header.step + 1, n)
+            elif isinstance(inc.msg, RunEnd):
+                end = inc.msg
+        ended = stopwatch()
+        rt.bye(rc.now() if clock == "realtime" else end.header.t)
+        return RunOutcome(end=end, startup_s=started - t_start, run_s=ended - started, pids=pids)
+    finally:
+        if catch_up is not None:
+            catch_up.close()
 
 
 def _mesh(rt: NodeRuntime, rc: RunClock, names: list[str], timeout: float, watch, interrupted) -> None:

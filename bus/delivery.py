@@ -50,11 +50,13 @@ class Arrival:
 
 
 class Receiver:
-    def __init__(self, run_id: str, name: str, network: NetworkModel):
+    def __init__(self, run_id: str, name: str, network: NetworkModel, seq: int = 0):
+        """`seq`: the first sequence number of its network events (a node that rejoins a
+        run goes on from its predecessor's)."""
         self.run_id = run_id
         self.name = name
         self.network = network
-        self._seq = 0
+        self._seq = seq
         self._net_sender = f"{name}/net"
         self._routes: dict[tuple[str, str], tuple | None] = {}
 

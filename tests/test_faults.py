@@ -101,3 +101,52 @@ def test_a_dead_plant_is_noticed_named_and_the_log_kept(tmp_path):
     logs = out.with_suffix(".logs")
     for i in range(sc.n_vehicles):
         assert "the plant is gone; stopping" in (logs / f"agent-{i}.log").read_text()
+
+
+@pytest.mark.slow
+def test_a_killed_agent_is_restarted_rejoins_and_the_platoon_still_synchronizes(tmp_path):
+    """Agent 2 SIGKILLed a few seconds into a real-time run with --restart 1: the plant
+    holds its fallback over the gap, the restarted agent goes on from its last plan (its
+    sequence numbers and beta) and bargains again, and the platoon synchronizes."""
+    sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=40", "faults.fallback=coast"])
+    run_id = "agentdies"
+    out = tmp_path / "run.mcap"
+
+    def kill_agent_2():
+        pid, t0 = None, time.monotonic()
+        while pid is None and time.monotonic() - t0 < 30:
+            pid = _agent_pid(run_id, 2)
+            time.sleep(0.05)
+        time.sleep(6.0)  # a few seconds into the run
+        os.kill(pid, signal.SIGKILL)
+
+    t = threading.Thread(target=kill_agent_2)
+    t.start()
+    s = emulate(sc, clock="realtime", out=out, run_id=run_id, timeout=30, restart=1)
+    t.join()
+    assert s.reason == "completed" and s.restarts == {"agent/2": 1}
+    msgs = list(read_log(out))
+    plan_steps = sorted(lm.msg.header.step for lm in msgs if lm.topic.endswith("/vehicle/2/plan"))
+    gaps = [b - a for a, b in zip(plan_steps, plan_steps[1:]) if b - a > 1]
+    assert len(gaps) == 1 and gaps[0] > 5  # one gap: the restart
+    seqs = [lm.msg.header.seq for lm in msgs if lm.topic.endswith("/vehicle/2/plan")]
+    assert seqs == list(range(len(seqs)))  # the restarted agent went on from its predecessor's numbers
+    coasting = [lm.msg for lm in msgs if isinstance(lm.msg, PlantState) and lm.msg.vehicle == 2 and lm.msg.fallback]
+    assert coasting and all(m.fallback == "coast" and m.u_applied == 0.0 for m in coasting)
+    after = [lm.msg for lm in msgs if lm.topic.endswith("/vehicle/2/plan") and lm.msg.header.step > plan_steps[-1] - 50]
+    assert any(p.status == "agreed" for p in after)  # it bargains again
+    from coopcruise.tools.metrics import compute_metrics
+    from coopcruise.tools.runlog import load_run
+
+    assert compute_metrics(load_run(out))["synchronized"] is True
+
+
+def _agent_pid(run_id, vehicle):
+    for pid in os.listdir("/proc"):
+        try:
+            argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        except (OSError, ValueError):
+            continue
+        if run_id.encode() in argv and b"--vehicle" in argv and argv[argv.index(b"--vehicle") + 1] == str(vehicle).encode():
+            return int(pid)
+    return None

@@ -115,12 +115,13 @@ def cmd_emulate(args) -> int:
     progress = None if args.quiet else Progress(sc.duration_s, sc.dt, False)
     try:
         summary = emulate(sc, clock=args.clock, out=args.out, progress=progress, timeout=args.timeout,
-                          view_port=view_port, keys=args.keys or not args.no_auth)
+                          view_port=view_port, keys=args.keys or not args.no_auth, restart=args.restart)
     except EmulationError as exn:
         print(f"coopcruise: emulate: {exn}", file=sys.stderr)
         return 1
     m = compute_metrics(load_run(summary.out))
     extra = {"clock": args.clock, "startup_s": round(summary.startup_s, 3), "launch_attempts": summary.attempts,
+             "restarts": summary.restarts,
              "real_time_factor": round(summary.steps * sc.dt / max(summary.run_s, 1e-9), 2)}
     _print_summary(sc, summary, m, summary.out, args.json, extra)
     return 0
@@ -254,7 +255,7 @@ def _run_node(args) -> int:
             raise UsageError("node agent: --vehicle is required")
         from ..agents.main import NoSuchVehicle, main as agent_main
         try:
-            return agent_main(run_id, args.vehicle, ep, args.timeout)
+            return agent_main(run_id, args.vehicle, ep, args.timeout, rejoin=args.rejoin)
         except NoSuchVehicle as exn:
             raise UsageError(str(exn)) from None
     from ..bus.recorder_node import main as recorder_main
@@ -519,6 +520,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "default: fresh ones for this run)")
     p.add_argument("--no-auth", action="store_true", help="no credentials, no access rules: any process on the "
                    "bus may join and publish")
+    p.add_argument("--restart", type=int, default=0, metavar="N", help="real time: start an agent that dies again, "
+                   "at most N times each; it rejoins the running run (default 0: a dead agent fails the run)")
     p.set_defaults(fn=cmd_emulate)
 
     p = sub.add_parser("view", help="serve a run to Foxglove over its WebSocket protocol: a log, or live from Zenoh")
@@ -546,6 +549,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="coordinator: network seed (env COOPCRUISE_SEED)")
     p.add_argument("--run-id", help="the run's id: its key expressions are coopcruise/<run id>/** (env COOPCRUISE_RUN_ID)")
     p.add_argument("--vehicle", type=int, help="agent: the vehicle it controls")
+    p.add_argument("--rejoin", action="store_true", help="agent: join a run that is already going (after a restart): "
+                   "the scenario and its own last plan come from the run's coordinator")
     p.add_argument("--clock", choices=["realtime", "lockstep"], help="coordinator: the clock (env COOPCRUISE_CLOCK, default realtime)")
     p.add_argument("--mode", choices=["peer", "client"], help="Zenoh mode (env COOPCRUISE_ZENOH_MODE, default peer)")
     p.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (env COOPCRUISE_ZENOH_CONNECT)")

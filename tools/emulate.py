@@ -55,6 +55,7 @@ class EmulateSummary:
     run_s: float = 0.0  # run/meta until run/end: the run itself
     pids: dict[str, int] = field(default_factory=dict)
     attempts: int = 1  # launches it took (a start not acknowledged in time is relaunched)
+    restarts: dict[str, int] = field(default_factory=dict)  # agents that died and were started again
 
 
 def _die_with_parent() -> None:
@@ -67,13 +68,19 @@ def _die_with_parent() -> None:
 
 
 class _Children:
-    def __init__(self, logdir: Path, keys: Path | None = None):
+    def __init__(self, logdir: Path, keys: Path | None = None, restarts: int = 0, say=None):
         self.logdir = logdir
         self.keys = keys
         self.procs: dict[str, subprocess.Popen] = {}
+        self.argv: dict[str, list[str]] = {}
+        self.restarts_left = restarts  # per agent
+        self.restarted: dict[str, int] = {}
+        self.say = say or (lambda line: None)
 
     def start(self, name: str, argv: list[str], nice: int = 0) -> None:
-        log = (self.logdir / (name.replace("/", "-") + ".log")).open("wb")
+        again = name in self.argv  # a restart: its output goes on in the same file
+        self.argv[name] = argv
+        log = (self.logdir / (name.replace("/", "-") + ".log")).open("ab" if again else "wb")
         env = {**os.environ, "COOPCRUISE_ZENOH_GOSSIP": "0"}
         env.pop("COOPCRUISE_ZENOH_KEYS", None)
         if self.keys is not None:
@@ -88,8 +95,17 @@ class _Children:
                                             preexec_fn=setup, env=env)
 
     def check(self, error: type[Exception]) -> None:
-        """Raise `error` naming the first child that exited with a non-zero status."""
+        """Restart an agent that died while it has restarts left (it rejoins the running
+        run); otherwise raise `error` naming the first child that exited with a non-zero
+        status."""
         bad = self.failed()
+        while bad and bad[0].startswith("agent/") and self.restarted.get(bad[0], 0) < self.restarts_left:
+            name, rc = bad
+            self.restarted[name] = self.restarted.get(name, 0) + 1
+            self.say(f"{name} exited with status {rc}; restarting it "
+                     f"({self.restarted[name]} of {self.restarts_left}): it rejoins the run")
+            self.start(name, [*self.argv[name], "--rejoin"] if "--rejoin" not in self.argv[name] else self.argv[name])
+            bad = self.failed()
         if bad:
             raise error(f"{bad[0]} exited with status {bad[1]}: {self.tail(bad[0], 1)}")
 
@@ -128,11 +144,12 @@ class _Children:
 
 def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None = None, run_id: str | None = None,
             progress=None, timeout: float = 60.0, view_port: int | None = None,
-            keys: str | Path | bool = True) -> EmulateSummary:
+            keys: str | Path | bool = True, restart: int = 0) -> EmulateSummary:
     """Run `scenario` with every node its own process (see the module docstring). With
     `view_port`, a `coopcruise view --run-id` child serves the run live to Foxglove there.
     `keys`: True, fresh credentials and access rules for this run (bus.access); a folder,
-    those; False, none (any process on the bus may join and publish)."""
+    those; False, none (any process on the bus may join and publish). `restart`: how many
+    times an agent that dies is started again (real time: it rejoins the running run)."""
     run_id = run_id or new_run_id()
     out = Path(out or Path("runs") / f"{scenario.name}-{scenario.controller.kind}-{run_id}.mcap").resolve()
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -168,7 +185,8 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
         try:
             for attempt in range(1, START_ATTEMPTS + 1):
                 ep.update({n: f"tcp/127.0.0.1:{p}" for n, p in zip(names, free_ports(len(names)))})
-                kids = _Children(tmpd, key_dir)
+                kids = _Children(tmpd, key_dir, restart if clock == "realtime" else 0,
+                                 say=lambda line: print(f"coopcruise: {line}", file=sys.stderr, flush=True))
                 try:
                     if view_port is not None:  # a Zenoh peer of every node, not a node of the run's mesh
                         kids.start("view", [*cli[:-1], "view", "--run-id", run_id, "--port", str(view_port),
@@ -196,6 +214,7 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                     kids.stop_all()
                 summary.wall_s = stopwatch() - t_start
                 summary.attempts = attempt
+                summary.restarts = dict(kids.restarted)
                 return summary
         finally:
             for s, h in old.items():
