@@ -31,8 +31,7 @@ from .platoon import Platoon, build_platoon
 CENTRAL_KINDS = ("centralized", "centralized-bargaining")
 
 
-def agent_name(i: int) -> str:
-    return f"agent/{i}"
+agent_name = topics.agent  # the node name of vehicle i's agent (one home: bus.topics)
 
 
 def window(t: float, dt: float) -> int:

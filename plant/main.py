@@ -12,7 +12,6 @@
 from __future__ import annotations
 
 
-from ..agents.node import agent_name
 from ..bus import topics
 from ..bus.clock import RunClock
 from ..bus.messages import ClockDone, ClockGo, Command, Header, PlantState, Tick
@@ -59,7 +58,7 @@ def _lockstep(plant: PlantNode, rt: NodeRuntime, sc: Scenario, run_id: str, time
     riding on its last command, or sent alone when it sent no command) and for the
     commands reported, integrates the period, and goes on. At the end a `clock/go` marked
     final goes out alone."""
-    agents = [agent_name(i) for i in range(sc.n_vehicles)]
+    agents = [topics.agent(i) for i in range(sc.n_vehicles)]
     plan_topics = {topics.plan(run_id, i) for i in range(sc.n_vehicles)}
     expect: dict[str, int] = {}
     out = plant.start()
