@@ -43,7 +43,7 @@ from .costs import (
 from .exact import Outcome
 from .disagreement import initial_beta, update_beta
 from .platoon import Platoon, initial_plan
-from .prediction import shift_plan
+from .prediction import shift_plan, state_now
 from .qp import QPResult, QuadProgram
 
 
@@ -124,7 +124,7 @@ def plan_view(sender: int, seq: int, plan_step: int, step: int, plan_x, plan_u, 
     px = np.asarray(plan_x, dtype=float).reshape(-1, 2)
     pu = np.asarray(plan_u, dtype=float)
     X, U = shift_plan(px, pu, age)
-    x_now = px[min(age - 1, len(px) - 1)]
+    x_now = state_now(px, age)
     return PlanView(sender, seq, plan_step, age, X, U, beta, x_now)
 
 

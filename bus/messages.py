@@ -184,5 +184,3 @@ class Diagnostics(_Msg):
     header: Header
     rejected: dict[str, int]
 
-
-MESSAGE_TYPES = (RunMeta, PlantState, Command, Plan, Tick, NetEvent, RunEnd, Hello, ClockGo, ClockDone, Bye, Diagnostics)

@@ -42,7 +42,6 @@ class McapRecorder:
         self._channels: dict[str, tuple[int, type]] = {}
         self._seq = 0
         self._open = True
-        self.count = 0
 
     @classmethod
     def to_path(cls, path: str | Path) -> "McapRecorder":
@@ -75,7 +74,6 @@ class McapRecorder:
         data = msg.__pydantic_serializer__.to_json(msg)  # model_dump_json()'s bytes, not decoded to str
         self._writer.add_message(cid, log_time=ns, data=data, publish_time=ns, sequence=self._seq)
         self._seq += 1
-        self.count += 1
 
     def write_raw(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> None:
         """Record a message already serialised as JSON (the Zenoh recorder's path). In real
@@ -85,7 +83,6 @@ class McapRecorder:
         pub = log_time_ns if publish_time_ns is None else publish_time_ns
         self._writer.add_message(cid, log_time=log_time_ns, data=data, publish_time=pub, sequence=self._seq)
         self._seq += 1
-        self.count += 1
 
     def close(self) -> None:
         if self._open:

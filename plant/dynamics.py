@@ -9,7 +9,7 @@ Two discretisations at the period T:
 * `zoh`: what the controllers predict with, from the matrix exponential of the augmented
   matrix `[[A, b], [0, 0]] T` (no inverse of A needed; the paper's `A^-1 (A_k - I) b`
   fails for singular A).
-* `tustin_step`: what the plant integrates, the trapezoidal rule, implicit where `f != 0`.
+* `trapezoid_step`: what the plant integrates, the trapezoidal rule, implicit where `f != 0`.
 
 Pure functions over numpy arrays: no clock, no I/O.
 """

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from ..bus.clock import stopwatch
 from ..scenarios.load import ScenarioError, load_scenario, preset_names
+from ..scenarios.schema import CONTROLLER_KINDS
 
 EXIT_USAGE = 2
 
@@ -589,8 +590,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--check", action="store_true", help="re-execute each decision and compare it with the recorded one")
     p.add_argument("--vehicle", type=int, help="only this vehicle's decisions")
     p.add_argument("--from-step", type=int, default=0, help="from this step on (a decision needs only its own inputs)")
-    p.add_argument("--controller", choices=["bargaining", "centralized-bargaining", "centralized", "decentralized",
-                                            "linear-consensus"], help="another controller on the same inputs (a counterfactual)")
+    p.add_argument("--controller", choices=list(CONTROLLER_KINDS),
+                   help="another controller on the same inputs (a counterfactual)")
     p.add_argument("--out", help="counterfactual: folder for the comparison plot (default: beside the log)")
     p.add_argument("--bus", action="store_true", help="publish the recorded messages again on Zenoh, in log order, "
                    "under a new run id whose run/meta names the original")
