@@ -97,6 +97,7 @@ class Decision:
     certificate: str = "none"  # "optimal" | "infeasible" | "none" (see Certified)
     kkt_residual: float | None = None
     detail: str = ""
+    left_out: tuple[int, ...] = ()  # partners whose plan was too old to bargain with
 
 
 @dataclass(frozen=True)
@@ -283,10 +284,14 @@ class Bargaining(BaseController):
             beta = c.beta0[self.i] if c.beta0 else initial_beta(psi_dec, c.rho, c.eps_abs)
             memory = replace(memory, beta=beta, cost_scale=max(psi_dec, c.eps_abs))
         terms, betas, key = [own], [memory.beta], [self.i]
+        left_out = []
         for r, w_ri in self._affected:
             view = inp.plans[r]
             if view.beta is None:
                 continue  # r's disagreement point is not known yet
+            if view.seq >= 0 and view.age > c.max_plan_age_steps:
+                left_out.append(r)  # r has not planned for a while: its controller is presumed dead
+                continue
             X_r = view.X
             terms.append(neighbour_cost(self.pred, inp.x, w_ri, X_r, self._rest(r, inp), pl.weights))
             betas.append(view.beta)
@@ -303,7 +308,8 @@ class Bargaining(BaseController):
             psi = own.value(cert.z)
         psi = self._psi(inp, U, X, psi)
         beta = self._update(memory.beta, psi)
-        return self._finish(inp, memory, U, X, cert.status, beta=beta, psi=psi, cert=cert)
+        d = self._finish(inp, memory, U, X, cert.status, beta=beta, psi=psi, cert=cert)
+        return replace(d, left_out=tuple(left_out)) if left_out else d
 
 
 class Centralized(BaseController):

@@ -173,7 +173,7 @@ class AgentNode:
             beta=d.beta, psi=d.psi, status=d.status, certificate=d.certificate,
             kkt_residual=d.kkt_residual, detail=d.detail, solve_ms=solve_ms, used=used,
             controller=self.controller.kind, cost_scale=m.cost_scale,
-            betas=None if m.betas is None else [float(b) for b in m.betas],
+            betas=None if m.betas is None else [float(b) for b in m.betas], left_out=list(d.left_out),
         )
         return [(topics.command(self.run_id, self.i), cmd), (topics.plan(self.run_id, self.i), plan)]
 

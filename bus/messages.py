@@ -109,6 +109,8 @@ class Plan(_Msg):
     cost_scale: float | None = Field(None, description="the run's cost scale (the feasibility tolerance's unit), "
                                      "fixed at the agent's first step; null for controllers without a bargain")
     betas: list[float] | None = Field(None, description="centralized-bargaining: every vehicle's beta after this step")
+    left_out: list[int] = Field(default_factory=list, description="bargaining: partners left out of this step's "
+                                "bargain, their plan older than controller.max_plan_age_steps (a dead controller)")
 
 
 class Tick(_Msg):

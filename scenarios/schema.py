@@ -85,6 +85,8 @@ class Controller(_Strict):
     kd: float = Field(2.0, description="linear-consensus speed gain")
     agreement_delta: float = Field(0.05, description="Delta of the agreement test")
     bargain_tol: float = Field(1e-3, description="relative beta change of a reached bargain")
+    max_plan_age_steps: int = Field(10, ge=1, description="a partner's plan older than this many steps is stale: "
+                                    "the bargain goes on without that partner (its controller is presumed dead)")
     feasibility_tol: float = Field(
         1e-7, description="infeasibility below this, relative to the run's initial cost, counts as agreed"
     )

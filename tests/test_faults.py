@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coopcruise.bus.messages import Command, PlantState
+from coopcruise.bus.messages import Command, Plan, PlantState
 from coopcruise.bus.recorder import McapRecorder, read_log
 from coopcruise.scenarios.load import load_scenario
 from coopcruise.tools.emulate import EmulationError, emulate
@@ -106,9 +106,11 @@ def test_a_dead_plant_is_noticed_named_and_the_log_kept(tmp_path):
 @pytest.mark.slow
 def test_a_killed_agent_is_restarted_rejoins_and_the_platoon_still_synchronizes(tmp_path):
     """Agent 2 SIGKILLed a few seconds into a real-time run with --restart 1: the plant
-    holds its fallback over the gap, the restarted agent goes on from its last plan (its
-    sequence numbers and beta) and bargains again, and the platoon synchronizes."""
-    sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=40", "faults.fallback=coast"])
+    holds its fallback over the gap, its partners bargain without it once its plan is
+    stale, the restarted agent goes on from its last plan (its sequence numbers and beta)
+    and bargains again, and the platoon synchronizes."""
+    sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=40", "faults.fallback=coast",
+                                                   "controller.max_plan_age_steps=4"])
     run_id = "agentdies"
     out = tmp_path / "run.mcap"
 
@@ -128,11 +130,14 @@ def test_a_killed_agent_is_restarted_rejoins_and_the_platoon_still_synchronizes(
     msgs = list(read_log(out))
     plan_steps = sorted(lm.msg.header.step for lm in msgs if lm.topic.endswith("/vehicle/2/plan"))
     gaps = [b - a for a, b in zip(plan_steps, plan_steps[1:]) if b - a > 1]
-    assert len(gaps) == 1 and gaps[0] > 5  # one gap: the restart
+    assert len(gaps) == 1 and gaps[0] > 5, gaps  # one gap: the restart
     seqs = [lm.msg.header.seq for lm in msgs if lm.topic.endswith("/vehicle/2/plan")]
     assert seqs == list(range(len(seqs)))  # the restarted agent went on from its predecessor's numbers
     coasting = [lm.msg for lm in msgs if isinstance(lm.msg, PlantState) and lm.msg.vehicle == 2 and lm.msg.fallback]
     assert coasting and all(m.fallback == "coast" and m.u_applied == 0.0 for m in coasting)
+    partners = [lm.msg for lm in msgs if isinstance(lm.msg, Plan) and lm.msg.vehicle != 2]
+    dropped = sorted({p.header.step for p in partners if p.left_out == [2]})  # bargained without the dead agent
+    assert dropped and all(p.left_out == [] for p in partners if p.header.step > dropped[-1] + 1)
     after = [lm.msg for lm in msgs if lm.topic.endswith("/vehicle/2/plan") and lm.msg.header.step > plan_steps[-1] - 50]
     assert any(p.status == "agreed" for p in after)  # it bargains again
     from coopcruise.tools.metrics import compute_metrics
