@@ -117,6 +117,8 @@ class Tick(_Msg):
     header: Header
     late: list[int] = Field(description="vehicles whose command for this period had not arrived")
     tick_error_ms: float = Field(0.0, description="wall-clock lateness of the tick (realtime)")
+    lost: list[int] = Field(default_factory=list, description="lockstep: vehicles whose controller was declared "
+                            "dead in this window (its window not done within faults.lockstep_dead_s)")
 
 
 class NetEvent(_Msg):
@@ -138,6 +140,7 @@ class RunEnd(_Msg):
     reason: Literal["completed", "diverged", "interrupted", "failed"]
     steps: int
     detail: str = ""
+    lost: list[int] = Field(default_factory=list, description="vehicles whose controller the run went on without")
 
 
 

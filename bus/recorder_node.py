@@ -51,6 +51,10 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
             # is written first and the rest after it, on the run's clock
             pending: list = []
             realtime: list[bool] = []
+            # receipts are stamped on the recorder's own clock (its origin never moves, so
+            # no stamp taken while run/meta waits in the queue is off); each is put on the
+            # run's clock as it is written
+            shift = [0.0]
 
             def write(inc) -> None:
                 if not realtime:
@@ -58,15 +62,13 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
                         pending.append(inc)
                         return
                     realtime.append(inc.msg.clock == "realtime")
-                    shift = 0.0
-                    if realtime[0]:  # receipt times on the run's clock, those already taken too
-                        shift = rc.origin - inc.msg.t0_unix
-                        rc.set_origin(inc.msg.t0_unix)
+                    if realtime[0]:
+                        shift[0] = rc.origin - inc.msg.t0_unix
                     for p in (inc, *pending):
-                        _write(rec, replace(p, wall=p.wall + shift), realtime[0])
+                        _write(rec, replace(p, wall=p.wall + shift[0]), realtime[0])
                     pending.clear()
                     return
-                _write(rec, inc, realtime[0])
+                _write(rec, replace(inc, wall=inc.wall + shift[0]) if shift[0] else inc, realtime[0])
 
             try:
                 _record(rt, write, byes, lambda: rt.handshake({topics.COORDINATOR}, rc.now, timeout, tap=write))
@@ -81,7 +83,7 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
             else:
                 interrupted = False
         if not interrupted:
-            rt.bye(rc.now(), reason="log complete")  # the coordinator waits for this one
+            rt.bye(rc.now() + shift[0], reason="log complete")  # the coordinator waits for this one
             rt.linger(timeout)
         bus.close()
     return 0
@@ -107,6 +109,8 @@ def _record(rt: NodeRuntime, write, byes: dict, handshake) -> None:
         write(inc)
         if one_process and isinstance(inc.msg, RunEnd):
             return
+        if isinstance(inc.msg, RunEnd):  # controllers the run went on without say no bye
+            others -= {topics.agent(i) for i in inc.msg.lost}
         if isinstance(inc.msg, Bye):
             byes[inc.msg.header.sender] = inc.msg
         if others <= set(byes):

@@ -215,6 +215,20 @@ class NodeRuntime:
             return "a number that is not finite"
         return None
 
+    def within(self, done, seconds: float, sink) -> bool:
+        """Hand every message but hellos to `sink` until `done()` (True), or until
+        `seconds` of wall time have passed (False)."""
+        deadline = self.bus.now() + seconds
+        while not done():
+            if self.bus.now() > deadline:
+                return False
+            inc = self.get(timeout=0.05)
+            if inc is not None and _gave_up(inc.msg):
+                self._abort(inc.msg)
+            if inc is not None and not isinstance(inc.msg, Hello):
+                sink(inc)
+        return True
+
     # -- the network model at this end --------------------------------------------------
     def arrival(self, inc: Incoming, now: float) -> float | None:
         """When the message counts as arrived (None: dropped); logs the network's verdict."""

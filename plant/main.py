@@ -59,6 +59,7 @@ def _lockstep(plant: PlantNode, rt: NodeRuntime, sc: Scenario, run_id: str, time
     commands reported, integrates the period, and goes on. At the end a `clock/go` marked
     final goes out alone."""
     agents = [topics.agent(i) for i in range(sc.n_vehicles)]
+    dead: set[str] = set()  # agents declared dead: the barrier goes on without them
     plan_topics = {topics.plan(run_id, i) for i in range(sc.n_vehicles)}
     expect: dict[str, int] = {}
     out = plant.start()
@@ -74,7 +75,7 @@ def _lockstep(plant: PlantNode, rt: NodeRuntime, sc: Scenario, run_id: str, time
             rt.bus.publish(topics.go(run_id), go)
             return
         reported: dict[str, int] = {}
-        waiting = set(agents)
+        waiting = set(agents) - dead
 
         def take(inc, k=k) -> None:
             _handle_command(plant, rt, inc, inc.msg.header.t)
@@ -83,11 +84,17 @@ def _lockstep(plant: PlantNode, rt: NodeRuntime, sc: Scenario, run_id: str, time
                 waiting.discard(done.header.sender)
                 reported.update(done.sent)
 
-        rt.until(lambda: not waiting, timeout, take, lambda: f"for window {k} from {sorted(waiting)}")
+        lost: tuple[int, ...] = ()
+        if not rt.within(lambda: not waiting, sc.faults.lockstep_dead_s, take):
+            # an agent that has not finished its window by now is dead: go on without it
+            lost = tuple(sorted(int(a.rsplit("/", 1)[1]) for a in waiting))
+            dead.update(waiting)
+            print(f"plant: window {k}: no clock/done from {sorted(waiting)} within "
+                  f"{sc.faults.lockstep_dead_s:g} s: going on without them", flush=True)
         commands = {t: s for t, s in reported.items() if t.endswith("/command")}
         rt.wait_for(commands, timeout, lambda inc: _handle_command(plant, rt, inc, inc.msg.header.t))
         expect.update({t: s for t, s in reported.items() if t in plan_topics})
-        out = plant.end_period()
+        out = plant.end_period(lost)
         k += 1
 
 

@@ -43,6 +43,7 @@ class PlantNode:
         self.u_step = np.full(n, -1)  # step of the command in force
         self.pending: list[list[_Pending]] = [[] for _ in range(n)]
         self.fallback: list[str | None] = [None] * n  # the fallback in force over the last period
+        self.lost: list[int] = []  # vehicles whose controller the run went on without
         self.k = 0
         self.done = False
         self._tick_seq = 0
@@ -77,8 +78,11 @@ class PlantNode:
             return max(-self.sc.u_max, -f.brake_decel / self.models[i].b1)
         return float(self.u[i])
 
-    def end_period(self) -> list[tuple[str, object]]:
-        """Integrate period k over `[t_k, t_{k+1})` and publish the states of step k+1."""
+    def end_period(self, lost: tuple[int, ...] = ()) -> list[tuple[str, object]]:
+        """Integrate period k over `[t_k, t_{k+1})` and publish the states of step k+1.
+        `lost`: vehicles whose controller the shell declared dead in this period (logged on
+        the tick; the run goes on without them)."""
+        self.lost.extend(lost)
         dt, k = self.sc.dt, self.k
         t0, t1 = k * dt, (k + 1) * dt
         late = []
@@ -112,7 +116,7 @@ class PlantNode:
                 diverged = f"vehicle {i}: {exn}"
         self.k += 1
         out: list[tuple[str, object]] = [
-            (topics.tick(self.run_id), Tick(header=self._header(self._tick_seq, k, t1), late=late))
+            (topics.tick(self.run_id), Tick(header=self._header(self._tick_seq, k, t1), late=late, lost=list(lost)))
         ]
         self._tick_seq += 1
         if not diverged and not (
@@ -122,12 +126,13 @@ class PlantNode:
             diverged = f"vehicle {worst} left |x| <= {self.sc.divergence_bound:g}"
         if diverged:
             self.done = True
-            end = RunEnd(header=self._header(0, self.k, t1), reason="diverged", steps=self.k, detail=diverged)
+            end = RunEnd(header=self._header(0, self.k, t1), reason="diverged", steps=self.k, detail=diverged,
+                         lost=list(self.lost))
             return out + [(topics.end(self.run_id), end)]
         self.x = new_x
         out += self._states(t1)
         if self.k >= self.sc.n_steps:
             self.done = True
-            end = RunEnd(header=self._header(0, self.k, t1), reason="completed", steps=self.k)
+            end = RunEnd(header=self._header(0, self.k, t1), reason="completed", steps=self.k, lost=list(self.lost))
             out.append((topics.end(self.run_id), end))
         return out

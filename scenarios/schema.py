@@ -168,6 +168,8 @@ class Faults(_Strict):
     brake_decel: float = Field(3.0, gt=0, description="deceleration of the brake fallback (m/s^2)")
     plant_silence_periods: int = Field(10, ge=1, description="an agent stops once this many periods pass "
                                        "without a state (real time): the plant is gone")
+    lockstep_dead_s: float = Field(10.0, gt=0, description="lockstep: an agent whose window is not done after "
+                                   "this many seconds of wall time is dead; the barrier goes on without it")
 
 
 class Scenario(_Strict):

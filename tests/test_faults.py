@@ -155,3 +155,41 @@ def _agent_pid(run_id, vehicle):
         if run_id.encode() in argv and b"--vehicle" in argv and argv[argv.index(b"--vehicle") + 1] == str(vehicle).encode():
             return int(pid)
     return None
+
+
+@pytest.mark.slow
+def test_lockstep_goes_on_without_a_dead_agent(tmp_path):
+    """Agent 2 SIGKILLed during a lockstep run: the plant declares it dead once its window
+    has waited faults.lockstep_dead_s, logs it on the tick and in run/end, applies its
+    fallback, and the run completes (the recorder does not wait for its bye). The paper's
+    vehicles are open-loop unstable, so without its controller vehicle 2 drifts off: the
+    divergence bound is lifted to let the run reach its end."""
+    sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=60", "divergence_bound=1e300", "faults.lockstep_dead_s=2",
+                                                   "faults.fallback=coast"])
+    run_id = "lockstepdeath"
+    out = tmp_path / "run.mcap"
+
+    def kill_agent_2():
+        pid, t0 = None, time.monotonic()
+        while pid is None and time.monotonic() - t0 < 30:
+            pid = _agent_pid(run_id, 2)
+            time.sleep(0.05)
+        while not out.exists() or out.stat().st_size < 300_000:  # some windows in
+            time.sleep(0.05)
+        os.kill(pid, signal.SIGKILL)
+
+    t = threading.Thread(target=kill_agent_2)
+    t.start()
+    s = emulate(sc, clock="lockstep", out=out, run_id=run_id, timeout=30, restart=1)
+    t.join()
+    assert s.reason == "completed" and s.steps == sc.n_steps
+    from coopcruise.bus.messages import RunEnd, Tick
+
+    msgs = list(read_log(out))
+    lost = [lm.msg for lm in msgs if isinstance(lm.msg, Tick) and lm.msg.lost]
+    assert [t.lost for t in lost] == [[2]]
+    assert next(lm.msg for lm in msgs if isinstance(lm.msg, RunEnd)).lost == [2]
+    k = lost[0].header.step
+    coasting = [lm.msg for lm in msgs if isinstance(lm.msg, PlantState) and lm.msg.vehicle == 2
+                and lm.msg.header.step > k + sc.faults.fallback_after_periods]
+    assert coasting and all(m.fallback == "coast" for m in coasting)

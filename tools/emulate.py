@@ -68,7 +68,8 @@ def _die_with_parent() -> None:
 
 
 class _Children:
-    def __init__(self, logdir: Path, keys: Path | None = None, restarts: int = 0, say=None):
+    def __init__(self, logdir: Path, keys: Path | None = None, restarts: int = 0, say=None,
+                 leave_behind: bool = False):
         self.logdir = logdir
         self.keys = keys
         self.procs: dict[str, subprocess.Popen] = {}
@@ -76,6 +77,7 @@ class _Children:
         self.restarts_left = restarts  # per agent
         self.restarted: dict[str, int] = {}
         self.say = say or (lambda line: None)
+        self.left_behind: list[str] | None = [] if leave_behind else None  # lockstep: agents the run went on without
 
     def start(self, name: str, argv: list[str], nice: int = 0) -> None:
         again = name in self.argv  # a restart: its output goes on in the same file
@@ -99,6 +101,12 @@ class _Children:
         run); otherwise raise `error` naming the first child that exited with a non-zero
         status."""
         bad = self.failed()
+        while bad and bad[0].startswith("agent/") and self.left_behind is not None:
+            name, rc = bad  # lockstep: the plant goes on without it (faults.lockstep_dead_s)
+            self.say(f"{name} exited with status {rc}; the run goes on without it")
+            self.left_behind.append(name)
+            del self.procs[name]
+            bad = self.failed()
         while bad and bad[0].startswith("agent/") and self.restarted.get(bad[0], 0) < self.restarts_left:
             name, rc = bad
             self.restarted[name] = self.restarted.get(name, 0) + 1
@@ -149,7 +157,8 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
     `view_port`, a `coopcruise view --run-id` child serves the run live to Foxglove there.
     `keys`: True, fresh credentials and access rules for this run (bus.access); a folder,
     those; False, none (any process on the bus may join and publish). `restart`: how many
-    times an agent that dies is started again (real time: it rejoins the running run)."""
+    times an agent that dies is started again (real time: it rejoins the running run;
+    lockstep: it is not, and the plant goes on without it)."""
     run_id = run_id or new_run_id()
     out = Path(out or Path("runs") / f"{scenario.name}-{scenario.controller.kind}-{run_id}.mcap").resolve()
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -186,7 +195,8 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
             for attempt in range(1, START_ATTEMPTS + 1):
                 ep.update({n: f"tcp/127.0.0.1:{p}" for n, p in zip(names, free_ports(len(names)))})
                 kids = _Children(tmpd, key_dir, restart if clock == "realtime" else 0,
-                                 say=lambda line: print(f"coopcruise: {line}", file=sys.stderr, flush=True))
+                                 say=lambda line: print(f"coopcruise: {line}", file=sys.stderr, flush=True),
+                                 leave_behind=clock == "lockstep" and restart > 0)
                 try:
                     if view_port is not None:  # a Zenoh peer of every node, not a node of the run's mesh
                         kids.start("view", [*cli[:-1], "view", "--run-id", run_id, "--port", str(view_port),
