@@ -193,3 +193,19 @@ def test_lockstep_goes_on_without_a_dead_agent(tmp_path):
     coasting = [lm.msg for lm in msgs if isinstance(lm.msg, PlantState) and lm.msg.vehicle == 2
                 and lm.msg.header.step > k + sc.faults.fallback_after_periods]
     assert coasting and all(m.fallback == "coast" for m in coasting)
+
+
+@pytest.mark.slow
+def test_a_node_refusing_its_input_is_not_launched_again(tmp_path):
+    """A keys folder without the plant's credentials: the plant exits with status 2 at
+    once, and the launcher says so after one attempt, not three."""
+    from coopcruise.bus.access import roles, write_keys
+
+    keys = write_keys(tmp_path / "keys", roles(4))
+    (keys / "plant.json").unlink()
+    sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=2"])
+    out = tmp_path / "run.mcap"
+    with pytest.raises(EmulationError, match=r"plant exited with status 2: .*no credentials for plant") as err:
+        emulate(sc, clock="lockstep", out=out, timeout=20, keys=keys)
+    assert "attempts" not in str(err.value)
+    assert (out.with_suffix(".logs") / "attempt-1").is_dir() and not (out.with_suffix(".logs") / "attempt-2").exists()

@@ -40,6 +40,7 @@ EmulationError = RunFailed  # a child failed or the run could not complete (one 
 _StartFailed = StartFailed  # the nodes did not all come up and start: the launch is redone
 
 START_ATTEMPTS = 3
+USAGE_STATUS = 2  # a node's bad input (one line): launching again would not help
 RECORDER_NICE = 10
 
 
@@ -204,8 +205,11 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                     summary = _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, ready,
                                       progress, timeout, interrupted, t_start, key_dir)
                 except _StartFailed as exn:
+                    bad = kids.failed()
                     kids.stop_all()
                     kept = _keep_logs(tmpd, out.with_suffix(".logs") / f"attempt-{attempt}")
+                    if bad is not None and bad[1] == USAGE_STATUS:  # a bad input, not a slow start: no retry
+                        raise EmulationError(f"{exn} (logs in {kept})") from exn
                     if attempt == START_ATTEMPTS:
                         raise EmulationError(f"{exn} (after {attempt} attempts; logs in {kept})") from exn
                     if progress is not None:
