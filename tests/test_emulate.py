@@ -95,8 +95,11 @@ def _procs_with(tag: str) -> list[int]:
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL], ids=["sigterm", "sigkill"])
 def test_killing_the_launcher_leaves_nothing_behind(tmp_path, sig):
     out = tmp_path / f"killed-{sig.name}.mcap"
+    tmp = tmp_path / "tmp"  # where the launcher keeps its children's logs and the run's keys
+    tmp.mkdir()
     p = subprocess.Popen([sys.executable, "-m", "coopcruise.tools.cli", "emulate", "paper-emu-nonsymmetric",
-                          "--out", str(out), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                          "--out", str(out), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         env={**os.environ, "TMPDIR": str(tmp)})
     t0 = time.monotonic()
     while time.monotonic() - t0 < 60:  # until the run is under way: states are being recorded
         if out.exists() and out.stat().st_size > 50_000:
@@ -111,4 +114,6 @@ def test_killing_the_launcher_leaves_nothing_behind(tmp_path, sig):
     assert _procs_with(str(out)) == []
     states = [m for m in read_log(out) if isinstance(m.msg, PlantState)]
     assert len(states) > 4
+    if sig != signal.SIGKILL:  # a launcher that can clean up removes its folder, keys and all
+        assert list(tmp.iterdir()) == []
 
