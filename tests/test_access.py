@@ -9,7 +9,6 @@ import sys
 import textwrap
 import threading
 import time
-from pathlib import Path
 
 import pytest
 import zenoh
@@ -21,6 +20,7 @@ from coopcruise.bus.zenoh_bus import ZenohBus, ZenohEndpoints, free_ports, zenoh
 from coopcruise.scenarios.load import load_scenario
 from coopcruise.tools.emulate import emulate
 
+from procs import endpoint, wait_for_node
 from runs import run_log, same_run
 
 RUN = "r1"
@@ -164,22 +164,6 @@ INTRUDER = textwrap.dedent("""
 """)
 
 
-def _plant_endpoint(run_id, timeout=30.0):
-    """What an intruder on the host can see: the plant's listening endpoint, from its
-    command line."""
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        for pid in os.listdir("/proc"):
-            try:
-                argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-            except (OSError, ValueError):
-                continue
-            if b"plant" in argv and run_id.encode() in argv and b"--listen" in argv:
-                return argv[argv.index(b"--listen") + 1].decode()
-        time.sleep(0.05)
-    raise AssertionError("no plant process")
-
-
 @pytest.mark.slow
 def test_intruders_do_not_change_a_lockstep_run(tmp_path):
     """Agent 2's credentials publishing vehicle 1's commands, and a stranger with a wrong
@@ -195,7 +179,7 @@ def test_intruders_do_not_change_a_lockstep_run(tmp_path):
     reports = {}
 
     def intrude():
-        ep = _plant_endpoint(run_id)
+        ep = endpoint(wait_for_node(run_id, "plant")[1])  # what an intruder on the host can see
         for who in ("agent/2", "agent/1"):
             r = subprocess.run([sys.executable, "-c", INTRUDER, ep, str(stolen), who, run_id, "3"],
                                capture_output=True, text=True, timeout=60)

@@ -19,7 +19,7 @@ from coopcruise.scenarios.load import load_scenario
 from coopcruise.tools.emulate import emulate
 
 from runs import run_log, same_run
-from test_access import _plant_endpoint
+from procs import endpoint, nodes, wait_for_node
 
 pytestmark = pytest.mark.slow
 
@@ -107,27 +107,6 @@ FUZZER = textwrap.dedent('''
 ''')
 
 
-def _endpoints(run_id, names):
-    from pathlib import Path
-    import os
-
-    out = {}
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < 30 and len(out) < len(names):
-        for pid in os.listdir("/proc"):
-            try:
-                argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-            except (OSError, ValueError):
-                continue
-            if run_id.encode() in argv and b"--listen" in argv and len(argv) > 4:
-                role = argv[argv.index(b"node") + 1].decode() if b"node" in argv else ""
-                name = f"agent/{argv[argv.index(b'--vehicle') + 1].decode()}" if role == "agent" else role
-                if name in names:
-                    out[name] = argv[argv.index(b"--listen") + 1].decode()
-        time.sleep(0.05)
-    return [out[n] for n in names if n in out]
-
-
 def test_fuzz_on_a_running_lockstep_emulation_changes_nothing(tmp_path):
     over = ["duration_s=120", "network.v2v.delay_ms=130", "network.v2v.jitter_ms=60", "network.v2v.loss=0.1", "seed=2"]
     sc = load_scenario("paper-emu-nonsymmetric", over)
@@ -141,9 +120,12 @@ def test_fuzz_on_a_running_lockstep_emulation_changes_nothing(tmp_path):
             report["out"] = f"fuzzer thread: {type(exn).__name__}: {exn}"
 
     def _fuzz():
-        _plant_endpoint(run_id)
-        time.sleep(1.0)  # the agents listen soon after the plant
-        eps = _endpoints(run_id, ["plant", "agent/0", "agent/1", "agent/2", "agent/3"])
+        names = ["plant", *(f"agent/{i}" for i in range(sc.n_vehicles))]
+        for name in names:  # every node's endpoint, from its command line
+            wait_for_node(run_id, name)
+        time.sleep(1.0)  # the nodes listen soon after they start
+        found = nodes(run_id)
+        eps = [endpoint(found[n][1]) for n in names]
         r = subprocess.run([sys.executable, "-c", FUZZER, ",".join(eps), run_id, str(sc.n_vehicles), "300", "30"],
                            capture_output=True, text=True, timeout=300)
         report["out"] = r.stdout.strip().splitlines()[-1] if r.stdout.strip() else r.stderr[-1500:]

@@ -6,9 +6,7 @@ import os
 import signal
 import threading
 import time
-from pathlib import Path
 
-import numpy as np
 import pytest
 
 from coopcruise.bus.messages import Command, Plan, PlantState
@@ -16,6 +14,8 @@ from coopcruise.bus.recorder import McapRecorder, read_log
 from coopcruise.scenarios.load import load_scenario
 from coopcruise.tools.emulate import EmulationError, emulate
 from coopcruise.tools.simulate import simulate
+
+from procs import wait_for_node
 
 SILENT_FROM = 30
 
@@ -61,20 +61,6 @@ def test_the_fallback_is_on_the_state_of_that_vehicle_only(tmp_path):
     assert not any(lm.msg.fallback for lm in read_log(log) if isinstance(lm.msg, PlantState))
 
 
-def _pid_of(role, run_id, timeout=30.0):
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        for pid in os.listdir("/proc"):
-            try:
-                argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-            except (OSError, ValueError):
-                continue
-            if b"node" in argv and role.encode() in argv and run_id.encode() in argv:
-                return int(pid)
-        time.sleep(0.05)
-    raise AssertionError(f"no {role} process")
-
-
 @pytest.mark.slow
 def test_a_dead_plant_is_noticed_named_and_the_log_kept(tmp_path):
     sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=30"])
@@ -82,7 +68,7 @@ def test_a_dead_plant_is_noticed_named_and_the_log_kept(tmp_path):
     out = tmp_path / "run.mcap"
 
     def kill_at_step_20():
-        pid = _pid_of("plant", run_id)
+        pid = wait_for_node(run_id, "plant")[0]
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:
             if out.exists() and out.stat().st_size > 200_000:  # some steps in
@@ -115,10 +101,7 @@ def test_a_killed_agent_is_restarted_rejoins_and_the_platoon_still_synchronizes(
     out = tmp_path / "run.mcap"
 
     def kill_agent_2():
-        pid, t0 = None, time.monotonic()
-        while pid is None and time.monotonic() - t0 < 30:
-            pid = _agent_pid(run_id, 2)
-            time.sleep(0.05)
+        pid = wait_for_node(run_id, "agent/2")[0]
         time.sleep(6.0)  # a few seconds into the run
         os.kill(pid, signal.SIGKILL)
 
@@ -146,17 +129,6 @@ def test_a_killed_agent_is_restarted_rejoins_and_the_platoon_still_synchronizes(
     assert compute_metrics(load_run(out))["synchronized"] is True
 
 
-def _agent_pid(run_id, vehicle):
-    for pid in os.listdir("/proc"):
-        try:
-            argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-        except (OSError, ValueError):
-            continue
-        if run_id.encode() in argv and b"--vehicle" in argv and argv[argv.index(b"--vehicle") + 1] == str(vehicle).encode():
-            return int(pid)
-    return None
-
-
 @pytest.mark.slow
 def test_lockstep_goes_on_without_a_dead_agent(tmp_path):
     """Agent 2 SIGKILLed during a lockstep run: the plant declares it dead once its window
@@ -170,10 +142,7 @@ def test_lockstep_goes_on_without_a_dead_agent(tmp_path):
     out = tmp_path / "run.mcap"
 
     def kill_agent_2():
-        pid, t0 = None, time.monotonic()
-        while pid is None and time.monotonic() - t0 < 30:
-            pid = _agent_pid(run_id, 2)
-            time.sleep(0.05)
+        pid = wait_for_node(run_id, "agent/2")[0]
         while not out.exists() or out.stat().st_size < 300_000:  # some windows in
             time.sleep(0.05)
         os.kill(pid, signal.SIGKILL)

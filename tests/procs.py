@@ -1,0 +1,40 @@
+"""What a process on the host can see of a running emulation: its nodes' command lines
+(every node runs `coopcruise node <role> --run-id ID ... --listen EP`)."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+
+def nodes(run_id: str) -> dict[str, tuple[int, list[str]]]:
+    """name (plant, agent/<i>, recorder) -> (pid, argv) of the run's node processes now."""
+    out = {}
+    for pid in os.listdir("/proc"):
+        try:
+            argv = [a.decode() for a in Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")]
+        except (OSError, ValueError):
+            continue
+        if "node" not in argv or run_id not in argv or argv.index("node") + 1 >= len(argv):
+            continue
+        role = argv[argv.index("node") + 1]
+        name = f"agent/{argv[argv.index('--vehicle') + 1]}" if role == "agent" and "--vehicle" in argv else role
+        out[name] = (int(pid), argv)
+    return out
+
+
+def wait_for_node(run_id: str, name: str, timeout: float = 30.0) -> tuple[int, list[str]]:
+    """(pid, argv) of node `name` of the run, once its process is there."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        found = nodes(run_id).get(name)
+        if found is not None:
+            return found
+        time.sleep(0.05)
+    raise AssertionError(f"no {name} process of run {run_id}")
+
+
+def endpoint(argv: list[str]) -> str:
+    """The endpoint a node listens on."""
+    return argv[argv.index("--listen") + 1]
