@@ -59,6 +59,24 @@ def _add_scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=None, help="seed of the network model (default: the scenario's)")
 
 
+def _add_zenoh_args(p: argparse.ArgumentParser, who: str = "", keys: str | None = None) -> None:
+    """The Zenoh endpoint options (`who`: the help's prefix, e.g. "live: "); `keys`: the
+    help of --zenoh-keys, for commands that take a keys folder."""
+    p.add_argument("--mode", choices=["peer", "client"], help=f"{who}Zenoh mode (env COOPCRUISE_ZENOH_MODE, default peer)")
+    p.add_argument("--connect", action="append", help=f"{who}Zenoh endpoint to connect to (env COOPCRUISE_ZENOH_CONNECT)")
+    p.add_argument("--listen", action="append", help=f"{who}Zenoh endpoint to listen on (env COOPCRUISE_ZENOH_LISTEN)")
+    p.add_argument("--zenoh-config", help=f"{who}Zenoh JSON5 config file (env COOPCRUISE_ZENOH_CONFIG)")
+    if keys is not None:
+        p.add_argument("--zenoh-keys", metavar="DIR", help=f"{who}{keys} (env COOPCRUISE_ZENOH_KEYS)")
+
+
+def _endpoints(args):
+    """The Zenoh endpoints of the options `_add_zenoh_args` gave, over the environment."""
+    from ..bus.zenoh_bus import endpoints_from_env
+
+    return endpoints_from_env(args.mode, args.connect, args.listen, args.zenoh_config, getattr(args, "zenoh_keys", None))
+
+
 def _default_out(scenario, run_id: str) -> Path:
     return Path("runs") / f"{scenario.name}-{scenario.controller.kind}-{run_id}.mcap"
 
@@ -172,9 +190,7 @@ def cmd_view(args) -> int:
         name, then, channels = f"coopcruise {meta.header.run_id}", "; playback starts when a client subscribes", \
             log_topics(msgs)
     else:
-        from ..bus.zenoh_bus import endpoints_from_env
-
-        ep = endpoints_from_env(args.mode, args.connect, args.listen, args.zenoh_config, args.zenoh_keys)
+        ep = _endpoints(args)
         if not (ep.connect or ep.listen or ep.config_file):
             raise UsageError("view --run-id: say where the run is: --connect EP (a node or the router), "
                              "--listen EP or --zenoh-config FILE (or their COOPCRUISE_ZENOH_* variables)")
@@ -237,9 +253,7 @@ def _run_node_reporting(args) -> int:
 def _run_node(args) -> int:
     import zenoh
 
-    from ..bus.zenoh_bus import endpoints_from_env
-
-    ep = endpoints_from_env(args.mode, args.connect, args.listen, args.zenoh_config, args.zenoh_keys)
+    ep = _endpoints(args)
     zenoh.try_init_log_from_env()  # Zenoh's own log on stderr when RUST_LOG asks for it
     run_id = args.run_id or os.environ.get("COOPCRUISE_RUN_ID")
     if not run_id:
@@ -361,7 +375,6 @@ def _replay_bus(args, msgs, meta) -> int:
     import math
 
     from ..bus.coordinator import new_run_id
-    from ..bus.zenoh_bus import endpoints_from_env
     from .republish import ReplayTimeout, main as republish_main
 
     try:
@@ -371,7 +384,7 @@ def _replay_bus(args, msgs, meta) -> int:
     if not speed > 0:
         raise UsageError(f"replay: --speed {args.speed}: must be positive")
     run_id = args.run_id or new_run_id()
-    ep = endpoints_from_env(args.mode, args.connect, args.listen, args.zenoh_config)
+    ep = _endpoints(args)
     progress = None if args.quiet else _Count("replay")
     try:
         done = republish_main(msgs, meta, run_id, ep, speed, tuple(args.wait_for), args.timeout, progress,
@@ -533,12 +546,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speed", type=float, default=1.0, help="log: play this many times faster than recorded")
     p.add_argument("--exit-when-done", action="store_true", help="log: end once played instead of serving until Ctrl-C")
     p.add_argument("--layout", type=int, metavar="N", help="print the Foxglove layout for N vehicles and exit")
-    p.add_argument("--mode", choices=["peer", "client"], help="live: Zenoh mode (env COOPCRUISE_ZENOH_MODE, default peer)")
-    p.add_argument("--connect", action="append", help="live: Zenoh endpoint to connect to (env COOPCRUISE_ZENOH_CONNECT)")
-    p.add_argument("--listen", action="append", help="live: Zenoh endpoint to listen on (env COOPCRUISE_ZENOH_LISTEN)")
-    p.add_argument("--zenoh-config", help="live: Zenoh JSON5 config file (env COOPCRUISE_ZENOH_CONFIG)")
-    p.add_argument("--zenoh-keys", metavar="DIR", help="live: a keys folder (coopcruise keys): connect as the view "
-                   "(env COOPCRUISE_ZENOH_KEYS)")
+    _add_zenoh_args(p, "live: ", keys="a keys folder (coopcruise keys): connect as the view")
     p.set_defaults(fn=cmd_view)
 
     p = sub.add_parser("node", help="one node of an emulation (what containers and other hosts run)")
@@ -553,12 +561,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rejoin", action="store_true", help="agent: join a run that is already going (after a restart): "
                    "the scenario and its own last plan come from the run's coordinator")
     p.add_argument("--clock", choices=["realtime", "lockstep"], help="coordinator: the clock (env COOPCRUISE_CLOCK, default realtime)")
-    p.add_argument("--mode", choices=["peer", "client"], help="Zenoh mode (env COOPCRUISE_ZENOH_MODE, default peer)")
-    p.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (env COOPCRUISE_ZENOH_CONNECT)")
-    p.add_argument("--listen", action="append", help="Zenoh endpoint to listen on (env COOPCRUISE_ZENOH_LISTEN)")
-    p.add_argument("--zenoh-config", help="Zenoh JSON5 config file (env COOPCRUISE_ZENOH_CONFIG)")
-    p.add_argument("--zenoh-keys", metavar="DIR", help="a keys folder (coopcruise keys): authenticate as this node "
-                   "and, holding the dictionary, check the others and apply the access rules (env COOPCRUISE_ZENOH_KEYS)")
+    _add_zenoh_args(p, keys="a keys folder (coopcruise keys): authenticate as this node and, holding the "
+                    "dictionary, check the others and apply the access rules")
     p.add_argument("--out", help="recorder: the MCAP file (default runs/<run id>.mcap)")
     p.add_argument("--out-dir", help="recorder: a folder for <start time>-<run id>.mcap")
     p.add_argument("--ready-file", help="recorder: file written once it listens")
@@ -600,10 +604,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wait-for", action="append", default=[], metavar="NODE",
                    help="bus: wait for this node's hello under the new run id first, and its bye at the end "
                         "(e.g. recorder), repeatable")
-    p.add_argument("--mode", choices=["peer", "client"], help="bus: Zenoh mode (env COOPCRUISE_ZENOH_MODE, default peer)")
-    p.add_argument("--connect", action="append", help="bus: Zenoh endpoint to connect to (env COOPCRUISE_ZENOH_CONNECT)")
-    p.add_argument("--listen", action="append", help="bus: Zenoh endpoint to listen on (env COOPCRUISE_ZENOH_LISTEN)")
-    p.add_argument("--zenoh-config", help="bus: Zenoh JSON5 config file (env COOPCRUISE_ZENOH_CONFIG)")
+    _add_zenoh_args(p, "bus: ")
     p.add_argument("--timeout", type=float, default=60.0, help="bus: seconds to wait for the --wait-for nodes")
     p.add_argument("--quiet", action="store_true", help="bus: no progress")
     p.add_argument("--json", action="store_true")
