@@ -178,7 +178,7 @@ def _rejoin(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float
             raise NodeTimeout(f"{name}: rejoin: only a real-time run can be rejoined ({meta.clock})")
         sc = validate(meta.scenario, "run/meta.scenario")
         node = AgentNode(sc, vehicle, run_id, stopwatch=stopwatch)
-        for key in [*node.subscriptions(), topics.end(run_id)]:
+        for key in [*node.subscriptions(), topics.end(run_id), topics.bye(run_id, topics.COORDINATOR)]:
             bus.subscribe(key)
         last = fetch(session, topics.plan(run_id, vehicle), 2.0)
         if last is not None:
@@ -193,5 +193,6 @@ def _rejoin(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float
             _realtime(node, rt, rc)
         finally:
             rt.bye(rc.now())
+        rt.linger(timeout)
         bus.close()
     return 0

@@ -130,6 +130,23 @@ def coordinate(scenario: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc:
             catch_up.close()
 
 
+def close(rt: NodeRuntime, rc: RunClock, timeout: float, watch=None) -> bool:
+    """After run/end: wait for the recorder's bye (the log is complete), then say the run is
+    closed (or failed). The nodes wait for that word before they exit (NodeRuntime.linger):
+    until then their publishers' caches are what a restarted recorder recovers the run
+    from. True when the recorder finished. `watch()` is called while waiting (the launcher
+    restarts a recorder that died there)."""
+    t = stopwatch()
+    recorded = False
+    while stopwatch() - t < timeout and not recorded:
+        if watch is not None:
+            watch()
+        inc = rt.get(timeout=0.2)
+        recorded = inc is not None and isinstance(inc.msg, Bye) and inc.msg.header.sender == topics.RECORDER
+    rt.bye(rc.now(), reason=CLOSED if recorded else "failed: the recorder did not finish the log")
+    return recorded
+
+
 def _mesh(rt: NodeRuntime, rc: RunClock, names: list[str], timeout: float, watch, interrupted) -> None:
     """Until every node says it hears every other one."""
     t0 = stopwatch()
@@ -172,12 +189,7 @@ def main(scenario: Scenario, run_id: str, clock: str, endpoints: ZenohEndpoints,
             return 1
         log(f"coordinator: run/end: {out.end.reason} after {out.end.steps} steps "
             f"({out.run_s:.1f} s); waiting for the recorder")
-        t = stopwatch()
-        recorded = False
-        while stopwatch() - t < timeout and not recorded:
-            inc = rt.get(timeout=0.2)
-            recorded = inc is not None and isinstance(inc.msg, Bye) and inc.msg.header.sender == "recorder"
-        rt.bye(rc.now(), reason=CLOSED if recorded else "failed: the recorder did not finish the log")
+        recorded = close(rt, rc, timeout)
         bus.close()
     if not recorded:
         log("coordinator: the recorder did not say it has the whole log")

@@ -109,6 +109,25 @@ class LoggedMessage:
 MAGIC = b"\x89MCAP0\r\n"
 
 
+def segments(path: str | Path) -> list[Path]:
+    """The files of one run's log: `path` itself, then the segments a restarted recorder
+    continued it into (`<stem>.seg1.mcap`, `<stem>.seg2.mcap`, ...), in order; only those
+    that exist."""
+    p = Path(path)
+    out = [p] if p.exists() else []
+    k = 1
+    while (seg := segment(p, k)).exists():
+        out.append(seg)
+        k += 1
+    return out
+
+
+def segment(path: str | Path, k: int) -> Path:
+    """Segment k of the log `path` (0: the file itself)."""
+    p = Path(path)
+    return p if k == 0 else p.with_name(f"{p.stem}.seg{k}{p.suffix}")
+
+
 def read_log(source: str | Path | IO[bytes], topics: list[str] | None = None,
              on_truncated=None) -> Iterator[LoggedMessage]:
     """Every message of a log, parsed back into its model, in log-time order.

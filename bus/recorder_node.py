@@ -6,6 +6,16 @@ named in run/meta has said `bye` and everything their byes list has arrived (a r
 `simulate` log has no byes: it finishes at its run/end), or on SIGTERM / Ctrl-C (the file
 is finished either way, so an interrupted run leaves a readable log). Its own bye, once the file is complete, is the one message of a run that
 is not in the log: the coordinator waits for it.
+
+A recorder started again in a run that is going (its file already holds the beginning of
+this run) continues into the next segment (`<stem>.seg1.mcap`, ...: bus.recorder.segments)
+instead of starting over. It reads what the earlier segments hold (a killed recorder's file
+is read up to its torn end), subscribes with history (zenoh.ext: every publisher keeps the
+last HISTORY_SAMPLES of each topic), and writes only what they lack: what the dead
+recorder had not flushed, what was sent while no recorder was up, and the rest of the
+run. The segments together hold every message once; `metrics`, `plot` and `replay` read
+them as one run. A message recovered from a cache is logged at its send time (its receipt
+was missed).
 """
 
 from __future__ import annotations
@@ -18,9 +28,9 @@ from pathlib import Path
 import zenoh
 
 from . import topics
-from .clock import RunClock
+from .clock import RunClock, sleep, stopwatch
 from .messages import Bye, RunEnd, RunMeta
-from .recorder import McapRecorder
+from .recorder import McapRecorder, read_log, segment, segments
 from .runtime import NodeRuntime, RunAborted
 from .zenoh_bus import ZenohBus, ZenohEndpoints, zenoh_config
 
@@ -38,23 +48,37 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
         raise _Stop()
 
     signal.signal(signal.SIGTERM, on_term)
+    earlier = _earlier(run_id, out)
     with zenoh.open(zenoh_config(endpoints, NAME)) as session:
         rc = RunClock()
         bus = ZenohBus(session, rc.now)
-        bus.subscribe(topics.everything(run_id))
         rt = NodeRuntime(bus, run_id, NAME, None, os.getpid())
+        byes: dict[str, Bye] = {}
+        lost: set[int] = set()
+        # until run/meta says which clock the run keeps, what comes waits: then run/meta
+        # is written first and the rest after it, on the run's clock
+        pending: list = []
+        realtime: list[bool] = []
+        # receipts are stamped on the recorder's own clock (its origin never moves, so
+        # no stamp taken while run/meta waits in the queue is off); each is put on the
+        # run's clock as it is written
+        shift = [0.0]
+        joined = [float("-inf")]  # run time this recorder joined at (a restart): what was sent before came from a cache
+        if earlier:
+            meta = _resume(rt, earlier, byes, lost)
+            realtime.append(meta.clock == "realtime")
+            shift[0] = rc.origin - meta.t0_unix if realtime[0] else 0.0
+            joined[0] = rc.now() + shift[0] if realtime[0] else float("-inf")
+            n = len(segments(out))
+            out = segment(out, n)
+            print(f"recorder: run {run_id} already has {len(earlier)} message(s) in {n} segment(s); "
+                  f"continuing into {out}", flush=True)
+        if earlier:
+            _links_back(session, endpoints, len(rt.meta.nodes) - 1)
+        bus.subscribe(topics.everything(run_id), history=True, late_publishers=not earlier)
         with McapRecorder.to_path(out) as rec:
             if ready_file:
                 Path(ready_file).write_text("ready\n")
-            byes: dict[str, Bye] = {}
-            # until run/meta says which clock the run keeps, what comes waits: then run/meta
-            # is written first and the rest after it, on the run's clock
-            pending: list = []
-            realtime: list[bool] = []
-            # receipts are stamped on the recorder's own clock (its origin never moves, so
-            # no stamp taken while run/meta waits in the queue is off); each is put on the
-            # run's clock as it is written
-            shift = [0.0]
 
             def write(inc) -> None:
                 if not realtime:
@@ -68,10 +92,16 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
                         _write(rec, replace(p, wall=p.wall + shift[0]), realtime[0])
                     pending.clear()
                     return
+                if inc.msg.header.t < joined[0]:  # from a cache: sent before this recorder was up
+                    inc = replace(inc, wall=inc.msg.header.t - shift[0])
                 _write(rec, replace(inc, wall=inc.wall + shift[0]) if shift[0] else inc, realtime[0])
 
+            if earlier:
+                start = lambda: None  # noqa: E731 - the run started long ago
+            else:
+                start = lambda: rt.handshake({topics.COORDINATOR}, rc.now, timeout, tap=write)  # noqa: E731
             try:
-                _record(rt, write, byes, lambda: rt.handshake({topics.COORDINATOR}, rc.now, timeout, tap=write))
+                _record(rt, write, byes, lost, start)
             except (_Stop, KeyboardInterrupt):
                 for inc in rt.drain():
                     write(inc)
@@ -89,6 +119,52 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
     return 0
 
 
+def _links_back(session, endpoints: ZenohEndpoints, peers: int, timeout: float = 10.0) -> None:
+    """A restarted recorder in the launcher's mesh: wait until the other nodes have dialled
+    it again, so that the history query its subscriber makes when declared reaches every
+    publisher's cache (ZenohBus.subscribe). A client (compose) reaches them all through
+    its router from the start."""
+    if endpoints.mode != "peer" or not endpoints.connect and not endpoints.listen:
+        return
+    deadline = stopwatch() + timeout
+    while len(list(session.info.peers_zid())) < peers and stopwatch() < deadline:
+        sleep(0.05)
+    sleep(0.2)  # their declarations (liveliness tokens, cache queryables) follow the link
+
+
+def _earlier(run_id: str, out: str | Path) -> list:
+    """What the run's earlier segments hold, when `out` already is this run's log (the
+    recorder was restarted); [] for a new log (a file of another run is written over)."""
+    msgs = []
+    for f in segments(out):
+        try:
+            got = list(read_log(f, on_truncated=lambda detail: None))
+        except Exception:  # noqa: BLE001 - not a log at all: start over
+            return []
+        msgs.extend(got)
+    metas = [m.msg for m in msgs if isinstance(m.msg, RunMeta)]
+    return msgs if metas and metas[0].header.run_id == run_id else []
+
+
+def _resume(rt: NodeRuntime, earlier: list, byes: dict, lost: set) -> RunMeta:
+    """Take up where the earlier segments end: what they hold is not written again (a
+    repeat of it is expected, not counted as bad traffic), the byes and the agents the run
+    went on without count, and this node's own topics go on with their sequence numbers."""
+    for m in earlier:
+        seq = m.msg.header.seq
+        if seq > rt.logged.get(m.topic, -1):
+            rt.logged[m.topic] = seq
+        if isinstance(m.msg, Bye):
+            byes[m.msg.header.sender] = m.msg
+        if isinstance(m.msg, RunEnd):
+            lost.update(m.msg.lost)
+    rt.seen.update(rt.logged)
+    rt.meta = meta = next(m.msg for m in earlier if isinstance(m.msg, RunMeta))
+    rt.meta_seen = True
+    rt.resume_seqs()
+    return meta
+
+
 def _write(rec: McapRecorder, inc, realtime: bool) -> None:
     sent = max(0, int(round(inc.msg.header.t * 1e9)))
     if realtime:  # log time = receipt on the run clock, publish time = the header's send time
@@ -97,12 +173,20 @@ def _write(rec: McapRecorder, inc, realtime: bool) -> None:
         rec.write_raw(inc.topic, inc.payload, sent)
 
 
-def _record(rt: NodeRuntime, write, byes: dict, handshake) -> None:
+def _record(rt: NodeRuntime, write, byes: dict, lost: set, start) -> None:
     """Everything until every node of run/meta has said bye and what their byes list is in."""
-    handshake()  # writes what it reads as it goes, run/meta included
-    others = set(rt.meta.nodes) - {NAME}
+    start()  # writes what it reads as it goes, run/meta included
+    others = set(rt.meta.nodes) - {NAME} - {topics.agent(i) for i in lost}
     one_process = rt.meta.engine == "simulate"  # a replayed simulate log: no byes, run/end is its last word
     while True:
+        if others <= set(byes):
+            expect: dict[str, int] = {}
+            for b in byes.values():
+                expect.update(b.sent)
+            rt.wait_for(expect, 10.0, write)
+            for m in rt.drain():
+                write(m)
+            return
         inc = rt.get(timeout=0.2)
         if inc is None:
             continue
@@ -113,11 +197,3 @@ def _record(rt: NodeRuntime, write, byes: dict, handshake) -> None:
             others -= {topics.agent(i) for i in inc.msg.lost}
         if isinstance(inc.msg, Bye):
             byes[inc.msg.header.sender] = inc.msg
-        if others <= set(byes):
-            expect: dict[str, int] = {}
-            for b in byes.values():
-                expect.update(b.sent)
-            rt.wait_for(expect, 10.0, write)
-            for m in rt.drain():
-                write(m)
-            return

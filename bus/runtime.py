@@ -82,6 +82,9 @@ class NodeRuntime:
         self.pid = pid
         self.receiver = Receiver(run_id, name, network) if network is not None else None
         self.seen: dict[str, int] = {}  # topic -> highest seq received
+        # topic -> highest seq an earlier incarnation of this node already has (a restarted
+        # recorder's earlier segments): a repeat of those is expected, not bad traffic
+        self.logged: dict[str, int] = {}
         self._backlog: deque[Incoming] = deque()  # read before the bus
         self._hello_seq = 0
         self._net_topic = topics.net_events(run_id, name)
@@ -127,6 +130,8 @@ class NodeRuntime:
             if not first and isinstance(msg, RunMeta):
                 return None
         seq = msg.header.seq
+        if seq <= self.logged.get(raw.topic, -1):
+            return None
         if seq <= self.seen.get(raw.topic, -1):  # one sender per topic, in order: a repeat or a stale copy
             return self._drop("old sequence number", raw.wall)
         self.seen[raw.topic] = seq
@@ -193,6 +198,16 @@ class NodeRuntime:
             self._diag_t = now
             self.report(now)
         return None
+
+    def resume_seqs(self) -> None:
+        """Go on with the sequence numbers of this node's own topics where `seen` has them
+        (a restarted node that read what it had sent before)."""
+        def after(topic: str) -> int:
+            return self.seen.get(topic, -1) + 1
+
+        self._hello_seq = after(topics.hello(self.run_id, self.name))
+        self._diag_seq = after(topics.diagnostics(self.run_id, self.name))
+        self._bye_seq = after(topics.bye(self.run_id, self.name))
 
     def report(self, t: float) -> None:
         """Publish what this node has dropped so far, by reason."""
@@ -318,16 +333,17 @@ class NodeRuntime:
             sleep(ABORT_LINGER_S)
 
     def linger(self, timeout: float) -> None:
-        """Wait for the coordinator's last word (its bye saying `closed` or `failed`), so
-        that in containers the coordinator is the first node to exit (`docker-compose
-        up --exit-code-from coordinator`). Only when COOPCRUISE_LINGER=1."""
-        if os.environ.get("COOPCRUISE_LINGER") != "1":
-            return
+        """Wait for the coordinator's last word (its bye saying `closed` or `failed`) before
+        leaving: until the recorder has the whole log, this node's publisher caches are what
+        a restarted recorder recovers the run from. With COOPCRUISE_LINGER=1 (containers),
+        also a moment after it, so that the coordinator is the first node to exit
+        (`docker-compose up --exit-code-from coordinator`)."""
         deadline = self.bus.now() + timeout
         while self.bus.now() < deadline:
             inc = self.get(timeout=0.2)
             if inc is not None and _closing(inc.msg):
-                sleep(LINGER_AFTER_S)  # the coordinator exits first
+                if os.environ.get("COOPCRUISE_LINGER") == "1":
+                    sleep(LINGER_AFTER_S)  # the coordinator exits first
                 return
 
     def bye(self, t: float, reason: str = "done") -> None:

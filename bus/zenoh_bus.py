@@ -26,6 +26,7 @@ import socket
 from dataclasses import dataclass
 
 import zenoh
+from zenoh import ext as zenoh_ext
 
 from pydantic import BaseModel
 
@@ -34,6 +35,11 @@ from .messages import ClockDone, ClockGo
 from .topics import model_for
 
 CLIENT_CONNECT_MS = 30_000  # how long a client's open() waits for its router
+# what every publisher keeps of each of its topics for a subscriber that joins late or
+# missed some (zenoh.ext's advanced publisher cache): at 10 Hz, two minutes. A recorder
+# that is restarted within that loses nothing (bus.recorder_node)
+HISTORY_SAMPLES = 1200
+HEARTBEAT_S = 0.5  # a publisher says its last seq this often (when it changed): a subscriber sees a lost last sample
 
 
 @dataclass(frozen=True)
@@ -131,34 +137,58 @@ class ZenohBus:
     final `Bye`. One Zenoh subscriber per `subscribe`d key expression, so only what a
     node asked for reaches its Python (no two of a node's keys may overlap)."""
 
-    def __init__(self, session: zenoh.Session, now):
+    def __init__(self, session: zenoh.Session, now, history: int = HISTORY_SAMPLES):
         self.session = session
         self.now = now
         self.inbox: queue.Queue[Received] = queue.Queue()
         self.sent: dict[str, int] = {}
         self._subs: list = []
+        self.history = history  # samples kept per topic for late joiners (0: plain puts, nothing kept)
+        self._pubs: dict[str, zenoh_ext.AdvancedPublisher] = {}
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         att = sample.attachment
         self.inbox.put(Received(str(sample.key_expr), sample.payload.to_bytes(), self.now(),
                                 None if att is None else att.to_bytes()))
 
-    def subscribe(self, key_expr: str) -> None:
-        """Receive a topic, or every topic a wildcard key (`.../**`, `.../*/plan`) names."""
-        self._subs.append(self.session.declare_subscriber(key_expr, self._on_sample))
+    def subscribe(self, key_expr: str, history: bool = False, late_publishers: bool = True) -> None:
+        """Receive a topic, or every topic a wildcard key (`.../**`, `.../*/plan`) names.
+        With `history`, also what its publishers sent before this subscriber joined (as much
+        as their caches hold) and what it missed since, each sample once, in order per
+        publisher (zenoh.ext's advanced subscriber: the recorder's). `late_publishers`:
+        also ask a publisher found after joining for its cache. A subscriber joining a
+        run that is going must not: with eclipse-zenoh 1.10 the publishers already there are
+        then asked twice (the joining query and a late-joiner one), and a live sample that
+        comes between the two answers is delivered first, so the older ones never are."""
+        if not history:
+            self._subs.append(self.session.declare_subscriber(key_expr, self._on_sample))
+            return
+        self._subs.append(zenoh_ext.declare_advanced_subscriber(
+            self.session, key_expr, self._on_sample,
+            history=zenoh_ext.HistoryConfig(detect_late_publishers=late_publishers),
+            recovery=zenoh_ext.RecoveryConfig(heartbeat=True, periodic_queries=None)))
+
+    def _publisher(self, topic: str) -> zenoh_ext.AdvancedPublisher:
+        pub = self._pubs.get(topic)
+        if pub is None:
+            pub = self._pubs[topic] = zenoh_ext.declare_advanced_publisher(
+                self.session, topic, congestion_control=zenoh.CongestionControl.BLOCK,
+                cache=zenoh_ext.CacheConfig(self.history), publisher_detection=True,
+                sample_miss_detection=zenoh_ext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=HEARTBEAT_S))
+        return pub
 
     def publish(self, topic: str, msg: BaseModel, barrier: BaseModel | None = None) -> None:
         """Send `msg` on `topic`; a lockstep `barrier` (ClockGo, ClockDone) may ride along
         as the put's attachment instead of being a message of its own. The payload, the
         part that is logged, is the message alone."""
-        # session.put with the whole key rather than a declared publisher: a declared
-        # publisher names its key by a resource id, and we saw peers drop its data as
-        # "Received Data for unknown key_expr" for the rest of a run
         # not express: letting Zenoh batch cost no latency here (p50 2.3 ms vs 2.7 ms) and
         # saved enough CPU on 2 cores to make lockstep 15% faster
         att = None if barrier is None else encode_barrier(barrier)
-        self.session.put(topic, msg.model_dump_json().encode(), congestion_control=zenoh.CongestionControl.BLOCK,
-                         attachment=att)
+        payload = msg.model_dump_json().encode()
+        if self.history:
+            self._publisher(topic).put(payload, attachment=att)
+        else:
+            self.session.put(topic, payload, congestion_control=zenoh.CongestionControl.BLOCK, attachment=att)
         self.sent[topic] = max(self.sent.get(topic, -1), msg.header.seq)
 
     @staticmethod
@@ -168,6 +198,8 @@ class ZenohBus:
     def close(self) -> None:
         for sub in self._subs:
             sub.undeclare()
+        for pub in self._pubs.values():
+            pub.undeclare()
 
 
 def encode_barrier(barrier: BaseModel) -> bytes:

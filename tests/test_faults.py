@@ -178,3 +178,82 @@ def test_a_node_refusing_its_input_is_not_launched_again(tmp_path):
         emulate(sc, clock="lockstep", out=out, timeout=20, keys=keys)
     assert "attempts" not in str(err.value)
     assert (out.with_suffix(".logs") / "attempt-1").is_dir() and not (out.with_suffix(".logs") / "attempt-2").exists()
+
+
+def _kill_recorder_midway(run_id, out, size=250_000):
+    """SIGKILL the run's recorder once its file has grown past `size` bytes (some steps in)."""
+    pid = wait_for_node(run_id, "recorder")[0]
+    deadline = time.monotonic() + 60
+    while (not out.exists() or out.stat().st_size < size) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    os.kill(pid, signal.SIGKILL)
+
+
+def _every_message_once(out):
+    """The run's segments read as one: every topic a node said it sent (its bye) holds
+    exactly the seqs 0..last, each once; and neither segment alone does. (A node's first
+    hellos go out before its links exist, so a hello topic may start later: from its
+    first recorded hello on, none is missing.)"""
+    from coopcruise.bus.messages import Bye
+    from coopcruise.bus.recorder import segments
+    from coopcruise.tools.runlog import read_run
+
+    files = segments(out)
+    assert len(files) == 2 and files[1].name == "run.seg1.mcap"
+    msgs, _meta, _sc = read_run(out)
+    byes = [m.msg for m in msgs if isinstance(m.msg, Bye)]
+    assert {b.header.sender for b in byes} >= {"coordinator", "plant", "agent/0", "agent/3"}
+    by_topic: dict[str, list[int]] = {}
+    for m in msgs:
+        by_topic.setdefault(m.topic, []).append(m.msg.header.seq)
+    expected = {t: s for b in byes for t, s in b.sent.items()}
+    for topic, last in expected.items():
+        if topic.endswith("/clock/go"):  # lockstep's windows ride on the states; only the last is a message
+            assert by_topic[topic] == [last]
+            continue
+        first = min(by_topic[topic]) if topic.endswith("/hello") else 0
+        assert sorted(by_topic[topic]) == list(range(first, last + 1)), topic
+    per_file = [{(m.topic, m.msg.header.seq) for m in read_log(f, on_truncated=lambda d: None)} for f in files]
+    assert per_file[0] and per_file[1] and not per_file[0] & per_file[1]  # the segments hold each message once
+    total = sum(len(by_topic[t]) for t in expected)
+    assert all(len({k for k in got if k[0] in expected}) < total for got in per_file)
+    return msgs
+
+
+@pytest.mark.slow
+def test_a_killed_recorder_is_restarted_and_its_segments_hold_every_message_realtime(tmp_path):
+    """The recorder SIGKILLed mid-run (its file torn, its last chunk never written) with
+    --restart 1: the run goes on, the restarted recorder continues into run.seg1.mcap
+    from the publishers' caches (zenoh.ext), and the two segments together hold every
+    message every node sent, once: those the dead recorder had not written, those sent
+    while no recorder was up, and the rest. metrics reads them as one run."""
+    sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=20"])
+    run_id, out = "recorderdies", tmp_path / "run.mcap"
+    t = threading.Thread(target=_kill_recorder_midway, args=(run_id, out))
+    t.start()
+    s = emulate(sc, clock="realtime", out=out, run_id=run_id, timeout=30, restart=1)
+    t.join()
+    assert s.reason == "completed" and s.restarts == {"recorder": 1}
+    msgs = _every_message_once(out)
+    recovered = [m for m in msgs if m.log_time_ns == m.publish_time_ns and isinstance(m.msg, PlantState)]
+    assert recovered  # logged at their send time: they came from a cache, not the live stream
+    from coopcruise.tools.metrics import compute_metrics
+    from coopcruise.tools.runlog import load_run
+
+    assert compute_metrics(load_run(out))["synchronized"] is True
+
+
+@pytest.mark.slow
+def test_a_killed_recorder_in_lockstep_loses_nothing_and_the_run_equals_simulate(tmp_path):
+    """The same in lockstep: the merged segments are the very run simulate gives."""
+    from runs import run_log, same_run
+
+    sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=30"])
+    run_id, out = "recorderdieslockstep", tmp_path / "run.mcap"
+    t = threading.Thread(target=_kill_recorder_midway, args=(run_id, out))
+    t.start()
+    s = emulate(sc, clock="lockstep", out=out, run_id=run_id, timeout=30, restart=1)
+    t.join()
+    assert s.reason == "completed" and s.restarts == {"recorder": 1}
+    _every_message_once(out)
+    same_run(run_log("paper-emu-nonsymmetric", "duration_s=30"), out)

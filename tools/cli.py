@@ -534,8 +534,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "default: fresh ones for this run)")
     p.add_argument("--no-auth", action="store_true", help="no credentials, no access rules: any process on the "
                    "bus may join and publish")
-    p.add_argument("--restart", type=int, default=0, metavar="N", help="real time: start an agent that dies again, "
-                   "at most N times each; it rejoins the running run (default 0: a dead agent fails the run)")
+    p.add_argument("--restart", type=int, default=0, metavar="N", help="start a node that dies again, at most N "
+                   "times each: an agent rejoins the running run (real time; in lockstep the run goes on without it), "
+                   "the recorder continues the log in a new segment (default 0: a dead node fails the run)")
     p.set_defaults(fn=cmd_emulate)
 
     p = sub.add_parser("view", help="serve a run to Foxglove over its WebSocket protocol: a log, or live from Zenoh")

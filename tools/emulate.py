@@ -31,7 +31,7 @@ import zenoh
 from ..agents.node import agent_name
 from ..bus.access import roles, write_keys
 from ..bus.clock import RunClock, sleep, stopwatch
-from ..bus.coordinator import NAME, RunFailed, StartFailed, coordinate, keys, new_run_id, node_names
+from ..bus.coordinator import NAME, RunFailed, StartFailed, close, coordinate, keys, new_run_id, node_names
 from ..bus.runtime import NodeRuntime
 from ..bus.zenoh_bus import ZenohBus, ZenohEndpoints, free_ports, zenoh_config
 from ..scenarios.schema import Scenario
@@ -56,7 +56,7 @@ class EmulateSummary:
     run_s: float = 0.0  # run/meta until run/end: the run itself
     pids: dict[str, int] = field(default_factory=dict)
     attempts: int = 1  # launches it took (a start not acknowledged in time is relaunched)
-    restarts: dict[str, int] = field(default_factory=dict)  # agents that died and were started again
+    restarts: dict[str, int] = field(default_factory=dict)  # nodes that died and were started again
 
 
 def _die_with_parent() -> None:
@@ -68,6 +68,12 @@ def _die_with_parent() -> None:
         pass
 
 
+def _restartable(name: str) -> bool:
+    """Nodes `--restart` starts again: an agent (it rejoins the run) and the recorder (it
+    continues the log in a new segment)."""
+    return name == "recorder" or name.startswith("agent/")
+
+
 class _Children:
     def __init__(self, logdir: Path, keys: Path | None = None, restarts: int = 0, say=None,
                  leave_behind: bool = False):
@@ -75,14 +81,16 @@ class _Children:
         self.keys = keys
         self.procs: dict[str, subprocess.Popen] = {}
         self.argv: dict[str, list[str]] = {}
-        self.restarts_left = restarts  # per agent
+        self.restarts_left = restarts  # per agent (real time) and for the recorder
         self.restarted: dict[str, int] = {}
+        self.nice: dict[str, int] = {}
         self.say = say or (lambda line: None)
         self.left_behind: list[str] | None = [] if leave_behind else None  # lockstep: agents the run went on without
 
     def start(self, name: str, argv: list[str], nice: int = 0) -> None:
         again = name in self.argv  # a restart: its output goes on in the same file
         self.argv[name] = argv
+        self.nice[name] = nice
         log = (self.logdir / (name.replace("/", "-") + ".log")).open("ab" if again else "wb")
         env = {**os.environ, "COOPCRUISE_ZENOH_GOSSIP": "0"}
         env.pop("COOPCRUISE_ZENOH_KEYS", None)
@@ -98,8 +106,8 @@ class _Children:
                                             preexec_fn=setup, env=env)
 
     def check(self, error: type[Exception]) -> None:
-        """Restart an agent that died while it has restarts left (it rejoins the running
-        run); otherwise raise `error` naming the first child that exited with a non-zero
+        """Restart an agent or the recorder that died while it has restarts left (the agent
+        rejoins the running run, the recorder continues the log); otherwise raise `error` naming the first child that exited with a non-zero
         status."""
         bad = self.failed()
         while bad and bad[0].startswith("agent/") and self.left_behind is not None:
@@ -108,12 +116,17 @@ class _Children:
             self.left_behind.append(name)
             del self.procs[name]
             bad = self.failed()
-        while bad and bad[0].startswith("agent/") and self.restarted.get(bad[0], 0) < self.restarts_left:
+        while bad and _restartable(bad[0]) and self.restarted.get(bad[0], 0) < self.restarts_left:
             name, rc = bad
             self.restarted[name] = self.restarted.get(name, 0) + 1
-            self.say(f"{name} exited with status {rc}; restarting it "
-                     f"({self.restarted[name]} of {self.restarts_left}): it rejoins the run")
-            self.start(name, [*self.argv[name], "--rejoin"] if "--rejoin" not in self.argv[name] else self.argv[name])
+            if name == "recorder":  # it sees its file holds the run's beginning and goes on in a new segment
+                self.say(f"recorder exited with status {rc}; restarting it "
+                         f"({self.restarted[name]} of {self.restarts_left}): it continues the log in a new segment")
+                self.start(name, self.argv[name], nice=self.nice.get(name, 0))
+            else:
+                self.say(f"{name} exited with status {rc}; restarting it "
+                         f"({self.restarted[name]} of {self.restarts_left}): it rejoins the run")
+                self.start(name, [*self.argv[name], "--rejoin"] if "--rejoin" not in self.argv[name] else self.argv[name])
             bad = self.failed()
         if bad:
             raise error(f"{bad[0]} exited with status {bad[1]}: {self.tail(bad[0], 1)}")
@@ -195,7 +208,7 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
         try:
             for attempt in range(1, START_ATTEMPTS + 1):
                 ep.update({n: f"tcp/127.0.0.1:{p}" for n, p in zip(names, free_ports(len(names)))})
-                kids = _Children(tmpd, key_dir, restart if clock == "realtime" else 0,
+                kids = _Children(tmpd, key_dir, restart,
                                  say=lambda line: print(f"coopcruise: {line}", file=sys.stderr, flush=True),
                                  leave_behind=clock == "lockstep" and restart > 0)
                 try:
@@ -263,6 +276,8 @@ def _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, r
         started = stopwatch()
         outcome = coordinate(scenario, run_id, clock, rt, rc, names, timeout, watch=kids.check, progress=progress,
                              interrupted=lambda: bool(interrupted))
+        if not close(rt, rc, timeout, watch=lambda: kids.check(EmulationError)):
+            raise EmulationError(f"the recorder did not finish the log within {timeout:.0f} s")
         kids.wait_all(timeout)
         kids.check(EmulationError)
         bus.close()

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from ..bus.messages import RunMeta
-from ..bus.recorder import LogSchemaError, read_log
+from ..bus.recorder import LogSchemaError, read_log, segments
 from ..scenarios.load import validate
 from ..scenarios.schema import Scenario
 from .rundata import RunData, run_data
@@ -24,21 +24,46 @@ def _warn(line: str) -> None:
 def read_run(path: str | Path, warn=_warn) -> tuple[list, RunMeta, Scenario]:
     """A log's messages in order, its run/meta and the scenario it ran; LogError (one line)
     for anything that is not a readable coopcruise run log. A file whose writer was killed
-    gives every complete message, and `warn` one line saying where it ends."""
+    gives every complete message, and `warn` one line saying where it ends. A log a
+    restarted recorder continued into segments (bus.recorder.segments) is read as one run:
+    the segments merged in log-time order, each message once."""
     path = str(path)
+    files = [str(f) for f in segments(path)] or [path]
+    msgs: list = []
+    for k, f in enumerate(files):
+        last = k == len(files) - 1  # an earlier segment ends torn by design: its recorder was killed
+        msgs.extend(_read_file(f, (lambda detail, f=f: warn(f"{f}: {detail}")) if last else (lambda detail: None)))
+    if len(files) > 1:
+        msgs = _merged(msgs)
+    metas = [m.msg for m in msgs if isinstance(m.msg, RunMeta)]
+    if not metas:
+        raise LogError(f"{path}: run/meta: missing (not a coopcruise run log)")
+    meta = metas[0]
+    return msgs, meta, validate(meta.scenario, f"{path}:run/meta.scenario")
+
+
+def _read_file(path: str, on_truncated) -> list:
     try:
-        msgs = list(read_log(path, on_truncated=lambda detail: warn(f"{path}: {detail}")))
+        return list(read_log(path, on_truncated=on_truncated))
     except FileNotFoundError as exn:
         raise LogError(f"{path}: no such file") from exn
     except LogSchemaError as exn:
         raise LogError(f"{path}: {exn}") from None
     except Exception as exn:  # noqa: BLE001 - any unreadable file becomes one line
         raise LogError(f"{path}: not a readable coopcruise MCAP log ({type(exn).__name__}: {exn})") from exn
-    metas = [m.msg for m in msgs if isinstance(m.msg, RunMeta)]
-    if not metas:
-        raise LogError(f"{path}: run/meta: missing (not a coopcruise run log)")
-    meta = metas[0]
-    return msgs, meta, validate(meta.scenario, f"{path}:run/meta.scenario")
+
+
+def _merged(msgs: list) -> list:
+    """Several segments' messages as one log: in log-time order (ties in segment order), a
+    message two segments both hold (one sender per topic, so topic and seq name it) once."""
+    seen: set[tuple[str, int]] = set()
+    out = []
+    for m in sorted(msgs, key=lambda m: m.log_time_ns):
+        key = (m.topic, m.msg.header.seq)
+        if key not in seen:
+            seen.add(key)
+            out.append(m)
+    return out
 
 
 def load_run(path: str | Path, warn=_warn) -> RunData:
