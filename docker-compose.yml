@@ -15,7 +15,8 @@
 #                          makes it, ./dev compose does when it is missing; never commit it):
 #                          the router gets all of it (the dictionary and the access rules),
 #                          every other node only its own credentials
-# The log lands in ./runs/compose/<start time>-<run id>.mcap. `up` returns when the run
+# The log lands in ./runs/compose/<start time>-<run id>.mcap (and .seg1.mcap, ... if the
+# recorder crashed and was restarted: coopcruise reads them as one run). `up` returns when the run
 # ends; `docker-compose up --exit-code-from coordinator` also exits with the run's status
 # (0 completed, 1 failed, 2 a bad scenario), as `./dev compose` does.
 
@@ -63,24 +64,29 @@ services:
   agent-0:
     <<: *node
     command: [node, agent, --vehicle, "0"]
+    restart: on-failure:3  # it asks the bus whether its run is going, and rejoins it
     volumes: ["${COOPCRUISE_KEYS:-./keys}/agent-0.json:/keys/agent-0.json:ro"]
 
   agent-1:
     <<: *node
     command: [node, agent, --vehicle, "1"]
+    restart: on-failure:3  # it asks the bus whether its run is going, and rejoins it
     volumes: ["${COOPCRUISE_KEYS:-./keys}/agent-1.json:/keys/agent-1.json:ro"]
 
   agent-2:
     <<: *node
     command: [node, agent, --vehicle, "2"]
+    restart: on-failure:3  # it asks the bus whether its run is going, and rejoins it
     volumes: ["${COOPCRUISE_KEYS:-./keys}/agent-2.json:/keys/agent-2.json:ro"]
 
   agent-3:
     <<: *node
     command: [node, agent, --vehicle, "3"]
+    restart: on-failure:3  # it asks the bus whether its run is going, and rejoins it
     volumes: ["${COOPCRUISE_KEYS:-./keys}/agent-3.json:/keys/agent-3.json:ro"]
 
   recorder:
     <<: *node
     command: [node, recorder, --out-dir, /runs]
+    restart: on-failure:3  # it finds its run's log and continues it in a new segment
     volumes: [./runs/compose:/runs, "${COOPCRUISE_KEYS:-./keys}/recorder.json:/keys/recorder.json:ro"]

@@ -24,8 +24,10 @@ from .node import AgentNode, agent_name, window
 
 def main(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float = 60.0, rejoin: bool = False) -> int:
     """Vehicle `vehicle`'s controller in the run that the coordinator's run/meta describes;
-    with `rejoin`, in a run that is already going (after a restart)."""
-    if rejoin:
+    with `rejoin`, in a run that is already going (after a restart). A client (compose,
+    where the restart policy starts a dead agent's container again with the same command)
+    first asks the bus whether its run is going, and rejoins it if it is."""
+    if rejoin or (endpoints.mode == "client" and _going(run_id, endpoints, agent_name(vehicle))):
         return _rejoin(run_id, vehicle, endpoints, timeout)
     name = agent_name(vehicle)
     found: dict = {}
@@ -146,6 +148,18 @@ def _realtime(node: AgentNode, rt: NodeRuntime, rc: RunClock) -> None:
         if isinstance(inc.msg, PlantState):
             last_state = inc.wall if last_state is None else max(last_state, inc.wall)
         _ingest(ev, rt, inc, inc.wall)
+
+
+def _going(run_id: str, endpoints: ZenohEndpoints, name: str) -> bool:
+    """Does the run's catch-up store (bus.catchup: the coordinator's, once the run has
+    started) answer? At a first start it cannot: the run waits for this node."""
+    import zenoh
+
+    from ..bus.catchup import fetch
+    from ..bus.zenoh_bus import zenoh_config
+
+    with zenoh.open(zenoh_config(endpoints, name)) as session:
+        return fetch(session, topics.meta(run_id), 1.0) is not None
 
 
 def _rejoin(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float) -> int:

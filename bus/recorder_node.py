@@ -114,7 +114,7 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
                 interrupted = False
         if not interrupted:
             rt.bye(rc.now() + shift[0], reason="log complete")  # the coordinator waits for this one
-            rt.linger(timeout)
+            rt.linger(timeout, caches=False)
         bus.close()
     return 0
 

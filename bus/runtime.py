@@ -332,12 +332,15 @@ class NodeRuntime:
         if os.environ.get("COOPCRUISE_LINGER") == "1":
             sleep(ABORT_LINGER_S)
 
-    def linger(self, timeout: float) -> None:
+    def linger(self, timeout: float, caches: bool = True) -> None:
         """Wait for the coordinator's last word (its bye saying `closed` or `failed`) before
         leaving: until the recorder has the whole log, this node's publisher caches are what
-        a restarted recorder recovers the run from. With COOPCRUISE_LINGER=1 (containers),
-        also a moment after it, so that the coordinator is the first node to exit
-        (`docker-compose up --exit-code-from coordinator`)."""
+        a restarted recorder recovers the run from (`caches` False: a node whose own
+        messages the log does not need, the recorder, waits only in containers). With
+        COOPCRUISE_LINGER=1 (containers), also a moment after it, so that the coordinator
+        is the first node to exit (`docker-compose up --exit-code-from coordinator`)."""
+        if not caches and os.environ.get("COOPCRUISE_LINGER") != "1":
+            return
         deadline = self.bus.now() + timeout
         while self.bus.now() < deadline:
             inc = self.get(timeout=0.2)

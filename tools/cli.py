@@ -278,7 +278,9 @@ def _run_node(args) -> int:
         raise UsageError("node recorder: --out or --out-dir, not both")
     if args.out_dir:  # one file per run, named by its start time and run id: never overwritten
         from ..bus.clock import utc_stamp
-        out = Path(args.out_dir) / f"{utc_stamp()}-{run_id}.mcap"
+        # a restarted recorder (compose's restart policy) goes on with its run's file
+        earlier = sorted(p for p in Path(args.out_dir).glob(f"*-{run_id}.mcap"))
+        out = earlier[0] if earlier else Path(args.out_dir) / f"{utc_stamp()}-{run_id}.mcap"
     else:
         out = Path(args.out or f"runs/{run_id}.mcap")
     out.parent.mkdir(parents=True, exist_ok=True)

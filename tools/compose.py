@@ -38,10 +38,14 @@ HEADER = """\
 #                          makes it, ./dev compose does when it is missing; never commit it):
 #                          the router gets all of it (the dictionary and the access rules),
 #                          every other node only its own credentials
-# The log lands in ./runs/compose/<start time>-<run id>.mcap. `up` returns when the run
+# The log lands in ./runs/compose/<start time>-<run id>.mcap (and .seg1.mcap, ... if the
+# recorder crashed and was restarted: coopcruise reads them as one run). `up` returns when the run
 # ends; `docker-compose up --exit-code-from coordinator` also exits with the run's status
 # (0 completed, 1 failed, 2 a bad scenario), as `./dev compose` does.
 """
+
+
+RESTART = "on-failure:3"  # a crashed agent or recorder is started again, at most 3 times
 
 
 def _own(user: str) -> str:
@@ -106,11 +110,13 @@ def compose_file(scenario: Scenario, source: str, overrides: list[str], seed: in
     ]
     for i in range(scenario.n_vehicles):
         lines += [f"  agent-{i}:", "    <<: *node", f'    command: [node, agent, --vehicle, "{i}"]',
+                  f"    restart: {RESTART}  # it asks the bus whether its run is going, and rejoins it",
                   f"    volumes: [{_own(f'agent-{i}')}]", ""]
     lines += [
         "  recorder:",
         "    <<: *node",
         "    command: [node, recorder, --out-dir, /runs]",
+        f"    restart: {RESTART}  # it finds its run's log and continues it in a new segment",
         f"    volumes: [./runs/compose:/runs, {_own('recorder')}]",
     ]
     return "\n".join(lines) + "\n"
