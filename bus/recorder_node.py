@@ -74,7 +74,10 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
             print(f"recorder: run {run_id} already has {len(earlier)} message(s) in {n} segment(s); "
                   f"continuing into {out}", flush=True)
         if earlier:
-            _links_back(session, endpoints, len(rt.meta.nodes) - 1)
+            mine = topics.root(run_id) + f"/node/{NAME}/"
+            gone = {topics.agent(i) for i in lost}
+            _publishers_back(session, run_id, {t for t in rt.logged if not t.startswith(mine)
+                                               and (topics.owner(t) or "").removesuffix("/net") not in gone})
         bus.subscribe(topics.everything(run_id), history=True, late_publishers=not earlier)
         with McapRecorder.to_path(out) as rec:
             if ready_file:
@@ -119,17 +122,21 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
     return 0
 
 
-def _links_back(session, endpoints: ZenohEndpoints, peers: int, timeout: float = 10.0) -> None:
-    """A restarted recorder in the launcher's mesh: wait until the other nodes have dialled
-    it again, so that the history query its subscriber makes when declared reaches every
-    publisher's cache (ZenohBus.subscribe). A client (compose) reaches them all through
-    its router from the start."""
-    if endpoints.mode != "peer" or not endpoints.connect and not endpoints.listen:
-        return
+def _publishers_back(session, run_id: str, wanted: set[str], timeout: float = 10.0) -> None:
+    """A restarted recorder: wait until every topic in `wanted` has its publisher on the
+    bus again (its liveliness token: zenoh.ext's publisher detection), so that the history
+    query its subscriber makes when declared reaches every cache (ZenohBus.subscribe). A
+    topic whose publisher is gone for good (an agent the run went on without) only costs
+    the timeout."""
     deadline = stopwatch() + timeout
-    while len(list(session.info.peers_zid())) < peers and stopwatch() < deadline:
-        sleep(0.05)
-    sleep(0.2)  # their declarations (liveliness tokens, cache queryables) follow the link
+    while stopwatch() < deadline:
+        found = set()
+        for reply in session.liveliness().get(f"{topics.root(run_id)}/**/@adv/pub/**", timeout=1.0):
+            if reply.ok is not None:
+                found.add(str(reply.ok.key_expr).split("/@adv/", 1)[0])
+        if wanted <= found:
+            return
+        sleep(0.1)
 
 
 def _earlier(run_id: str, out: str | Path) -> list:

@@ -39,7 +39,6 @@ CLIENT_CONNECT_MS = 30_000  # how long a client's open() waits for its router
 # missed some (zenoh.ext's advanced publisher cache): at 10 Hz, two minutes. A recorder
 # that is restarted within that loses nothing (bus.recorder_node)
 HISTORY_SAMPLES = 1200
-HEARTBEAT_S = 0.5  # a publisher says its last seq this often (when it changed): a subscriber sees a lost last sample
 
 
 @dataclass(frozen=True)
@@ -163,18 +162,28 @@ class ZenohBus:
         if not history:
             self._subs.append(self.session.declare_subscriber(key_expr, self._on_sample))
             return
+        # no `recovery` (retransmission of samples missed mid-stream): with eclipse-zenoh
+        # 1.10 a live sample that comes while the joining answers are in makes it ask the
+        # publisher again, and the next live one is then delivered before those answers,
+        # so the older ones never are. Zenoh's links are reliable: a subscriber misses
+        # what was sent while it was not there, which history brings.
         self._subs.append(zenoh_ext.declare_advanced_subscriber(
             self.session, key_expr, self._on_sample,
-            history=zenoh_ext.HistoryConfig(detect_late_publishers=late_publishers),
-            recovery=zenoh_ext.RecoveryConfig(heartbeat=True, periodic_queries=None)))
+            history=zenoh_ext.HistoryConfig(detect_late_publishers=late_publishers)))
 
     def _publisher(self, topic: str) -> zenoh_ext.AdvancedPublisher:
         pub = self._pubs.get(topic)
         if pub is None:
             pub = self._pubs[topic] = zenoh_ext.declare_advanced_publisher(
                 self.session, topic, congestion_control=zenoh.CongestionControl.BLOCK,
-                cache=zenoh_ext.CacheConfig(self.history), publisher_detection=True,
-                sample_miss_detection=zenoh_ext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=HEARTBEAT_S))
+                # its answers block rather than drop when the link is full: a restarted
+                # recorder asks every cache at once (megabytes of plans)
+                cache=zenoh_ext.CacheConfig(self.history, replies_config=zenoh_ext.RepliesConfig(
+                    congestion_control=zenoh.CongestionControl.BLOCK)),
+                publisher_detection=True,
+                # numbered samples (a subscriber orders each publisher's by them); no heartbeat:
+                # nothing asks for one (ZenohBus.subscribe has no recovery)
+                sample_miss_detection=zenoh_ext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=None))
         return pub
 
     def publish(self, topic: str, msg: BaseModel, barrier: BaseModel | None = None) -> None:

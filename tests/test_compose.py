@@ -160,3 +160,50 @@ def test_ctrl_c_on_up_stops_every_service_and_the_log_stays_readable(stack):
     assert running == []
     states = [m for m in read_log(s.logs()[0]) if isinstance(m.msg, PlantState)]
     assert len(states) > 20
+
+
+def _crash(s: Stack, service: str) -> None:
+    """SIGKILL the node process inside a service's container (a crash: the container exits
+    with 137 and its restart policy applies; `docker kill` would count as a stop by hand)."""
+    kill = ("import os, signal\n"
+            "for p in os.listdir('/proc'):\n"
+            "    if p.isdigit() and int(p) > 1 and b'coopcruise' in open(f'/proc/{p}/cmdline', 'rb').read():\n"
+            "        os.kill(int(p), signal.SIGKILL)\n")
+    subprocess.run(s.cmd("exec", "-T", service, "python", "-c", kill), cwd=s.dir, env=s.env, capture_output=True,
+                   timeout=60)
+
+
+def test_a_crashed_agent_and_recorder_are_restarted_and_nothing_is_lost(stack):
+    """agent-2 and the recorder crash mid-run: their restart policies start them again,
+    the agent rejoins the run (its partners bargained without it meanwhile), the recorder
+    continues the log in a second segment, and the run completes with every message in
+    the segments and the platoon synchronized."""
+    from coopcruise.bus.messages import Bye
+    from coopcruise.tools.runlog import read_run
+
+    s = stack(COOPCRUISE_SET="duration_s=40 faults.fallback=coast controller.max_plan_age_steps=4")
+    p = subprocess.Popen(s.cmd("up", "--no-color", "--exit-code-from", "coordinator"), cwd=s.dir, env=s.env,
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 180:  # until states are being recorded
+        logs = s.logs()
+        if logs and logs[0].stat().st_size > 300_000:
+            break
+        time.sleep(0.2)
+    _crash(s, "agent-2")
+    time.sleep(3.0)
+    _crash(s, "recorder")
+    out, _ = p.communicate(timeout=300)
+    assert p.returncode == 0, out[-3000:]
+    first = [f for f in s.logs() if ".seg" not in f.name]
+    assert len(first) == 1 and first[0].with_name(first[0].stem + ".seg1.mcap").exists()
+    msgs, _meta, _sc = read_run(first[0])
+    plans = [m.msg for m in msgs if isinstance(m.msg, Plan)]
+    assert any(p.left_out == [2] for p in plans)  # bargained without the dead agent
+    seqs = [p.header.seq for p in plans if p.vehicle == 2]
+    assert sorted(seqs) == list(range(len(seqs))) and len(seqs) < 400  # rejoined with unbroken numbers, after a gap
+    byes = [m.msg for m in msgs if isinstance(m.msg, Bye)]
+    for topic, last in {t: q for b in byes for t, q in b.sent.items()}.items():
+        if "/hello" not in topic and "/clock/" not in topic:
+            assert sorted(m.msg.header.seq for m in msgs if m.topic == topic) == list(range(last + 1)), topic
+    assert compute_metrics(load_run(first[0]))["synchronized"]
