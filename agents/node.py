@@ -75,6 +75,11 @@ class AgentNode:
         self.last_step = -1
         self.pending: _Heard | None = None
         self.stopwatch = stopwatch
+        # messages that came after a newer one of their sender (reordered by the network's
+        # jitter, or late): kept out of every decision, counted by reason (the Zenoh shell
+        # reports them with what it dropped on decoding)
+        self.ignored: dict[str, int] = {}
+        self._newest_plan: dict[int, int] = {}
 
     def resume(self, plan: Plan) -> None:
         """Go on from this vehicle's last plan of the run (a controller that rejoins after a
@@ -95,6 +100,9 @@ class AgentNode:
         measurement of the agent's own vehicle: the shell runs the step once every message
         arriving at that same instant has been handed in."""
         if isinstance(msg, Plan):
+            if msg.header.step < self._newest_plan.get(msg.vehicle, -1):
+                self._ignore("stale plan (a newer one came first)")  # never visible before the newer one
+            self._newest_plan[msg.vehicle] = max(msg.header.step, self._newest_plan.get(msg.vehicle, -1))
             self.plans[msg.vehicle].append(_Heard(arrival, topic, msg))
             return None
         if isinstance(msg, PlantState):
@@ -103,13 +111,22 @@ class AgentNode:
                 prev = self.states.get(msg.vehicle)
                 if prev is None or prev.msg.header.step < k:
                     self.states[msg.vehicle] = _Heard(arrival, topic, msg)
+                else:
+                    self._ignore("stale state (a newer one came first)")
                 return None
             if k <= self.last_step or k >= self.sc.n_steps:
+                if k < self.sc.n_steps:
+                    self._ignore("stale state (a newer one came first)")
                 return None  # overtaken by a newer measurement, or the final state
             if self.pending is None or self.pending.msg.header.step < k:
                 self.pending = _Heard(arrival, topic, msg)
+            else:
+                self._ignore("stale state (a newer one came first)")
             return arrival
         return None
+
+    def _ignore(self, reason: str) -> None:
+        self.ignored[reason] = self.ignored.get(reason, 0) + 1
 
     def step(self, send_time: Callable[[], float] | None = None) -> list[tuple[str, object]]:
         """Run the step for the newest pending measurement (nothing if there is none).

@@ -257,3 +257,32 @@ def test_a_killed_recorder_in_lockstep_loses_nothing_and_the_run_equals_simulate
     assert s.reason == "completed" and s.restarts == {"recorder": 1}
     _every_message_once(out)
     same_run(run_log("paper-emu-nonsymmetric", "duration_s=30"), out)
+
+
+def test_plans_and_states_overtaken_by_newer_ones_are_counted_as_the_network_reordered_them(tmp_path):
+    """With jitter larger than the period, the network reorders messages: every plan that
+    arrives after a newer one of its sender is counted as stale, exactly as many as the
+    logged deliveries (send time plus the model's draw) put behind a newer one."""
+    from coopcruise.bus.messages import NetEvent
+
+    sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=8", "network.v2v.delay_ms=150",
+                                                   "network.v2v.jitter_ms=140", "network.v2v.loss=0.1"])
+    agents = {}
+    log = tmp_path / "r.mcap"
+    with McapRecorder.to_path(log) as rec:
+        simulate(sc, rec.write, agent_hook=lambda a: agents.setdefault(a.i, a))
+    events = [lm.msg for lm in read_log(log) if isinstance(lm.msg, NetEvent) and lm.msg.topic.endswith("/plan")
+              and not lm.msg.dropped]
+    expected: dict[int, int] = {}
+    for (recv, sender) in {(e.receiver, e.msg_sender) for e in events}:
+        got = sorted((e.header.t + e.delay_ms / 1e3, e.header.step) for e in events
+                     if e.receiver == recv and e.msg_sender == sender)
+        newest, stale = -1, 0
+        for _at, step in got:
+            stale += step < newest
+            newest = max(newest, step)
+        i = int(recv.rsplit("/", 1)[1])
+        expected[i] = expected.get(i, 0) + stale
+    assert sum(expected.values()) > 10  # the grid does reorder
+    for i, a in agents.items():
+        assert a.ignored.get("stale plan (a newer one came first)", 0) == expected.get(i, 0)
