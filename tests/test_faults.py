@@ -62,31 +62,36 @@ def test_the_fallback_is_on_the_state_of_that_vehicle_only(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_dead_plant_is_noticed_named_and_the_log_kept(tmp_path):
-    sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=30"])
-    run_id = "plantdies"
+@pytest.mark.parametrize("clock", ["realtime", "lockstep"])
+def test_a_dead_plant_is_noticed_named_and_the_log_kept(tmp_path, clock):
+    """The plant SIGKILLed some steps in: the launcher names it with its exit status, and
+    the log is readable up to the failure. In real time the agents notice the silence and
+    stop by themselves; in lockstep they wait on the barrier, and the launcher stops them."""
+    sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=30" if clock == "realtime" else "duration_s=600"])
+    run_id = "plantdies" + clock
     out = tmp_path / "run.mcap"
 
-    def kill_at_step_20():
+    def kill_some_steps_in():
         pid = wait_for_node(run_id, "plant")[0]
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:
             if out.exists() and out.stat().st_size > 200_000:  # some steps in
                 break
-            time.sleep(0.05)
-        time.sleep(2.0)
+            time.sleep(0.02)
+        time.sleep(2.0 if clock == "realtime" else 0.5)
         os.kill(pid, signal.SIGKILL)
 
-    t = threading.Thread(target=kill_at_step_20)
+    t = threading.Thread(target=kill_some_steps_in)
     t.start()
     with pytest.raises(EmulationError, match=r"plant exited with status -9"):
-        emulate(sc, clock="realtime", out=out, run_id=run_id, timeout=20)
+        emulate(sc, clock=clock, out=out, run_id=run_id, timeout=20)
     t.join()
     states = [lm.msg for lm in read_log(out, on_truncated=lambda d: None) if isinstance(lm.msg, PlantState)]
     assert 10 < max(s.header.step for s in states) < sc.n_steps
-    logs = out.with_suffix(".logs")
-    for i in range(sc.n_vehicles):
-        assert "the plant is gone; stopping" in (logs / f"agent-{i}.log").read_text()
+    if clock == "realtime":
+        logs = out.with_suffix(".logs")
+        for i in range(sc.n_vehicles):
+            assert "the plant is gone; stopping" in (logs / f"agent-{i}.log").read_text()
 
 
 @pytest.mark.slow
