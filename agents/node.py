@@ -46,6 +46,11 @@ class _Heard:
     msg: object
 
 
+# why a message is kept out of every decision (counted in AgentNode.ignored)
+STALE_PLAN = "stale plan (a newer one came first)"
+STALE_STATE = "stale state (a newer one came first)"
+
+
 class AgentNode:
     def __init__(
         self,
@@ -79,7 +84,6 @@ class AgentNode:
         # jitter, or late): kept out of every decision, counted by reason (the Zenoh shell
         # reports them with what it dropped on decoding)
         self.ignored: dict[str, int] = {}
-        self._newest_plan: dict[int, int] = {}
 
     def resume(self, plan: Plan) -> None:
         """Go on from this vehicle's last plan of the run (a controller that rejoins after a
@@ -100,10 +104,10 @@ class AgentNode:
         measurement of the agent's own vehicle: the shell runs the step once every message
         arriving at that same instant has been handed in."""
         if isinstance(msg, Plan):
-            if msg.header.step < self._newest_plan.get(msg.vehicle, -1):
-                self._ignore("stale plan (a newer one came first)")  # never visible before the newer one
-            self._newest_plan[msg.vehicle] = max(msg.header.step, self._newest_plan.get(msg.vehicle, -1))
-            self.plans[msg.vehicle].append(_Heard(arrival, topic, msg))
+            heard = self.plans[msg.vehicle]  # its newest plan is never pruned: the newest of all so far
+            if msg.header.step < max((h.msg.header.step for h in heard), default=-1):
+                self._ignore(STALE_PLAN)  # never visible before the newer one
+            heard.append(_Heard(arrival, topic, msg))
             return None
         if isinstance(msg, PlantState):
             k = msg.header.step
@@ -112,16 +116,16 @@ class AgentNode:
                 if prev is None or prev.msg.header.step < k:
                     self.states[msg.vehicle] = _Heard(arrival, topic, msg)
                 else:
-                    self._ignore("stale state (a newer one came first)")
+                    self._ignore(STALE_STATE)
                 return None
             if k <= self.last_step or k >= self.sc.n_steps:
                 if k < self.sc.n_steps:
-                    self._ignore("stale state (a newer one came first)")
+                    self._ignore(STALE_STATE)
                 return None  # overtaken by a newer measurement, or the final state
             if self.pending is None or self.pending.msg.header.step < k:
                 self.pending = _Heard(arrival, topic, msg)
             else:
-                self._ignore("stale state (a newer one came first)")
+                self._ignore(STALE_STATE)
             return arrival
         return None
 

@@ -73,7 +73,6 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
             out = segment(out, n)
             print(f"recorder: run {run_id} already has {len(earlier)} message(s) in {n} segment(s); "
                   f"continuing into {out}", flush=True)
-        if earlier:
             mine = topics.root(run_id) + f"/node/{NAME}/"
             gone = {topics.agent(i) for i in lost}
             _publishers_back(session, run_id, {t for t in rt.logged if not t.startswith(mine)

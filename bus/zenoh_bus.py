@@ -153,8 +153,8 @@ class ZenohBus:
     def subscribe(self, key_expr: str, history: bool = False, late_publishers: bool = True) -> None:
         """Receive a topic, or every topic a wildcard key (`.../**`, `.../*/plan`) names.
         With `history`, also what its publishers sent before this subscriber joined (as much
-        as their caches hold) and what it missed since, each sample once, in order per
-        publisher (zenoh.ext's advanced subscriber: the recorder's). `late_publishers`:
+        as their caches hold), each sample once, in order per publisher (zenoh.ext's
+        advanced subscriber: the recorder's). `late_publishers`:
         also ask a publisher found after joining for its cache. A subscriber joining a
         run that is going must not: with eclipse-zenoh 1.10 the publishers already there are
         then asked twice (the joining query and a late-joiner one), and a live sample that

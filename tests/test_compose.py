@@ -84,6 +84,15 @@ class Stack:
     def logs(self) -> list[Path]:
         return sorted((self.dir / "runs" / "compose").glob("*.mcap"))
 
+    def wait_for_log(self, size: int, timeout: float) -> None:
+        """Until the run's log has grown past `size` bytes (or `timeout` seconds have passed)."""
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout:
+            logs = self.logs()
+            if logs and logs[0].stat().st_size > size:
+                return
+            time.sleep(0.2)
+
     def down(self) -> None:
         subprocess.run(self.cmd("down", "--remove-orphans"), cwd=self.dir, env=self.env, capture_output=True, timeout=120)
         label = f"label=com.docker.compose.project={self.project}"
@@ -147,12 +156,7 @@ def test_ctrl_c_on_up_stops_every_service_and_the_log_stays_readable(stack):
     s = stack(COOPCRUISE_SET="duration_s=120")
     p = subprocess.Popen(s.cmd("up", "--no-color"), cwd=s.dir, env=s.env, stdout=subprocess.DEVNULL,
                          stderr=subprocess.DEVNULL)
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < 120:  # until states are being recorded
-        logs = s.logs()
-        if logs and logs[0].stat().st_size > 100_000:
-            break
-        time.sleep(0.5)
+    s.wait_for_log(100_000, 120)  # until states are being recorded
     p.send_signal(signal.SIGINT)
     p.wait(timeout=60)
     running = subprocess.run(["docker", "ps", "-q", "--filter", f"label=com.docker.compose.project={s.project}"],
@@ -184,12 +188,7 @@ def test_a_crashed_agent_and_recorder_are_restarted_and_nothing_is_lost(stack):
     s = stack(COOPCRUISE_SET="duration_s=40 faults.fallback=coast controller.max_plan_age_steps=4")
     p = subprocess.Popen(s.cmd("up", "--no-color", "--exit-code-from", "coordinator"), cwd=s.dir, env=s.env,
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < 180:  # until states are being recorded
-        logs = s.logs()
-        if logs and logs[0].stat().st_size > 300_000:
-            break
-        time.sleep(0.2)
+    s.wait_for_log(300_000, 180)  # until states are being recorded
     _crash(s, "agent-2")
     time.sleep(3.0)
     _crash(s, "recorder")

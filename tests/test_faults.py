@@ -194,6 +194,19 @@ def _kill_recorder_midway(run_id, out, size=250_000):
     os.kill(pid, signal.SIGKILL)
 
 
+def _run_killing_the_recorder(tmp_path, clock, *overrides):
+    """A run of paper-emu-nonsymmetric with --restart 1 whose recorder is SIGKILLed some
+    steps in; it completes with the recorder restarted once. Returns the log's path."""
+    sc = load_scenario("paper-emu-nonsymmetric", list(overrides))
+    run_id, out = "recorderdies" + clock, tmp_path / "run.mcap"
+    t = threading.Thread(target=_kill_recorder_midway, args=(run_id, out))
+    t.start()
+    s = emulate(sc, clock=clock, out=out, run_id=run_id, timeout=30, restart=1)
+    t.join()
+    assert s.reason == "completed" and s.restarts == {"recorder": 1}
+    return out
+
+
 def _every_message_once(out):
     """The run's segments read as one: every topic a node said it sent (its bye) holds
     exactly the seqs 0..last, each once; and neither segment alone does. (A node's first
@@ -232,13 +245,7 @@ def test_a_killed_recorder_is_restarted_and_its_segments_hold_every_message_real
     from the publishers' caches (zenoh.ext), and the two segments together hold every
     message every node sent, once: those the dead recorder had not written, those sent
     while no recorder was up, and the rest. metrics reads them as one run."""
-    sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=20"])
-    run_id, out = "recorderdies", tmp_path / "run.mcap"
-    t = threading.Thread(target=_kill_recorder_midway, args=(run_id, out))
-    t.start()
-    s = emulate(sc, clock="realtime", out=out, run_id=run_id, timeout=30, restart=1)
-    t.join()
-    assert s.reason == "completed" and s.restarts == {"recorder": 1}
+    out = _run_killing_the_recorder(tmp_path, "realtime", "duration_s=20")
     msgs = _every_message_once(out)
     recovered = [m for m in msgs if m.log_time_ns == m.publish_time_ns and isinstance(m.msg, PlantState)]
     assert recovered  # logged at their send time: they came from a cache, not the live stream
@@ -253,13 +260,7 @@ def test_a_killed_recorder_in_lockstep_loses_nothing_and_the_run_equals_simulate
     """The same in lockstep: the merged segments are the very run simulate gives."""
     from runs import run_log, same_run
 
-    sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=30"])
-    run_id, out = "recorderdieslockstep", tmp_path / "run.mcap"
-    t = threading.Thread(target=_kill_recorder_midway, args=(run_id, out))
-    t.start()
-    s = emulate(sc, clock="lockstep", out=out, run_id=run_id, timeout=30, restart=1)
-    t.join()
-    assert s.reason == "completed" and s.restarts == {"recorder": 1}
+    out = _run_killing_the_recorder(tmp_path, "lockstep", "duration_s=30")
     _every_message_once(out)
     same_run(run_log("paper-emu-nonsymmetric", "duration_s=30"), out)
 
@@ -268,6 +269,7 @@ def test_plans_and_states_overtaken_by_newer_ones_are_counted_as_the_network_reo
     """With jitter larger than the period, the network reorders messages: every plan that
     arrives after a newer one of its sender is counted as stale, exactly as many as the
     logged deliveries (send time plus the model's draw) put behind a newer one."""
+    from coopcruise.agents.node import STALE_PLAN
     from coopcruise.bus.messages import NetEvent
 
     sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=8", "network.v2v.delay_ms=150",
@@ -290,4 +292,4 @@ def test_plans_and_states_overtaken_by_newer_ones_are_counted_as_the_network_reo
         expected[i] = expected.get(i, 0) + stale
     assert sum(expected.values()) > 10  # the grid does reorder
     for i, a in agents.items():
-        assert a.ignored.get("stale plan (a newer one came first)", 0) == expected.get(i, 0)
+        assert a.ignored.get(STALE_PLAN, 0) == expected.get(i, 0)

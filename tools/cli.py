@@ -144,8 +144,9 @@ def cmd_emulate(args) -> int:
              "real_time_factor": round(summary.steps * sc.dt / max(summary.run_s, 1e-9), 2)}
     from ..bus.recorder import segments
 
-    if len(segments(summary.out)) > 1:  # a restarted recorder continued the log: read them as one
-        extra["log_segments"] = [str(p) for p in segments(summary.out)]
+    files = segments(summary.out)
+    if len(files) > 1:  # a restarted recorder continued the log: read them as one
+        extra["log_segments"] = [str(p) for p in files]
     _print_summary(sc, summary, m, summary.out, args.json, extra)
     return 0
 
