@@ -13,8 +13,9 @@
 #                          local one from Debian's packages where none can be pulled)
 #   COOPCRUISE_KEYS        the keys folder (default ./keys; `coopcruise keys --out keys`
 #                          makes it, ./dev compose does when it is missing; never commit it):
-#                          the router gets all of it (the dictionary and the access rules),
-#                          every other node only its own credentials
+#                          the router gets all of it (the dictionary, the access rules, its
+#                          TLS certificate), every other node only its own credentials and
+#                          the certificate authority: every link to the router is TLS
 # The log lands in ./runs/compose/<start time>-<run id>.mcap (and .seg1.mcap, ... if the
 # recorder crashed and was restarted: coopcruise reads them as one run). `up` returns when the run
 # ends; `docker-compose up --exit-code-from coordinator` also exits with the run's status
@@ -33,7 +34,7 @@ x-node: &node
   environment: &env
     COOPCRUISE_RUN_ID: ${COOPCRUISE_RUN_ID:-compose}
     COOPCRUISE_ZENOH_MODE: client
-    COOPCRUISE_ZENOH_CONNECT: tcp/router:7447  # clients retry until the router listens
+    COOPCRUISE_ZENOH_CONNECT: tls/router:7447  # TLS; clients retry until the router listens
     COOPCRUISE_LINGER: "1"  # nodes wait for the coordinator's last word: it exits first
     COOPCRUISE_ZENOH_KEYS: /keys
   depends_on: [router]
@@ -41,7 +42,7 @@ x-node: &node
 services:
   router:
     <<: *node
-    command: [router, --listen, "tcp/0.0.0.0:7447", --exit-after-run]
+    command: [router, --listen, "tls/0.0.0.0:7447", --exit-after-run]
     depends_on: []
     volumes: ["${COOPCRUISE_KEYS:-./keys}:/keys:ro"]
 
@@ -54,39 +55,39 @@ services:
       COOPCRUISE_SET: "${COOPCRUISE_SET:-}"
       COOPCRUISE_CLOCK: ${COOPCRUISE_CLOCK:-realtime}
       COOPCRUISE_SEED: ${COOPCRUISE_SEED:-}
-    volumes: [./scenarios:/work/scenarios:ro, "${COOPCRUISE_KEYS:-./keys}/coordinator.json:/keys/coordinator.json:ro"]
+    volumes: [./scenarios:/work/scenarios:ro, "${COOPCRUISE_KEYS:-./keys}/coordinator.json:/keys/coordinator.json:ro", "${COOPCRUISE_KEYS:-./keys}/ca.pem:/keys/ca.pem:ro"]
 
   plant:
     <<: *node
     command: [node, plant]
-    volumes: ["${COOPCRUISE_KEYS:-./keys}/plant.json:/keys/plant.json:ro"]
+    volumes: ["${COOPCRUISE_KEYS:-./keys}/plant.json:/keys/plant.json:ro", "${COOPCRUISE_KEYS:-./keys}/ca.pem:/keys/ca.pem:ro"]
 
   agent-0:
     <<: *node
     command: [node, agent, --vehicle, "0"]
     restart: on-failure:3  # it asks the bus whether its run is going, and rejoins it
-    volumes: ["${COOPCRUISE_KEYS:-./keys}/agent-0.json:/keys/agent-0.json:ro"]
+    volumes: ["${COOPCRUISE_KEYS:-./keys}/agent-0.json:/keys/agent-0.json:ro", "${COOPCRUISE_KEYS:-./keys}/ca.pem:/keys/ca.pem:ro"]
 
   agent-1:
     <<: *node
     command: [node, agent, --vehicle, "1"]
     restart: on-failure:3  # it asks the bus whether its run is going, and rejoins it
-    volumes: ["${COOPCRUISE_KEYS:-./keys}/agent-1.json:/keys/agent-1.json:ro"]
+    volumes: ["${COOPCRUISE_KEYS:-./keys}/agent-1.json:/keys/agent-1.json:ro", "${COOPCRUISE_KEYS:-./keys}/ca.pem:/keys/ca.pem:ro"]
 
   agent-2:
     <<: *node
     command: [node, agent, --vehicle, "2"]
     restart: on-failure:3  # it asks the bus whether its run is going, and rejoins it
-    volumes: ["${COOPCRUISE_KEYS:-./keys}/agent-2.json:/keys/agent-2.json:ro"]
+    volumes: ["${COOPCRUISE_KEYS:-./keys}/agent-2.json:/keys/agent-2.json:ro", "${COOPCRUISE_KEYS:-./keys}/ca.pem:/keys/ca.pem:ro"]
 
   agent-3:
     <<: *node
     command: [node, agent, --vehicle, "3"]
     restart: on-failure:3  # it asks the bus whether its run is going, and rejoins it
-    volumes: ["${COOPCRUISE_KEYS:-./keys}/agent-3.json:/keys/agent-3.json:ro"]
+    volumes: ["${COOPCRUISE_KEYS:-./keys}/agent-3.json:/keys/agent-3.json:ro", "${COOPCRUISE_KEYS:-./keys}/ca.pem:/keys/ca.pem:ro"]
 
   recorder:
     <<: *node
     command: [node, recorder, --out-dir, /runs]
     restart: on-failure:3  # it finds its run's log and continues it in a new segment
-    volumes: [./runs/compose:/runs, "${COOPCRUISE_KEYS:-./keys}/recorder.json:/keys/recorder.json:ro"]
+    volumes: [./runs/compose:/runs, "${COOPCRUISE_KEYS:-./keys}/recorder.json:/keys/recorder.json:ro", "${COOPCRUISE_KEYS:-./keys}/ca.pem:/keys/ca.pem:ro"]

@@ -14,7 +14,11 @@ A keys folder (`coopcruise keys --out DIR`, or the launcher's per-run one) holds
 * `credentials.txt`: `user:password` per line, Zenoh's dictionary file: what a router
   (compose), or every peer (the local launcher), checks a connecting node against;
 * `<user>.json`: one node's own user and password (all a client in compose needs);
-* `acl.json`: the `access_control` section, for whoever holds the dictionary.
+* `acl.json`: the `access_control` section, for whoever holds the dictionary;
+* `ca.pem`: the certificate authority every node checks the router's certificate against
+  on a `tls/` link (compose), and `router.pem` / `router-key.pem`: the router's
+  certificate (for the names `router`, `localhost` and 127.0.0.1) and its private key,
+  signed by that authority (whose own key is not kept: nothing else is ever signed).
 """
 
 from __future__ import annotations
@@ -28,6 +32,8 @@ from . import topics
 
 DICTIONARY = "credentials.txt"
 ACL = "acl.json"
+CA, ROUTER_CERT, ROUTER_KEY = "ca.pem", "router.pem", "router-key.pem"
+TLS_NAMES = ("router", "localhost")  # the router's certificate is valid for these (and 127.0.0.1)
 OBSERVER = "view"  # reads a run (coopcruise view): owns nothing, so may publish nothing a role owns
 ROUTER = "router"
 
@@ -103,7 +109,53 @@ def write_keys(folder: str | Path, names: list[str]) -> Path:
     for u, p in creds.items():
         private(d / f"{u}.json", json.dumps({"user": u, "password": p}) + "\n")
     private(d / ACL, json.dumps(acl(names), indent=2) + "\n")
+    ca, cert, key = tls_material()
+    private(d / CA, ca)
+    private(d / ROUTER_CERT, cert)
+    private(d / ROUTER_KEY, key)
     return d
+
+
+def tls_material(days: int = 365) -> tuple[str, str, str]:
+    """A fresh certificate authority and a router certificate signed by it (ECDSA P-256),
+    as PEM: (the authority's certificate, the router's certificate, the router's key)."""
+    import datetime
+    import ipaddress
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    now = datetime.datetime.now(datetime.timezone.utc)
+
+    def name(cn: str) -> x509.Name:
+        return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
+
+    def signed(subject, public_key, issuer, issuer_key, extensions) -> x509.Certificate:
+        b = (x509.CertificateBuilder().subject_name(subject).issuer_name(issuer).public_key(public_key)
+             .serial_number(x509.random_serial_number()).not_valid_before(now - datetime.timedelta(minutes=5))
+             .not_valid_after(now + datetime.timedelta(days=days)))
+        for ext, critical in extensions:
+            b = b.add_extension(ext, critical=critical)
+        return b.sign(issuer_key, hashes.SHA256())
+
+    ca_key, key = ec.generate_private_key(ec.SECP256R1()), ec.generate_private_key(ec.SECP256R1())
+    ca = signed(name("coopcruise run authority"), ca_key.public_key(), name("coopcruise run authority"), ca_key,
+                [(x509.BasicConstraints(ca=True, path_length=0), True),
+                 (x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True, content_commitment=False,
+                                key_encipherment=False, data_encipherment=False, key_agreement=False,
+                                encipher_only=False, decipher_only=False), True)])
+    sans = [x509.DNSName(n) for n in TLS_NAMES] + [x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]
+    cert = signed(name("router"), key.public_key(), ca.subject, ca_key,
+                  [(x509.SubjectAlternativeName(sans), False), (x509.BasicConstraints(ca=False, path_length=None), True),
+                   (x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]), False)])
+
+    def pem(c: x509.Certificate) -> str:
+        return c.public_bytes(serialization.Encoding.PEM).decode()
+
+    return pem(ca), pem(cert), key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                                 serialization.NoEncryption()).decode()
 
 
 class KeysError(ValueError):
@@ -113,7 +165,7 @@ class KeysError(ValueError):
 def zenoh_auth(folder: str | Path, name: str) -> dict[str, str]:
     """The Zenoh config entries (path -> JSON) that make node `name` authenticate as
     itself, and, where the folder holds the dictionary, check the others and apply the
-    rules."""
+    rules; on a `tls/` link, check the router's certificate (the router: present it)."""
     d = Path(folder)
     own = d / f"{user(name)}.json"
     try:
@@ -122,6 +174,11 @@ def zenoh_auth(folder: str | Path, name: str) -> dict[str, str]:
         raise KeysError(f"{own}: {type(exn).__name__}: no credentials for {name} (make them with coopcruise keys)") from None
     usrpwd = {"user": creds["user"], "password": creds["password"]}
     out = {}
+    if (d / CA).exists():  # a tls/ link checks the router's certificate against the run's authority
+        out["transport/link/tls/root_ca_certificate"] = json.dumps(str((d / CA).resolve()))
+    if name == ROUTER and (d / ROUTER_CERT).exists() and (d / ROUTER_KEY).exists():
+        out["transport/link/tls/listen_certificate"] = json.dumps(str((d / ROUTER_CERT).resolve()))
+        out["transport/link/tls/listen_private_key"] = json.dumps(str((d / ROUTER_KEY).resolve()))
     if (d / DICTIONARY).exists():
         usrpwd["dictionary_file"] = str((d / DICTIONARY).resolve())
         if (d / ACL).exists():

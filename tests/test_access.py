@@ -58,8 +58,8 @@ def test_keys_are_private_and_fresh(tmp_path):
         access.user(r) for r in access.roles(2)}
 
 
-def _session(port, keys, name, mode="client"):
-    ep = ZenohEndpoints(mode=mode, connect=(f"tcp/127.0.0.1:{port}",), gossip=False, keys=str(keys) if keys else None)
+def _session(port, keys, name, mode="client", link="tcp"):
+    ep = ZenohEndpoints(mode=mode, connect=(f"{link}/127.0.0.1:{port}",), gossip=False, keys=str(keys) if keys else None)
     conf = zenoh_config(ep, name)
     conf.insert_json5("connect/timeout_ms", '{"client": 2000}')  # a refused client gives up soon
     return zenoh.open(conf)
@@ -231,3 +231,90 @@ def test_the_compose_router_authenticates_clients_and_applies_the_rules(tmp_path
         router.terminate()
         router.wait(timeout=10)
     assert got == [("vehicle/1/command", "agent/1"), ("vehicle/2/command", "agent/2")]
+
+
+def test_the_router_certificate_is_valid_for_its_names_under_the_runs_authority_only(tmp_path):
+    """Checked with Python's own TLS (OpenSSL), not Zenoh's: a handshake with the router's
+    certificate succeeds for the names compose uses, under this folder's authority only."""
+    import socket
+    import ssl
+
+    a = access.write_keys(tmp_path / "a", access.roles(2))
+    b = access.write_keys(tmp_path / "b", access.roles(2))
+    server = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+    server.load_cert_chain(a / access.ROUTER_CERT, a / access.ROUTER_KEY)
+
+    def handshake(ca, name) -> bool:
+        listener = socket.create_server(("127.0.0.1", 0))
+        port = listener.getsockname()[1]
+
+        def serve():
+            conn, _ = listener.accept()
+            try:
+                server.wrap_socket(conn, server_side=True).close()
+            except (ssl.SSLError, OSError):
+                conn.close()
+
+        t = threading.Thread(target=serve)
+        t.start()
+        client = ssl.create_default_context(cafile=str(ca))
+        try:
+            with socket.create_connection(("127.0.0.1", port)) as raw, client.wrap_socket(raw, server_hostname=name):
+                return True
+        except ssl.SSLCertVerificationError:
+            return False
+        finally:
+            t.join(timeout=10)
+            listener.close()
+
+    assert all(handshake(a / access.CA, n) for n in ("router", "localhost", "127.0.0.1"))
+    assert not handshake(a / access.CA, "agent-1")  # not a name the certificate is for
+    assert not handshake(b / access.CA, "router")  # another run's authority
+    assert (a / access.CA).read_text() != (b / access.CA).read_text()
+
+
+def test_links_to_the_compose_router_are_tls_and_check_its_certificate(tmp_path):
+    """A router listening on tls/ with the keys folder: a client holding its credentials
+    and the run's authority connects and is heard; one holding another run's authority, or
+    dialling plain tcp/, is refused."""
+    keys = access.write_keys(tmp_path / "keys", access.roles(3))
+    other = access.write_keys(tmp_path / "other", access.roles(3))
+    own = {}
+    for name, ca in (("recorder", keys), ("agent/1", keys), ("agent/2", other)):
+        d = tmp_path / access.user(name)
+        d.mkdir()
+        (d / f"{access.user(name)}.json").write_text((keys / f"{access.user(name)}.json").read_text())
+        (d / access.CA).write_text((ca / access.CA).read_text())
+        own[name] = d
+    port = free_ports(1)[0]
+    router = subprocess.Popen([sys.executable, "-m", "coopcruise.tools.cli", "router", "--listen",
+                               f"tls/127.0.0.1:{port}", "--zenoh-keys", str(keys)], stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True)
+    got = []
+    try:
+        assert "access rules on" in router.stdout.readline()
+        with _session(port, own["recorder"], "recorder", link="tls") as rec:
+            rec.declare_subscriber(f"coopcruise/{RUN}/**", lambda s: got.append(str(s.key_expr).split("/", 2)[2]))
+            with _session(port, own["agent/1"], "agent/1", link="tls") as s:
+                time.sleep(0.5)
+                s.put(topics.command(RUN, 1), _command(1, "agent/1").model_dump_json())
+                time.sleep(0.3)
+            with pytest.raises(zenoh.ZError):  # the right password, another run's authority
+                _session(port, own["agent/2"], "agent/2", link="tls")
+            with pytest.raises(zenoh.ZError):  # plain TCP to the TLS port
+                _session(port, own["agent/1"], "agent/1")
+    finally:
+        router.terminate()
+        router.wait(timeout=10)
+    assert got == ["vehicle/1/command"]
+
+
+def test_a_tls_router_without_its_certificate_says_so_in_one_line(tmp_path):
+    keys = access.write_keys(tmp_path / "keys", access.roles(2))
+    (keys / access.ROUTER_KEY).unlink()
+    r = subprocess.run([sys.executable, "-m", "coopcruise.tools.cli", "router", "--listen", "tls/127.0.0.1:0",
+                        "--zenoh-keys", str(keys)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.strip().splitlines() == [
+        f"coopcruise: router: --listen tls/127.0.0.1:0: {keys / access.ROUTER_KEY}: no such file "
+        "(a tls/ endpoint needs the keys folder of coopcruise keys, --zenoh-keys)"]

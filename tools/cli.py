@@ -321,7 +321,15 @@ def cmd_router(args) -> int:
     if args.exit_after_run and not run_id:
         raise UsageError("router: --exit-after-run needs --run-id or COOPCRUISE_RUN_ID")
     keys = args.zenoh_keys or os.environ.get("COOPCRUISE_ZENOH_KEYS") or None
-    return router_main(args.listen or ["tcp/0.0.0.0:7447"], run_id, log=lambda m: print(m, flush=True), keys=keys)
+    listen = args.listen or ["tcp/0.0.0.0:7447"]
+    if any(e.startswith("tls/") for e in listen):
+        from ..bus.access import ROUTER_CERT, ROUTER_KEY
+
+        missing = [f for f in (ROUTER_CERT, ROUTER_KEY) if not keys or not (Path(keys) / f).is_file()]
+        if missing:
+            raise UsageError(f"router: --listen {listen[0]}: {Path(keys or '.') / missing[0]}: no such file "
+                             "(a tls/ endpoint needs the keys folder of coopcruise keys, --zenoh-keys)")
+    return router_main(listen, run_id, log=lambda m: print(m, flush=True), keys=keys)
 
 
 def cmd_keys(args) -> int:
@@ -336,7 +344,8 @@ def cmd_keys(args) -> int:
     if out.exists() and any(out.iterdir()) and not args.force:
         raise UsageError(f"keys: {out}: not empty (--force replaces its keys)")
     write_keys(out, roles(n))
-    print(f"{out}: credentials and access rules for {', '.join(roles(n))} (keep this folder private)")
+    print(f"{out}: credentials, access rules and the router's TLS certificate for {', '.join(roles(n))} "
+          "(keep this folder private)")
     return 0
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 
+from ..bus.access import CA
 from ..scenarios.load import preset_names
 from ..scenarios.schema import Scenario
 
@@ -36,8 +37,9 @@ HEADER = """\
 #                          local one from Debian's packages where none can be pulled)
 #   COOPCRUISE_KEYS        the keys folder (default ./keys; `coopcruise keys --out keys`
 #                          makes it, ./dev compose does when it is missing; never commit it):
-#                          the router gets all of it (the dictionary and the access rules),
-#                          every other node only its own credentials
+#                          the router gets all of it (the dictionary, the access rules, its
+#                          TLS certificate), every other node only its own credentials and
+#                          the certificate authority: every link to the router is TLS
 # The log lands in ./runs/compose/<start time>-<run id>.mcap (and .seg1.mcap, ... if the
 # recorder crashed and was restarted: coopcruise reads them as one run). `up` returns when the run
 # ends; `docker-compose up --exit-code-from coordinator` also exits with the run's status
@@ -49,8 +51,10 @@ RESTART = "on-failure:3"  # a crashed agent or recorder is started again, at mos
 
 
 def _own(user: str) -> str:
-    """One node's own credentials, mounted read-only (a client needs no one else's)."""
-    return f'"${{COOPCRUISE_KEYS:-./keys}}/{user}.json:/keys/{user}.json:ro"'
+    """One node's own credentials and the run's certificate authority (it checks the
+    router's certificate), mounted read-only: a client needs no one else's."""
+    return (f'"${{COOPCRUISE_KEYS:-./keys}}/{user}.json:/keys/{user}.json:ro", '
+            f'"${{COOPCRUISE_KEYS:-./keys}}/{CA}:/keys/{CA}:ro"')
 
 
 def compose_file(scenario: Scenario, source: str, overrides: list[str], seed: int | None) -> str:
@@ -79,7 +83,7 @@ def compose_file(scenario: Scenario, source: str, overrides: list[str], seed: in
         "  environment: &env",
         "    COOPCRUISE_RUN_ID: ${COOPCRUISE_RUN_ID:-compose}",
         "    COOPCRUISE_ZENOH_MODE: client",
-        f"    COOPCRUISE_ZENOH_CONNECT: tcp/router:{ROUTER_PORT}  # clients retry until the router listens",
+        f"    COOPCRUISE_ZENOH_CONNECT: tls/router:{ROUTER_PORT}  # TLS; clients retry until the router listens",
         '    COOPCRUISE_LINGER: "1"  # nodes wait for the coordinator\'s last word: it exits first',
         "    COOPCRUISE_ZENOH_KEYS: /keys",
         "  depends_on: [router]",
@@ -87,7 +91,7 @@ def compose_file(scenario: Scenario, source: str, overrides: list[str], seed: in
         "services:",
         "  router:",
         "    <<: *node",
-        f'    command: [router, --listen, "tcp/0.0.0.0:{ROUTER_PORT}", --exit-after-run]',
+        f'    command: [router, --listen, "tls/0.0.0.0:{ROUTER_PORT}", --exit-after-run]',
         "    depends_on: []",
         '    volumes: ["${COOPCRUISE_KEYS:-./keys}:/keys:ro"]',
         "",
