@@ -135,7 +135,9 @@ def _realtime(node: AgentNode, rt: NodeRuntime, rc: RunClock) -> None:
     while True:
         now = rc.now()
         _run_events(node, ev, rt, lambda t: t <= now, send_time=rc.now)
-        if last_state is not None and now - last_state > silence:
+        # judged only with nothing waiting to be read: a node that was off the CPU for a
+        # while has states queued, and the plant is not gone
+        if last_state is not None and now - last_state > silence and not rt.waiting():
             print(f"{node.name}: no state for {sc.faults.plant_silence_periods} periods "
                   f"({silence:.1f} s): the plant is gone; stopping", flush=True)
             return

@@ -153,6 +153,10 @@ class NodeRuntime:
             return self._backlog.popleft()
         return self._read(timeout)
 
+    def waiting(self) -> bool:
+        """Has anything come that is not read yet?"""
+        return bool(self._backlog) or not self.bus.inbox.empty()
+
     def drain(self) -> list[Incoming]:
         out = list(self._backlog)
         self._backlog.clear()

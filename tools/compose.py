@@ -33,13 +33,15 @@ HEADER = """\
 #   COOPCRUISE_CLOCK       realtime (default) or lockstep
 #   COOPCRUISE_SEED        the network model's seed (default: the scenario's)
 #   COOPCRUISE_RUN_ID      the run's id (./dev compose makes a fresh one per run)
+#   COOPCRUISE_LINK        tls (default: every link to the router encrypted, its certificate
+#                          checked) or tcp (plain, e.g. to read the traffic with a sniffer)
 #   COOPCRUISE_BASE_IMAGE  image to build from (default {base}; ./dev compose makes a
 #                          local one from Debian's packages where none can be pulled)
 #   COOPCRUISE_KEYS        the keys folder (default ./keys; `coopcruise keys --out keys`
 #                          makes it, ./dev compose does when it is missing; never commit it):
 #                          the router gets all of it (the dictionary, the access rules, its
 #                          TLS certificate), every other node only its own credentials and
-#                          the certificate authority: every link to the router is TLS
+#                          the certificate authority
 # The log lands in ./runs/compose/<start time>-<run id>.mcap (and .seg1.mcap, ... if the
 # recorder crashed and was restarted: coopcruise reads them as one run). `up` returns when the run
 # ends; `docker-compose up --exit-code-from coordinator` also exits with the run's status
@@ -83,7 +85,7 @@ def compose_file(scenario: Scenario, source: str, overrides: list[str], seed: in
         "  environment: &env",
         "    COOPCRUISE_RUN_ID: ${COOPCRUISE_RUN_ID:-compose}",
         "    COOPCRUISE_ZENOH_MODE: client",
-        f"    COOPCRUISE_ZENOH_CONNECT: tls/router:{ROUTER_PORT}  # TLS; clients retry until the router listens",
+        f"    COOPCRUISE_ZENOH_CONNECT: ${{COOPCRUISE_LINK:-tls}}/router:{ROUTER_PORT}  # clients retry until the router listens",
         '    COOPCRUISE_LINGER: "1"  # nodes wait for the coordinator\'s last word: it exits first',
         "    COOPCRUISE_ZENOH_KEYS: /keys",
         "  depends_on: [router]",
@@ -91,7 +93,7 @@ def compose_file(scenario: Scenario, source: str, overrides: list[str], seed: in
         "services:",
         "  router:",
         "    <<: *node",
-        f'    command: [router, --listen, "tls/0.0.0.0:{ROUTER_PORT}", --exit-after-run]',
+        f'    command: [router, --listen, "${{COOPCRUISE_LINK:-tls}}/0.0.0.0:{ROUTER_PORT}", --exit-after-run]',
         "    depends_on: []",
         '    volumes: ["${COOPCRUISE_KEYS:-./keys}:/keys:ro"]',
         "",
