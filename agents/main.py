@@ -139,7 +139,7 @@ def _realtime(node: AgentNode, rt: NodeRuntime, rc: RunClock) -> None:
         # while has states queued, and the plant is not gone
         if last_state is not None and now - last_state > silence and not rt.waiting():
             print(f"{node.name}: no state for {sc.faults.plant_silence_periods} periods "
-                  f"({silence:.1f} s): the plant is gone; stopping", flush=True)
+                  f"({silence:.1f} s) at t={now:.1f} s: the plant is gone; stopping", flush=True)
             return
         nxt = ev.next_time()
         wait = (nxt - rc.now()) if nxt is not None else 0.2

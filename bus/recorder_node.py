@@ -73,10 +73,8 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
             out = segment(out, n)
             print(f"recorder: run {run_id} already has {len(earlier)} message(s) in {n} segment(s); "
                   f"continuing into {out}", flush=True)
-            mine = topics.root(run_id) + f"/node/{NAME}/"
-            gone = {topics.agent(i) for i in lost}
-            _publishers_back(session, run_id, {t for t in rt.logged if not t.startswith(mine)
-                                               and (topics.owner(t) or "").removesuffix("/net") not in gone})
+            gone = {NAME, "", *(topics.agent(i) for i in lost)}
+            _publishers_back(session, run_id, {_node_of(t) for t in rt.logged} - gone)
         bus.subscribe(topics.everything(run_id), history=True, late_publishers=not earlier)
         with McapRecorder.to_path(out) as rec:
             if ready_file:
@@ -122,20 +120,26 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
 
 
 def _publishers_back(session, run_id: str, wanted: set[str], timeout: float = 10.0) -> None:
-    """A restarted recorder: wait until every topic in `wanted` has its publisher on the
-    bus again (its liveliness token: zenoh.ext's publisher detection), so that the history
-    query its subscriber makes when declared reaches every cache (ZenohBus.subscribe). A
-    topic whose publisher is gone for good (an agent the run went on without) only costs
-    the timeout."""
+    """A restarted recorder: wait until every node in `wanted` has its publishers on the bus
+    again (their liveliness tokens: zenoh.ext's publisher detection), so that the history
+    query its subscriber makes when declared reaches their caches (ZenohBus.subscribe).
+    Counted by node, not by topic: a node that was restarted too does not publish again on
+    every topic its predecessor did (its hellos). A node gone for good (an agent the run
+    went on without) only costs the timeout."""
     deadline = stopwatch() + timeout
     while stopwatch() < deadline:
         found = set()
         for reply in session.liveliness().get(f"{topics.root(run_id)}/**/@adv/pub/**", timeout=1.0):
             if reply.ok is not None:
-                found.add(str(reply.ok.key_expr).split("/@adv/", 1)[0])
+                found.add(_node_of(str(reply.ok.key_expr).split("/@adv/", 1)[0]))
         if wanted <= found:
             return
         sleep(0.1)
+
+
+def _node_of(topic: str) -> str:
+    """The node that publishes on `topic` (a network event's: its receiver)."""
+    return (topics.owner(topic) or "").removesuffix("/net")
 
 
 def _earlier(run_id: str, out: str | Path) -> list:
