@@ -8,6 +8,7 @@ cd "$(dirname "$0")/.."
 dur=${1:-300}
 PY=.venv/bin/python
 export COOPCRUISE_SET="duration_s=$dur" COOPCRUISE_RUN_ID="bench$(date +%s)"
+mkdir -p runs
 t0=$($PY -c 'import time; print(time.time())')
 ./dev compose --no-color > runs/bench-compose.out 2>&1 || { tail -20 runs/bench-compose.out >&2; exit 1; }
 log=$(ls -t runs/compose/*-"$COOPCRUISE_RUN_ID".mcap | head -1)
