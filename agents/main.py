@@ -191,6 +191,10 @@ def _rejoin(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float
         if raw is None:
             raise NodeTimeout(f"{name}: rejoin: no run/meta of run {run_id} after {timeout:.0f} s")
         meta = RunMeta.model_validate_json(raw)
+        # on the run's clock before the first subscription: every receipt is stamped on it
+        # (a state stamped on this process's own clock looked seconds old, and the agent
+        # took the plant for gone the moment it rejoined)
+        rc.set_origin(meta.t0_unix)
         if meta.clock != "realtime":
             raise NodeTimeout(f"{name}: rejoin: only a real-time run can be rejoined ({meta.clock})")
         sc = validate(meta.scenario, "run/meta.scenario")
@@ -204,7 +208,6 @@ def _rejoin(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float
         seq = NetEvent.model_validate_json(ev).header.seq + 1 if ev is not None else 0
         rt = NodeRuntime(bus, run_id, name, None, os.getpid())
         rt.receiver = Receiver(run_id, name, NetworkModel(sc.network, sc.seed), seq=seq)
-        rc.set_origin(meta.t0_unix)
         print(f"{name}: rejoined run {run_id} at t={rc.now():.1f} s, after step {node.last_step}", flush=True)
         try:
             _realtime(node, rt, rc)
