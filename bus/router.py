@@ -4,6 +4,11 @@ hosts). eclipse-zenoh opens a session in router mode from Python: no separate bi
 With a run id it ends with that run, on the coordinator's last word (its bye saying
 `closed` or `failed: ...`), so that `docker-compose up` returns by itself. Without
 one it serves until SIGTERM or Ctrl-C.
+
+With keys it is where Zenoh's rules are applied to what clients publish, so it is the one
+that can count what they deny (bus.denials): with a run id it says so on its diagnostics
+topic (`node/router/diagnostics`, in the log), within a second of a denial, and prints
+each new kind of denial.
 """
 
 from __future__ import annotations
@@ -13,9 +18,10 @@ import signal
 
 import zenoh
 
-from . import topics
+from . import denials, topics
 from .access import ROUTER, zenoh_auth
 from .clock import sleep, stopwatch
+from .messages import Diagnostics, Header
 from .runtime import ABORT_LINGER_S, LINGER_AFTER_S, _closing
 from .zenoh_bus import ZenohBus
 
@@ -47,7 +53,7 @@ def main(listen: list[str], run_id: str | None = None, log=print, keys: str | No
                     signal.pause()
             bus = ZenohBus(session, stopwatch)
             bus.subscribe(topics.nodes(run_id))
-            reason = _until_the_run_ends(bus)
+            reason = _until_the_run_ends(bus, _Reporter(bus, run_id, log))
             log(f"router: run {run_id}: {reason}")
             # the coordinator exits first (`up --exit-code-from coordinator` takes its status)
             sleep(ABORT_LINGER_S if reason.startswith("failed") else LINGER_AFTER_S)
@@ -56,10 +62,31 @@ def main(listen: list[str], run_id: str | None = None, log=print, keys: str | No
     return 0
 
 
-def _until_the_run_ends(bus: ZenohBus) -> str:
+class _Reporter:
+    """The router's diagnostics: what Zenoh's rules denied so far, by reason."""
+
+    def __init__(self, bus: ZenohBus, run_id: str, log):
+        self.bus, self.run_id, self.log = bus, run_id, log
+        self.generation, self.seq, self.said = denials.generation, 0, set()
+
+    def __call__(self) -> None:
+        if denials.generation == self.generation:
+            return
+        self.generation = denials.generation
+        rejected = denials.counts()
+        for r in sorted(set(rejected) - self.said):
+            self.log(f"router: {r}")
+        self.said |= set(rejected)
+        h = Header(run_id=self.run_id, sender=ROUTER, seq=self.seq, step=0, t=0.0)
+        self.seq += 1
+        self.bus.publish(topics.diagnostics(self.run_id, ROUTER), Diagnostics(header=h, rejected=rejected))
+
+
+def _until_the_run_ends(bus: ZenohBus, report) -> str:
     import queue
 
     while True:
+        report()
         try:
             raw = bus.inbox.get(timeout=0.5)
         except queue.Empty:

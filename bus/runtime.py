@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import zenoh
 from pydantic import BaseModel, ValidationError
 
-from . import topics
+from . import denials, topics
 from .clock import RunClock, sleep
 from .delivery import Receiver
 from .messages import Bye, Diagnostics, Header, Hello, RunMeta
@@ -102,6 +102,7 @@ class NodeRuntime:
         self._diag_t = -DIAGNOSTICS_S
         self._diag_seq = 0
         self._bye_seq = 0
+        self._denied = denials.generation  # Zenoh's denials in this process, when last reported
 
     # -- receiving -------------------------------------------------------------------
     def _decode(self, raw) -> Incoming | None:
@@ -144,6 +145,9 @@ class NodeRuntime:
             raw = self.bus.inbox.get(timeout=timeout)
         except queue.Empty:
             return None
+        if denials.generation != self._denied and raw.wall - self._diag_t >= DIAGNOSTICS_S:
+            self._diag_t = raw.wall
+            self.report(raw.wall)
         return self._decode(raw)
 
     def get(self, timeout: float | None) -> Incoming | None:
@@ -217,7 +221,12 @@ class NodeRuntime:
         """Publish what this node has dropped so far, by reason."""
         h = Header(run_id=self.run_id, sender=self.name, seq=self._diag_seq, step=0, t=max(t, 0.0))
         self._diag_seq += 1
-        self.bus.publish(topics.diagnostics(self.run_id, self.name), Diagnostics(header=h, rejected=dict(self.rejected)))
+        self.bus.publish(topics.diagnostics(self.run_id, self.name), Diagnostics(header=h, rejected=self._rejected()))
+
+    def _rejected(self) -> dict[str, int]:
+        """What this node dropped on decoding, and what Zenoh's rules denied before it."""
+        self._denied = denials.generation
+        return {**self.rejected, **denials.counts()}
 
     def _reject(self, topic: str, msg) -> str | None:
         """Why a decoded message is not taken (None: it is): the application's own check of
@@ -358,9 +367,10 @@ class NodeRuntime:
         sent = dict(self.bus.sent)
         h = Header(run_id=self.run_id, sender=self.name, seq=self._bye_seq, step=0, t=max(t, 0.0))
         self._bye_seq += 1
-        if self.rejected:
+        rejected = self._rejected()
+        if rejected:
             self.report(t)
-        self.bus.publish(topic, Bye(header=h, sent=sent, reason=reason, rejected=dict(self.rejected)))
+        self.bus.publish(topic, Bye(header=h, sent=sent, reason=reason, rejected=rejected))
 
 
 @contextmanager

@@ -14,7 +14,8 @@ import pytest
 import zenoh
 
 from coopcruise.bus import access, topics
-from coopcruise.bus.messages import Command, Header, PlantState
+from coopcruise.bus.messages import Bye, Command, Header, PlantState
+from coopcruise.bus.recorder import read_log
 from coopcruise.bus.runtime import NodeRuntime
 from coopcruise.bus.zenoh_bus import ZenohBus, ZenohEndpoints, free_ports, zenoh_config
 from coopcruise.scenarios.load import load_scenario
@@ -194,11 +195,17 @@ def test_intruders_do_not_change_a_lockstep_run(tmp_path):
     assert reports["agent/2"].startswith("sent ") and int(reports["agent/2"].split()[1]) > 1000, reports
     assert reports["agent/1"] == "refused", reports
     same_run(run_log("paper-emu-nonsymmetric", *over), out)
+    # every peer that received the intruder's puts denied them and counted it in its bye
+    denied = {lm.msg.header.sender: lm.msg.rejected.get("denied by Zenoh: put by agent-2 on agent/1's topic", 0)
+              for lm in read_log(out) if isinstance(lm.msg, Bye)}
+    assert 0 < denied["plant"] <= int(reports["agent/2"].split()[1]), denied
 
 
-def test_the_compose_router_authenticates_clients_and_applies_the_rules(tmp_path):
+@pytest.mark.parametrize("rust_log", ["", "info"])
+def test_the_compose_router_authenticates_clients_and_applies_the_rules(tmp_path, rust_log):
     """The compose topology: a `coopcruise router` holding the keys folder, nodes as
-    clients holding only their own credentials."""
+    clients holding only their own credentials. It counts what it denies, whatever
+    RUST_LOG asks it to show."""
     keys = access.write_keys(tmp_path / "keys", access.roles(3))
     own = {}
     for name in ("recorder", "agent/1", "agent/2"):
@@ -208,14 +215,23 @@ def test_the_compose_router_authenticates_clients_and_applies_the_rules(tmp_path
         own[name] = d
     port = free_ports(1)[0]
     router = subprocess.Popen([sys.executable, "-m", "coopcruise.tools.cli", "router", "--listen",
-                               f"tcp/127.0.0.1:{port}", "--zenoh-keys", str(keys)], stdout=subprocess.PIPE,
-                              stderr=subprocess.STDOUT, text=True)
-    got = []
+                               f"tcp/127.0.0.1:{port}", "--zenoh-keys", str(keys), "--run-id", RUN],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                              env={**os.environ, "RUST_LOG": rust_log})
+    got, diagnostics = [], []
+
+    def take(sample):
+        topic, msg = str(sample.key_expr).split("/", 2)[2], json.loads(sample.payload.to_bytes())
+        if topic == "node/router/diagnostics":
+            diagnostics.append(msg)
+        else:
+            got.append((topic, msg["header"]["sender"]))
+
     try:
-        assert "access rules on" in router.stdout.readline()
+        while "access rules on" not in (line := router.stdout.readline()):
+            assert line, "the router ended"
         with _session(port, own["recorder"], "recorder") as rec:
-            rec.declare_subscriber(f"coopcruise/{RUN}/**", lambda s: got.append(
-                (str(s.key_expr).split("/", 2)[2], json.loads(s.payload.to_bytes())["header"]["sender"])))
+            rec.declare_subscriber(f"coopcruise/{RUN}/**", take)
             for who in ("agent/1", "agent/2"):
                 with _session(port, own[who], who) as s:
                     time.sleep(0.5)
@@ -226,11 +242,20 @@ def test_the_compose_router_authenticates_clients_and_applies_the_rules(tmp_path
                 (own["agent/2"] / "agent-1.json").write_text(json.dumps(
                     {"user": "agent-1", "password": json.loads((keys / "agent-2.json").read_text())["password"]}))
                 _session(port, own["agent/2"], "agent/1")
-            time.sleep(0.3)
+            deadline = time.monotonic() + 5  # the router says what it denied within a second
+            while sum(diagnostics[-1]["rejected"].values()) < 2 if diagnostics else True:
+                assert time.monotonic() < deadline, diagnostics
+                time.sleep(0.1)
     finally:
         router.terminate()
-        router.wait(timeout=10)
+        said = router.communicate(timeout=10)[0]
     assert got == [("vehicle/1/command", "agent/1"), ("vehicle/2/command", "agent/2")]
+    # the attempts Zenoh denied are counted where it denied them, by who tried whose topic
+    denied = {"denied by Zenoh: put by agent-1 on agent/2's topic": 1, "denied by Zenoh: put by agent-2 on agent/1's topic": 1}
+    assert diagnostics[-1]["rejected"] == denied and diagnostics[-1]["header"]["sender"] == "router"
+    assert all(f"router: {r}" in said for r in denied), said
+    assert "is authorized" not in said  # the decisions it reads to count are not shown
+    assert ("INFO" in said) == (rust_log == "info")  # what RUST_LOG asks for is
 
 
 def test_the_router_certificate_is_valid_for_its_names_under_the_runs_authority_only(tmp_path):
@@ -292,7 +317,8 @@ def test_links_to_the_compose_router_are_tls_and_check_its_certificate(tmp_path)
                               stderr=subprocess.STDOUT, text=True)
     got = []
     try:
-        assert "access rules on" in router.stdout.readline()
+        while "access rules on" not in (line := router.stdout.readline()):
+            assert line, "the router ended"
         with _session(port, own["recorder"], "recorder", link="tls") as rec:
             rec.declare_subscriber(f"coopcruise/{RUN}/**", lambda s: got.append(str(s.key_expr).split("/", 2)[2]))
             with _session(port, own["agent/1"], "agent/1", link="tls") as s:

@@ -259,7 +259,11 @@ def _run_node(args) -> int:
     import zenoh
 
     ep = _endpoints(args)
-    zenoh.try_init_log_from_env()  # Zenoh's own log on stderr when RUST_LOG asks for it
+    if ep.keys:  # this node applies the rules (a peer) or may be denied by them: count what they deny
+        from ..bus import denials
+        denials.watch()
+    else:
+        zenoh.try_init_log_from_env()  # Zenoh's own log when RUST_LOG asks for it
     run_id = args.run_id or os.environ.get("COOPCRUISE_RUN_ID")
     if not run_id:
         raise UsageError(f"node {args.role}: --run-id (or COOPCRUISE_RUN_ID) is required")
@@ -329,6 +333,13 @@ def cmd_router(args) -> int:
         if missing:
             raise UsageError(f"router: --listen {listen[0]}: {Path(keys or '.') / missing[0]}: no such file "
                              "(a tls/ endpoint needs the keys folder of coopcruise keys, --zenoh-keys)")
+    from ..bus import denials
+
+    if keys:  # the router applies the rules: count what they deny
+        denials.watch()
+    else:
+        import zenoh
+        zenoh.try_init_log_from_env()
     return router_main(listen, run_id, log=lambda m: print(m, flush=True), keys=keys)
 
 

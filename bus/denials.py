@@ -1,0 +1,123 @@
+"""What Zenoh's access control denied in this process, counted.
+
+eclipse-zenoh drops a put that its rules deny without a word to the application, and its
+Python wheel (1.10) has no drop counters (`@/<zid>/peer/metrics` holds only the build).
+The one place Zenoh says it is its own log: the access-control interceptor traces every
+decision, `... Username(agent-2) ... is unauthorized to Put (ingress) on <key>`. So a
+process that enforces the rules (the router in compose, every peer under the launcher)
+turns that trace on for the interceptor alone, reads it from a pipe in place of its
+standard output (where Zenoh's log goes) and counts the denials by who tried whose
+topics; everything else Zenoh logs still reaches the standard output.
+
+`watch()` must come before the process's first Zenoh session: Zenoh's log is set up once
+per process. The counts are `counts()`; `generation` changes with each denial.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import re
+import sys
+import threading
+
+from . import topics
+
+TARGET = "zenoh::net::routing::interceptor::access_control"
+PIPE_BYTES = 1 << 20  # the interceptor's lines wait here while the reader is off the CPU
+_ANSI = re.compile(rb"\x1b\[[0-9;]*m")
+_DENIED = re.compile(rb"Username\(([^)]*)\).* is unauthorized to (\w+) \((\w+)\) on (\S+)")
+_LEVEL = re.compile(rb"\b(TRACE|DEBUG|INFO|WARN|ERROR)\b")
+LEVELS = ("TRACE", "DEBUG", "INFO", "WARN", "ERROR")
+
+_lock = threading.Lock()
+_counts: dict[str, int] = {}
+generation = 0
+_watching = False
+_shown = False  # RUST_LOG names the interceptor: all its lines are shown, denials counted as well
+_quiet_below = len(LEVELS)  # its other lines are shown from RUST_LOG's default level up (none: off)
+
+
+def reason(user: str, action: str, key: str) -> str:
+    """How a denial is counted: by the user that tried and the role that owns the key
+    (a bounded set of reasons, whatever keys an intruder makes up)."""
+    whose = topics.owner(key)
+    return f"denied by Zenoh: {action.lower()} by {user} on " + (f"{whose}'s topic" if whose else "an unknown topic")
+
+
+def counts() -> dict[str, int]:
+    with _lock:
+        return dict(_counts)
+
+
+def _count(user: str, action: str, _flow: str, key: str) -> None:
+    global generation
+    r = reason(user, action, key)
+    with _lock:
+        _counts[r] = _counts.get(r, 0) + 1
+        generation += 1
+
+
+def note(line: bytes) -> bool:
+    """Count one line of Zenoh's log if it is a denial; is it one of the interceptor's
+    lines that the user's RUST_LOG did not ask to see (its decisions, allowed or denied,
+    unless RUST_LOG names it)?"""
+    plain = _ANSI.sub(b"", line)
+    hit = _DENIED.search(plain)
+    if hit is not None:
+        _count(*(g.decode(errors="replace") for g in hit.groups()))
+        return not _shown
+    if _shown or TARGET.encode() not in plain:
+        return False
+    level = _LEVEL.search(plain)
+    return level is None or LEVELS.index(level.group(1).decode()) < _quiet_below
+
+
+def watch() -> None:
+    """Count this process's denials from here on, and start Zenoh's log (as
+    `zenoh.try_init_log_from_env` does, RUST_LOG's own filter kept)."""
+    global _watching, _shown, _quiet_below
+    import zenoh
+
+    if _watching:
+        return
+    _watching = True
+    asked = os.environ.get("RUST_LOG", "").strip()
+    _shown = TARGET in asked
+    default = [d.strip().upper() for d in asked.split(",") if d.strip() and "=" not in d]
+    _quiet_below = LEVELS.index(default[-1]) if default and default[-1] in LEVELS else len(LEVELS)
+    os.environ["RUST_LOG"] = ",".join(f for f in (asked or "off", f"{TARGET}=trace") if f)
+    out = os.dup(1)  # the real standard output, for Python and whatever else Zenoh logs
+    r, w = os.pipe()
+    try:
+        import fcntl
+        fcntl.fcntl(w, 1031, PIPE_BYTES)  # F_SETPIPE_SZ (Linux); the default 64 KiB elsewhere
+    except (ImportError, OSError):
+        pass
+    sys.stdout.flush()
+    os.dup2(w, 1)
+    os.close(w)
+    sys.stdout = io.TextIOWrapper(os.fdopen(out, "wb"), encoding=sys.stdout.encoding, line_buffering=True)
+    threading.Thread(target=_read, args=(r, sys.stdout.buffer, not asked), daemon=True, name="zenoh-denials").start()
+    zenoh.try_init_log_from_env()
+
+
+def _read(fd: int, out, quiet: bool) -> None:
+    """`quiet`: RUST_LOG asked for nothing, so nothing is shown and only the denials
+    need reading (the fast way: the allowed decisions are most of the lines)."""
+    rest = b""
+    while True:
+        chunk = os.read(fd, 1 << 16)
+        if not chunk:
+            return
+        whole, nl, rest = (rest + chunk).rpartition(b"\n")
+        if quiet:
+            if b" is unauthorized to " not in whole:
+                continue
+            for hit in _DENIED.finditer(whole):
+                _count(*(g.decode(errors="replace") for g in hit.groups()))
+            continue
+        shown = [ln for ln in whole.split(b"\n") if nl and not note(ln)]
+        if shown:
+            out.write(b"".join(ln + b"\n" for ln in shown))
+            out.flush()
