@@ -3,11 +3,19 @@
 eclipse-zenoh drops a put that its rules deny without a word to the application, and its
 Python wheel (1.10) has no drop counters (`@/<zid>/peer/metrics` holds only the build).
 The one place Zenoh says it is its own log: the access-control interceptor traces every
-decision, `... Username(agent-2) ... is unauthorized to Put (ingress) on <key>`. So a
-process that enforces the rules (the router in compose, every peer under the launcher)
-turns that trace on for the interceptor alone, reads it from a pipe in place of its
-standard output (where Zenoh's log goes) and counts the denials by who tried whose
+decision, `<zid> on ...Username(agent-2)... is unauthorized to Put (ingress) on <key>`.
+So a process that enforces the rules (the router in compose, every peer under the
+launcher) turns that trace on for the interceptor alone, reads it from a pipe in place of
+its standard output (where Zenoh's log goes) and counts the denials by who tried whose
 topics; everything else Zenoh logs still reaches the standard output.
+
+Not every such line is a message dropped. When a remote declares a key expression (a
+subscriber, a publisher), the interceptor works out and caches its permissions for every
+kind of message on it at once, logging a decision for each, on the thread that logged
+`caching permissions for <key>` just before; those are not counted. A message on a key
+with cached permissions logs `Using cached result: <zid> is unauthorized ...` (the
+user is the one that zid had in its earlier lines); one without logs the full decision.
+Those two are the drops.
 
 `watch()` must come before the process's first Zenoh session: Zenoh's log is set up once
 per process. The counts are `counts()`; `generation` changes with each denial.
@@ -26,7 +34,13 @@ from . import topics
 TARGET = "zenoh::net::routing::interceptor::access_control"
 PIPE_BYTES = 1 << 20  # the interceptor's lines wait here while the reader is off the CPU
 _ANSI = re.compile(rb"\x1b\[[0-9;]*m")
-_DENIED = re.compile(rb"Username\(([^)]*)\).* is unauthorized to (\w+) \((\w+)\) on (\S+)")
+# the interceptor's decisions: `<zid> on <subject> is ...` (worked out), or `Using cached
+# result: <zid> is ...`; its subject names the user: `Interface(lo)+Username(agent-2)+...`
+_DECISION = re.compile(rb"ThreadId\((\d+)\).*?: (Using cached result: )?(\w+)(?: on (\S+))? is (un)?authorized to "
+                       rb"([\w/ ]+?) \((\w+)\) on (\S+)")
+_CACHING = re.compile(rb"ThreadId\((\d+)\).*caching permissions for `([^`]*)`")
+_USER = re.compile(rb"Username\(([^)]*)\)")
+_DROPPABLE = (b"Put", b"Delete")  # what the rules deny (bus.access)
 _LEVEL = re.compile(rb"\b(TRACE|DEBUG|INFO|WARN|ERROR)\b")
 LEVELS = ("TRACE", "DEBUG", "INFO", "WARN", "ERROR")
 
@@ -50,7 +64,7 @@ def counts() -> dict[str, int]:
         return dict(_counts)
 
 
-def _count(user: str, action: str, _flow: str, key: str) -> None:
+def _count(user: str, action: str, key: str) -> None:
     global generation
     r = reason(user, action, key)
     with _lock:
@@ -58,17 +72,50 @@ def _count(user: str, action: str, _flow: str, key: str) -> None:
         generation += 1
 
 
+class _Lines:
+    """Reads the interceptor's lines in order, counting the denials that dropped a message."""
+
+    def __init__(self):
+        self.users: dict[bytes, str] = {}  # zid -> user, from its worked-out decisions
+        self.caching: dict[bytes, bytes] = {}  # thread -> key it is caching permissions for
+
+    def feed(self, line: bytes) -> bool:
+        """Take one line (colours removed); is it one of the interceptor's decisions?"""
+        hit = _DECISION.search(line)
+        if hit is None:
+            cache = _CACHING.search(line)
+            if cache is not None:
+                self.caching[cache.group(1)] = cache.group(2)
+            return False
+        thread, cached, zid, subject, denied, action, _flow, key = hit.groups()
+        if subject is not None:
+            user = _USER.search(subject)
+            if user is not None:
+                self.users[zid] = user.group(1).decode(errors="replace")
+        if cached:
+            self.caching.pop(thread, None)
+        elif self.caching.get(thread) == key:
+            return True  # working out a declaration's permissions, not a message
+        if denied and action in _DROPPABLE:
+            _count(self.users.get(zid, zid.decode()), action.decode(), key.decode(errors="replace"))
+        return True
+
+
+_lines = _Lines()
+
+
 def note(line: bytes) -> bool:
-    """Count one line of Zenoh's log if it is a denial; is it one of the interceptor's
-    lines that the user's RUST_LOG did not ask to see (its decisions, allowed or denied,
-    unless RUST_LOG names it)?"""
+    """Read one line of Zenoh's log (counting it if it is a denial that dropped a
+    message); is it one of the interceptor's lines that the user's RUST_LOG did not ask
+    to see (its decisions, allowed or denied, unless RUST_LOG names it)?"""
     plain = _ANSI.sub(b"", line)
-    hit = _DENIED.search(plain)
-    if hit is not None:
-        _count(*(g.decode(errors="replace") for g in hit.groups()))
-        return not _shown
-    if _shown or TARGET.encode() not in plain:
+    if TARGET.encode() not in plain:
         return False
+    decision = _lines.feed(plain)
+    if _shown:
+        return False
+    if decision:
+        return True
     level = _LEVEL.search(plain)
     return level is None or LEVELS.index(level.group(1).decode()) < _quiet_below
 
@@ -103,8 +150,9 @@ def watch() -> None:
 
 
 def _read(fd: int, out, quiet: bool) -> None:
-    """`quiet`: RUST_LOG asked for nothing, so nothing is shown and only the denials
-    need reading (the fast way: the allowed decisions are most of the lines)."""
+    """`quiet`: RUST_LOG asked for nothing, so nothing is shown, and only the lines that
+    say `unauthorized` or `caching` need reading (the allowed decisions on messages are
+    most of the lines)."""
     rest = b""
     while True:
         chunk = os.read(fd, 1 << 16)
@@ -112,10 +160,10 @@ def _read(fd: int, out, quiet: bool) -> None:
             return
         whole, nl, rest = (rest + chunk).rpartition(b"\n")
         if quiet:
-            if b" is unauthorized to " not in whole:
-                continue
-            for hit in _DENIED.finditer(whole):
-                _count(*(g.decode(errors="replace") for g in hit.groups()))
+            if b"unauthorized" in whole or b"caching" in whole:
+                for ln in whole.split(b"\n"):
+                    if b"unauthorized" in ln or b"caching" in ln:
+                        note(ln)
             continue
         shown = [ln for ln in whole.split(b"\n") if nl and not note(ln)]
         if shown:

@@ -1,5 +1,6 @@
 """What a process on the host can see of a running emulation: its nodes' command lines
-(every node runs `coopcruise node <role> --run-id ID ... --listen EP`)."""
+(every node runs `coopcruise node <role> --run-id ID ... --listen EP`, or is forked warm
+with that as its title)."""
 
 from __future__ import annotations
 
@@ -13,9 +14,11 @@ def nodes(run_id: str) -> dict[str, tuple[int, list[str]]]:
     out = {}
     for pid in os.listdir("/proc"):
         try:
-            argv = [a.decode() for a in Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")]
+            argv = [a.decode() for a in Path(f"/proc/{pid}/cmdline").read_bytes().rstrip(b"\0").split(b"\0")]
         except (OSError, ValueError):
             continue
+        if len(argv) == 1:  # a node forked warm (tools.starter): its title is its command line
+            argv = argv[0].split()
         if "node" not in argv or run_id not in argv or argv.index("node") + 1 >= len(argv):
             continue
         role = argv[argv.index("node") + 1]

@@ -199,6 +199,10 @@ def test_intruders_do_not_change_a_lockstep_run(tmp_path):
     denied = {lm.msg.header.sender: lm.msg.rejected.get("denied by Zenoh: put by agent-2 on agent/1's topic", 0)
               for lm in read_log(out) if isinstance(lm.msg, Bye)}
     assert 0 < denied["plant"] <= int(reports["agent/2"].split()[1]), denied
+    # and nothing else is counted: not the permissions Zenoh works out for each declaration
+    others = {lm.msg.header.sender: lm.msg.rejected for lm in read_log(out) if isinstance(lm.msg, Bye)
+              and lm.msg.header.sender != "plant"}
+    assert set(others) >= {"coordinator", "agent/0", "agent/3"} and not any(others.values()), others
 
 
 @pytest.mark.parametrize("rust_log", ["", "info"])

@@ -96,7 +96,7 @@ def test_a_dead_plant_is_noticed_named_and_the_log_kept(tmp_path, clock):
 
 @pytest.mark.slow
 def test_a_killed_agent_is_restarted_rejoins_and_the_platoon_still_synchronizes(tmp_path):
-    """Agent 2 SIGKILLed a few seconds into a real-time run with --restart 1: the plant
+    """Agent 2 hung, then SIGKILLed, a few seconds into a real-time run with --restart 1: the plant
     holds its fallback over the gap, its partners bargain without it once its plan is
     stale, the restarted agent goes on from its last plan (its sequence numbers and beta)
     and bargains again, and the platoon synchronizes."""
@@ -108,6 +108,10 @@ def test_a_killed_agent_is_restarted_rejoins_and_the_platoon_still_synchronizes(
     def kill_agent_2():
         pid = wait_for_node(run_id, "agent/2")[0]
         time.sleep(6.0)  # a few seconds into the run
+        # it hangs for a second first: a restart forked warm is back within steps, before
+        # its partners would count its plan stale
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(1.0)
         os.kill(pid, signal.SIGKILL)
 
     t = threading.Thread(target=kill_agent_2)

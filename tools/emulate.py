@@ -16,7 +16,6 @@ started. The children get no scenario: they run the one the coordinator sends.
 
 from __future__ import annotations
 
-import ctypes
 import os
 import shutil
 import signal
@@ -35,6 +34,8 @@ from ..bus.coordinator import NAME, RunFailed, StartFailed, close, coordinate, k
 from ..bus.runtime import NodeRuntime
 from ..bus.zenoh_bus import ZenohBus, ZenohEndpoints, free_ports, zenoh_config
 from ..scenarios.schema import Scenario
+from . import starter
+from .starter import die_with_parent
 
 EmulationError = RunFailed  # a child failed or the run could not complete (one line)
 _StartFailed = StartFailed  # the nodes did not all come up and start: the launch is redone
@@ -42,6 +43,7 @@ _StartFailed = StartFailed  # the nodes did not all come up and start: the launc
 START_ATTEMPTS = 3
 USAGE_STATUS = 2  # a node's bad input (one line): launching again would not help
 RECORDER_NICE = 10
+CLI = [sys.executable, "-m", "coopcruise.tools.cli"]  # how a node is started (forked warm where it can be)
 
 
 @dataclass
@@ -57,15 +59,6 @@ class EmulateSummary:
     pids: dict[str, int] = field(default_factory=dict)
     attempts: int = 1  # launches it took (a start not acknowledged in time is relaunched)
     restarts: dict[str, int] = field(default_factory=dict)  # nodes that died and were started again
-
-
-def _die_with_parent() -> None:
-    """In the child: SIGTERM when the launcher dies, whatever kills it (Linux prctl)."""
-    try:
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
 
 
 def _restartable(name: str) -> bool:
@@ -97,8 +90,13 @@ class _Children:
         if self.keys is not None:
             env["COOPCRUISE_ZENOH_KEYS"] = str(self.keys)
 
+        if starter.enabled() and argv[:3] == CLI:  # forked warm (tools.starter)
+            log.close()
+            self.procs[name] = starter.shared().start(argv[3:], env, str(log.name), append=again, nice=nice)
+            return
+
         def setup() -> None:
-            _die_with_parent()
+            die_with_parent()
             if nice:
                 os.nice(nice)
 
@@ -197,7 +195,7 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
             return out
 
         common = ["--run-id", run_id, "--timeout", str(timeout)]
-        cli = [sys.executable, "-m", "coopcruise.tools.cli", "node"]
+        cli = [*CLI, "node"]
         ready = tmpd / "recorder.ready"
         interrupted: list[int] = []
 

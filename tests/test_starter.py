@@ -1,0 +1,62 @@
+"""Nodes forked warm (tools.starter): each is the process `coopcruise node ...` would be,
+with its own output, environment, title and exit status, and a run of them is the run."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+
+import pytest
+
+from coopcruise.scenarios.load import load_scenario
+from coopcruise.tools import starter
+from coopcruise.tools.emulate import emulate
+
+from runs import run_log, same_run
+
+
+def test_a_forked_node_has_its_own_output_environment_title_and_status(tmp_path):
+    s = starter.shared()
+    log = tmp_path / "plant.log"
+    env = {**os.environ, "COOPCRUISE_RUN_ID": ""}
+    bad = s.start(["node", "plant"], env, str(log))  # no run id: a usage error, exit 2
+    assert bad.wait(timeout=30) == 2
+    assert log.read_text().strip().splitlines() == [
+        "coopcruise: node plant: --run-id (or COOPCRUISE_RUN_ID) is required"]
+    # appended to, as a restarted node's output is
+    again = s.start(["node", "plant"], {**env, "COOPCRUISE_RUN_ID": ""}, str(log), append=True)
+    assert again.wait(timeout=30) == 2 and len(log.read_text().splitlines()) == 2
+    # a node that waits for its coordinator: its command line, then SIGKILL, reported as -9
+    argv = ["node", "plant", "--run-id", "nobody", "--listen", "tcp/127.0.0.1:0", "--timeout", "60"]
+    live = s.start(argv, {**env, "COOPCRUISE_ZENOH_GOSSIP": "0"}, str(tmp_path / "live.log"))
+    with pytest.raises(subprocess.TimeoutExpired):
+        live.wait(timeout=0.5)
+    title = open(f"/proc/{live.pid}/cmdline", "rb").read().rstrip(b"\0").decode()
+    assert title.split()[-len(argv):] == argv
+    live.send_signal(signal.SIGKILL)
+    assert live.wait(timeout=10) == -signal.SIGKILL and live.poll() == -signal.SIGKILL
+
+
+def test_the_starter_is_one_per_process_and_comes_back_when_it_dies():
+    s = starter.shared()
+    assert starter.shared() is s
+    s.proc.kill()
+    s.proc.wait()
+    deadline = time.monotonic() + 5
+    while s.alive() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    t = starter.shared()
+    assert t is not s and t.alive()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("warm", ["1", "0"])
+def test_a_lockstep_run_is_the_same_forked_warm_or_started_cold(tmp_path, monkeypatch, warm):
+    monkeypatch.setenv(starter.ENV_SWITCH, warm)
+    over = ["duration_s=3"]
+    out = tmp_path / "run.mcap"
+    s = emulate(load_scenario("paper-emu-nonsymmetric", over), clock="lockstep", out=out, timeout=30)
+    assert s.reason == "completed"
+    same_run(run_log("paper-emu-nonsymmetric", *over), out)

@@ -1,0 +1,273 @@
+"""Nodes started warm: forked from a process that has imported them once.
+
+A node is a Python process that spends most of its start importing numpy, scipy,
+clarabel, pydantic and zenoh (about 0.6 s of CPU each, so about 2 s on two cores for the
+seven processes of a 4-vehicle run, more than a third of a lockstep minute). The starter
+is one process that imports all of it once and then forks a node per request: a fork
+costs milliseconds. A launcher keeps one starter for its life (`shared()`), so a sweep
+pays the imports once per worker, not seven times per run.
+
+The starter never opens a Zenoh session and runs no thread of its own (its BLAS is held
+to one thread), so a fork of it is a clean process: it sets up its output file and
+environment and runs `coopcruise <argv>` as `python -m coopcruise.tools.cli` would.
+Requests and replies are JSON lines on the starter's standard input and output; it ends
+when its launcher does. `COOPCRUISE_WARM_START=0` starts every node as a process of its
+own instead.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import threading
+
+from ..bus.clock import stopwatch
+
+ENV_SWITCH = "COOPCRUISE_WARM_START"
+
+
+def enabled() -> bool:
+    return os.environ.get(ENV_SWITCH, "1") != "0"
+
+
+class Started:
+    """A node forked by the starter, with what the launcher uses of `subprocess.Popen`."""
+
+    def __init__(self, starter: Starter, pid: int):
+        self.starter, self.pid = starter, pid
+
+    @property
+    def returncode(self) -> int | None:
+        return self.starter.exits.get(self.pid)
+
+    def poll(self) -> int | None:
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        with self.starter.changed:
+            if not self.starter.changed.wait_for(lambda: self.pid in self.starter.exits, timeout):
+                raise subprocess.TimeoutExpired(f"node {self.pid}", timeout)
+        return self.returncode
+
+    def send_signal(self, sig: int) -> None:
+        if self.returncode is None:
+            try:
+                os.kill(self.pid, sig)
+            except ProcessLookupError:
+                pass
+
+    def terminate(self) -> None:
+        self.send_signal(signal.SIGTERM)
+
+    def kill(self) -> None:
+        self.send_signal(signal.SIGKILL)
+
+
+class StarterGone(RuntimeError):
+    pass
+
+
+class Starter:
+    """The launcher's end: start the starter process, ask it for nodes."""
+
+    def __init__(self):
+        env = {**os.environ, "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "1")}
+        # it ends when this process does (its standard input closes), not by a death signal:
+        # that one follows the thread that started it, and a sweep's worker threads come and go
+        self.proc = subprocess.Popen([sys.executable, "-m", "coopcruise.tools.starter"], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, env=env)
+        self.lock = threading.Lock()  # one request at a time: the next pid reply is its
+        self.changed = threading.Condition()
+        self.exits: dict[int, int] = {}
+        self._pids: list[int] = []
+        threading.Thread(target=self._replies, daemon=True, name="starter").start()
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def start(self, argv: list[str], env: dict[str, str], log: str, append: bool = False, nice: int = 0,
+              timeout: float = 30.0) -> Started:
+        """Fork `coopcruise <argv>` with this environment, its output (both streams) to
+        `log` (appended to with `append`)."""
+        req = json.dumps({"argv": argv, "env": env, "log": log, "append": append, "nice": nice}) + "\n"
+        with self.lock:
+            with self.changed:
+                n = len(self._pids)
+                try:
+                    self.proc.stdin.write(req.encode())
+                    self.proc.stdin.flush()
+                except (BrokenPipeError, OSError):
+                    raise StarterGone("the node starter is gone") from None
+                if not self.changed.wait_for(lambda: len(self._pids) > n or not self.alive(), timeout):
+                    raise StarterGone(f"the node starter did not answer within {timeout:.0f} s")
+                if len(self._pids) <= n:
+                    raise StarterGone(f"the node starter exited with status {self.proc.returncode}")
+                return Started(self, self._pids[n])
+
+    def _replies(self) -> None:
+        for line in self.proc.stdout:
+            msg = json.loads(line)
+            with self.changed:
+                if "pid" in msg:
+                    self._pids.append(msg["pid"])
+                else:
+                    self.exits[msg["exit"]] = msg["rc"]
+                self.changed.notify_all()
+        with self.changed:
+            self.proc.wait()
+            self.changed.notify_all()
+
+    def close(self) -> None:
+        if self.alive():
+            self.proc.stdin.close()
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+
+
+_shared: tuple[int, Starter] | None = None  # the process it is for, and it
+_shared_lock = threading.Lock()
+
+
+def shared() -> Starter:
+    """This process's starter, started on first use (and again if it died; a forked copy
+    of a process never uses its parent's)."""
+    global _shared
+    with _shared_lock:
+        if _shared is None or _shared[0] != os.getpid() or not _shared[1].alive():
+            _shared = (os.getpid(), Starter())
+        return _shared[1]
+
+
+def die_with_parent() -> None:
+    """In the child: SIGTERM when its parent dies, whatever kills it (Linux prctl)."""
+    import ctypes
+
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+# -- the starter process --------------------------------------------------------------
+def _serve() -> int:
+    t0 = stopwatch()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is for the launcher and the nodes
+    import coopcruise.agents.main  # noqa: F401  (what every node imports, once)
+    import coopcruise.bus.coordinator  # noqa: F401
+    import coopcruise.bus.recorder_node  # noqa: F401
+    import coopcruise.plant.main  # noqa: F401
+    import coopcruise.tools.cli  # noqa: F401
+    import setproctitle
+
+    # the title's room (the first command line and environment) is claimed here, once
+    setproctitle.setproctitle(f"{sys.executable} -m coopcruise.tools.starter")
+
+    replies = os.fdopen(os.dup(1), "wb", buffering=0)
+    null = os.open(os.devnull, os.O_RDWR)
+    os.dup2(null, 1)  # nothing but the replies on the pipe
+    os.close(null)
+    requests = os.dup(0)
+
+    def reply(msg: dict) -> None:
+        replies.write((json.dumps(msg) + "\n").encode())
+
+    threads = len(os.listdir("/proc/self/task")) if os.path.isdir("/proc/self/task") else 1
+    if threads > 1:
+        print(f"coopcruise starter: {threads} threads after the imports (forks may not be clean)", file=sys.stderr)
+    if os.environ.get("COOPCRUISE_DEBUG_STARTER"):
+        print(f"coopcruise starter: ready in {stopwatch() - t0:.2f} s", file=sys.stderr)
+    children: set[int] = set()
+    buf = b""
+    open_ = True
+    while open_ or children:
+        if open_ and select.select([requests], [], [], 0.02)[0]:
+            chunk = os.read(requests, 1 << 16)
+            if not chunk:  # the launcher is gone: its nodes get SIGTERM by their death signal
+                open_ = False
+                for pid in children:
+                    _signal(pid, signal.SIGTERM)
+            *lines, buf = (buf + chunk).split(b"\n")
+            for line in lines:
+                req = json.loads(line)
+                sys.stdout.flush()
+                sys.stderr.flush()
+                pid = os.fork()
+                if pid == 0:
+                    os.close(requests)
+                    replies.close()
+                    _child(req)  # never returns
+                children.add(pid)
+                reply({"pid": pid})
+        elif not open_:
+            select.select([], [], [], 0.02)
+        while children:
+            try:
+                pid, status = os.waitpid(-1, os.WNOHANG)
+            except ChildProcessError:
+                break
+            if pid == 0:
+                break
+            children.discard(pid)
+            if open_:
+                try:
+                    reply({"exit": pid, "rc": os.waitstatus_to_exitcode(status)})
+                except BrokenPipeError:
+                    open_ = False
+    return 0
+
+
+def _signal(pid: int, sig: int) -> None:
+    try:
+        os.kill(pid, sig)
+    except ProcessLookupError:
+        pass
+
+
+def _child(req: dict) -> None:
+    """In the fork: become `coopcruise <argv>`; exit with its status."""
+    rc = 1
+    try:
+        flags = os.O_WRONLY | os.O_CREAT | (os.O_APPEND if req["append"] else os.O_TRUNC)
+        log = os.open(req["log"], flags, 0o644)
+        null = os.open(os.devnull, os.O_RDONLY)
+        os.dup2(null, 0)
+        os.dup2(log, 1)
+        os.dup2(log, 2)
+        os.close(log)
+        os.close(null)
+        os.environ.clear()
+        os.environ.update(req["env"])
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        die_with_parent()
+        if req["nice"]:
+            os.nice(req["nice"])
+        from coopcruise.tools import cli
+
+        import setproctitle  # what ps and /proc/<pid>/cmdline show: the node's own command line
+        setproctitle.setproctitle(" ".join([sys.executable, "-m", "coopcruise.tools.cli", *req["argv"]]))
+        sys.argv = ["coopcruise", *req["argv"]]
+        try:
+            rc = cli.main(req["argv"])
+        except SystemExit as exn:
+            rc = exn.code if isinstance(exn.code, int) else (0 if exn.code is None else 1)
+    except BaseException:
+        import traceback
+
+        traceback.print_exc()
+        rc = 1
+    finally:
+        try:
+            sys.stdout.flush()
+            sys.stderr.flush()
+        finally:
+            os._exit(rc or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(_serve())
