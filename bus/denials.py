@@ -30,6 +30,7 @@ import sys
 import threading
 
 from . import topics
+from .messages import DENIED_BY_ZENOH
 
 TARGET = "zenoh::net::routing::interceptor::access_control"
 PIPE_BYTES = 1 << 20  # the interceptor's lines wait here while the reader is off the CPU
@@ -56,7 +57,7 @@ def reason(user: str, action: str, key: str) -> str:
     """How a denial is counted: by the user that tried and the role that owns the key
     (a bounded set of reasons, whatever keys an intruder makes up)."""
     whose = topics.owner(key)
-    return f"denied by Zenoh: {action.lower()} by {user} on " + (f"{whose}'s topic" if whose else "an unknown topic")
+    return f"{DENIED_BY_ZENOH} {action.lower()} by {user} on " + (f"{whose}'s topic" if whose else "an unknown topic")
 
 
 def counts() -> dict[str, int]:

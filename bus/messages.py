@@ -180,6 +180,9 @@ class Bye(_Msg):
                                      "by reason (sender does not own the topic, another run)")
 
 
+DENIED_BY_ZENOH = "denied by Zenoh:"  # how the reasons begin of what Zenoh's access rules denied (bus.denials)
+
+
 class Diagnostics(_Msg):
     """What a node dropped on receipt so far, by reason (not JSON, does not match its
     schema, a number that is not finite, another run, sender does not own the topic,

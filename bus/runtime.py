@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import os
 import queue
+import re
 from collections import deque
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -50,6 +51,11 @@ ABORT_LINGER_S = 6.0  # longer than a failing coordinator repeats its last word
 
 
 DIAGNOSTICS_S = 1.0  # a node reports what it dropped at most this often
+
+
+# A JSON number decodes to a float that is not finite only from these (NaN, Infinity, an
+# exponent or a run of digits too large): without one, the payload needs no walk
+_MAYBE_NOT_FINITE = re.compile(rb"NaN|Infinity|[eE]\+?\d{3}|\d{300}")
 
 
 def _finite(value) -> bool:
@@ -113,7 +119,7 @@ class NodeRuntime:
         except ValidationError as exn:
             json_broken = any(e["type"] == "json_invalid" for e in exn.errors())
             return self._drop("not JSON" if json_broken else "does not match its schema", raw.wall)
-        verdict = self._reject(raw.topic, msg)
+        verdict = self._reject(raw.topic, msg, raw.payload)
         if verdict is not None:
             return self._drop(verdict, raw.wall)
         if isinstance(msg, RunMeta) and self.meta is None and msg.header.sender == topics.COORDINATOR:
@@ -228,7 +234,7 @@ class NodeRuntime:
         self._denied = denials.generation
         return {**self.rejected, **denials.counts()}
 
-    def _reject(self, topic: str, msg) -> str | None:
+    def _reject(self, topic: str, msg, payload: bytes) -> str | None:
         """Why a decoded message is not taken (None: it is): the application's own check of
         who may say what (bus.access states the rules; Zenoh enforces them where it has
         the keys)."""
@@ -239,7 +245,7 @@ class NodeRuntime:
             return "sender does not own the topic"
         if getattr(msg, "vehicle", None) is not None and msg.vehicle != topics.vehicle_of(topic):
             return "vehicle does not match the topic"
-        if not _finite(msg):
+        if _MAYBE_NOT_FINITE.search(payload) and not _finite(msg):
             return "a number that is not finite"
         return None
 

@@ -20,6 +20,8 @@ from coopcruise.bus.runtime import NodeRuntime
 from coopcruise.bus.zenoh_bus import ZenohBus, ZenohEndpoints, free_ports, zenoh_config
 from coopcruise.scenarios.load import load_scenario
 from coopcruise.tools.emulate import emulate
+from coopcruise.tools.metrics import compute_metrics
+from coopcruise.tools.runlog import load_run
 
 from procs import endpoint, wait_for_node
 from runs import run_log, same_run
@@ -203,6 +205,8 @@ def test_intruders_do_not_change_a_lockstep_run(tmp_path):
     others = {lm.msg.header.sender: lm.msg.rejected for lm in read_log(out) if isinstance(lm.msg, Bye)
               and lm.msg.header.sender != "plant"}
     assert set(others) >= {"coordinator", "agent/0", "agent/3"} and not any(others.values()), others
+    m = compute_metrics(load_run(out))  # what `coopcruise metrics` says of it
+    assert (m["messages_denied"], m["messages_rejected"]) == (denied["plant"], 0)
 
 
 @pytest.mark.parametrize("rust_log", ["", "info"])

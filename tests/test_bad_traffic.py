@@ -149,3 +149,13 @@ def test_fuzz_on_a_running_lockstep_emulation_changes_nothing(tmp_path):
     assert {"not JSON", "does not match its schema", "a number that is not finite", "sender does not own the topic",
             "vehicle does not match the topic", "old sequence number"} <= set(rejected), rejected
     assert any(isinstance(lm.msg, Diagnostics) for lm in read_log(out))
+    from coopcruise.tools.metrics import compute_metrics
+    from coopcruise.tools.runlog import load_run
+
+    m = compute_metrics(load_run(out))  # the bad traffic the nodes reported last, in `coopcruise metrics`
+    last = {}
+    for lm in read_log(out):
+        if isinstance(lm.msg, (Bye, Diagnostics)):
+            last[lm.msg.header.sender] = lm.msg.rejected
+    assert m["messages_rejected"] == sum(c for r in last.values() for k, c in r.items() if not k.startswith("stale")) > 0
+    assert m["messages_denied"] == 0

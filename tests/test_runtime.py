@@ -1,8 +1,11 @@
 """The node runtime on a real Zenoh bus (two sessions in this process, loopback)."""
 
+import math
 import time
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 import zenoh
 
 from coopcruise.bus import topics
@@ -78,3 +81,17 @@ def test_a_barrier_rides_on_a_message_and_is_not_part_of_its_payload(two_session
         got = rt.get(timeout=0.05)
     assert got.barrier == go
     assert got.msg == st and got.payload == st.model_dump_json().encode()
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.from_regex(r"\A-?(0|[1-9][0-9]{0,400})(\.[0-9]{1,20})?([eE][+-]?[0-9]{1,4})?\Z"))
+def test_a_json_number_that_decodes_to_no_finite_float_is_always_looked_at(literal):
+    """The decoder walks a message for non-finite numbers only when its payload holds a
+    pattern that can make one: no JSON number outside those patterns decodes to inf."""
+    from coopcruise.bus.runtime import _MAYBE_NOT_FINITE
+
+    msg = PlantState.model_validate_json(
+        '{"header": {"run_id": "r", "sender": "plant", "seq": 0, "step": 0, "t": 0.0}, "vehicle": 1, '
+        f'"x": [{literal}, 0.0], "u_applied": 0.0, "speed": 25.0, "gap": null}}')
+    if not math.isfinite(msg.x[0]):
+        assert _MAYBE_NOT_FINITE.search(literal.encode()), literal

@@ -87,7 +87,7 @@ def _run(sc, s, end="completed"):
         gap=gap, plan_t=np.arange(T - 1) * sc.dt, u=nan, psi=nan, beta=nan, status=blank, solve_ms=nan,
         certificate=blank, kkt_residual=nan, late=0,
         end=None if end is None else RunEnd(header=head, reason=end, steps=T - 1),
-        tick_error_ms=np.zeros(0), latency_ms=np.zeros(0), net=net_events([]),
+        tick_error_ms=np.zeros(0), latency_ms=np.zeros(0), net=net_events([]), rejected={},
     )
 
 

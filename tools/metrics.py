@@ -248,7 +248,20 @@ def compute_metrics(run: RunData) -> dict:
         "bus_latency_ms_p50": _pct(run.latency_ms, 50),
         "bus_latency_ms_p99": _pct(run.latency_ms, 99),
         **_delay_errors(run),
+        **_dropped(run),
     }
+
+
+def _dropped(run: RunData) -> dict:
+    """What the nodes dropped on receipt: bad traffic (the application's checks) and what
+    Zenoh's access rules denied. A message kept out of a decision because a newer one of
+    its sender came first (the network model's reordering) is not bad traffic."""
+    from ..agents.node import STALE_PLAN, STALE_STATE
+    from ..bus.messages import DENIED_BY_ZENOH as DENIED
+
+    denied = sum(c for r, c in run.rejected.items() if r.startswith(DENIED))
+    bad = sum(c for r, c in run.rejected.items() if not r.startswith(DENIED) and r not in (STALE_PLAN, STALE_STATE))
+    return {"messages_rejected": bad, "messages_denied": denied}
 
 
 def _delay_errors(run: RunData) -> dict:

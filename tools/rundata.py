@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..bus.messages import NetEvent, Plan, PlantState, RunEnd, RunMeta, Tick
+from ..bus.messages import Bye, Diagnostics, NetEvent, Plan, PlantState, RunEnd, RunMeta, Tick
 from ..scenarios.schema import Scenario
 
 
@@ -85,6 +85,7 @@ class RunData:
     tick_error_ms: np.ndarray  # (ticks,) how late the plant woke (real time), else zeros
     latency_ms: np.ndarray  # send -> recorder receipt of every networked message (real time), else empty
     net: NetEvents  # what the network model did to each message (empty on an ideal network)
+    rejected: dict[str, int]  # reason -> messages the nodes (and the router) dropped on receipt, their last reports summed
 
     @property
     def kind(self) -> str:
@@ -108,6 +109,7 @@ def run_data(path: str, msgs: list, meta: RunMeta, scenario: Scenario) -> RunDat
     kkt = np.full((steps, n), np.nan)
     late, end, last = 0, None, 0
     tick_err, latency = [], []
+    reports: dict[str, dict[str, int]] = {}  # sender -> its last report of what it dropped
     realtime = meta.clock == "realtime"
     for lm in msgs:
         if realtime and isinstance(lm.msg, (PlantState, Plan)) or (realtime and lm.topic.endswith("/command")):
@@ -133,6 +135,12 @@ def run_data(path: str, msgs: list, meta: RunMeta, scenario: Scenario) -> RunDat
             tick_err.append(m.tick_error_ms)
         elif isinstance(m, RunEnd):
             end = m
+        elif isinstance(m, (Diagnostics, Bye)):
+            reports[m.header.sender] = m.rejected
+    rejected: dict[str, int] = {}
+    for r in reports.values():
+        for reason, count in r.items():
+            rejected[reason] = rejected.get(reason, 0) + count
     T = last + 1
     return RunData(
         path=path, meta=meta, scenario=scenario, t=np.arange(T) * scenario.dt, x=x[:T],
@@ -140,5 +148,5 @@ def run_data(path: str, msgs: list, meta: RunMeta, scenario: Scenario) -> RunDat
         u=u[:T], psi=psi[:T], beta=beta[:T], status=status[:T], solve_ms=solve[:T],
         certificate=cert[:T], kkt_residual=kkt[:T],
         late=late, end=end, tick_error_ms=np.array(tick_err), latency_ms=np.array(latency),
-        net=net_events(msgs),
+        net=net_events(msgs), rejected=rejected,
     )
