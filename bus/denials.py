@@ -28,12 +28,14 @@ import os
 import re
 import sys
 import threading
+import time
 
 from . import topics
 from .messages import DENIED_BY_ZENOH
 
 TARGET = "zenoh::net::routing::interceptor::access_control"
-PIPE_BYTES = 1 << 20  # the interceptor's lines wait here while the reader is off the CPU
+PIPE_BYTES = 1 << 20  # the interceptor's lines wait here while the reader sleeps or is off the CPU
+READ_EVERY_S = 0.05
 _ANSI = re.compile(rb"\x1b\[[0-9;]*m")
 # the interceptor's decisions: `<zid> on <subject> is ...` (worked out), or `Using cached
 # result: <zid> is ...`; its subject names the user: `Interface(lo)+Username(agent-2)+...`
@@ -156,9 +158,10 @@ def _read(fd: int, out, quiet: bool) -> None:
     most of the lines)."""
     rest = b""
     while True:
-        chunk = os.read(fd, 1 << 16)
+        chunk = os.read(fd, 1 << 20)
         if not chunk:
             return
+        time.sleep(READ_EVERY_S)  # a line a message: read them in batches, not one wake-up each
         whole, nl, rest = (rest + chunk).rpartition(b"\n")
         if quiet:
             if b"unauthorized" in whole or b"caching" in whole:
