@@ -31,7 +31,7 @@ from . import topics
 from .clock import RunClock, sleep, stopwatch
 from .messages import Bye, RunEnd, RunMeta
 from .recorder import McapRecorder, read_log, segment, segments
-from .runtime import NodeRuntime, RunAborted
+from .runtime import Incoming, NodeRuntime, RunAborted
 from .zenoh_bus import ZenohBus, ZenohEndpoints, zenoh_config
 
 NAME = "recorder"
@@ -80,7 +80,10 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
             if ready_file:
                 Path(ready_file).write_text("ready\n")
 
+            last_t = [0.0]  # the latest send time written
+
             def write(inc) -> None:
+                last_t[0] = max(last_t[0], inc.msg.header.t)
                 if not realtime:
                     if not isinstance(inc.msg, RunMeta):
                         pending.append(inc)
@@ -112,6 +115,9 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
                 raise
             else:
                 interrupted = False
+                if rt.dropped_anything():  # its own last report, which it does not hear
+                    msg = rt.report(last_t[0])
+                    write(Incoming(topics.diagnostics(run_id, NAME), msg, rc.now(), msg.model_dump_json().encode()))
         if not interrupted:
             rt.bye(rc.now() + shift[0], reason="log complete")  # the coordinator waits for this one
             rt.linger(timeout, caches=False)

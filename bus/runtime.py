@@ -223,11 +223,16 @@ class NodeRuntime:
         self._diag_seq = after(topics.diagnostics(self.run_id, self.name))
         self._bye_seq = after(topics.bye(self.run_id, self.name))
 
-    def report(self, t: float) -> None:
-        """Publish what this node has dropped so far, by reason."""
+    def report(self, t: float) -> Diagnostics:
+        """Publish what this node has dropped so far, by reason (and return it)."""
         h = Header(run_id=self.run_id, sender=self.name, seq=self._diag_seq, step=0, t=max(t, 0.0))
         self._diag_seq += 1
-        self.bus.publish(topics.diagnostics(self.run_id, self.name), Diagnostics(header=h, rejected=self._rejected()))
+        msg = Diagnostics(header=h, rejected=self._rejected())
+        self.bus.publish(topics.diagnostics(self.run_id, self.name), msg)
+        return msg
+
+    def dropped_anything(self) -> bool:
+        return bool(self.rejected) or bool(denials.counts())
 
     def _rejected(self) -> dict[str, int]:
         """What this node dropped on decoding, and what Zenoh's rules denied before it."""

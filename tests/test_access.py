@@ -14,7 +14,7 @@ import pytest
 import zenoh
 
 from coopcruise.bus import access, topics
-from coopcruise.bus.messages import Bye, Command, Header, PlantState
+from coopcruise.bus.messages import Bye, Command, Diagnostics, Header, PlantState
 from coopcruise.bus.recorder import read_log
 from coopcruise.bus.runtime import NodeRuntime
 from coopcruise.bus.zenoh_bus import ZenohBus, ZenohEndpoints, free_ports, zenoh_config
@@ -197,16 +197,17 @@ def test_intruders_do_not_change_a_lockstep_run(tmp_path):
     assert reports["agent/2"].startswith("sent ") and int(reports["agent/2"].split()[1]) > 1000, reports
     assert reports["agent/1"] == "refused", reports
     same_run(run_log("paper-emu-nonsymmetric", *over), out)
-    # every peer that received the intruder's puts denied them and counted it in its bye
-    denied = {lm.msg.header.sender: lm.msg.rejected.get("denied by Zenoh: put by agent-2 on agent/1's topic", 0)
-              for lm in read_log(out) if isinstance(lm.msg, Bye)}
-    assert 0 < denied["plant"] <= int(reports["agent/2"].split()[1]), denied
+    # the plant, the peer the intruder dialled, denied its puts and counted them
+    last = {}
+    for lm in read_log(out):
+        if isinstance(lm.msg, (Bye, Diagnostics)):
+            last[lm.msg.header.sender] = dict(lm.msg.rejected)
+    denied = last["plant"].pop("denied by Zenoh: put by agent-2 on agent/1's topic", 0)
+    assert 0 < denied <= int(reports["agent/2"].split()[1]), last
     # and nothing else is counted: not the permissions Zenoh works out for each declaration
-    others = {lm.msg.header.sender: lm.msg.rejected for lm in read_log(out) if isinstance(lm.msg, Bye)
-              and lm.msg.header.sender != "plant"}
-    assert set(others) >= {"coordinator", "agent/0", "agent/3"} and not any(others.values()), others
+    assert set(last) >= {"plant", "coordinator", "agent/0", "agent/3"} and not any(last.values()), last
     m = compute_metrics(load_run(out))  # what `coopcruise metrics` says of it
-    assert (m["messages_denied"], m["messages_rejected"]) == (denied["plant"], 0)
+    assert (m["messages_denied"], m["messages_rejected"]) == (denied, 0)
 
 
 @pytest.mark.parametrize("rust_log", ["", "info"])

@@ -259,7 +259,9 @@ def _run_node(args) -> int:
     import zenoh
 
     ep = _endpoints(args)
-    if ep.keys:  # this node applies the rules (a peer) or may be denied by them: count what they deny
+    if ep.keys:
+        # a peer applies the rules to what reaches it (an intruder reaches only the peer it
+        # dials), a client may be denied: every node counts what they deny
         from ..bus import denials
         denials.watch()
     else:
