@@ -23,9 +23,11 @@ per process. The counts are `counts()`; `generation` changes with each denial.
 
 from __future__ import annotations
 
+import atexit
 import io
 import os
 import re
+import select
 import sys
 import threading
 import time
@@ -126,7 +128,7 @@ def note(line: bytes) -> bool:
 def watch() -> None:
     """Count this process's denials from here on, and start Zenoh's log (as
     `zenoh.try_init_log_from_env` does, RUST_LOG's own filter kept)."""
-    global _watching, _shown, _quiet_below
+    global _watching, _shown, _quiet_below, _reader
     import zenoh
 
     if _watching:
@@ -148,28 +150,61 @@ def watch() -> None:
     os.dup2(w, 1)
     os.close(w)
     sys.stdout = io.TextIOWrapper(os.fdopen(out, "wb"), encoding=sys.stdout.encoding, line_buffering=True)
-    threading.Thread(target=_read, args=(r, sys.stdout.buffer, not asked), daemon=True, name="zenoh-denials").start()
+    _reader = _Reader(r, sys.stdout.buffer, quiet=not asked)
+    threading.Thread(target=_reader.run, daemon=True, name="zenoh-denials").start()
+    atexit.register(sync)  # what Zenoh said last is shown
     zenoh.try_init_log_from_env()
 
 
-def _read(fd: int, out, quiet: bool) -> None:
-    """`quiet`: RUST_LOG asked for nothing, so nothing is shown, and only the lines that
-    say `unauthorized` or `caching` need reading (the allowed decisions on messages are
-    most of the lines)."""
-    rest = b""
-    while True:
-        chunk = os.read(fd, 1 << 20)
-        if not chunk:
-            return
-        time.sleep(READ_EVERY_S)  # a line a message: read them in batches, not one wake-up each
-        whole, nl, rest = (rest + chunk).rpartition(b"\n")
-        if quiet:
+class _Reader:
+    """The pipe's reading end: a thread takes what has come every READ_EVERY_S (a line a
+    message: in batches, not a wake-up each); `sync` takes it at once (before a report)."""
+
+    def __init__(self, fd: int, out, quiet: bool):
+        """`quiet`: RUST_LOG asked for nothing, so nothing is shown, and only the lines
+        that say `unauthorized` or `caching` need reading (the allowed decisions on
+        messages are most of the lines)."""
+        self.fd, self.out, self.quiet = fd, out, quiet
+        self.rest = b""
+        self.lock = threading.Lock()
+        os.set_blocking(fd, False)
+
+    def run(self) -> None:
+        while select.select([self.fd], [], [])[0]:
+            time.sleep(READ_EVERY_S)
+            if not self.sync():
+                return
+
+    def sync(self) -> bool:
+        """Read and count what the pipe holds now; False once Zenoh's end is closed."""
+        with self.lock:
+            while True:
+                try:
+                    chunk = os.read(self.fd, 1 << 20)
+                except BlockingIOError:
+                    return True
+                if not chunk:
+                    return False
+                self._take(chunk)
+
+    def _take(self, chunk: bytes) -> None:
+        whole, nl, self.rest = (self.rest + chunk).rpartition(b"\n")
+        if self.quiet:
             if b"unauthorized" in whole or b"caching" in whole:
                 for ln in whole.split(b"\n"):
                     if b"unauthorized" in ln or b"caching" in ln:
                         note(ln)
-            continue
+            return
         shown = [ln for ln in whole.split(b"\n") if nl and not note(ln)]
         if shown:
-            out.write(b"".join(ln + b"\n" for ln in shown))
-            out.flush()
+            self.out.write(b"".join(ln + b"\n" for ln in shown))
+            self.out.flush()
+
+
+_reader: _Reader | None = None
+
+
+def sync() -> None:
+    """Count what Zenoh has logged up to now (a node does before it reports)."""
+    if _reader is not None:
+        _reader.sync()

@@ -232,10 +232,12 @@ class NodeRuntime:
         return msg
 
     def dropped_anything(self) -> bool:
+        denials.sync()
         return bool(self.rejected) or bool(denials.counts())
 
     def _rejected(self) -> dict[str, int]:
         """What this node dropped on decoding, and what Zenoh's rules denied before it."""
+        denials.sync()
         self._denied = denials.generation
         return {**self.rejected, **denials.counts()}
 
