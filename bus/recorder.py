@@ -122,6 +122,29 @@ def segments(path: str | Path) -> list[Path]:
     return out
 
 
+def read_segments(path: str | Path, read=None) -> list:
+    """A log and the segments a restarted recorder continued it into, read as one: in
+    log-time order (ties in segment order), a message two segments both hold once (one
+    sender per topic, so topic and seq name it). `read(file, last)` reads one file (default:
+    `read_log`, a torn end kept quietly: an earlier segment ends torn by design, its
+    recorder was killed); `last` says whether it is the newest."""
+    files = segments(path) or [path]
+    read = read or (lambda f, last: read_log(f, on_truncated=lambda detail: None))
+    msgs: list = []
+    for k, f in enumerate(files):
+        msgs.extend(read(f, k == len(files) - 1))
+    if len(files) == 1:
+        return msgs
+    seen: set[tuple[str, int]] = set()
+    out = []
+    for m in sorted(msgs, key=lambda m: m.log_time_ns):
+        key = (m.topic, m.msg.header.seq)
+        if key not in seen:
+            seen.add(key)
+            out.append(m)
+    return out
+
+
 def segment(path: str | Path, k: int) -> Path:
     """Segment k of the log `path` (0: the file itself)."""
     p = Path(path)

@@ -30,7 +30,7 @@ import zenoh
 from . import topics
 from .clock import RunClock, sleep, stopwatch
 from .messages import Bye, RunEnd, RunMeta
-from .recorder import McapRecorder, read_log, segment, segments
+from .recorder import McapRecorder, read_segments, segment, segments
 from .runtime import Incoming, NodeRuntime, RunAborted
 from .zenoh_bus import ZenohBus, ZenohEndpoints, zenoh_config
 
@@ -151,13 +151,12 @@ def _node_of(topic: str) -> str:
 def _earlier(run_id: str, out: str | Path) -> list:
     """What the run's earlier segments hold, when `out` already is this run's log (the
     recorder was restarted); [] for a new log (a file of another run is written over)."""
-    msgs = []
-    for f in segments(out):
-        try:
-            got = list(read_log(f, on_truncated=lambda detail: None))
-        except Exception:  # noqa: BLE001 - not a log at all: start over
-            return []
-        msgs.extend(got)
+    if not Path(out).exists():
+        return []
+    try:
+        msgs = read_segments(out)
+    except Exception:  # noqa: BLE001 - not a log at all: start over
+        return []
     metas = [m.msg for m in msgs if isinstance(m.msg, RunMeta)]
     return msgs if metas and metas[0].header.run_id == run_id else []
 

@@ -190,11 +190,15 @@ def test_a_node_refusing_its_input_is_not_launched_again(tmp_path):
 
 
 def _kill_recorder_midway(run_id, out, size=250_000):
-    """SIGKILL the run's recorder once its file has grown past `size` bytes (some steps in)."""
+    """SIGKILL the run's recorder once its file has grown past `size` bytes (some steps in),
+    after it hung for half a second: what reached it meanwhile dies with it, so the caches
+    have messages to give back even when the restart (forked warm) is quick."""
     pid = wait_for_node(run_id, "recorder")[0]
     deadline = time.monotonic() + 60
     while (not out.exists() or out.stat().st_size < size) and time.monotonic() < deadline:
         time.sleep(0.02)
+    os.kill(pid, signal.SIGSTOP)
+    time.sleep(0.5)
     os.kill(pid, signal.SIGKILL)
 
 

@@ -91,9 +91,12 @@ class _Children:
             env["COOPCRUISE_ZENOH_KEYS"] = str(self.keys)
 
         if starter.enabled() and argv[:3] == CLI:  # forked warm (tools.starter)
-            log.close()
-            self.procs[name] = starter.shared().start(argv[3:], env, str(log.name), append=again, nice=nice)
-            return
+            try:
+                self.procs[name] = starter.shared().start(argv[3:], env, str(log.name), append=True, nice=nice)
+                log.close()
+                return
+            except starter.StarterGone as exn:  # started cold instead
+                self.say(f"{exn}; starting {name} as a process of its own")
 
         def setup() -> None:
             die_with_parent()

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from ..bus.messages import RunMeta
-from ..bus.recorder import LogSchemaError, read_log, segments
+from ..bus.recorder import LogSchemaError, read_log, read_segments
 from ..scenarios.load import validate
 from ..scenarios.schema import Scenario
 from .rundata import RunData, run_data
@@ -28,13 +28,11 @@ def read_run(path: str | Path, warn=_warn) -> tuple[list, RunMeta, Scenario]:
     restarted recorder continued into segments (bus.recorder.segments) is read as one run:
     the segments merged in log-time order, each message once."""
     path = str(path)
-    files = [str(f) for f in segments(path)] or [path]
-    msgs: list = []
-    for k, f in enumerate(files):
-        last = k == len(files) - 1  # an earlier segment ends torn by design: its recorder was killed
-        msgs.extend(_read_file(f, (lambda detail, f=f: warn(f"{f}: {detail}")) if last else (lambda detail: None)))
-    if len(files) > 1:
-        msgs = _merged(msgs)
+
+    def read(f, last: bool) -> list:  # only the newest file's torn end is worth a word
+        return _read_file(str(f), (lambda detail: warn(f"{f}: {detail}")) if last else (lambda detail: None))
+
+    msgs = read_segments(path, read)
     metas = [m.msg for m in msgs if isinstance(m.msg, RunMeta)]
     if not metas:
         raise LogError(f"{path}: run/meta: missing (not a coopcruise run log)")
@@ -51,19 +49,6 @@ def _read_file(path: str, on_truncated) -> list:
         raise LogError(f"{path}: {exn}") from None
     except Exception as exn:  # noqa: BLE001 - any unreadable file becomes one line
         raise LogError(f"{path}: not a readable coopcruise MCAP log ({type(exn).__name__}: {exn})") from exn
-
-
-def _merged(msgs: list) -> list:
-    """Several segments' messages as one log: in log-time order (ties in segment order), a
-    message two segments both hold (one sender per topic, so topic and seq name it) once."""
-    seen: set[tuple[str, int]] = set()
-    out = []
-    for m in sorted(msgs, key=lambda m: m.log_time_ns):
-        key = (m.topic, m.msg.header.seq)
-        if key not in seen:
-            seen.add(key)
-            out.append(m)
-    return out
 
 
 def load_run(path: str | Path, warn=_warn) -> RunData:
