@@ -317,6 +317,21 @@ def test_a_dask_cluster_gives_the_same_metrics_as_the_local_pool(delay_sweep, da
     assert "the Dask cluster at tcp://127.0.0.1:" in (out / "report.md").read_text()
 
 
+@pytest.mark.slow
+def test_lockstep_emulations_on_a_dask_cluster_give_the_same_metrics_as_simulate(delay_sweep, dask_cluster, tmp_path):
+    """A Dask worker runs a point in a thread; an emulation launcher gets a process of its
+    own there (it needs a main thread), and its nodes and log come back all the same."""
+    code, sim = delay_sweep
+    assert code == 0
+    address, procs = dask_cluster
+    out = tmp_path / "dask-emu"
+    assert sweep(*DELAY_GRID, "--engine", "emulate", "--clock", "lockstep", "--scheduler", address, "--quiet",
+                 "--out", str(out)) == 0
+    emu = read_csv(out / "metrics.csv")
+    assert {r["engine"] for r in emu} == {"emulate"} and all((out / r["log"]).exists() for r in emu)
+    assert comparable(emu) == comparable(read_csv(sim / "metrics.csv"))
+
+
 def test_no_scheduler_at_the_address_is_one_line(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr("coopcruise.tools.sweep.DASK_CONNECT_S", 1.0)
     assert sweep("--set", "duration_s=0.5", "--scheduler", "tcp://127.0.0.1:9", "--out", str(tmp_path)) == 2
