@@ -319,8 +319,9 @@ def test_a_dask_cluster_gives_the_same_metrics_as_the_local_pool(delay_sweep, da
 
 @pytest.mark.slow
 def test_lockstep_emulations_on_a_dask_cluster_give_the_same_metrics_as_simulate(delay_sweep, dask_cluster, tmp_path):
-    """A Dask worker runs a point in a thread; an emulation launcher gets a process of its
-    own there (it needs a main thread), and its nodes and log come back all the same."""
+    """A Dask worker runs a point in a thread of its own: the launcher runs there (taking no
+    signals off the main thread), its nodes forked by the worker's starter, and the logs
+    and metrics come back all the same."""
     code, sim = delay_sweep
     assert code == 0
     address, procs = dask_cluster

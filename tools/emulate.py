@@ -22,6 +22,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -205,7 +206,10 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
         def on_signal(signum, frame):
             interrupted.append(signum)
 
-        old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        # Ctrl-C and SIGTERM stop the run cleanly; off the main thread (a Dask worker's
+        # task) signals are not this launcher's to take, and its caller stops it
+        in_main = threading.current_thread() is threading.main_thread()
+        old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)} if in_main else {}
         try:
             for attempt in range(1, START_ATTEMPTS + 1):
                 ep.update({n: f"tcp/127.0.0.1:{p}" for n, p in zip(names, free_ports(len(names)))})

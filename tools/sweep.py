@@ -43,7 +43,6 @@ import os
 import re
 import shlex
 import sys
-import threading
 from collections import Counter, deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -486,8 +485,6 @@ def run_point(task: dict) -> dict:
     worker on another host). Returns `status` (`ok` or `failed`), `reason`, `wall_s`,
     `metrics` (those of `coopcruise metrics`, or None when no log could be read), `log`
     (whether a log was kept) and `mcap` (the bytes, or None)."""
-    if task["engine"] == "emulate" and threading.current_thread() is not threading.main_thread():
-        return _run_point_in_subprocess(task)  # the launcher needs the main thread (signals)
     import tempfile
     import warnings
 
@@ -547,49 +544,6 @@ class _Failed(Exception):
 
 def _first_line(exn: BaseException) -> str:
     return (str(exn).strip().splitlines() or [""])[0]
-
-
-def _run_point_in_subprocess(task: dict) -> dict:
-    """The point in a child process of its own (`python -m coopcruise.tools.sweep`), where
-    the emulation launcher gets a main thread."""
-    import subprocess
-    import tempfile
-
-    t0 = stopwatch()
-    with tempfile.TemporaryDirectory(prefix="coopcruise-sweep-") as tmp:
-        sub = {**task, "out_dir": task["out_dir"] or tmp}
-        try:
-            p = subprocess.run([sys.executable, "-m", "coopcruise.tools.sweep"], input=json.dumps(sub),
-                               capture_output=True, text=True, timeout=task["timeout_s"] + 60)
-        except subprocess.TimeoutExpired:
-            res = {"status": "failed", "reason": f"timeout: not finished after {task['timeout_s']:g} s",
-                   "metrics": None, "log": False}
-        else:
-            try:
-                res = json.loads(p.stdout.strip().splitlines()[-1])
-            except (json.JSONDecodeError, IndexError):
-                tail = " | ".join(p.stderr.strip().splitlines()[-2:])
-                res = {"status": "failed", "reason": f"crash: the run's process exited with status {p.returncode}: "
-                                                     f"{tail}", "metrics": None, "log": False}
-        res["wall_s"] = stopwatch() - t0
-        path = Path(sub["out_dir"]) / f"{task['name']}.mcap"
-        res["log"] = path.exists()
-        res["mcap"] = path.read_bytes() if res["log"] and not task["out_dir"] else None
-    return res
-
-
-def _point_main() -> int:
-    """`python -m coopcruise.tools.sweep`: one task (JSON) on stdin, its result (JSON, no
-    log bytes: the log is in the task's out_dir) as the last line of stdout."""
-    task = json.loads(sys.stdin.read())
-    real_stdout, sys.stdout = sys.stdout, sys.stderr  # whatever the run prints is not the answer
-    try:
-        res = run_point({**task})
-    finally:
-        sys.stdout = real_stdout
-    res.pop("mcap", None)
-    print(json.dumps(res))
-    return 0
 
 
 def _failed(reason: str) -> dict:
@@ -1057,6 +1011,3 @@ def _heatmaps(plt, np, grid, vary, srows, key, label):
     fig.tight_layout()
     return fig
 
-
-if __name__ == "__main__":
-    sys.exit(_point_main())
