@@ -156,6 +156,16 @@ def watch() -> None:
     zenoh.try_init_log_from_env()
 
 
+def start_log(count: bool) -> None:
+    """Start Zenoh's log for this process: counting what the rules deny (`watch`), for a
+    process that has keys, or as `zenoh.try_init_log_from_env` has it (when RUST_LOG asks)."""
+    if count:
+        watch()
+    else:
+        import zenoh
+        zenoh.try_init_log_from_env()
+
+
 class _Reader:
     """The pipe's reading end: a thread takes what has come every READ_EVERY_S (a line a
     message: in batches, not a wake-up each); `sync` takes it at once (before a report)."""

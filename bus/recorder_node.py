@@ -115,7 +115,7 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
                 raise
             else:
                 interrupted = False
-                if rt.dropped_anything():  # its own last report, which it does not hear
+                if rt.dropped():  # its own last report, which it does not hear
                     msg = rt.report(last_t[0])
                     write(Incoming(topics.diagnostics(run_id, NAME), msg, rc.now(), msg.model_dump_json().encode()))
         if not interrupted:

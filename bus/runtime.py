@@ -227,18 +227,14 @@ class NodeRuntime:
         """Publish what this node has dropped so far, by reason (and return it)."""
         h = Header(run_id=self.run_id, sender=self.name, seq=self._diag_seq, step=0, t=max(t, 0.0))
         self._diag_seq += 1
-        msg = Diagnostics(header=h, rejected=self._rejected())
+        self._denied = denials.generation
+        msg = Diagnostics(header=h, rejected=self.dropped())
         self.bus.publish(topics.diagnostics(self.run_id, self.name), msg)
         return msg
 
-    def dropped_anything(self) -> bool:
-        denials.sync()
-        return bool(self.rejected) or bool(denials.counts())
-
-    def _rejected(self) -> dict[str, int]:
+    def dropped(self) -> dict[str, int]:
         """What this node dropped on decoding, and what Zenoh's rules denied before it."""
         denials.sync()
-        self._denied = denials.generation
         return {**self.rejected, **denials.counts()}
 
     def _reject(self, topic: str, msg, payload: bytes) -> str | None:
@@ -380,7 +376,7 @@ class NodeRuntime:
         sent = dict(self.bus.sent)
         h = Header(run_id=self.run_id, sender=self.name, seq=self._bye_seq, step=0, t=max(t, 0.0))
         self._bye_seq += 1
-        rejected = self._rejected()
+        rejected = self.dropped()
         if rejected:
             self.report(t)
         self.bus.publish(topic, Bye(header=h, sent=sent, reason=reason, rejected=rejected))

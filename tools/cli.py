@@ -256,16 +256,13 @@ def _run_node_reporting(args) -> int:
 
 
 def _run_node(args) -> int:
-    import zenoh
+    from ..bus import denials
 
     ep = _endpoints(args)
-    if ep.keys:
-        # a peer applies the rules to what reaches it (an intruder reaches only the peer it
-        # dials), a client may be denied: every node counts what they deny
-        from ..bus import denials
-        denials.watch()
-    else:
-        zenoh.try_init_log_from_env()  # Zenoh's own log when RUST_LOG asks for it
+
+    # a peer applies the rules to what reaches it (an intruder reaches only the peer it
+    # dials), a client may be denied: every node with keys counts what they deny
+    denials.start_log(count=bool(ep.keys))
     run_id = args.run_id or os.environ.get("COOPCRUISE_RUN_ID")
     if not run_id:
         raise UsageError(f"node {args.role}: --run-id (or COOPCRUISE_RUN_ID) is required")
@@ -337,11 +334,7 @@ def cmd_router(args) -> int:
                              "(a tls/ endpoint needs the keys folder of coopcruise keys, --zenoh-keys)")
     from ..bus import denials
 
-    if keys:  # the router applies the rules: count what they deny
-        denials.watch()
-    else:
-        import zenoh
-        zenoh.try_init_log_from_env()
+    denials.start_log(count=bool(keys))  # with keys the router applies the rules: it counts what they deny
     return router_main(listen, run_id, log=lambda m: print(m, flush=True), keys=keys)
 
 
