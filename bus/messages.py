@@ -33,7 +33,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 
 class _Msg(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    # a number that is not finite (NaN, Infinity, 1e400) fails validation where a float is
+    # typed: no message carries one, and a receiver never walks a message to find one
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
 
 class Header(_Msg):

@@ -10,7 +10,6 @@ from __future__ import annotations
 import math
 import os
 import queue
-import re
 from collections import deque
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -53,17 +52,13 @@ ABORT_LINGER_S = 6.0  # longer than a failing coordinator repeats its last word
 DIAGNOSTICS_S = 1.0  # a node reports what it dropped at most this often
 
 
-# A JSON number decodes to a float that is not finite only from these (NaN, Infinity, an
-# exponent or a run of digits too large): without one, the payload needs no walk
-_MAYBE_NOT_FINITE = re.compile(rb"NaN|Infinity|[eE]\+?\d{3}|\d{300}")
+NOT_FINITE = "a number that is not finite"
 
 
 def _finite(value) -> bool:
-    """Every number in a message (its fields, their lists and tuples) is finite."""
+    """Every number in a free-form value (a dict or list of JSON values) is finite."""
     if isinstance(value, float):
         return math.isfinite(value)
-    if isinstance(value, BaseModel):
-        return all(_finite(v) for v in value.__dict__.values())
     if isinstance(value, (list, tuple)):
         return all(_finite(v) for v in value)
     if isinstance(value, dict):
@@ -117,9 +112,11 @@ class NodeRuntime:
         except KeyError:
             return self._drop("unknown topic", raw.wall)
         except ValidationError as exn:
-            json_broken = any(e["type"] == "json_invalid" for e in exn.errors())
-            return self._drop("not JSON" if json_broken else "does not match its schema", raw.wall)
-        verdict = self._reject(raw.topic, msg, raw.payload)
+            kinds = {e["type"] for e in exn.errors()}
+            reason = "not JSON" if "json_invalid" in kinds else NOT_FINITE if "finite_number" in kinds else (
+                "does not match its schema")
+            return self._drop(reason, raw.wall)
+        verdict = self._reject(raw.topic, msg)
         if verdict is not None:
             return self._drop(verdict, raw.wall)
         if isinstance(msg, RunMeta) and self.meta is None and msg.header.sender == topics.COORDINATOR:
@@ -237,7 +234,7 @@ class NodeRuntime:
         denials.sync()
         return {**self.rejected, **denials.counts()}
 
-    def _reject(self, topic: str, msg, payload: bytes) -> str | None:
+    def _reject(self, topic: str, msg) -> str | None:
         """Why a decoded message is not taken (None: it is): the application's own check of
         who may say what (bus.access states the rules; Zenoh enforces them where it has
         the keys)."""
@@ -248,8 +245,8 @@ class NodeRuntime:
             return "sender does not own the topic"
         if getattr(msg, "vehicle", None) is not None and msg.vehicle != topics.vehicle_of(topic):
             return "vehicle does not match the topic"
-        if _MAYBE_NOT_FINITE.search(payload) and not _finite(msg):
-            return "a number that is not finite"
+        if isinstance(msg, RunMeta) and not _finite(msg.scenario):  # the one field whose numbers are untyped
+            return NOT_FINITE
         return None
 
     def within(self, done, seconds: float, sink) -> bool:

@@ -11,8 +11,8 @@ import zenoh
 from coopcruise.bus import topics
 from coopcruise.bus.clock import RunClock
 from coopcruise.bus.messages import ClockGo, Header, PlantState
-from coopcruise.bus.runtime import NodeRuntime
-from coopcruise.bus.zenoh_bus import ZenohBus, ZenohEndpoints, free_ports, zenoh_config
+from coopcruise.bus.runtime import NOT_FINITE, NodeRuntime
+from coopcruise.bus.zenoh_bus import Received, ZenohBus, ZenohEndpoints, free_ports, zenoh_config
 from coopcruise.scenarios.load import load_scenario
 from coopcruise.bus.coordinator import run_meta
 
@@ -83,15 +83,26 @@ def test_a_barrier_rides_on_a_message_and_is_not_part_of_its_payload(two_session
     assert got.msg == st and got.payload == st.model_dump_json().encode()
 
 
-@settings(max_examples=400, deadline=None)
-@given(st.from_regex(r"\A-?(0|[1-9][0-9]{0,400})(\.[0-9]{1,20})?([eE][+-]?[0-9]{1,4})?\Z"))
-def test_a_json_number_that_decodes_to_no_finite_float_is_always_looked_at(literal):
-    """The decoder walks a message for non-finite numbers only when its payload holds a
-    pattern that can make one: no JSON number outside those patterns decodes to inf."""
-    from coopcruise.bus.runtime import _MAYBE_NOT_FINITE
+@pytest.fixture(scope="module")
+def one_session():
+    session = zenoh.open(zenoh_config(ZenohEndpoints(gossip=False)))
+    yield session
+    session.close()
 
-    msg = PlantState.model_validate_json(
-        '{"header": {"run_id": "r", "sender": "plant", "seq": 0, "step": 0, "t": 0.0}, "vehicle": 1, '
-        f'"x": [{literal}, 0.0], "u_applied": 0.0, "speed": 25.0, "gap": null}}')
-    if not math.isfinite(msg.x[0]):
-        assert _MAYBE_NOT_FINITE.search(literal.encode()), literal
+
+@settings(max_examples=400, deadline=None)
+@given(st.one_of(st.from_regex(r"\A-?(0|[1-9][0-9]{0,400})(\.[0-9]{1,20})?([eE][+-]?[0-9]{1,4})?\Z"),
+                 st.sampled_from(["NaN", "Infinity", "-Infinity"])))
+def test_a_number_that_is_not_finite_is_dropped_and_every_finite_one_taken(one_session, literal):
+    """Any JSON number literal in a state: the receiver takes it exactly when it decodes to
+    a finite float (Python's own reading is the witness), and otherwise drops the state
+    as 'a number that is not finite'."""
+    bus = ZenohBus(one_session, lambda: 0.0)
+    rt = NodeRuntime(bus, RUN, "agent/1", None, 1)
+    payload = ('{"header": {"run_id": "%s", "sender": "plant", "seq": 0, "step": 0, "t": 0.0}, "vehicle": 1, '
+               '"x": [%s, 0.0], "u_applied": 0.0, "speed": 25.0, "gap": null}' % (RUN, literal)).encode()
+    got = rt._decode(Received(topics.state(RUN, 1), payload, 0.0))
+    if math.isfinite(float(literal)):
+        assert got is not None and got.msg.x[0] == float(literal) and not rt.rejected
+    else:
+        assert got is None and rt.rejected == {NOT_FINITE: 1}
