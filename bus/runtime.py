@@ -190,16 +190,30 @@ class NodeRuntime:
     def until(self, done, timeout: float, sink, what=lambda: "") -> None:
         """Hand every message but hellos to `sink` until `done()`; NodeTimeout after
         `timeout` seconds without any such message."""
-        deadline = self.bus.now() + timeout
+        if not self._hand(done, timeout, sink, quiet=True):
+            raise NodeTimeout(f"{self.name}: still waiting after {timeout:.0f} s {what()}".rstrip())
+
+    def within(self, done, seconds: float, sink) -> bool:
+        """Hand every message but hellos to `sink` until `done()` (True), or until
+        `seconds` of wall time have passed (False)."""
+        return self._hand(done, seconds, sink, quiet=False)
+
+    def _hand(self, done, seconds: float, sink, quiet: bool) -> bool:
+        """Hand every message but hellos to `sink` until `done()` (True), or False once
+        `seconds` have passed: since the start, or (`quiet`) since the last message."""
+        deadline = self.bus.now() + seconds
         while not done():
+            if self.bus.now() > deadline:
+                return False
             inc = self.get(timeout=0.05)
-            if inc is not None and _gave_up(inc.msg):
+            if inc is None or isinstance(inc.msg, Hello):
+                continue
+            if _gave_up(inc.msg):
                 self._abort(inc.msg)
-            if inc is not None and not isinstance(inc.msg, Hello):
-                deadline = self.bus.now() + timeout
-                sink(inc)
-            elif self.bus.now() > deadline:
-                raise NodeTimeout(f"{self.name}: still waiting after {timeout:.0f} s {what()}".rstrip())
+            if quiet:
+                deadline = self.bus.now() + seconds
+            sink(inc)
+        return True
 
     def _drop(self, reason: str, now: float) -> None:
         """Count a message not taken; say so on the diagnostics topic (at most every
@@ -248,20 +262,6 @@ class NodeRuntime:
         if isinstance(msg, RunMeta) and not _finite(msg.scenario):  # the one field whose numbers are untyped
             return NOT_FINITE
         return None
-
-    def within(self, done, seconds: float, sink) -> bool:
-        """Hand every message but hellos to `sink` until `done()` (True), or until
-        `seconds` of wall time have passed (False)."""
-        deadline = self.bus.now() + seconds
-        while not done():
-            if self.bus.now() > deadline:
-                return False
-            inc = self.get(timeout=0.05)
-            if inc is not None and _gave_up(inc.msg):
-                self._abort(inc.msg)
-            if inc is not None and not isinstance(inc.msg, Hello):
-                sink(inc)
-        return True
 
     # -- the network model at this end --------------------------------------------------
     def arrival(self, inc: Incoming, now: float) -> float | None:
