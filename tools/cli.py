@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 from ..bus.clock import stopwatch
+from .progress import ProgressLine
 from ..scenarios.load import ScenarioError, load_scenario, preset_names
 from ..scenarios.schema import CONTROLLER_KINDS
 
@@ -28,27 +29,20 @@ class Progress:
         self.dt = dt
         self.total_s = total_s
         self.t0 = stopwatch()
-        self.tty = sys.stderr.isatty()
-        self._last = -1
+        self._line = ProgressLine()
+        self._started = False
         self._k0 = 0
 
     def __call__(self, k: int, n: int) -> None:
         if self.quiet:
             return
-        if self._last < 0:
+        if not self._started:
+            self._started = True
             self.t0 = stopwatch()  # the rate counts from the first step, not from start-up
             self._k0 = k
-        tenth = (10 * k) // max(n, 1)
-        if not self.tty and tenth == self._last:
-            return
-        self._last = tenth
         wall = stopwatch() - self.t0
         rtf = ((k - self._k0) * self.dt) / wall if wall > 0 else float("inf")
-        line = f"step {k}/{n}  t={k * self.dt:.1f}s  {rtf:.1f}x real time"
-        sys.stderr.write(("\r" + line) if self.tty else line + "\n")
-        if self.tty and k >= n:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
+        self._line.show(k, n, f"step {k}/{n}  t={k * self.dt:.1f}s  {rtf:.1f}x real time")
 
 
 def _add_scenario_args(p: argparse.ArgumentParser) -> None:
@@ -426,19 +420,13 @@ def _replay_bus(args, msgs, meta) -> int:
 
 
 class _Count:
-    """n / total on stderr, a line per tenth when not on a terminal."""
+    """n / total on stderr."""
 
     def __init__(self, what: str):
-        self.what, self.tty, self._last = what, sys.stderr.isatty(), -1
+        self.what, self._line = what, ProgressLine()
 
     def __call__(self, n: int, total: int) -> None:
-        tenth = (10 * n) // max(total, 1)
-        if not self.tty and tenth == self._last:
-            return
-        self._last = tenth
-        line = f"{self.what}: {n}/{total}"
-        sys.stderr.write(("\r" + line + ("\n" if n >= total else "")) if self.tty else line + "\n")
-        sys.stderr.flush()
+        self._line.show(n, total, f"{self.what}: {n}/{total}")
 
 
 def cmd_metrics(args) -> int:

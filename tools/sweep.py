@@ -49,6 +49,7 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator
 
 from ..bus.clock import stopwatch
+from .progress import ProgressLine
 from ..scenarios.load import ScenarioError, load_scenario, parse_value, validate
 
 MAX_RUNS = 10_000  # a bigger grid needs --force
@@ -646,11 +647,9 @@ class SweepProgress:
 
     def __init__(self, total: int, skipped: int, quiet: bool, stream=None):
         self.total, self.skipped, self.quiet = total, skipped, quiet
-        self.stream = stream or sys.stderr
-        self.tty = self.stream.isatty()
+        self._line = ProgressLine(stream)
         self.done = self.failed = 0
         self.t0 = stopwatch()
-        self._last = -1
 
     def update(self, status: str | None = None) -> None:
         if status is not None:
@@ -659,10 +658,6 @@ class SweepProgress:
         if self.quiet:
             return
         n = self.total - self.skipped
-        tenth = (10 * self.done) // max(n, 1)
-        if not self.tty and tenth == self._last:
-            return
-        self._last = tenth
         wall = stopwatch() - self.t0
         eta = _duration(wall / self.done * (n - self.done)) if self.done else "?"
         width = 24
@@ -670,10 +665,7 @@ class SweepProgress:
         line = (f"sweep [{'#' * fill}{'-' * (width - fill)}] {self.skipped + self.done}/{self.total} runs"
                 f"  {self.failed} failed" + (f"  {self.skipped} skipped (done before)" if self.skipped else "")
                 + (f"  ETA {eta}" if self.done < n else f"  in {_duration(wall)}"))
-        self.stream.write(("\r" + line + "\x1b[K") if self.tty else line + "\n")
-        if self.tty and self.done >= n:
-            self.stream.write("\n")
-        self.stream.flush()
+        self._line.show(self.done, n, line)
 
 
 @dataclass(frozen=True)

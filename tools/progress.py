@@ -1,0 +1,25 @@
+"""One progress line on stderr, for every long command: redrawn in place on a terminal,
+a line per tenth of the work otherwise (a log or CI keeps ten lines, not thousands)."""
+
+from __future__ import annotations
+
+import sys
+
+
+class ProgressLine:
+    def __init__(self, stream=None):
+        self.stream = stream or sys.stderr
+        self.tty = self.stream.isatty()
+        self._tenth = -1
+
+    def show(self, n: int, total: int, line: str) -> None:
+        """`line` for `n` of `total` done; the last one (n >= total) ends the line."""
+        tenth = (10 * n) // max(total, 1)
+        if not self.tty and tenth == self._tenth:
+            return
+        self._tenth = tenth
+        if self.tty:
+            self.stream.write("\r" + line + "\x1b[K" + ("\n" if n >= total else ""))
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
