@@ -83,17 +83,8 @@ class _Reporter:
 
 
 def _until_the_run_ends(bus: ZenohBus, report) -> str:
-    import queue
-
     while True:
         report()
-        try:
-            raw = bus.inbox.get(timeout=0.5)
-        except queue.Empty:
-            continue
-        try:
-            msg = bus.decode(raw.topic, raw.payload)
-        except (KeyError, ValueError):
-            continue
-        if _closing(msg):
-            return msg.reason
+        got = bus.receive(timeout=0.5)
+        if got is not None and _closing(got[1]):
+            return got[1].reason

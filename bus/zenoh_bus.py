@@ -200,6 +200,19 @@ class ZenohBus:
             self.session.put(topic, payload, congestion_control=zenoh.CongestionControl.BLOCK, attachment=att)
         self.sent[topic] = max(self.sent.get(topic, -1), msg.header.seq)
 
+    def receive(self, timeout: float) -> tuple[Received, BaseModel] | None:
+        """The next message from the inbox and what it decodes to; None when nothing came
+        within `timeout` seconds or what came is not a coopcruise message (for an observer:
+        a node shell decodes and judges in `runtime.NodeRuntime`)."""
+        try:
+            raw = self.inbox.get(timeout=timeout)
+        except queue.Empty:
+            return None
+        try:
+            return raw, self.decode(raw.topic, raw.payload)
+        except (KeyError, ValueError):
+            return None
+
     @staticmethod
     def decode(topic: str, payload: bytes) -> BaseModel:
         return model_for(topic).model_validate_json(payload)

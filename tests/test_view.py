@@ -378,3 +378,31 @@ def test_the_layout_for_another_platoon_size_is_printed():
     assert json.loads(r.stdout) == layout(7) and "/vehicle/6/plan.beta" in r.stdout
     r = cli("view", "--layout", "7", "x.mcap")
     assert r.returncode == 2 and len(r.stderr.splitlines()) == 1
+
+
+def test_a_live_view_told_the_vehicles_has_their_channels_before_the_run_starts(tmp_path):
+    """`view --run-id R --vehicles N` (how emulate starts it): every vehicle's channels are
+    in a client's first advertise, with no run on the bus yet (a channel made while a
+    client connects may refuse its subscription); 0 vehicles is one line, exit 2."""
+    port, zport = free_ports(2)
+    p = subprocess.Popen([sys.executable, "-m", "coopcruise.tools.cli", "view", "--run-id", "nothere", "--vehicles", "3",
+                          "--port", str(port), "--listen", f"tcp/127.0.0.1:{zport}"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    try:
+        assert p.stdout.readline().startswith(f"view: ws://localhost:{port} ")
+
+        async def first_advertise():
+            c = await Client.open(port)
+            async with c.ws:
+                await c.until(lambda: bool(c.channels), timeout=10)
+            return set(c.channels)
+
+        got = asyncio.run(first_advertise())
+    finally:
+        p.terminate()
+        p.communicate(timeout=30)
+    want = {"/plant/tick", "/run/end", *(f"/{kind}" for i in range(3)
+                                        for kind in (f"plant/{i}/state", f"vehicle/{i}/command", f"vehicle/{i}/plan"))}
+    assert want <= got and "/plant/3/state" not in got
+    r = cli("view", "--run-id", "nothere", "--vehicles", "0", "--listen", f"tcp/127.0.0.1:{zport}")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--vehicles 0" in r.stderr

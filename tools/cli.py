@@ -168,7 +168,7 @@ def cmd_view(args) -> int:
 
     import zenoh
 
-    from .view import FoxgloveView, ViewError, connect_line, layout_json, log_topics, serve_live, serve_log
+    from .view import FoxgloveView, ViewError, connect_line, layout_json, log_topics, run_channels, serve_live, serve_log
 
     if args.layout is not None:
         if args.log or args.run_id:
@@ -193,7 +193,12 @@ def cmd_view(args) -> int:
         if not (ep.connect or ep.listen or ep.config_file):
             raise UsageError("view --run-id: say where the run is: --connect EP (a node or the router), "
                              "--listen EP or --zenoh-config FILE (or their COOPCRUISE_ZENOH_* variables)")
-        name, then, channels = f"coopcruise {run_id} (live)", "", []
+        if args.vehicles is not None and args.vehicles < 1:
+            raise UsageError(f"view: --vehicles {args.vehicles}: a number of vehicles, at least 1")
+        # channels made before the server starts are in a client's first advertise (one made
+        # while a client connects may refuse its subscription)
+        name, then = f"coopcruise {run_id} (live)", ""
+        channels = run_channels(run_id, args.vehicles) if args.vehicles else []
     try:
         view = FoxgloveView(args.port, args.host, name=name, topics=channels)
     except ViewError as exn:
@@ -557,6 +562,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speed", type=float, default=1.0, help="log: play this many times faster than recorded")
     p.add_argument("--exit-when-done", action="store_true", help="log: end once played instead of serving until Ctrl-C")
     p.add_argument("--layout", type=int, metavar="N", help="print the Foxglove layout for N vehicles and exit")
+    p.add_argument("--vehicles", type=int, metavar="N", help="live: the run's number of vehicles, if known: their "
+                   "channels are there from the start (otherwise from run/meta on)")
     _add_zenoh_args(p, "live: ", keys="a keys folder (coopcruise keys): connect as the view")
     p.set_defaults(fn=cmd_view)
 

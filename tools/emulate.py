@@ -219,6 +219,7 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                 try:
                     if view_port is not None:  # a Zenoh peer of every node, not a node of the run's mesh
                         kids.start("view", [*cli[:-1], "view", "--run-id", run_id, "--port", str(view_port),
+                                            "--vehicles", str(scenario.n_vehicles),
                                             *(a for n in names for a in ("--connect", ep[n]))])
                     summary = _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, ready,
                                       progress, timeout, interrupted, t_start, key_dir)

@@ -23,7 +23,6 @@ viewer may lose data, the log never does.
 from __future__ import annotations
 
 import json
-import queue
 import socket
 import threading
 from typing import Iterable
@@ -200,12 +199,16 @@ def log_topics(messages: list) -> list[str]:
     return list(dict.fromkeys(lm.topic for lm in messages))
 
 
+def run_channels(run_id: str, n: int) -> list[str]:
+    """The topics every run of n vehicles has: the tick, the end, and each vehicle's."""
+    return [topics.tick(run_id), topics.end(run_id),
+            *(f(run_id, i) for i in range(n) for f in (topics.state, topics.command, topics.plan))]
+
+
 def advertise_run(view: FoxgloveView, run_id: str, meta: RunMeta) -> None:
-    """The channels every run has, per vehicle: advertised at run/meta, so a client
-    subscribes before the first step instead of after it."""
-    n = len(meta.scenario.get("vehicles", []))
-    for topic in (topics.tick(run_id), topics.end(run_id),
-                  *(f(run_id, i) for i in range(n) for f in (topics.state, topics.command, topics.plan))):
+    """The channels every run has, per vehicle: advertised at run/meta (if they were not
+    at the start), so a client subscribes before the first step instead of after it."""
+    for topic in run_channels(run_id, len(meta.scenario.get("vehicles", []))):
         view.channel(topic)
 
 
@@ -220,14 +223,10 @@ def serve_live(view: FoxgloveView, run_id: str, endpoints: ZenohEndpoints, stop:
         deadline = None  # stopwatch reading at which the view ends
         try:
             while not stop.is_set() and (deadline is None or stopwatch() < deadline):
-                try:
-                    raw = bus.inbox.get(timeout=0.1)
-                except queue.Empty:
+                got = bus.receive(timeout=0.1)
+                if got is None:  # nothing, or not a coopcruise message: nothing to plot
                     continue
-                try:
-                    msg = bus.decode(raw.topic, raw.payload)
-                except (KeyError, ValueError):  # not a coopcruise message: nothing to plot
-                    continue
+                raw, msg = got
                 if isinstance(msg, RunMeta):
                     advertise_run(view, run_id, msg)
                 view.log(raw.topic, raw.payload, round(msg.header.t * 1e9))
