@@ -167,6 +167,9 @@ def _serve() -> int:
 
     # the title's room (the first command line and environment) is claimed here, once
     setproctitle.setproctitle(f"{sys.executable} -m coopcruise.tools.starter")
+    import gc
+
+    gc.freeze()  # what the imports made is every fork's, for good: no collection walks it (nor copies its pages)
 
     replies = os.fdopen(os.dup(1), "wb", buffering=0)
     null = os.open(os.devnull, os.O_RDWR)
