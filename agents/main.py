@@ -17,6 +17,7 @@ from ..bus.clock import RunClock, stopwatch
 from ..bus.events import PRIORITY_COMPUTE, EventQueue, delivery_priority
 from ..bus.messages import ClockDone, ClockGo, Header, Plan, PlantState, RunEnd
 from ..bus.runtime import NodeRuntime, NodeTimeout, zenoh_node
+from ..bus.trace import Trace
 from ..bus.zenoh_bus import ZenohEndpoints
 from ..scenarios.schema import Scenario
 from .node import AgentNode, agent_name, window
@@ -86,6 +87,15 @@ def _lockstep(node: AgentNode, rt: NodeRuntime, sc: Scenario, run_id: str, my_to
     run in virtual-time order; what they send goes out at the end: first the last command
     with `clock/done` riding on it (alone when there is none), listing all the agent has
     sent, this window's plans included, then the rest."""
+    trace = Trace(node.name)
+    try:
+        _lockstep_windows(node, rt, sc, run_id, my_topics, timeout, trace)
+    finally:
+        trace.write()
+
+
+def _lockstep_windows(node: AgentNode, rt: NodeRuntime, sc: Scenario, run_id: str, my_topics: set[str],
+                      timeout: float, trace) -> None:
     ev = EventQueue()
     dt = sc.dt
     k_next = 0
@@ -108,8 +118,10 @@ def _lockstep(node: AgentNode, rt: NodeRuntime, sc: Scenario, run_id: str, my_to
             return
         k = go.header.step
         k_next = k + 1
+        trace.mark("go", k)
         out: list = []
         _run_events(node, ev, rt, lambda t: window(t, dt) <= k, out=out)
+        trace.mark("stepped", k)
         header = Header(run_id=run_id, sender=node.name, seq=k, step=k, t=k * dt)
         sent = dict(rt.bus.sent)
         for topic, msg in out:
@@ -120,6 +132,7 @@ def _lockstep(node: AgentNode, rt: NodeRuntime, sc: Scenario, run_id: str, my_to
             rt.bus.publish(topics.done(run_id, node.name), done)
         else:  # the plant waits for this one: it goes first, the plans right after it
             rt.bus.publish(*out[last], barrier=done)
+        trace.mark("sent", k)
         for n, (topic, msg) in enumerate(out):
             if n != last:
                 rt.bus.publish(topic, msg)

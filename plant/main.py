@@ -16,6 +16,7 @@ from ..bus import topics
 from ..bus.clock import RunClock
 from ..bus.messages import ClockDone, ClockGo, Command, Header, PlantState, Tick
 from ..bus.runtime import NodeRuntime, zenoh_node
+from ..bus.trace import Trace
 from ..bus.zenoh_bus import ZenohEndpoints
 from ..scenarios.schema import Scenario
 from .node import PlantNode
@@ -58,6 +59,14 @@ def _lockstep(plant: PlantNode, rt: NodeRuntime, sc: Scenario, run_id: str, time
     riding on its last command, or sent alone when it sent no command) and for the
     commands reported, integrates the period, and goes on. At the end a `clock/go` marked
     final goes out alone."""
+    trace = Trace(NAME)
+    try:
+        _lockstep_windows(plant, rt, sc, run_id, timeout, trace)
+    finally:
+        trace.write()
+
+
+def _lockstep_windows(plant: PlantNode, rt: NodeRuntime, sc: Scenario, run_id: str, timeout: float, trace) -> None:
     agents = [topics.agent(i) for i in range(sc.n_vehicles)]
     dead: set[str] = set()  # agents declared dead: the barrier goes on without them
     plan_topics = {topics.plan(run_id, i) for i in range(sc.n_vehicles)}
@@ -69,6 +78,7 @@ def _lockstep(plant: PlantNode, rt: NodeRuntime, sc: Scenario, run_id: str, time
         expect.update({t: m.header.seq for t, m in states})
         go = ClockGo(header=Header(run_id=run_id, sender=NAME, seq=k, step=k, t=k * sc.dt), expect=dict(expect),
                      final=plant.done)
+        trace.mark("publish", k)
         for topic, msg in out:
             rt.bus.publish(topic, msg, barrier=go if isinstance(msg, PlantState) and not plant.done else None)
         if plant.done:
@@ -91,9 +101,11 @@ def _lockstep(plant: PlantNode, rt: NodeRuntime, sc: Scenario, run_id: str, time
             dead.update(waiting)
             print(f"plant: window {k}: no clock/done from {sorted(waiting)} within "
                   f"{sc.faults.lockstep_dead_s:g} s: going on without them", flush=True)
+        trace.mark("dones", k)
         commands = {t: s for t, s in reported.items() if t.endswith("/command")}
         rt.wait_for(commands, timeout, lambda inc: _handle_command(plant, rt, inc, inc.msg.header.t))
         expect.update({t: s for t, s in reported.items() if t in plan_topics})
+        trace.mark("integrate", k)
         out = plant.end_period(lost)
         k += 1
 

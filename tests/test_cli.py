@@ -68,6 +68,17 @@ def test_bench_simulate_splits_the_step():
     assert cli("bench", "simulate", "--repeat", "0").returncode == 2
 
 
+def test_bench_emulate_splits_the_lockstep_window():
+    """Every part of the split is an interval inside its window, so each part's median is
+    at most the window's; every window of the run is stamped by every node."""
+    r = cli("bench", "emulate", "--clock", "lockstep", "--set", "duration_s=3", "--json", "--quiet")
+    assert r.returncode == 0, r.stderr
+    w = json.loads(r.stdout)["window"]
+    assert w["windows"] == 30  # 3 s at 0.1 s: windows 0..29 (the plant stamps the final publish too)
+    parts = ("to_agents_ms", "step_ms", "to_plant_ms", "plant_ms")
+    assert all(0 < w[p] <= w["window_ms"] for p in parts), w
+
+
 def test_node_roles_other_than_the_coordinator_take_no_scenario():
     r = cli("node", "agent", "paper-emu-nonsymmetric", "--run-id", "x", "--vehicle", "1")
     assert r.returncode == 2 and "runs the one the coordinator sends" in r.stderr and "Traceback" not in r.stderr

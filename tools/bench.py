@@ -24,6 +24,7 @@ solve is at least as good everywhere.
 
 from __future__ import annotations
 
+import os
 import platform
 from dataclasses import dataclass
 
@@ -207,7 +208,9 @@ def platoon_of(n: int, base: Scenario) -> Scenario:
 
 
 def bench_emulate(scenario: Scenario, clock: str, progress=None) -> dict:
-    """One emulation, reported as the figures of merit of its log."""
+    """One emulation, reported as the figures of merit of its log; in lockstep also where a
+    window's time goes (`window`: bus.trace.window_split, medians in ms)."""
+    from ..bus import trace
     from .emulate import emulate
     from .metrics import compute_metrics
     from .runlog import load_run
@@ -216,8 +219,19 @@ def bench_emulate(scenario: Scenario, clock: str, progress=None) -> dict:
 
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.mcap"
-        s = emulate(scenario, clock=clock, out=out, progress=progress, timeout=60)
+        stamps = Path(tmp) / "trace"
+        stamps.mkdir()
+        before = os.environ.get(trace.ENV)
+        os.environ[trace.ENV] = str(stamps)  # the nodes' environment is the launcher's
+        try:
+            s = emulate(scenario, clock=clock, out=out, progress=progress, timeout=60)
+        finally:
+            if before is None:
+                os.environ.pop(trace.ENV)
+            else:
+                os.environ[trace.ENV] = before
         m = compute_metrics(load_run(out))
+        window = trace.window_split(stamps) if clock == "lockstep" else None
     run_s = s.run_s
     keys = ("deadline_misses", "tick_error_ms_p99", "tick_error_ms_max", "bus_latency_ms_p50", "bus_latency_ms_p99",
             "solve_ms_p50", "solve_ms_p99", "synchronized")
@@ -228,6 +242,7 @@ def bench_emulate(scenario: Scenario, clock: str, progress=None) -> dict:
         "shutdown_s": s.wall_s - s.startup_s - run_s,
         "real_time_factor": scenario.duration_s / run_s if run_s > 0 else None,
         **{k: m[k] for k in keys},
+        **({"window": window} if window is not None else {}),
         "machine": f"{platform.machine()}, {_cores()} cores, Python {platform.python_version()}",
     }
 
