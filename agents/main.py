@@ -87,11 +87,8 @@ def _lockstep(node: AgentNode, rt: NodeRuntime, sc: Scenario, run_id: str, my_to
     run in virtual-time order; what they send goes out at the end: first the last command
     with `clock/done` riding on it (alone when there is none), listing all the agent has
     sent, this window's plans included, then the rest."""
-    trace = Trace(node.name)
-    try:
+    with Trace(node.name) as trace:
         _lockstep_windows(node, rt, sc, run_id, my_topics, timeout, trace)
-    finally:
-        trace.write()
 
 
 def _lockstep_windows(node: AgentNode, rt: NodeRuntime, sc: Scenario, run_id: str, my_topics: set[str],

@@ -30,7 +30,11 @@ class Trace:
         if self.path is not None:
             self.stamps.append((event, k, time.perf_counter()))
 
-    def write(self) -> None:
+    def __enter__(self) -> "Trace":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        """Write the stamps (those of a node that failed too)."""
         if self.path is not None:
             self.path.write_text(json.dumps(self.stamps))
 
@@ -42,11 +46,13 @@ def window_split(folder: str | Path) -> dict[str, float]:
     to the plant having every done), `plant_ms` (dones to the next publish: the commands,
     the integration and the states)."""
     nodes = {p.stem: _by_window(json.loads(p.read_text())) for p in Path(folder).glob("*.json")}
-    plant = nodes.pop("plant")
+    plant = nodes.pop("plant", None)
     agents = list(nodes.values())
+    if plant is None or not agents:
+        return {}
     ks = [k for k in plant if k + 1 in plant and "dones" in plant[k] and "publish" in plant[k + 1]
           and all({"go", "stepped", "sent"} <= a.get(k, {}).keys() for a in agents)]
-    if not ks or not agents:
+    if not ks:
         return {}
 
     def median(xs: list[float]) -> float:

@@ -59,11 +59,8 @@ def _lockstep(plant: PlantNode, rt: NodeRuntime, sc: Scenario, run_id: str, time
     riding on its last command, or sent alone when it sent no command) and for the
     commands reported, integrates the period, and goes on. At the end a `clock/go` marked
     final goes out alone."""
-    trace = Trace(NAME)
-    try:
+    with Trace(NAME) as trace:
         _lockstep_windows(plant, rt, sc, run_id, timeout, trace)
-    finally:
-        trace.write()
 
 
 def _lockstep_windows(plant: PlantNode, rt: NodeRuntime, sc: Scenario, run_id: str, timeout: float, trace) -> None:
