@@ -4,8 +4,8 @@ process of the machine) and write them to DIR/<node>.json when they end;
 `window_split` turns them into the split `bench emulate` reports. Off (no stamp taken)
 without the variable.
 
-Stamps: the plant's `publish` (it starts sending window k's states), `dones` (every
-agent has reported window k), `integrate` (it starts integrating period k); an agent's
+Stamps: the plant's `publish` (it starts sending window k's states) and `dones` (every
+agent has reported window k); an agent's
 `go` (window k may run), `stepped` (its events of window k are done), `sent` (its last
 command of k is out).
 """
@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import statistics
 import time
 from pathlib import Path
 
@@ -56,8 +57,7 @@ def window_split(folder: str | Path) -> dict[str, float]:
         return {}
 
     def median(xs: list[float]) -> float:
-        xs = sorted(xs)
-        return xs[len(xs) // 2] * 1e3
+        return statistics.median(xs) * 1e3
 
     return {
         "window_ms": median([plant[k + 1]["publish"] - plant[k]["publish"] for k in ks]),

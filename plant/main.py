@@ -102,7 +102,6 @@ def _lockstep_windows(plant: PlantNode, rt: NodeRuntime, sc: Scenario, run_id: s
         commands = {t: s for t, s in reported.items() if t.endswith("/command")}
         rt.wait_for(commands, timeout, lambda inc: _handle_command(plant, rt, inc, inc.msg.header.t))
         expect.update({t: s for t, s in reported.items() if t in plan_topics})
-        trace.mark("integrate", k)
         out = plant.end_period(lost)
         k += 1
 
