@@ -86,7 +86,9 @@ def _lockstep(node: AgentNode, rt: NodeRuntime, sc: Scenario, run_id: str, my_to
     comes alone: the final one). Once every message it lists is in, the window's events
     run in virtual-time order; what they send goes out at the end: first the last command
     with `clock/done` riding on it (alone when there is none), listing all the agent has
-    sent, this window's plans included, then the rest."""
+    sent, this window's plans included, and the network events of the window, then the
+    rest."""
+    rt.held = []  # its network events ride on its last put of each window
     with Trace(node.name) as trace:
         _lockstep_windows(node, rt, sc, run_id, my_topics, timeout, trace)
 
@@ -112,6 +114,7 @@ def _lockstep_windows(node: AgentNode, rt: NodeRuntime, sc: Scenario, run_id: st
         need = {t: s for t, s in go.expect.items() if t in my_topics}
         rt.wait_for(need, timeout, lambda inc: _ingest(ev, rt, inc, inc.msg.header.t))
         if go.final:
+            rt.flush_held()
             return
         k = go.header.step
         k_next = k + 1
@@ -126,9 +129,9 @@ def _lockstep_windows(node: AgentNode, rt: NodeRuntime, sc: Scenario, run_id: st
         done = ClockDone(header=header, sent=sent)
         last = max((n for n, (topic, _) in enumerate(out) if topic.endswith("/command")), default=None)
         if last is None:
-            rt.bus.publish(topics.done(run_id, node.name), done)
+            rt.bus.publish(topics.done(run_id, node.name), done, riders=rt.riders())
         else:  # the plant waits for this one: it goes first, the plans right after it
-            rt.bus.publish(*out[last], barrier=done)
+            rt.bus.publish(*out[last], barrier=done, riders=rt.riders())
         trace.mark("sent", k)
         for n, (topic, msg) in enumerate(out):
             if n != last:

@@ -53,6 +53,7 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
         rc = RunClock()
         bus = ZenohBus(session, rc.now)
         rt = NodeRuntime(bus, run_id, NAME, None, os.getpid())
+        rt.take_riders = True  # a lockstep node's network events ride on its puts
         byes: dict[str, Bye] = {}
         lost: set[int] = set()
         # until run/meta says which clock the run keeps, what comes waits: then run/meta
@@ -74,7 +75,7 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
             print(f"recorder: run {run_id} already has {len(earlier)} message(s) in {n} segment(s); "
                   f"continuing into {out}", flush=True)
             gone = {NAME, "", *(topics.agent(i) for i in lost)}
-            _publishers_back(session, run_id, {_node_of(t) for t in rt.logged} - gone)
+            _publishers_back(session, run_id, {topics.node_of(t) for t in rt.logged} - gone)
         bus.subscribe(topics.everything(run_id), history=True, late_publishers=not earlier)
         with McapRecorder.to_path(out) as rec:
             if ready_file:
@@ -137,15 +138,10 @@ def _publishers_back(session, run_id: str, wanted: set[str], timeout: float = 10
         found = set()
         for reply in session.liveliness().get(f"{topics.root(run_id)}/**/@adv/pub/**", timeout=1.0):
             if reply.ok is not None:
-                found.add(_node_of(str(reply.ok.key_expr).split("/@adv/", 1)[0]))
+                found.add(topics.node_of(str(reply.ok.key_expr).split("/@adv/", 1)[0]))
         if wanted <= found:
             return
         sleep(0.1)
-
-
-def _node_of(topic: str) -> str:
-    """The node that publishes on `topic` (a network event's: its receiver)."""
-    return (topics.owner(topic) or "").removesuffix("/net")
 
 
 def _earlier(run_id: str, out: str | Path) -> list:

@@ -22,7 +22,7 @@ from .clock import RunClock, sleep
 from .delivery import Receiver
 from .messages import Bye, Diagnostics, Header, Hello, RunMeta
 from .network import NetworkModel
-from .zenoh_bus import ZenohBus, ZenohEndpoints, decode_barrier, zenoh_config
+from .zenoh_bus import Received, ZenohBus, ZenohEndpoints, decode_attachment, zenoh_config
 from ..scenarios.load import validate
 
 
@@ -49,6 +49,7 @@ LINGER_AFTER_S = 1.0
 ABORT_LINGER_S = 6.0  # longer than a failing coordinator repeats its last word
 
 
+HELLO_S = 0.05  # a node repeats its hello this often while it waits for the start
 DIAGNOSTICS_S = 1.0  # a node reports what it dropped at most this often
 
 
@@ -104,6 +105,10 @@ class NodeRuntime:
         self._diag_seq = 0
         self._bye_seq = 0
         self._denied = denials.generation  # Zenoh's denials in this process, when last reported
+        # lockstep: this node's network events wait here to ride on its next put (`riders`)
+        # instead of being a put each; None (real time): each is published at once
+        self.held: list[tuple[str, BaseModel]] | None = None
+        self.take_riders = False  # read the messages riding on a put (the recorder)
 
     # -- receiving -------------------------------------------------------------------
     def _decode(self, raw) -> Incoming | None:
@@ -139,8 +144,24 @@ class NodeRuntime:
         if seq <= self.seen.get(raw.topic, -1):  # one sender per topic, in order: a repeat or a stale copy
             return self._drop("old sequence number", raw.wall)
         self.seen[raw.topic] = seq
-        barrier = decode_barrier(raw.attachment) if raw.attachment else None
-        return Incoming(raw.topic, msg, raw.wall, raw.payload, barrier)
+        if not raw.attachment:
+            return Incoming(raw.topic, msg, raw.wall, raw.payload)
+        att = decode_attachment(raw.attachment)
+        if att.riders and self.take_riders:
+            self._take_riders(raw, att.riders)
+        return Incoming(raw.topic, msg, raw.wall, raw.payload, att.barrier)
+
+    def _take_riders(self, carrier: Received, riders) -> None:
+        """The messages that rode on `carrier`, each judged as if it had come alone, set
+        aside to be read next; only the carrier's own node's (its sender owns them too)."""
+        node = topics.node_of(carrier.topic)
+        for topic, payload in riders:
+            if topics.node_of(topic) != node:
+                self._drop("a rider of another node", carrier.wall)
+                continue
+            inc = self._decode(Received(topic, payload, carrier.wall))
+            if inc is not None:
+                self._backlog.append(inc)
 
     def _read(self, timeout: float | None) -> Incoming | None:
         """Next message from the bus itself (the backlog left alone)."""
@@ -165,9 +186,12 @@ class NodeRuntime:
         return bool(self._backlog) or not self.bus.inbox.empty()
 
     def drain(self) -> list[Incoming]:
-        out = list(self._backlog)
-        self._backlog.clear()
+        """Everything that has come and is not read yet (what rode on it included)."""
+        out = []
         while True:
+            if self._backlog:
+                out.append(self._backlog.popleft())
+                continue
             try:
                 raw = self.bus.inbox.get_nowait()
             except queue.Empty:
@@ -270,14 +294,28 @@ class NodeRuntime:
             return now
         got = self.receiver.receive(inc.topic, inc.msg, now)
         if got.event is not None:
-            self.bus.publish(self._net_topic, got.event)
+            if self.held is None:
+                self.bus.publish(self._net_topic, got.event)
+            else:
+                self.held.append((self._net_topic, got.event))
         return got.arrival
+
+    def riders(self) -> list[tuple[str, BaseModel]]:
+        """The network events held since the last call, to ride on the next put."""
+        out, self.held = self.held or [], [] if self.held is not None else None
+        return out
+
+    def flush_held(self) -> None:
+        """Publish what is held, each message alone (nothing left to ride on)."""
+        for topic, msg in self.riders():
+            self.bus.publish(topic, msg)
 
     # -- start and end ------------------------------------------------------------------
     def handshake(self, expected: set[str], now, timeout: float = 30.0, tap=None, until=None) -> None:
-        """Publish a hello every 50 ms (listing whom this node has heard) until `until()` is
-        true. Hellos are periodic, so one that is lost early in a link's life costs
-        nothing. Without `until`, a node waits for the coordinator's start (run/meta, or
+        """Publish a hello every HELLO_S (listing whom this node has heard), and at once on
+        hearing a node for the first time, until `until()` is true. Hellos are periodic,
+        so one that is lost early in a link's life costs nothing; the ones sent on news
+        let the mesh complete as soon as its links are up. Without `until`, a node waits for the coordinator's start (run/meta, or
         the coordinator's hellos that repeat it; `t0_unix` then holds the run's origin);
         the coordinator itself passes `mesh_complete`. `tap` sees every message read
         here (the recorder keeps the hellos too)."""
@@ -286,7 +324,7 @@ class NodeRuntime:
         deadline, last_sent = now() + timeout, -1.0
         while not done():
             t = now()
-            if t - last_sent >= 0.05:
+            if t - last_sent >= HELLO_S:
                 self._send_hello(sorted(heard), t)
                 last_sent = t
             # from the bus, never the backlog: what is set aside here must not come back
@@ -296,7 +334,8 @@ class NodeRuntime:
                 if tap is not None:
                     tap(inc)
                 if isinstance(inc.msg, Hello):
-                    self.note_hello(inc.msg)
+                    if self.note_hello(inc.msg):  # a node heard for the first time: say so at once
+                        last_sent = -1.0
                 elif _gave_up(inc.msg):
                     self._abort(inc.msg)
                 elif tap is None:
@@ -306,12 +345,15 @@ class NodeRuntime:
                 raise NodeTimeout(f"{self.name}: no start after {timeout:.0f} s (not heard: {missing or 'none'})")
         self._send_hello(sorted(heard), now())
 
-    def note_hello(self, hello: Hello) -> None:
+    def note_hello(self, hello: Hello) -> bool:
+        """Keep what a hello says; True when its sender was not heard before."""
+        new = hello.header.sender != self.name and hello.header.sender not in self._heard
         if hello.header.sender != self.name:
             self._heard[hello.header.sender] = set(hello.heard)
             self.peers_pids[hello.header.sender] = hello.pid
             if hello.started:
                 self._started.add(hello.header.sender)
+        return new
 
     def mesh_complete(self, expected: set[str]) -> bool:
         """Every expected node has said it hears every other one (the launcher's test)."""

@@ -133,6 +133,12 @@ def owner(topic: str) -> str | None:
     return None
 
 
+def node_of(topic: str) -> str:
+    """The node that publishes on `topic` ("" for an unknown one): its owner, and for a
+    network event its receiver."""
+    return (owner(topic) or "").removesuffix("/net")
+
+
 _VEHICLE = re.compile(r"/(?:plant/(\d+)/state|vehicle/(\d+)/(?:command|plan))$")
 
 

@@ -91,7 +91,7 @@ def _config(ep: ZenohEndpoints) -> zenoh.Config:
     if ep.connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(ep.connect)))
         # peers start in any order: retry a refused connection soon, and keep at it
-        conf.insert_json5("connect/retry", '{"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}')
+        conf.insert_json5("connect/retry", '{"period_init_ms": 20, "period_max_ms": 500, "period_increase_factor": 1.5}')
         # open() returns at once instead of waiting (500 ms) for every peer: the start
         # handshake is what waits until everyone hears everyone
         conf.insert_json5("scouting/delay", "0")
@@ -186,19 +186,23 @@ class ZenohBus:
                 sample_miss_detection=zenoh_ext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=None))
         return pub
 
-    def publish(self, topic: str, msg: BaseModel, barrier: BaseModel | None = None) -> None:
-        """Send `msg` on `topic`; a lockstep `barrier` (ClockGo, ClockDone) may ride along
-        as the put's attachment instead of being a message of its own. The payload, the
-        part that is logged, is the message alone."""
+    def publish(self, topic: str, msg: BaseModel, barrier: BaseModel | None = None,
+                riders: list[tuple[str, BaseModel]] | tuple = ()) -> None:
+        """Send `msg` on `topic`; a lockstep `barrier` (ClockGo, ClockDone) and `riders`
+        (this node's own messages for the recorder, such as its network events) may ride
+        along in the put's attachment instead of being puts of their own. The payload, the
+        part that is logged, is the message alone; a rider is logged as if sent alone."""
         # not express: letting Zenoh batch cost no latency here (p50 2.3 ms vs 2.7 ms) and
         # saved enough CPU on 2 cores to make lockstep 15% faster
-        att = None if barrier is None else encode_barrier(barrier)
+        att = encode_attachment(barrier, riders) if barrier is not None or riders else None
         payload = msg.model_dump_json().encode()
         if self.history:
             self._publisher(topic).put(payload, attachment=att)
         else:
             self.session.put(topic, payload, congestion_control=zenoh.CongestionControl.BLOCK, attachment=att)
         self.sent[topic] = max(self.sent.get(topic, -1), msg.header.seq)
+        for t, m in riders:
+            self.sent[t] = max(self.sent.get(t, -1), m.header.seq)
 
     def receive(self, timeout: float) -> tuple[Received, BaseModel] | None:
         """The next message from the inbox and what it decodes to; None when nothing came
@@ -224,18 +228,40 @@ class ZenohBus:
             pub.undeclare()
 
 
-def encode_barrier(barrier: BaseModel) -> bytes:
-    return type(barrier).__name__.encode() + b"\n" + barrier.model_dump_json().encode()
+RIDER = b"msg"  # an attachment record that is a message of its own (topic after it)
 
 
-def decode_barrier(att: bytes) -> BaseModel | None:
-    """A barrier from a put's attachment (None for anything else)."""
-    kind, _, body = att.partition(b"\n")
-    model = _BARRIERS.get(kind)
-    try:
-        return model.model_validate_json(body) if model is not None else None
-    except ValueError:
-        return None
+@dataclass(frozen=True)
+class Attachment:
+    """What rode on a put: a lockstep barrier, and messages (topic, payload) for the recorder."""
+    barrier: BaseModel | None = None
+    riders: tuple[tuple[str, bytes], ...] = ()
+
+
+def encode_attachment(barrier: BaseModel | None = None, riders=()) -> bytes:
+    """Records of two lines each: a barrier's kind and its JSON, or `msg <topic>` and the
+    rider's JSON (JSON as pydantic writes it holds no line break)."""
+    parts = [] if barrier is None else [type(barrier).__name__.encode(), barrier.model_dump_json().encode()]
+    for topic, msg in riders:
+        parts += [RIDER + b" " + topic.encode(), msg.model_dump_json().encode()]
+    return b"\n".join(parts)
+
+
+def decode_attachment(att: bytes) -> Attachment:
+    """A put's attachment; a barrier that does not parse, or an unknown record, is left out."""
+    lines = att.split(b"\n")
+    barrier, riders = None, []
+    for head, body in zip(lines[0::2], lines[1::2]):
+        if head.startswith(RIDER + b" "):
+            riders.append((head[len(RIDER) + 1:].decode(errors="replace"), body))
+            continue
+        model = _BARRIERS.get(head)
+        if model is not None and barrier is None:
+            try:
+                barrier = model.model_validate_json(body)
+            except ValueError:
+                pass
+    return Attachment(barrier, tuple(riders))
 
 
 _BARRIERS = {b"ClockGo": ClockGo, b"ClockDone": ClockDone}

@@ -57,8 +57,9 @@ def _lockstep(plant: PlantNode, rt: NodeRuntime, sc: Scenario, run_id: str, time
     (so every agent gets it with its own state), listing every state and plan sent so
     far; then the plant waits until each agent has reported window k done (a `clock/done`
     riding on its last command, or sent alone when it sent no command) and for the
-    commands reported, integrates the period, and goes on. At the end a `clock/go` marked
-    final goes out alone."""
+    commands reported, integrates the period, and goes on; the network events of the
+    commands ride on the next tick. At the end a `clock/go` marked final goes out alone."""
+    rt.held = []  # its network events ride on the next tick
     with Trace(NAME) as trace:
         _lockstep_windows(plant, rt, sc, run_id, timeout, trace)
 
@@ -77,8 +78,10 @@ def _lockstep_windows(plant: PlantNode, rt: NodeRuntime, sc: Scenario, run_id: s
                      final=plant.done)
         trace.mark("publish", k)
         for topic, msg in out:
-            rt.bus.publish(topic, msg, barrier=go if isinstance(msg, PlantState) and not plant.done else None)
+            rt.bus.publish(topic, msg, barrier=go if isinstance(msg, PlantState) and not plant.done else None,
+                           riders=rt.riders() if isinstance(msg, Tick) else ())
         if plant.done:
+            rt.flush_held()
             rt.bus.publish(topics.go(run_id), go)
             return
         reported: dict[str, int] = {}

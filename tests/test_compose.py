@@ -94,10 +94,20 @@ class Stack:
             time.sleep(0.2)
 
     def down(self) -> None:
-        subprocess.run(self.cmd("down", "--remove-orphans"), cwd=self.dir, env=self.env, capture_output=True, timeout=120)
+        """`down`, and nothing of the project is left. docker-compose 1.29 can return from a
+        `down` right after an interrupted `up` while a container it stopped is still being
+        removed: one more `down` then removes it (seen once)."""
         label = f"label=com.docker.compose.project={self.project}"
-        left = subprocess.run(["docker", "ps", "-aq", "--filter", label], capture_output=True, text=True).stdout.split()
-        nets = subprocess.run(["docker", "network", "ls", "-q", "--filter", label], capture_output=True, text=True).stdout.split()
+        for attempt in range(3):
+            subprocess.run(self.cmd("down", "--remove-orphans"), cwd=self.dir, env=self.env, capture_output=True,
+                           timeout=120)
+            left = subprocess.run(["docker", "ps", "-aq", "--filter", label], capture_output=True,
+                                  text=True).stdout.split()
+            nets = subprocess.run(["docker", "network", "ls", "-q", "--filter", label], capture_output=True,
+                                  text=True).stdout.split()
+            if not left and not nets:
+                return
+            time.sleep(1.0)
         assert left == [] and nets == [], (left, nets)
 
 

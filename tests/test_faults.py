@@ -265,12 +265,15 @@ def test_a_killed_recorder_is_restarted_and_its_segments_hold_every_message_real
 
 @pytest.mark.slow
 def test_a_killed_recorder_in_lockstep_loses_nothing_and_the_run_equals_simulate(tmp_path):
-    """The same in lockstep: the merged segments are the very run simulate gives."""
+    """The same in lockstep: the merged segments are the very run simulate gives. With v2v
+    delay, so that the agents' network events ride on their commands (and a restarted
+    recorder must find them in the commands' caches)."""
     from runs import run_log, same_run
 
-    out = _run_killing_the_recorder(tmp_path, "lockstep", "duration_s=30")
+    net = ("network.v2v.delay_ms=100", "network.v2v.jitter_ms=20")
+    out = _run_killing_the_recorder(tmp_path, "lockstep", "duration_s=30", *net)
     _every_message_once(out)
-    same_run(run_log("paper-emu-nonsymmetric", "duration_s=30"), out)
+    same_run(run_log("paper-emu-nonsymmetric", "duration_s=30", *net), out)
 
 
 def test_plans_and_states_overtaken_by_newer_ones_are_counted_as_the_network_reordered_them(tmp_path):

@@ -10,9 +10,10 @@ import zenoh
 
 from coopcruise.bus import topics
 from coopcruise.bus.clock import RunClock
-from coopcruise.bus.messages import ClockGo, Header, PlantState
+from coopcruise.bus.messages import ClockDone, ClockGo, Command, Header, NetEvent, PlantState
 from coopcruise.bus.runtime import NOT_FINITE, NodeRuntime
-from coopcruise.bus.zenoh_bus import Received, ZenohBus, ZenohEndpoints, free_ports, zenoh_config
+from coopcruise.bus.zenoh_bus import (Received, ZenohBus, ZenohEndpoints, encode_attachment, free_ports,
+                                      zenoh_config)
 from coopcruise.scenarios.load import load_scenario
 from coopcruise.bus.coordinator import run_meta
 
@@ -106,3 +107,65 @@ def test_a_number_that_is_not_finite_is_dropped_and_every_finite_one_taken(one_s
         assert got is not None and got.msg.x[0] == float(literal) and not rt.rejected
     else:
         assert got is None and rt.rejected == {NOT_FINITE: 1}
+
+
+def _event(receiver: str, seq: int) -> NetEvent:
+    h = Header(run_id=RUN, sender=f"{receiver}/net", seq=seq, step=3, t=0.3)
+    return NetEvent(header=h, topic=topics.plan(RUN, 0), msg_sender="agent/0", msg_seq=3, receiver=receiver,
+                    link="v2v", delay_ms=42.5, dropped=False)
+
+
+def test_messages_riding_on_a_put_are_read_by_the_recorder_as_if_sent_alone(one_session):
+    """Lockstep: an agent's network events ride on its command. The recorder reads each
+    one as a message of its own (the same payload, judged and counted like one); a rider
+    owned by another node than the carrier's is dropped; a node that does not read riders
+    (the plant) sees the command and its barrier only."""
+    h = Header(run_id=RUN, sender="agent/1", seq=3, step=3, t=0.3)
+    cmd = Command(header=h, vehicle=1, u=0.25)
+    done = ClockDone(header=h, sent={topics.command(RUN, 1): 3})
+    mine = [(topics.net_events(RUN, "agent/1"), _event("agent/1", 0)), (topics.net_events(RUN, "agent/1"), _event("agent/1", 1))]
+    forged = [(topics.net_events(RUN, "agent/2"), _event("agent/2", 0)),
+              (topics.state(RUN, 0), PlantState(header=Header(run_id=RUN, sender="plant", seq=9, step=3, t=0.3),
+                                                vehicle=0, x=(0.0, 0.0), u_applied=0.0, speed=25.0, gap=None))]
+    raw = Received(topics.command(RUN, 1), cmd.model_dump_json().encode(), 0.3,
+                   encode_attachment(done, [mine[0], forged[0], mine[1], forged[1]]))
+
+    recorder = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", None, 1)
+    recorder.take_riders = True
+    got = recorder._decode(raw)
+    assert got.msg == cmd and got.barrier == done and got.payload == raw.payload
+    riders = recorder.drain()
+    assert [(r.topic, r.msg) for r in riders] == mine
+    assert [r.payload for r in riders] == [m.model_dump_json().encode() for _, m in mine]
+    assert recorder.seen[topics.net_events(RUN, "agent/1")] == 1
+    assert recorder.rejected == {"a rider of another node": 2}
+
+    plant = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "plant", None, 1)
+    got = plant._decode(raw)
+    assert got.msg == cmd and got.barrier == done
+    assert plant.drain() == [] and plant.rejected == {}
+
+
+def test_a_put_carries_its_riders_and_counts_them_sent(one_session):
+    """What `publish` puts in the attachment is what the recorder reads back; the riders'
+    topics count as sent (a bye lists them, so the recorder waits for them)."""
+    bus = ZenohBus(one_session, lambda: 0.0, history=0)
+    inbox = NodeRuntime(bus, RUN, "recorder", None, 1)
+    inbox.take_riders = True
+    bus.subscribe(topics.command(RUN, 1))
+    h = Header(run_id=RUN, sender="agent/1", seq=0, step=0, t=0.0)
+    events = [(topics.net_events(RUN, "agent/1"), _event("agent/1", n)) for n in range(3)]
+    t0 = time.monotonic()
+    seq = 0
+    while not inbox.seen:  # (a new subscription may miss the first puts): until one comes
+        assert time.monotonic() - t0 < 5.0
+        bus.publish(topics.command(RUN, 1), Command(header=h.model_copy(update={"seq": seq}), vehicle=1, u=0.0))
+        seq += 1
+        inbox.get(timeout=0.05)
+    inbox.drain()
+    bus.publish(topics.command(RUN, 1), Command(header=h.model_copy(update={"seq": seq}), vehicle=1, u=0.0),
+                riders=events)
+    got = inbox.get(timeout=2.0)
+    assert got.msg.header.seq == seq
+    assert [(r.topic, r.msg) for r in inbox.drain()] == events
+    assert bus.sent[topics.net_events(RUN, "agent/1")] == 2
