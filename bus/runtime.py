@@ -22,7 +22,7 @@ from .clock import RunClock, sleep
 from .delivery import Receiver
 from .messages import Bye, Diagnostics, Header, Hello, RunMeta
 from .network import NetworkModel
-from .zenoh_bus import Received, ZenohBus, ZenohEndpoints, decode_attachment, zenoh_config
+from .zenoh_bus import Received, ZenohBus, ZenohEndpoints, decode_attachment, own_riders, zenoh_config
 from ..scenarios.load import validate
 
 
@@ -154,11 +154,10 @@ class NodeRuntime:
     def _take_riders(self, carrier: Received, riders) -> None:
         """The messages that rode on `carrier`, each judged as if it had come alone, set
         aside to be read next; only the carrier's own node's (its sender owns them too)."""
-        node = topics.node_of(carrier.topic)
-        for topic, payload in riders:
-            if topics.node_of(topic) != node:
-                self._drop("a rider of another node", carrier.wall)
-                continue
+        own, foreign = own_riders(carrier.topic, riders)
+        for _ in range(foreign):
+            self._drop("a rider of another node", carrier.wall)
+        for topic, payload in own:
             inc = self._decode(Received(topic, payload, carrier.wall))
             if inc is not None:
                 self._backlog.append(inc)

@@ -32,7 +32,7 @@ from pydantic import BaseModel
 
 from .access import zenoh_auth
 from .messages import ClockDone, ClockGo
-from .topics import model_for
+from .topics import model_for, node_of
 
 CLIENT_CONNECT_MS = 30_000  # how long a client's open() waits for its router
 # what every publisher keeps of each of its topics for a subscriber that joins late or
@@ -217,6 +217,19 @@ class ZenohBus:
         except (KeyError, ValueError):
             return None
 
+    def riders(self, raw: Received) -> list[tuple[Received, BaseModel]]:
+        """The messages that rode on `raw` and decode, of the carrier's own node (for an
+        observer, like `receive`)."""
+        if not raw.attachment:
+            return []
+        out = []
+        for topic, payload in own_riders(raw.topic, decode_attachment(raw.attachment).riders)[0]:
+            try:
+                out.append((Received(topic, payload, raw.wall), self.decode(topic, payload)))
+            except (KeyError, ValueError):
+                pass
+        return out
+
     @staticmethod
     def decode(topic: str, payload: bytes) -> BaseModel:
         return model_for(topic).model_validate_json(payload)
@@ -262,6 +275,14 @@ def decode_attachment(att: bytes) -> Attachment:
             except ValueError:
                 pass
     return Attachment(barrier, tuple(riders))
+
+
+def own_riders(carrier: str, riders) -> tuple[list[tuple[str, bytes]], int]:
+    """The riders of the node that publishes on `carrier` (it owns them too), and how many
+    others there were (a node may only carry its own messages)."""
+    node = node_of(carrier)
+    own = [(t, p) for t, p in riders if node_of(t) == node]
+    return own, len(riders) - len(own)
 
 
 _BARRIERS = {b"ClockGo": ClockGo, b"ClockDone": ClockDone}

@@ -20,7 +20,7 @@ import zenoh
 from coopcruise.bus import topics
 from coopcruise.bus.clock import stopwatch
 from coopcruise.bus.coordinator import run_meta
-from coopcruise.bus.messages import Bye, Header, PlantState, RunEnd
+from coopcruise.bus.messages import Bye, Command, Header, NetEvent, PlantState, RunEnd
 from coopcruise.bus.recorder import McapRecorder, read_log
 from coopcruise.bus.zenoh_bus import ZenohBus, ZenohEndpoints, free_ports, zenoh_config
 from coopcruise.scenarios.load import load_scenario
@@ -162,6 +162,11 @@ def _header(run, sender, seq, t):
     return Header(run_id=run, sender=sender, seq=seq, step=seq, t=t)
 
 
+def _net_event(run, receiver, seq):
+    return NetEvent(header=_header(run, f"{receiver}/net", seq, 0.1 * seq), topic=topics.plan(run, 0),
+                    msg_sender="agent/0", msg_seq=seq, receiver=receiver, link="v2v", delay_ms=40.0, dropped=False)
+
+
 def test_a_live_run_on_zenoh_reaches_the_client_and_the_view_ends_with_the_run():
     """An in-process Zenoh publisher on loopback (explicit endpoints, scouting off) plays a
     run's nodes: run/meta advertises the per-vehicle channels, vehicle 1's states come
@@ -192,15 +197,23 @@ def test_a_live_run_on_zenoh_reaches_the_client_and_the_view_ends_with_the_run()
                 for r in (run, other):
                     bus.publish(topics.state(r, 1), PlantState(header=_header(r, "plant", k, 0.1 * k), vehicle=1,
                                                                x=(0.5, -0.1), u_applied=0.0, speed=25.0, gap=20.0))
+                # lockstep: agent 1's network events ride on its command; one claiming to
+                # be agent 2's is not agent 1's to carry
+                bus.publish(topics.command(run, 1), Command(header=_header(run, "agent/1", k, 0.1 * k), vehicle=1,
+                                                            u=0.0),
+                            riders=[(topics.net_events(run, a), _net_event(run, a, k)) for a in ("agent/1", "agent/2")])
 
             async def watch():
                 c = await Client.open(port)
                 async with c.ws:
                     assert c.ws.subprotocol in SUBPROTOCOLS
                     # no state sent yet: these channels come from run/meta
-                    await c.until(lambda: {"/plant/1/state", "/vehicle/3/plan"} <= set(c.channels), tick=publish_meta)
+                    await c.until(lambda: {"/plant/1/state", "/vehicle/3/plan", "/net/agent/2/events"} <= set(c.channels),
+                                  tick=publish_meta)
                     await c.subscribe("/plant/1/state", 3)
-                    await c.until(lambda: len(c.payloads(3)) >= 5, tick=publish_states)
+                    await c.subscribe("/net/agent/1/events", 4)
+                    await c.subscribe("/net/agent/2/events", 5)
+                    await c.until(lambda: len(c.payloads(3)) >= 5 and len(c.payloads(4)) >= 5, tick=publish_states)
                     bus.publish(topics.end(run), RunEnd(header=_header(run, "plant", 0, 9.0), reason="completed", steps=90))
                     bus.publish(topics.bye(run, topics.COORDINATOR),
                                 Bye(header=_header(run, topics.COORDINATOR, 0, 9.1), sent={}, reason="done"))
@@ -217,6 +230,9 @@ def test_a_live_run_on_zenoh_reaches_the_client_and_the_view_ends_with_the_run()
     assert len(got) >= 5 and all(s.vehicle == 1 and s.header.run_id == run for _, s in got)
     assert all(ts == round(s.header.t * 1e9) for ts, s in got)  # the message's own time
     assert [s.header.seq for _, s in got] == sorted({s.header.seq for _, s in got})
+    events = [(ts, NetEvent.model_validate_json(p)) for ts, p in c.payloads(4)]
+    assert all(e.receiver == "agent/1" and ts == round(e.header.t * 1e9) for ts, e in events)
+    assert c.payloads(5) == []
 
 
 def test_a_taken_port_is_one_line_and_exit_2(tmp_path):
@@ -401,8 +417,9 @@ def test_a_live_view_told_the_vehicles_has_their_channels_before_the_run_starts(
     finally:
         p.terminate()
         p.communicate(timeout=30)
-    want = {"/plant/tick", "/run/end", *(f"/{kind}" for i in range(3)
-                                        for kind in (f"plant/{i}/state", f"vehicle/{i}/command", f"vehicle/{i}/plan"))}
+    want = {"/plant/tick", "/run/end", "/net/plant/events",
+            *(f"/{kind}" for i in range(3) for kind in (f"plant/{i}/state", f"vehicle/{i}/command", f"vehicle/{i}/plan",
+                                                        f"net/agent/{i}/events"))}
     assert want <= got and "/plant/3/state" not in got
     r = cli("view", "--run-id", "nothere", "--vehicles", "0", "--listen", f"tcp/127.0.0.1:{zport}")
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--vehicles 0" in r.stderr

@@ -200,9 +200,11 @@ def log_topics(messages: list) -> list[str]:
 
 
 def run_channels(run_id: str, n: int) -> list[str]:
-    """The topics every run of n vehicles has: the tick, the end, and each vehicle's."""
+    """The topics every run of n vehicles has: the tick, the end, and each vehicle's; and
+    the network events the layout plots (a run on a non-ideal network has them)."""
     return [topics.tick(run_id), topics.end(run_id),
-            *(f(run_id, i) for i in range(n) for f in (topics.state, topics.command, topics.plan))]
+            *(f(run_id, i) for i in range(n) for f in (topics.state, topics.command, topics.plan)),
+            *(topics.net_events(run_id, topics.agent(i)) for i in range(n)), topics.net_events(run_id, topics.PLANT)]
 
 
 def advertise_run(view: FoxgloveView, run_id: str, meta: RunMeta) -> None:
@@ -229,7 +231,8 @@ def serve_live(view: FoxgloveView, run_id: str, endpoints: ZenohEndpoints, stop:
                 raw, msg = got
                 if isinstance(msg, RunMeta):
                     advertise_run(view, run_id, msg)
-                view.log(raw.topic, raw.payload, round(msg.header.t * 1e9))
+                for r, m in [(raw, msg), *bus.riders(raw)]:  # lockstep: network events ride on commands
+                    view.log(r.topic, r.payload, round(m.header.t * 1e9))
                 if isinstance(msg, RunEnd) and deadline is None:
                     deadline = stopwatch() + AFTER_END_S
                 elif isinstance(msg, Bye) and msg.header.sender == topics.COORDINATOR:
