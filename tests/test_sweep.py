@@ -229,13 +229,16 @@ def test_a_rerun_skips_the_runs_done_and_redoes_the_failed_ones(tmp_path, capsys
 
 
 @pytest.mark.slow
-def test_a_run_past_its_time_limit_fails_and_is_redone(tmp_path, capsys):
-    grid = ["--set", "duration_s=3", "--set", "network.v2v.delay_ms=0,150", "--jobs", "1", "--quiet",
+@pytest.mark.parametrize("engine,limit", [(["--engine", "simulate"], "0.01"),
+                                          (["--engine", "emulate", "--clock", "lockstep"], "0.05")])
+def test_a_run_past_its_time_limit_fails_and_is_redone(tmp_path, capsys, engine, limit):
+    """An emulation too (it checks its limit while it waits, not on the ticks)."""
+    grid = ["--set", "duration_s=3", "--set", "network.v2v.delay_ms=0,150", *engine, "--jobs", "1", "--quiet",
             "--out", str(tmp_path)]
-    assert sweep(*grid, "--timeout", "0.01") == 1
+    assert sweep(*grid, "--timeout", limit) == 1
     rows = read_csv(tmp_path / "metrics.csv")
     assert [r["status"] for r in rows] == ["failed", "failed"]
-    assert all(r["reason"].startswith("timeout: not finished after 0.01 s") for r in rows)
+    assert all(r["reason"].startswith(f"timeout: not finished after {limit} s") for r in rows), rows
     assert sweep(*grid) == 0  # the time limit is no part of the grid: the same sweep, resumed
     assert "2 ran (0 failed), 0 done before" in capsys.readouterr().out
     assert [r["status"] for r in read_csv(tmp_path / "metrics.csv")] == ["ok", "ok"]

@@ -168,13 +168,16 @@ class _Children:
 
 def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None = None, run_id: str | None = None,
             progress=None, timeout: float = 60.0, view_port: int | None = None,
-            keys: str | Path | bool = True, restart: int = 0) -> EmulateSummary:
+            keys: str | Path | bool = True, restart: int = 0, deadline=None) -> EmulateSummary:
     """Run `scenario` with every node its own process (see the module docstring). With
     `view_port`, a `coopcruise view --run-id` child serves the run live to Foxglove there.
     `keys`: True, fresh credentials and access rules for this run (bus.access); a folder,
     those; False, none (any process on the bus may join and publish). `restart`: how many
     times an agent that dies is started again (real time: it rejoins the running run;
-    lockstep: it is not, and the plant goes on without it)."""
+    lockstep: it is not, and the plant goes on without it). `progress(k, n)` is called on
+    every tick (the coordinator then reads them all); `deadline()` at least every 0.2 s
+    while the launch and the run go, without the ticks: an exception it raises stops the
+    run (a sweep's wall-time limit)."""
     run_id = run_id or new_run_id()
     out = Path(out or Path("runs") / f"{scenario.name}-{scenario.controller.kind}-{run_id}.mcap").resolve()
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -222,7 +225,7 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                                             "--vehicles", str(scenario.n_vehicles),
                                             *(a for n in names for a in ("--connect", ep[n]))])
                     summary = _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, ready,
-                                      progress, timeout, interrupted, t_start, key_dir)
+                                      progress, timeout, interrupted, t_start, key_dir, deadline)
                 except _StartFailed as exn:
                     bad = kids.failed()
                     kids.stop_all()
@@ -261,7 +264,7 @@ def _keep_logs(tmpd: Path, dest: Path) -> Path:
 
 
 def _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, ready, progress, timeout,
-            interrupted, t_start, key_dir) -> EmulateSummary:
+            interrupted, t_start, key_dir, deadline=None) -> EmulateSummary:
     mine = ZenohEndpoints(mode="peer", listen=(ep[NAME],), gossip=False, keys=str(key_dir) if key_dir else None)
     with zenoh.open(zenoh_config(mine, NAME)) as session:  # listening before any child starts
         rc = RunClock()
@@ -280,7 +283,12 @@ def _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, r
             a = agent_name(i)
             kids.start(a, cli + ["agent", *common, "--vehicle", str(i), *links(a)])
         started = stopwatch()
-        outcome = coordinate(scenario, run_id, clock, rt, rc, names, timeout, watch=kids.check, progress=progress,
+        def watch(error) -> None:
+            kids.check(error)
+            if deadline is not None:
+                deadline()
+
+        outcome = coordinate(scenario, run_id, clock, rt, rc, names, timeout, watch=watch, progress=progress,
                              interrupted=lambda: bool(interrupted))
         if not close(rt, rc, timeout, watch=lambda: kids.check(EmulationError)):
             raise EmulationError(f"the recorder did not finish the log within {timeout:.0f} s")

@@ -472,6 +472,11 @@ class _Deadline:
         if stopwatch() > self.end:
             raise RunTimeout(f"timeout: not finished after {self.seconds:g} s (step {k} of {n})")
 
+    def check(self) -> None:
+        """The same without the step (an emulation: its ticks are not read for this)."""
+        if stopwatch() > self.end:
+            raise RunTimeout(f"timeout: not finished after {self.seconds:g} s")
+
 
 def default_timeout(duration_s: float) -> float:
     """Per-run wall-time limit: 600 s plus the run's own length (real time needs it)."""
@@ -519,7 +524,8 @@ def _run(task: dict, path: Path) -> dict:
             from .emulate import EmulationError, emulate
 
             try:
-                summary = emulate(sc, clock=task["clock"], out=path, progress=deadline,
+                # the deadline without the ticks: reading 10 a second cost the run 6%
+                summary = emulate(sc, clock=task["clock"], out=path, deadline=deadline.check,
                                   timeout=min(60.0, task["timeout_s"]))
             except EmulationError as exn:
                 raise _Failed(f"emulate: {exn}") from exn
