@@ -478,6 +478,9 @@ class _Deadline:
             raise RunTimeout(f"timeout: not finished after {self.seconds:g} s")
 
 
+NODE_TIMEOUT_S = 60.0  # an emulated point's nodes give up after this long without a message
+
+
 def default_timeout(duration_s: float) -> float:
     """Per-run wall-time limit: 600 s plus the run's own length (real time needs it)."""
     return 600.0 + duration_s
@@ -524,9 +527,9 @@ def _run(task: dict, path: Path) -> dict:
             from .emulate import EmulationError, emulate
 
             try:
-                # the deadline without the ticks: reading 10 a second cost the run 6%
-                summary = emulate(sc, clock=task["clock"], out=path, deadline=deadline.check,
-                                  timeout=min(60.0, task["timeout_s"]))
+                # the point's limit is the deadline, checked without the ticks (reading 10 a
+                # second cost the run 6%); the nodes keep their own patience
+                summary = emulate(sc, clock=task["clock"], out=path, deadline=deadline.check, timeout=NODE_TIMEOUT_S)
             except EmulationError as exn:
                 raise _Failed(f"emulate: {exn}") from exn
         if summary.reason != "completed":
