@@ -14,15 +14,15 @@ each new kind of denial.
 from __future__ import annotations
 
 import json
+import os
 import signal
 
 import zenoh
 
-from . import denials, topics
+from . import topics
 from .access import ROUTER, zenoh_auth
 from .clock import sleep, stopwatch
-from .messages import Diagnostics, Header
-from .runtime import ABORT_LINGER_S, LINGER_AFTER_S, _closing
+from .runtime import ABORT_LINGER_S, LINGER_AFTER_S, NodeRuntime, _closing
 from .zenoh_bus import ZenohBus
 
 
@@ -63,23 +63,20 @@ def main(listen: list[str], run_id: str | None = None, log=print, keys: str | No
 
 
 class _Reporter:
-    """The router's diagnostics: what Zenoh's rules denied so far, by reason."""
+    """The router's diagnostics: what Zenoh's rules denied so far, by reason, published as
+    a node publishes what it drops (NodeRuntime.report), and each new reason printed."""
 
     def __init__(self, bus: ZenohBus, run_id: str, log):
-        self.bus, self.run_id, self.log = bus, run_id, log
-        self.generation, self.seq, self.said = denials.generation, 0, set()
+        self.rt = NodeRuntime(bus, run_id, ROUTER, None, os.getpid())
+        self.log, self.said = log, set()
 
     def __call__(self) -> None:
-        if denials.generation == self.generation:
+        if not self.rt.denials_news():
             return
-        self.generation = denials.generation
-        rejected = denials.counts()
+        rejected = self.rt.report(0.0).rejected
         for r in sorted(set(rejected) - self.said):
             self.log(f"router: {r}")
         self.said |= set(rejected)
-        h = Header(run_id=self.run_id, sender=ROUTER, seq=self.seq, step=0, t=0.0)
-        self.seq += 1
-        self.bus.publish(topics.diagnostics(self.run_id, ROUTER), Diagnostics(header=h, rejected=rejected))
 
 
 def _until_the_run_ends(bus: ZenohBus, report) -> str:

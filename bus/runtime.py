@@ -168,7 +168,7 @@ class NodeRuntime:
             raw = self.bus.inbox.get(timeout=timeout)
         except queue.Empty:
             return None
-        if denials.generation != self._denied and raw.wall - self._diag_t >= DIAGNOSTICS_S:
+        if self.denials_news() and raw.wall - self._diag_t >= DIAGNOSTICS_S:
             self._diag_t = raw.wall
             self.report(raw.wall)
         return self._decode(raw)
@@ -256,6 +256,10 @@ class NodeRuntime:
         self._hello_seq = after(topics.hello(self.run_id, self.name))
         self._diag_seq = after(topics.diagnostics(self.run_id, self.name))
         self._bye_seq = after(topics.bye(self.run_id, self.name))
+
+    def denials_news(self) -> bool:
+        """Has Zenoh denied something in this process since the last report?"""
+        return denials.generation != self._denied
 
     def report(self, t: float) -> Diagnostics:
         """Publish what this node has dropped so far, by reason (and return it)."""
