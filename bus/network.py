@@ -145,6 +145,11 @@ class NetworkModel:
         self.seed = seed
         self._prefixes: dict[tuple[int, ...], tuple | None] = {}
 
+    @classmethod
+    def of(cls, scenario) -> "NetworkModel":
+        """A scenario's network model: its links, drawn from its seed."""
+        return cls(scenario.network, scenario.seed)
+
     def link(self, name: str) -> Link:
         return getattr(self.network, name)
 

@@ -442,7 +442,7 @@ def zenoh_node(endpoints: ZenohEndpoints, run_id: str, name: str, keys_for, time
         scenario = validate(meta.scenario, "run/meta.scenario")
         for key in keys_for(meta, scenario):
             bus.subscribe(key)
-        rt.receiver = Receiver(run_id, name, NetworkModel(scenario.network, scenario.seed))
+        rt.receiver = Receiver(run_id, name, NetworkModel.of(scenario))
         rt.set_ready(rc.now())
         yield rt, rc, meta, scenario
         rt.linger(timeout)

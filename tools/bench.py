@@ -300,7 +300,7 @@ def bench_simulate(scenario: Scenario, repeat: int = 3, progress=None) -> dict:
                 progress(f"run {k + 1}/{repeat}: {summary.wall_s:.2f} s")
         # the network model's share: every delivery of the last run drawn again
         events = [m.msg for m in read_log(out) if isinstance(m.msg, NetEvent)]
-    net = NetworkModel(scenario.network, scenario.seed)
+    net = NetworkModel.of(scenario)
     args = [(e.link, node_id(e.msg_sender), node_id(e.receiver), topic_kind(e.topic), e.msg_seq) for e in events]
     t0 = stopwatch()
     for a in args:

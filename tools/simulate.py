@@ -46,7 +46,7 @@ def simulate(
         count[0] += 1
         record(topic, msg)
 
-    bus = MemoryBus(run_id, clock, NetworkModel(scenario.network, scenario.seed), rec)
+    bus = MemoryBus(run_id, clock, NetworkModel.of(scenario), rec)
     platoon = build_platoon(scenario)
     plant = PlantNode(scenario, run_id)
     agents = [AgentNode(scenario, i, run_id, platoon, stopwatch) for i in range(scenario.n_vehicles)]
