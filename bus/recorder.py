@@ -33,8 +33,11 @@ class LogSchemaError(ValueError):
 
 
 class McapRecorder:
-    def __init__(self, stream: IO[bytes]):
+    def __init__(self, stream: IO[bytes], keep: bool = False):
+        """`keep`: also keep what `write` records, as the log would read back
+        (`kept`: LoggedMessage in write order), for a caller that needs the run at once."""
         self._stream = stream
+        self.kept: list[LoggedMessage] | None = [] if keep else None
         # small chunks: a writer killed mid-run loses at most the last 64 KiB
         self._writer = Writer(stream, compression=CompressionType.NONE, chunk_size=64 * 1024)
         self._writer.start(profile="", library="coopcruise")
@@ -44,10 +47,10 @@ class McapRecorder:
         self._open = True
 
     @classmethod
-    def to_path(cls, path: str | Path) -> "McapRecorder":
+    def to_path(cls, path: str | Path, keep: bool = False) -> "McapRecorder":
         p = Path(path)
         p.parent.mkdir(parents=True, exist_ok=True)
-        rec = cls(p.open("wb"))
+        rec = cls(p.open("wb"), keep)
         rec._owns = True
         return rec
 
@@ -74,6 +77,8 @@ class McapRecorder:
         data = msg.__pydantic_serializer__.to_json(msg)  # model_dump_json()'s bytes, not decoded to str
         self._writer.add_message(cid, log_time=ns, data=data, publish_time=ns, sequence=self._seq)
         self._seq += 1
+        if self.kept is not None:
+            self.kept.append(LoggedMessage(topic, ns, msg, ns))
 
     def write_raw(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> None:
         """Record a message already serialised as JSON (the Zenoh recorder's path). In real

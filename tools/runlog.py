@@ -32,7 +32,10 @@ def read_run(path: str | Path, warn=_warn) -> tuple[list, RunMeta, Scenario]:
     def read(f, last: bool) -> list:  # only the newest file's torn end is worth a word
         return _read_file(str(f), (lambda detail: warn(f"{f}: {detail}")) if last else (lambda detail: None))
 
-    msgs = read_segments(path, read)
+    return _run_of(path, read_segments(path, read))
+
+
+def _run_of(path: str, msgs: list) -> tuple[list, RunMeta, Scenario]:
     metas = [m.msg for m in msgs if isinstance(m.msg, RunMeta)]
     if not metas:
         raise LogError(f"{path}: run/meta: missing (not a coopcruise run log)")
@@ -55,3 +58,11 @@ def load_run(path: str | Path, warn=_warn) -> RunData:
     path = str(path)
     msgs, meta, scenario = read_run(path, warn)
     return run_data(path, msgs, meta, scenario)
+
+
+def kept_run(path: str | Path, kept: list) -> RunData:
+    """What `load_run(path)` gives, from the messages as they were written to it
+    (`McapRecorder(keep=True).kept`), without reading the file back: the log's reader
+    orders them by log time, ties in file order, as this does."""
+    path = str(path)
+    return run_data(path, *_run_of(path, sorted(kept, key=lambda m: m.log_time_ns)))

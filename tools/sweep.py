@@ -510,10 +510,11 @@ def run_point(task: dict) -> dict:
 
 def _run(task: dict, path: Path) -> dict:
     from .metrics import compute_metrics
-    from .runlog import load_run
+    from .runlog import kept_run, load_run
 
     t0 = stopwatch()
     status, reason = "ok", ""
+    kept = None  # simulate: the log as written, so that it need not be read back
     try:
         sc = validate(task["scenario"], f"sweep:{task['name']}")
         deadline = _Deadline(task["timeout_s"])
@@ -521,8 +522,9 @@ def _run(task: dict, path: Path) -> dict:
             from ..bus.recorder import McapRecorder
             from .simulate import simulate
 
-            with McapRecorder.to_path(path) as rec:
+            with McapRecorder.to_path(path, keep=True) as rec:
                 summary = simulate(sc, rec.write, progress=deadline)
+            kept = rec.kept
         else:
             from .emulate import EmulationError, emulate
 
@@ -541,7 +543,8 @@ def _run(task: dict, path: Path) -> dict:
     metrics = None
     if path.exists():
         try:
-            metrics = compute_metrics(load_run(path, warn=lambda line: None))
+            run = kept_run(path, kept) if kept is not None else load_run(path, warn=lambda line: None)
+            metrics = compute_metrics(run)
         except Exception as exn:  # noqa: BLE001 - an unreadable log is the run's failure too
             if status == "ok":
                 status, reason = "failed", f"metrics: {type(exn).__name__}: {_first_line(exn)}"
