@@ -187,9 +187,7 @@ def _rejoin(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float
     import zenoh
 
     from ..bus.catchup import fetch
-    from ..bus.delivery import Receiver
     from ..bus.messages import NetEvent, RunMeta
-    from ..bus.network import NetworkModel
     from ..bus.zenoh_bus import ZenohBus, zenoh_config
     from ..scenarios.load import validate
 
@@ -220,7 +218,7 @@ def _rejoin(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float
         ev = fetch(session, topics.net_events(run_id, name), 2.0)
         seq = NetEvent.model_validate_json(ev).header.seq + 1 if ev is not None else 0
         rt = NodeRuntime(bus, run_id, name, None, os.getpid())
-        rt.receiver = Receiver(run_id, name, NetworkModel.of(sc), seq=seq)
+        rt.apply_network(sc, seq=seq)
         print(f"{name}: rejoined run {run_id} at t={rc.now():.1f} s, after step {node.last_step}", flush=True)
         try:
             _realtime(node, rt, rc)

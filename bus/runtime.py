@@ -291,6 +291,12 @@ class NodeRuntime:
         return None
 
     # -- the network model at this end --------------------------------------------------
+    def apply_network(self, scenario, seq: int = 0) -> None:
+        """Receive through the scenario's network model from now on; `seq`: the first
+        sequence number of this node's network events (a rejoining node goes on from its
+        predecessor's)."""
+        self.receiver = Receiver(self.run_id, self.name, NetworkModel.of(scenario), seq=seq)
+
     def arrival(self, inc: Incoming, now: float) -> float | None:
         """When the message counts as arrived (None: dropped); logs the network's verdict."""
         if self.receiver is None:
@@ -442,7 +448,7 @@ def zenoh_node(endpoints: ZenohEndpoints, run_id: str, name: str, keys_for, time
         scenario = validate(meta.scenario, "run/meta.scenario")
         for key in keys_for(meta, scenario):
             bus.subscribe(key)
-        rt.receiver = Receiver(run_id, name, NetworkModel.of(scenario))
+        rt.apply_network(scenario)
         rt.set_ready(rc.now())
         yield rt, rc, meta, scenario
         rt.linger(timeout)
