@@ -311,7 +311,9 @@ class NodeRuntime:
 
     def riders(self) -> list[tuple[str, BaseModel]]:
         """The network events held since the last call, to ride on the next put."""
-        out, self.held = self.held or [], [] if self.held is not None else None
+        if not self.held:
+            return []
+        out, self.held = self.held, []
         return out
 
     def flush_held(self) -> None:
@@ -324,7 +326,8 @@ class NodeRuntime:
         """Publish a hello every HELLO_S (listing whom this node has heard), and at once on
         hearing a node for the first time, until `until()` is true. Hellos are periodic,
         so one that is lost early in a link's life costs nothing; the ones sent on news
-        let the mesh complete as soon as its links are up. Without `until`, a node waits for the coordinator's start (run/meta, or
+        let the mesh complete as soon as its links are up. Without `until`, a node waits
+        for the coordinator's start (run/meta, or
         the coordinator's hellos that repeat it; `t0_unix` then holds the run's origin);
         the coordinator itself passes `mesh_complete`. `tap` sees every message read
         here (the recorder keeps the hellos too)."""
@@ -356,12 +359,14 @@ class NodeRuntime:
 
     def note_hello(self, hello: Hello) -> bool:
         """Keep what a hello says; True when its sender was not heard before."""
-        new = hello.header.sender != self.name and hello.header.sender not in self._heard
-        if hello.header.sender != self.name:
-            self._heard[hello.header.sender] = set(hello.heard)
-            self.peers_pids[hello.header.sender] = hello.pid
-            if hello.started:
-                self._started.add(hello.header.sender)
+        sender = hello.header.sender
+        if sender == self.name:
+            return False
+        new = sender not in self._heard
+        self._heard[sender] = set(hello.heard)
+        self.peers_pids[sender] = hello.pid
+        if hello.started:
+            self._started.add(sender)
         return new
 
     def mesh_complete(self, expected: set[str]) -> bool:
