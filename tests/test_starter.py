@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
+import sys
 import time
 
 import pytest
@@ -60,3 +61,12 @@ def test_a_lockstep_run_is_the_same_forked_warm_or_started_cold(tmp_path, monkey
     s = emulate(load_scenario("paper-emu-nonsymmetric", over), clock="lockstep", out=out, timeout=30)
     assert s.reason == "completed"
     same_run(run_log("paper-emu-nonsymmetric", *over), out)
+
+
+def test_a_forked_node_ends_with_its_exit_handlers_run():
+    """A forked node leaves by `os._exit` (the starter's state is not its to tear down), but
+    first runs what it registered to run at exit, as an interpreter's normal end does."""
+    code = ("import atexit; from coopcruise.tools.starter import leave; "
+            "atexit.register(print, 'the handler ran'); leave(3)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 3 and r.stdout == "the handler ran\n", r

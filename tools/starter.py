@@ -17,6 +17,7 @@ own instead.
 
 from __future__ import annotations
 
+import atexit
 import json
 import os
 import select
@@ -265,11 +266,21 @@ def _child(req: dict) -> None:
         traceback.print_exc()
         rc = 1
     finally:
+        leave(rc or 0)
+
+
+def leave(rc: int) -> None:
+    """End a forked node as an interpreter ends: its exit handlers (atexit: what it
+    registered, such as bus.denials' last read of Zenoh's log, and logging's), its output
+    flushed, then `os._exit`, which leaves the starter's own state alone."""
+    try:
+        atexit._run_exitfuncs()  # what a normal exit runs (CPython's own, not a public name)
+    finally:
         try:
             sys.stdout.flush()
             sys.stderr.flush()
         finally:
-            os._exit(rc or 0)
+            os._exit(rc)
 
 
 if __name__ == "__main__":
