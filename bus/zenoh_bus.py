@@ -200,8 +200,7 @@ class ZenohBus:
             self._publisher(topic).put(payload, attachment=att)
         else:
             self.session.put(topic, payload, congestion_control=zenoh.CongestionControl.BLOCK, attachment=att)
-        self.sent[topic] = max(self.sent.get(topic, -1), msg.header.seq)
-        for t, m in riders:
+        for t, m in ((topic, msg), *riders):
             self.sent[t] = max(self.sent.get(t, -1), m.header.seq)
 
     def receive(self, timeout: float) -> tuple[Received, BaseModel] | None:

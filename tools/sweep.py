@@ -469,13 +469,12 @@ class _Deadline:
         self.end = stopwatch() + seconds
 
     def __call__(self, k: int, n: int) -> None:
-        if stopwatch() > self.end:
-            raise RunTimeout(f"timeout: not finished after {self.seconds:g} s (step {k} of {n})")
+        self.check(f" (step {k} of {n})")
 
-    def check(self) -> None:
+    def check(self, where: str = "") -> None:
         """The same without the step (an emulation: its ticks are not read for this)."""
         if stopwatch() > self.end:
-            raise RunTimeout(f"timeout: not finished after {self.seconds:g} s")
+            raise RunTimeout(f"timeout: not finished after {self.seconds:g} s{where}")
 
 
 NODE_TIMEOUT_S = 60.0  # an emulated point's nodes give up after this long without a message
