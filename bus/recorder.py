@@ -80,14 +80,18 @@ class McapRecorder:
         if self.kept is not None:
             self.kept.append(LoggedMessage(topic, ns, msg, ns))
 
-    def write_raw(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> None:
+    def write_raw(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int | None = None,
+                  msg: BaseModel | None = None) -> None:
         """Record a message already serialised as JSON (the Zenoh recorder's path). In real
         time the log time is when the recorder received it and the publish time is the
-        header's send time, so their difference is the bus latency."""
+        header's send time, so their difference is the bus latency. `msg`: what `data`
+        decodes to, for `kept` (a recorder that keeps must give it)."""
         cid = self._channel(topic, model_for(topic))
         pub = log_time_ns if publish_time_ns is None else publish_time_ns
         self._writer.add_message(cid, log_time=log_time_ns, data=data, publish_time=pub, sequence=self._seq)
         self._seq += 1
+        if self.kept is not None:
+            self.kept.append(LoggedMessage(topic, log_time_ns, msg, pub))
 
     def close(self) -> None:
         if self._open:

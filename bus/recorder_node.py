@@ -42,7 +42,11 @@ class _Stop(Exception):
 
 
 def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float = 60.0,
-         ready_file: str | None = None) -> int:
+         ready_file: str | None = None, hand_over=None) -> int:
+    """`hand_over(out, kept)`: called with the log's messages as written (LoggedMessage),
+    once the file is complete and before the bye that says so, so that whoever waits for
+    the log can have the run without reading it back (the launcher). Not for a log that
+    continues earlier segments (it would be only part of the run), nor an interrupted one."""
     def on_term(signum, frame):
         signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second one must not tear the file it is finishing
         raise _Stop()
@@ -77,7 +81,7 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
             gone = {NAME, "", *(topics.agent(i) for i in lost)}
             _publishers_back(session, run_id, {topics.node_of(t) for t in rt.logged} - gone)
         bus.subscribe(topics.everything(run_id), history=True, late_publishers=not earlier)
-        with McapRecorder.to_path(out) as rec:
+        with McapRecorder.to_path(out, keep=hand_over is not None and not earlier) as rec:
             if ready_file:
                 Path(ready_file).write_text("ready\n")
 
@@ -120,6 +124,8 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
                     msg = rt.report(last_t[0])
                     write(Incoming(topics.diagnostics(run_id, NAME), msg, rc.now(), msg.model_dump_json().encode()))
         if not interrupted:
+            if rec.kept is not None:
+                hand_over(out, rec.kept)
             rt.bye(rc.now() + shift[0], reason="log complete")  # the coordinator waits for this one
             rt.linger(timeout, caches=False)
         bus.close()
@@ -179,9 +185,9 @@ def _resume(rt: NodeRuntime, earlier: list, byes: dict, lost: set) -> RunMeta:
 def _write(rec: McapRecorder, inc, realtime: bool) -> None:
     sent = max(0, int(round(inc.msg.header.t * 1e9)))
     if realtime:  # log time = receipt on the run clock, publish time = the header's send time
-        rec.write_raw(inc.topic, inc.payload, max(0, int(round(inc.wall * 1e9))), sent)
+        rec.write_raw(inc.topic, inc.payload, max(0, int(round(inc.wall * 1e9))), sent, msg=inc.msg)
     else:  # virtual time: the log is ordered by it
-        rec.write_raw(inc.topic, inc.payload, sent)
+        rec.write_raw(inc.topic, inc.payload, sent, msg=inc.msg)
 
 
 def _record(rt: NodeRuntime, write, byes: dict, lost: set, start) -> None:

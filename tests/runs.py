@@ -43,3 +43,19 @@ def same_run(sim_path, emu_path) -> None:
     assert np.nanmax(np.abs(a.x - b.x)) <= 1e-9
     assert np.array_equal(np.nan_to_num(a.u), np.nan_to_num(b.u)) and (a.status == b.status).all()
     assert a.late == b.late
+
+
+def same_run_data(kept, read) -> None:
+    """A run as handed over without reading its log (`kept`) is the run the log reads
+    back: every array, event and figure alike."""
+    import json
+
+    for field in ("t", "x", "speed", "gap", "plan_t", "u", "psi", "beta", "solve_ms", "kkt_residual",
+                  "tick_error_ms", "latency_ms"):
+        np.testing.assert_array_equal(getattr(kept, field), getattr(read, field), err_msg=field)
+    for field in ("step", "t", "topic", "sender", "seq", "receiver", "link", "delay_ms", "dropped", "late_ms"):
+        np.testing.assert_array_equal(getattr(kept.net, field), getattr(read.net, field), err_msg=f"net.{field}")
+    assert (kept.status == read.status).all() and (kept.certificate == read.certificate).all()
+    assert kept.end == read.end and kept.meta == read.meta and kept.rejected == read.rejected
+    assert kept.late == read.late and kept.path == read.path
+    assert json.dumps(compute_metrics(kept), sort_keys=True) == json.dumps(compute_metrics(read), sort_keys=True)

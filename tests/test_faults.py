@@ -212,6 +212,7 @@ def _run_killing_the_recorder(tmp_path, clock, *overrides):
     s = emulate(sc, clock=clock, out=out, run_id=run_id, timeout=30, restart=1)
     t.join()
     assert s.reason == "completed" and s.restarts == {"recorder": 1}
+    assert s.run is None  # the restarted recorder wrote part of the log: it is read back
     return out
 
 

@@ -12,6 +12,8 @@ from coopcruise.bus.recorder import McapRecorder
 from coopcruise.scenarios.load import load_scenario
 from coopcruise.tools.simulate import simulate
 
+from runs import same_run_data
+
 
 def cli(*args):
     return subprocess.run([sys.executable, "-m", "coopcruise.tools.cli", *args], capture_output=True, text=True)
@@ -66,9 +68,6 @@ def test_a_run_kept_as_written_is_the_run_its_log_reads_back(tmp_path):
     """A sweep's simulated point computes its metrics from the messages as they were
     written (McapRecorder(keep=True)), not from the file read back: the two give the same
     arrays and the same figures, on a network that delays, reorders and drops."""
-    import numpy as np
-
-    from coopcruise.tools.metrics import compute_metrics
     from coopcruise.tools.runlog import kept_run, load_run
 
     sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=12", "network.v2v.delay_ms=120",
@@ -79,10 +78,4 @@ def test_a_run_kept_as_written_is_the_run_its_log_reads_back(tmp_path):
         simulate(sc, rec.write)
     kept, read = kept_run(path, rec.kept), load_run(path)
     assert len(read.net) > 100  # the network did something to be read back
-    for field in ("t", "x", "speed", "gap", "u", "psi", "beta", "solve_ms", "kkt_residual", "tick_error_ms"):
-        np.testing.assert_array_equal(getattr(kept, field), getattr(read, field), err_msg=field)
-    for field in ("step", "t", "topic", "sender", "seq", "receiver", "link", "delay_ms", "dropped", "late_ms"):
-        np.testing.assert_array_equal(getattr(kept.net, field), getattr(read.net, field), err_msg=f"net.{field}")
-    assert (kept.status == read.status).all() and (kept.certificate == read.certificate).all()
-    assert kept.end == read.end and kept.meta == read.meta and kept.rejected == read.rejected
-    assert json.dumps(compute_metrics(kept), sort_keys=True) == json.dumps(compute_metrics(read), sort_keys=True)
+    same_run_data(kept, read)

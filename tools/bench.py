@@ -213,7 +213,6 @@ def bench_emulate(scenario: Scenario, clock: str, progress=None) -> dict:
     from ..bus import trace
     from .emulate import emulate
     from .metrics import compute_metrics
-    from .runlog import load_run
     import tempfile
     from pathlib import Path
 
@@ -230,7 +229,7 @@ def bench_emulate(scenario: Scenario, clock: str, progress=None) -> dict:
                 os.environ.pop(trace.ENV)
             else:
                 os.environ[trace.ENV] = before
-        m = compute_metrics(load_run(out))
+        m = compute_metrics(s.run_data())
         window = trace.window_split(stamps) if clock == "lockstep" else None
     run_s = s.run_s
     keys = ("deadline_misses", "tick_error_ms_p99", "tick_error_ms_max", "bus_latency_ms_p50", "bus_latency_ms_p99",

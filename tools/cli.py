@@ -78,16 +78,16 @@ def _default_out(scenario, run_id: str) -> Path:
 def cmd_simulate(args) -> int:
     from ..bus.recorder import McapRecorder
     from .metrics import compute_metrics
-    from .runlog import load_run
+    from .runlog import kept_run
     from .simulate import new_run_id, simulate
 
     sc = load_scenario(args.scenario, args.overrides, args.seed)
     run_id = new_run_id()
     out = Path(args.out) if args.out else _default_out(sc, run_id)
     progress = Progress(sc.duration_s, sc.dt, args.quiet)
-    with McapRecorder.to_path(out) as rec:
+    with McapRecorder.to_path(out, keep=True) as rec:  # the run as written: not read back
         summary = simulate(sc, rec.write, run_id=run_id, progress=progress)
-    m = compute_metrics(load_run(out))
+    m = compute_metrics(kept_run(out, rec.kept))
     _print_summary(sc, summary, m, out, args.json, {"messages": summary.messages})
     return 0
 
@@ -121,7 +121,6 @@ def _print_summary(sc, summary, m, out, as_json: bool, extra: dict | None = None
 def cmd_emulate(args) -> int:
     from .emulate import EmulationError, emulate
     from .metrics import compute_metrics
-    from .runlog import load_run
 
     sc = load_scenario(args.scenario, args.overrides, args.seed)
     view_port = _view_port(args)
@@ -132,7 +131,7 @@ def cmd_emulate(args) -> int:
     except EmulationError as exn:
         print(f"coopcruise: emulate: {exn}", file=sys.stderr)
         return 1
-    m = compute_metrics(load_run(summary.out))
+    m = compute_metrics(summary.run_data())
     extra = {"clock": args.clock, "startup_s": round(summary.startup_s, 3), "launch_attempts": summary.attempts,
              "restarts": summary.restarts,
              "real_time_factor": round(summary.steps * sc.dt / max(summary.run_s, 1e-9), 2)}
@@ -292,7 +291,12 @@ def _run_node(args) -> int:
         out = Path(args.out or f"runs/{run_id}.mcap")
     out.parent.mkdir(parents=True, exist_ok=True)
     print(f"recorder: run {run_id} -> {out}", flush=True)
-    return recorder_main(run_id, out, ep, args.timeout, args.ready_file)
+    hand_over = None
+    if args.run_data:
+        from .runlog import kept_run, save_run
+
+        hand_over = lambda path, kept: save_run(kept_run(path, kept), args.run_data)  # noqa: E731
+    return recorder_main(run_id, out, ep, args.timeout, args.ready_file, hand_over)
 
 
 def _run_coordinator(args, run_id: str, ep) -> int:
@@ -584,6 +588,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="recorder: the MCAP file (default runs/<run id>.mcap)")
     p.add_argument("--out-dir", help="recorder: a folder for <start time>-<run id>.mcap")
     p.add_argument("--ready-file", help="recorder: file written once it listens")
+    p.add_argument("--run-data", metavar="FILE", help="recorder: once the log is complete, also write the run "
+                   "as read from it (tools.runlog.save_run), for a launcher that need not read it back")
     p.add_argument("--timeout", type=float, default=60.0)
     p.set_defaults(fn=cmd_node)
 

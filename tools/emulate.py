@@ -36,6 +36,8 @@ from ..bus.runtime import NodeRuntime
 from ..bus.zenoh_bus import ZenohBus, ZenohEndpoints, free_ports, zenoh_config
 from ..scenarios.schema import Scenario
 from . import starter
+from .rundata import RunData
+from .runlog import load_run, saved_run
 from .starter import die_with_parent
 
 EmulationError = RunFailed  # a child failed or the run could not complete (one line)
@@ -44,6 +46,7 @@ _StartFailed = StartFailed  # the nodes did not all come up and start: the launc
 START_ATTEMPTS = 3
 USAGE_STATUS = 2  # a node's bad input (one line): launching again would not help
 RECORDER_NICE = 10
+RUN_DATA = "run.pickle"  # the recorder's hand-over of the run it logged, beside its ready file
 CLI = [sys.executable, "-m", "coopcruise.tools.cli"]  # how a node is started (forked warm where it can be)
 
 
@@ -60,6 +63,15 @@ class EmulateSummary:
     pids: dict[str, int] = field(default_factory=dict)
     attempts: int = 1  # launches it took (a start not acknowledged in time is relaunched)
     restarts: dict[str, int] = field(default_factory=dict)  # nodes that died and were started again
+    # the log as read back (tools.runlog.load_run), handed over by the recorder that wrote
+    # all of it; None when a restarted recorder continued it (read the segments)
+    run: RunData | None = field(default=None, repr=False)
+
+    def run_data(self, warn=None) -> RunData:
+        """The run its log holds: as handed over, or read back (`warn`: as load_run's)."""
+        if self.run is not None:
+            return self.run
+        return load_run(self.out) if warn is None else load_run(self.out, warn=warn)
 
 
 def _restartable(name: str) -> bool:
@@ -248,9 +260,11 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                     raise
                 finally:
                     kids.stop_all()
+                summary.restarts = dict(kids.restarted)
+                if "recorder" not in summary.restarts:
+                    summary.run = saved_run(tmpd / RUN_DATA)
                 summary.wall_s = stopwatch() - t_start
                 summary.attempts = attempt
-                summary.restarts = dict(kids.restarted)
                 return summary
         finally:
             for s, h in old.items():
@@ -259,7 +273,7 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
 
 def _keep_logs(tmpd: Path, dest: Path) -> Path:
     """Copy the children's output (not the scenario file, the ready flag or the keys) to `dest`."""
-    shutil.copytree(tmpd, dest, dirs_exist_ok=True, ignore=shutil.ignore_patterns("*.json", "*.ready", "keys"))
+    shutil.copytree(tmpd, dest, dirs_exist_ok=True, ignore=shutil.ignore_patterns("*.json", "*.ready", "*.pickle*", "keys"))
     return dest
 
 
@@ -276,7 +290,7 @@ def _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, r
         # up): it yields the CPU to the plant and agents. In real time its receipt times are
         # the latency figures, so it runs at normal priority.
         kids.start("recorder", cli + ["recorder", *common, *links("recorder"), "--out", str(out),
-                                      "--ready-file", str(ready)], nice=RECORDER_NICE if clock == "lockstep" else 0)
+                                      "--ready-file", str(ready), "--run-data", str(ready.with_name(RUN_DATA))], nice=RECORDER_NICE if clock == "lockstep" else 0)
         _wait_file(ready, kids, timeout)
         kids.start("plant", cli + ["plant", *common, *links("plant")])
         for i in range(scenario.n_vehicles):

@@ -3,6 +3,8 @@ alone."""
 
 from __future__ import annotations
 
+import os
+import pickle
 import sys
 from pathlib import Path
 
@@ -66,3 +68,23 @@ def kept_run(path: str | Path, kept: list) -> RunData:
     orders them by log time, ties in file order, as this does."""
     path = str(path)
     return run_data(path, *_run_of(path, sorted(kept, key=lambda m: m.log_time_ns)))
+
+
+def save_run(run: RunData, dest: str | Path) -> None:
+    """`run` to `dest` for `saved_run` in another process of this machine (the recorder's
+    hand-over to its launcher); the file appears whole or not at all."""
+    dest = Path(dest)
+    part = dest.with_name(dest.name + ".part")
+    with part.open("wb") as f:
+        pickle.dump(run, f, protocol=pickle.HIGHEST_PROTOCOL)
+    os.replace(part, dest)
+
+
+def saved_run(src: str | Path) -> RunData | None:
+    """What `save_run` wrote to `src` (a file only coopcruise's own processes write: it is
+    unpickled), or None when there is none."""
+    try:
+        with Path(src).open("rb") as f:
+            return pickle.load(f)
+    except FileNotFoundError:
+        return None

@@ -513,7 +513,7 @@ def _run(task: dict, path: Path) -> dict:
 
     t0 = stopwatch()
     status, reason = "ok", ""
-    kept = None  # simulate: the log as written, so that it need not be read back
+    run = kept = None  # the run as its log holds it, when it need not be read back
     try:
         sc = validate(task["scenario"], f"sweep:{task['name']}")
         deadline = _Deadline(task["timeout_s"])
@@ -531,6 +531,7 @@ def _run(task: dict, path: Path) -> dict:
                 # the point's limit is the deadline, checked without the ticks (reading 10 a
                 # second cost the run 6%); the nodes keep their own patience
                 summary = emulate(sc, clock=task["clock"], out=path, deadline=deadline.check, timeout=NODE_TIMEOUT_S)
+                run = summary.run  # the recorder's hand-over, if it wrote the whole log
             except EmulationError as exn:
                 raise _Failed(f"emulate: {exn}") from exn
         if summary.reason != "completed":
@@ -542,7 +543,8 @@ def _run(task: dict, path: Path) -> dict:
     metrics = None
     if path.exists():
         try:
-            run = kept_run(path, kept) if kept is not None else load_run(path, warn=lambda line: None)
+            if run is None:
+                run = kept_run(path, kept) if kept is not None else load_run(path, warn=lambda line: None)
             metrics = compute_metrics(run)
         except Exception as exn:  # noqa: BLE001 - an unreadable log is the run's failure too
             if status == "ok":
