@@ -70,3 +70,38 @@ def test_a_forked_node_ends_with_its_exit_handlers_run():
             "atexit.register(print, 'the handler ran'); leave(3)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 3 and r.stdout == "the handler ran\n", r
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="one processor: nothing to place a node on")
+@pytest.mark.parametrize("warm", ["1", "0"])
+def test_a_node_placed_on_a_processor_runs_there_with_every_thread_it_starts(tmp_path, monkeypatch, warm):
+    from coopcruise.tools.emulate import CLI, _Children
+
+    monkeypatch.setenv(starter.ENV_SWITCH, warm)
+    cpu = max(os.sched_getaffinity(0))
+    kids = _Children(tmp_path)
+    kids.start("plant", [*CLI, "node", "plant", "--run-id", "nobody", "--listen", "tcp/127.0.0.1:0",
+                         "--timeout", "60"], cpus=[cpu])
+    try:
+        tasks = f"/proc/{kids.procs['plant'].pid}/task"
+        deadline = time.monotonic() + 30
+        while len(os.listdir(tasks)) < 4 and time.monotonic() < deadline:  # its Zenoh session's threads
+            time.sleep(0.05)
+        threads = os.listdir(tasks)
+        assert len(threads) >= 4
+        assert all(os.sched_getaffinity(int(t)) == {cpu} for t in threads)
+    finally:
+        kids.stop_all()
+
+
+def test_lockstep_agents_go_in_blocks_one_processor_each_only_when_they_outnumber_them(monkeypatch):
+    from coopcruise.tools.emulate import PIN_SWITCH, agent_cpus
+
+    monkeypatch.delenv(PIN_SWITCH, raising=False)
+    assert agent_cpus(4, [0, 1]) == [[0], [0], [1], [1]]
+    assert agent_cpus(3, [2, 5]) == [[2], [2], [5]]
+    assert agent_cpus(8, [0, 1, 2, 3]) == [[0], [0], [1], [1], [2], [2], [3], [3]]
+    assert agent_cpus(4, [0, 1, 2, 3]) == [None] * 4  # a processor each already
+    assert agent_cpus(4, [0]) == [None] * 4  # nowhere else to go
+    monkeypatch.setenv(PIN_SWITCH, "0")
+    assert agent_cpus(4, [0, 1]) == [None] * 4

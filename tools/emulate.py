@@ -46,6 +46,7 @@ _StartFailed = StartFailed  # the nodes did not all come up and start: the launc
 START_ATTEMPTS = 3
 USAGE_STATUS = 2  # a node's bad input (one line): launching again would not help
 RECORDER_NICE = 10
+PIN_SWITCH = "COOPCRUISE_PIN"  # 0: no agent pinned to a processor in lockstep (agent_cpus)
 RUN_DATA = "run.pickle"  # the recorder's hand-over of the run it logged, beside its ready file
 CLI = [sys.executable, "-m", "coopcruise.tools.cli"]  # how a node is started (forked warm where it can be)
 
@@ -90,13 +91,16 @@ class _Children:
         self.restarts_left = restarts  # per agent (real time) and for the recorder
         self.restarted: dict[str, int] = {}
         self.nice: dict[str, int] = {}
+        self.cpus: dict[str, list[int] | None] = {}
         self.say = say or (lambda line: None)
         self.left_behind: list[str] | None = [] if leave_behind else None  # lockstep: agents the run went on without
 
-    def start(self, name: str, argv: list[str], nice: int = 0) -> None:
+    def start(self, name: str, argv: list[str], nice: int = 0, cpus: list[int] | None = None) -> None:
+        """`cpus`: the only processors it (and every thread it starts) may run on."""
         again = name in self.argv  # a restart: its output goes on in the same file
         self.argv[name] = argv
         self.nice[name] = nice
+        self.cpus[name] = cpus
         log = (self.logdir / (name.replace("/", "-") + ".log")).open("ab" if again else "wb")
         env = {**os.environ, "COOPCRUISE_ZENOH_GOSSIP": "0"}
         env.pop("COOPCRUISE_ZENOH_KEYS", None)
@@ -105,7 +109,8 @@ class _Children:
 
         if starter.enabled() and argv[:3] == CLI:  # forked warm (tools.starter)
             try:
-                self.procs[name] = starter.shared().start(argv[3:], env, str(log.name), append=True, nice=nice)
+                self.procs[name] = starter.shared().start(argv[3:], env, str(log.name), append=True, nice=nice,
+                                                          cpus=cpus)
                 log.close()
                 return
             except starter.StarterGone as exn:  # started cold instead
@@ -115,6 +120,8 @@ class _Children:
             die_with_parent()
             if nice:
                 os.nice(nice)
+            if cpus:
+                os.sched_setaffinity(0, cpus)
 
         self.procs[name] = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                             preexec_fn=setup, env=env)
@@ -136,7 +143,7 @@ class _Children:
             if name == "recorder":  # it sees its file holds the run's beginning and goes on in a new segment
                 self.say(f"recorder exited with status {rc}; restarting it "
                          f"({self.restarted[name]} of {self.restarts_left}): it continues the log in a new segment")
-                self.start(name, self.argv[name], nice=self.nice.get(name, 0))
+                self.start(name, self.argv[name], nice=self.nice.get(name, 0), cpus=self.cpus.get(name))
             else:
                 self.say(f"{name} exited with status {rc}; restarting it "
                          f"({self.restarted[name]} of {self.restarts_left}): it rejoins the run")
@@ -271,6 +278,18 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                 signal.signal(s, h)
 
 
+def agent_cpus(n: int, cpus: list[int] | None = None) -> list[list[int] | None]:
+    """Where the n agents of a lockstep run go when the machine has fewer processors than
+    agents: each pinned to one, in blocks of neighbours (on two, agents 0 and 1 on the first,
+    2 and 3 on the second). Every window wakes all the agents at once; left to move, they
+    are shuffled between processors mid-decision, and a decision that comes back to a cold
+    cache costs more. Otherwise (or with COOPCRUISE_PIN=0), none is pinned."""
+    cpus = sorted(os.sched_getaffinity(0)) if cpus is None else cpus
+    if os.environ.get(PIN_SWITCH, "1") == "0" or len(cpus) >= n or len(cpus) < 2:
+        return [None] * n
+    return [[cpus[i * len(cpus) // n]] for i in range(n)]
+
+
 def _keep_logs(tmpd: Path, dest: Path) -> Path:
     """Copy the children's output (not the scenario file, the ready flag or the keys) to `dest`."""
     shutil.copytree(tmpd, dest, dirs_exist_ok=True, ignore=shutil.ignore_patterns("*.json", "*.ready", "*.pickle*", "keys"))
@@ -293,9 +312,10 @@ def _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, r
                                       "--ready-file", str(ready), "--run-data", str(ready.with_name(RUN_DATA))], nice=RECORDER_NICE if clock == "lockstep" else 0)
         _wait_file(ready, kids, timeout)
         kids.start("plant", cli + ["plant", *common, *links("plant")])
+        place = agent_cpus(scenario.n_vehicles) if clock == "lockstep" else [None] * scenario.n_vehicles
         for i in range(scenario.n_vehicles):
             a = agent_name(i)
-            kids.start(a, cli + ["agent", *common, "--vehicle", str(i), *links(a)])
+            kids.start(a, cli + ["agent", *common, "--vehicle", str(i), *links(a)], cpus=place[i])
         started = stopwatch()
         def watch(error) -> None:
             kids.check(error)

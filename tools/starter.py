@@ -91,10 +91,10 @@ class Starter:
         return self.proc.poll() is None
 
     def start(self, argv: list[str], env: dict[str, str], log: str, append: bool = False, nice: int = 0,
-              timeout: float = 30.0) -> Started:
+              timeout: float = 30.0, cpus: list[int] | None = None) -> Started:
         """Fork `coopcruise <argv>` with this environment, its output (both streams) to
         `log` (appended to with `append`)."""
-        req = json.dumps({"argv": argv, "env": env, "log": log, "append": append, "nice": nice}) + "\n"
+        req = json.dumps({"argv": argv, "env": env, "log": log, "append": append, "nice": nice, "cpus": cpus}) + "\n"
         with self.lock:
             with self.changed:
                 n = len(self._pids)
@@ -251,6 +251,8 @@ def _child(req: dict) -> None:
         die_with_parent()
         if req["nice"]:
             os.nice(req["nice"])
+        if req.get("cpus"):
+            os.sched_setaffinity(0, req["cpus"])
         from coopcruise.tools import cli
 
         import setproctitle  # what ps and /proc/<pid>/cmdline show: the node's own command line
