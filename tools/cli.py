@@ -119,6 +119,10 @@ def _print_summary(sc, summary, m, out, as_json: bool, extra: dict | None = None
 
 
 def cmd_emulate(args) -> int:
+    from . import starter
+
+    if starter.enabled():
+        starter.shared()  # its imports (half a second) go on beside the launcher's own
     from .emulate import EmulationError, emulate
     from .metrics import compute_metrics
 

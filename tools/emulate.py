@@ -28,7 +28,7 @@ from pathlib import Path
 
 import zenoh
 
-from ..agents.node import agent_name
+from ..bus import topics
 from ..bus.access import roles, write_keys
 from ..bus.clock import RunClock, sleep, stopwatch
 from ..bus.coordinator import NAME, RunFailed, StartFailed, close, coordinate, keys, new_run_id, node_names
@@ -314,7 +314,7 @@ def _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, r
         kids.start("plant", cli + ["plant", *common, *links("plant")])
         place = agent_cpus(scenario.n_vehicles) if clock == "lockstep" else [None] * scenario.n_vehicles
         for i in range(scenario.n_vehicles):
-            a = agent_name(i)
+            a = topics.agent(i)
             kids.start(a, cli + ["agent", *common, "--vehicle", str(i), *links(a)], cpus=place[i])
         started = stopwatch()
         def watch(error) -> None:
