@@ -154,6 +154,17 @@ def read_segments(path: str | Path, read=None) -> list:
     return out
 
 
+def log_topics(path: str | Path) -> set[str] | None:
+    """The topics a complete log's summary lists (without reading its messages); None for
+    a file without one (a torn log: its writer was killed) or that is not MCAP at all."""
+    try:
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+    except Exception:  # noqa: BLE001 - not a readable MCAP file: the caller reads it the long way
+        return None
+    return None if summary is None else {c.topic for c in summary.channels.values()}
+
+
 def segment(path: str | Path, k: int) -> Path:
     """Segment k of the log `path` (0: the file itself)."""
     p = Path(path)

@@ -30,7 +30,7 @@ import zenoh
 from . import topics
 from .clock import RunClock, sleep, stopwatch
 from .messages import Bye, RunEnd, RunMeta
-from .recorder import McapRecorder, read_segments, segment, segments
+from .recorder import McapRecorder, log_topics, read_segments, segment, segments
 from .runtime import Incoming, NodeRuntime, RunAborted
 from .zenoh_bus import ZenohBus, ZenohEndpoints, zenoh_config
 
@@ -154,6 +154,9 @@ def _earlier(run_id: str, out: str | Path) -> list:
     """What the run's earlier segments hold, when `out` already is this run's log (the
     recorder was restarted); [] for a new log (a file of another run is written over)."""
     if not Path(out).exists():
+        return []
+    held = log_topics(out)
+    if held is not None and topics.meta(run_id) not in held:  # another run's whole log: not read
         return []
     try:
         msgs = read_segments(out)

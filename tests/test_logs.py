@@ -79,3 +79,22 @@ def test_a_run_kept_as_written_is_the_run_its_log_reads_back(tmp_path):
     kept, read = kept_run(path, rec.kept), load_run(path)
     assert len(read.net) > 100  # the network did something to be read back
     same_run_data(kept, read)
+
+
+def test_a_recorder_writing_over_another_runs_log_does_not_read_it_first(tmp_path, monkeypatch):
+    """A recorder whose --out already exists reads it only if it is its own run's (it was
+    restarted): another run's complete log is told apart by its summary alone, and a torn
+    one (no summary) is read."""
+    from coopcruise.bus import recorder_node
+
+    path, torn = tmp_path / "run.mcap", tmp_path / "torn.mcap"
+    with McapRecorder.to_path(path) as rec:
+        simulate(load_scenario("paper-emu-nonsymmetric", ["duration_s=2"]), rec.write, run_id="first")
+    torn.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    assert len(recorder_node._earlier("first", path)) > 100  # its own: read, to be continued
+    assert len(recorder_node._earlier("first", torn)) > 10
+    reads = []
+    real = recorder_node.read_segments
+    monkeypatch.setattr(recorder_node, "read_segments", lambda p, *a: reads.append(p) or real(p, *a))
+    assert recorder_node._earlier("second", path) == [] and reads == []
+    assert recorder_node._earlier("second", torn) == [] and reads == [torn]
