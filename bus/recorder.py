@@ -32,10 +32,16 @@ class LogSchemaError(ValueError):
     or a message that does not match its topic's schema. The message is one line."""
 
 
+# what a keeping recorder holds at most: about 3 KiB a message in memory, so about 190 MiB
+# (a 4-vehicle run of 5 minutes on a delayed network; a sweep's points are shorter)
+KEEP_MAX = 60_000
+
+
 class McapRecorder:
     def __init__(self, stream: IO[bytes], keep: bool = False):
         """`keep`: also keep what `write` records, as the log would read back
-        (`kept`: LoggedMessage in write order), for a caller that needs the run at once."""
+        (`kept`: LoggedMessage in write order), for a caller that needs the run at once;
+        only up to KEEP_MAX messages (a longer run is read back: `kept` is then None)."""
         self._stream = stream
         self.kept: list[LoggedMessage] | None = [] if keep else None
         # small chunks: a writer killed mid-run loses at most the last 64 KiB
@@ -78,7 +84,7 @@ class McapRecorder:
         self._writer.add_message(cid, log_time=ns, data=data, publish_time=ns, sequence=self._seq)
         self._seq += 1
         if self.kept is not None:
-            self.kept.append(LoggedMessage(topic, ns, msg, ns))
+            self._keep(LoggedMessage(topic, ns, msg, ns))
 
     def write_raw(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int | None = None,
                   msg: BaseModel | None = None) -> None:
@@ -91,7 +97,13 @@ class McapRecorder:
         self._writer.add_message(cid, log_time=log_time_ns, data=data, publish_time=pub, sequence=self._seq)
         self._seq += 1
         if self.kept is not None:
-            self.kept.append(LoggedMessage(topic, log_time_ns, msg, pub))
+            self._keep(LoggedMessage(topic, log_time_ns, msg, pub))
+
+    def _keep(self, m: LoggedMessage) -> None:
+        if len(self.kept) >= KEEP_MAX:
+            self.kept = None  # let it go: a run this long is read back from its log
+        else:
+            self.kept.append(m)
 
     def close(self) -> None:
         if self._open:

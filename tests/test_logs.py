@@ -98,3 +98,23 @@ def test_a_recorder_writing_over_another_runs_log_does_not_read_it_first(tmp_pat
     monkeypatch.setattr(recorder_node, "read_segments", lambda p, *a: reads.append(p) or real(p, *a))
     assert recorder_node._earlier("second", path) == [] and reads == []
     assert recorder_node._earlier("second", torn) == [] and reads == [torn]
+
+
+def test_a_keeping_recorder_lets_go_of_a_run_too_long_to_keep(tmp_path, monkeypatch, capsys):
+    """What a recorder keeps is bounded (bus.recorder.KEEP_MAX): past it, it keeps nothing,
+    and whoever wanted the run reads it back from the log instead."""
+    from coopcruise.bus import recorder
+    from coopcruise.tools.cli import main
+    from coopcruise.tools.metrics import compute_metrics
+    from coopcruise.tools.runlog import load_run
+
+    monkeypatch.setattr(recorder, "KEEP_MAX", 50)
+    sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=2"])
+    with McapRecorder.to_path(tmp_path / "a.mcap", keep=True) as rec:
+        simulate(sc, rec.write)
+    assert rec.kept is None
+    out = tmp_path / "b.mcap"
+    assert main(["simulate", "paper-emu-nonsymmetric", "--set", "duration_s=2", "--out", str(out), "--quiet",
+                 "--json"]) == 0
+    shown = json.loads(capsys.readouterr().out)
+    assert shown["sync_error_final"] == compute_metrics(load_run(out))["sync_error_final"]
