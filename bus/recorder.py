@@ -92,6 +92,8 @@ class McapRecorder:
         time the log time is when the recorder received it and the publish time is the
         header's send time, so their difference is the bus latency. `msg`: what `data`
         decodes to, for `kept` (a recorder that keeps must give it)."""
+        if self.kept is not None and msg is None:
+            raise ValueError(f"{topic}: a recorder that keeps what it writes needs the message, not only its bytes")
         cid = self._channel(topic, model_for(topic))
         pub = log_time_ns if publish_time_ns is None else publish_time_ns
         self._writer.add_message(cid, log_time=log_time_ns, data=data, publish_time=pub, sequence=self._seq)

@@ -125,7 +125,11 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
                     write(Incoming(topics.diagnostics(run_id, NAME), msg, rc.now(), msg.model_dump_json().encode()))
         if not interrupted:
             if rec.kept is not None:
-                hand_over(out, rec.kept)
+                try:
+                    hand_over(out, rec.kept)
+                except Exception as exn:  # noqa: BLE001 - a speed-up only: the log is complete, and is read back
+                    print(f"recorder: the run not handed over ({type(exn).__name__}: {exn}); "
+                          "the log is read back instead", flush=True)
             rt.bye(rc.now() + shift[0], reason="log complete")  # the coordinator waits for this one
             rt.linger(timeout, caches=False)
         bus.close()

@@ -108,13 +108,34 @@ def test_a_keeping_recorder_lets_go_of_a_run_too_long_to_keep(tmp_path, monkeypa
     from coopcruise.tools.metrics import compute_metrics
     from coopcruise.tools.runlog import load_run
 
+    from coopcruise.tools import runlog
+    from coopcruise.tools.emulate import EmulateSummary
+
     monkeypatch.setattr(recorder, "KEEP_MAX", 50)
     sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=2"])
     with McapRecorder.to_path(tmp_path / "a.mcap", keep=True) as rec:
         simulate(sc, rec.write)
     assert rec.kept is None
+
+    def not_kept(*args):
+        raise AssertionError("nothing was kept: the log is read back")
+
+    monkeypatch.setattr(runlog, "kept_run", not_kept)
     out = tmp_path / "b.mcap"
     assert main(["simulate", "paper-emu-nonsymmetric", "--set", "duration_s=2", "--out", str(out), "--quiet",
                  "--json"]) == 0
     shown = json.loads(capsys.readouterr().out)
     assert shown["sync_error_final"] == compute_metrics(load_run(out))["sync_error_final"]
+    # an emulation whose recorder handed nothing over (kept too much, or was restarted)
+    assert runlog.saved_run(tmp_path / "run.pickle") is None
+    summary = EmulateSummary(run_id="x", steps=20, reason="completed", detail="", wall_s=0.0, startup_s=0.0,
+                             out=str(out))
+    assert summary.run_data().x.shape == load_run(out).x.shape
+
+
+def test_a_keeping_recorder_refuses_bytes_without_their_message(tmp_path):
+    import pytest
+
+    with McapRecorder.to_path(tmp_path / "a.mcap", keep=True) as rec:
+        with pytest.raises(ValueError, match="needs the message"):
+            rec.write_raw("coopcruise/r/node/plant/hello", b"{}", 0)

@@ -87,9 +87,13 @@ def test_a_node_placed_on_a_processor_runs_there_with_every_thread_it_starts(tmp
         deadline = time.monotonic() + 30
         while len(os.listdir(tasks)) < 4 and time.monotonic() < deadline:  # its Zenoh session's threads
             time.sleep(0.05)
-        threads = os.listdir(tasks)
-        assert len(threads) >= 4
-        assert all(os.sched_getaffinity(int(t)) == {cpu} for t in threads)
+        placed = {}
+        for t in os.listdir(tasks):
+            try:
+                placed[t] = os.sched_getaffinity(int(t))
+            except ProcessLookupError:  # a thread that has ended since
+                pass
+        assert len(placed) >= 4 and all(cpus == {cpu} for cpus in placed.values()), placed
     finally:
         kids.stop_all()
 

@@ -68,11 +68,9 @@ class EmulateSummary:
     # all of it; None when a restarted recorder continued it (read the segments)
     run: RunData | None = field(default=None, repr=False)
 
-    def run_data(self, warn=None) -> RunData:
-        """The run its log holds: as handed over, or read back (`warn`: as load_run's)."""
-        if self.run is not None:
-            return self.run
-        return load_run(self.out) if warn is None else load_run(self.out, warn=warn)
+    def run_data(self) -> RunData:
+        """The run its log holds: as handed over, or read back."""
+        return self.run if self.run is not None else load_run(self.out)
 
 
 def _restartable(name: str) -> bool:
@@ -147,7 +145,8 @@ class _Children:
             else:
                 self.say(f"{name} exited with status {rc}; restarting it "
                          f"({self.restarted[name]} of {self.restarts_left}): it rejoins the run")
-                self.start(name, [*self.argv[name], "--rejoin"] if "--rejoin" not in self.argv[name] else self.argv[name])
+                self.start(name, [*self.argv[name], "--rejoin"] if "--rejoin" not in self.argv[name] else self.argv[name],
+                           cpus=self.cpus.get(name))
             bad = self.failed()
         if bad:
             raise error(f"{bad[0]} exited with status {bad[1]}: {self.tail(bad[0], 1)}")
@@ -256,6 +255,7 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                     if progress is not None:
                         print(f"coopcruise: start failed ({exn}; logs in {kept}); launching again", file=sys.stderr)
                     ready.unlink(missing_ok=True)
+                    (tmpd / RUN_DATA).unlink(missing_ok=True)
                     continue
                 except BaseException:
                     bad = kids.failed()
@@ -309,7 +309,8 @@ def _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, r
         # up): it yields the CPU to the plant and agents. In real time its receipt times are
         # the latency figures, so it runs at normal priority.
         kids.start("recorder", cli + ["recorder", *common, *links("recorder"), "--out", str(out),
-                                      "--ready-file", str(ready), "--run-data", str(ready.with_name(RUN_DATA))], nice=RECORDER_NICE if clock == "lockstep" else 0)
+                                      "--ready-file", str(ready), "--run-data", str(ready.parent / RUN_DATA)],
+                   nice=RECORDER_NICE if clock == "lockstep" else 0)
         _wait_file(ready, kids, timeout)
         kids.start("plant", cli + ["plant", *common, *links("plant")])
         place = agent_cpus(scenario.n_vehicles) if clock == "lockstep" else [None] * scenario.n_vehicles

@@ -75,9 +75,12 @@ def save_run(run: RunData, dest: str | Path) -> None:
     hand-over to its launcher); the file appears whole or not at all."""
     dest = Path(dest)
     part = dest.with_name(dest.name + ".part")
-    with part.open("wb") as f:
-        pickle.dump(run, f, protocol=pickle.HIGHEST_PROTOCOL)
-    os.replace(part, dest)
+    try:
+        with part.open("wb") as f:
+            pickle.dump(run, f, protocol=pickle.HIGHEST_PROTOCOL)
+        os.replace(part, dest)
+    finally:
+        part.unlink(missing_ok=True)
 
 
 def saved_run(src: str | Path) -> RunData | None:
