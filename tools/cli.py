@@ -78,7 +78,7 @@ def _default_out(scenario, run_id: str) -> Path:
 def cmd_simulate(args) -> int:
     from ..bus.recorder import McapRecorder
     from .metrics import compute_metrics
-    from .runlog import kept_run, load_run
+    from .runlog import written_run
     from .simulate import new_run_id, simulate
 
     sc = load_scenario(args.scenario, args.overrides, args.seed)
@@ -87,7 +87,7 @@ def cmd_simulate(args) -> int:
     progress = Progress(sc.duration_s, sc.dt, args.quiet)
     with McapRecorder.to_path(out, keep=True) as rec:  # the run as written: not read back
         summary = simulate(sc, rec.write, run_id=run_id, progress=progress)
-    m = compute_metrics(kept_run(out, rec.kept) if rec.kept is not None else load_run(out))
+    m = compute_metrics(written_run(out, rec.kept))
     _print_summary(sc, summary, m, out, args.json, {"messages": summary.messages})
     return 0
 

@@ -70,6 +70,12 @@ def kept_run(path: str | Path, kept: list) -> RunData:
     return run_data(path, *_run_of(path, sorted(kept, key=lambda m: m.log_time_ns)))
 
 
+def written_run(path: str | Path, kept: list | None, warn=_warn) -> RunData:
+    """The run `path` holds: from what its writer kept (`kept_run`), or, when it kept
+    nothing (`McapRecorder.kept` is None past KEEP_MAX), read back (`load_run`)."""
+    return kept_run(path, kept) if kept is not None else load_run(path, warn)
+
+
 def save_run(run: RunData, dest: str | Path) -> None:
     """`run` to `dest` for `saved_run` in another process of this machine (the recorder's
     hand-over to its launcher); the file appears whole or not at all."""

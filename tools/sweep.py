@@ -509,7 +509,7 @@ def run_point(task: dict) -> dict:
 
 def _run(task: dict, path: Path) -> dict:
     from .metrics import compute_metrics
-    from .runlog import kept_run, load_run
+    from .runlog import written_run
 
     t0 = stopwatch()
     status, reason = "ok", ""
@@ -544,7 +544,7 @@ def _run(task: dict, path: Path) -> dict:
     if path.exists():
         try:
             if run is None:
-                run = kept_run(path, kept) if kept is not None else load_run(path, warn=lambda line: None)
+                run = written_run(path, kept, warn=lambda line: None)
             metrics = compute_metrics(run)
         except Exception as exn:  # noqa: BLE001 - an unreadable log is the run's failure too
             if status == "ok":
