@@ -224,12 +224,12 @@ class BargainProgram:
         theta. Returns an interior point, or the INFEASIBLE/FAILED result."""
         K = len(terms)
         S = np.abs(betas)
-        qp = self._qp or QuadProgram(terms, bounds)
+        qp = self._qp or QuadProgram(terms, bounds, lifted=self.L)
         self._qp = qp
         worst = -np.inf
 
         def trial(theta, warm):
-            r = qp.solve(terms, bounds, weights=theta / S, warm=warm)
+            r = qp.solve(terms, bounds, weights=theta / S, warm=warm, costs=nash.costs, b=b)
             if not r.found:
                 return r, None, None
             v = (np.array([t.value(r.z) for t in terms]) - betas) / S

@@ -75,8 +75,20 @@ class Lifted:
         self.R_all = np.vstack(Ts)
         self.abs_R_all = np.abs(self.R_all)
         self.row_starts = _starts([T.shape[0] for T in Ts])
+        self.R2_all = 2.0 * self.R_all
+        self.sel = np.zeros((len(terms), self.R_all.shape[0]))  # term k's rows: kappa = sel @ r^2 + c
+        for k, (a, T) in enumerate(zip(self.row_starts, Ts)):
+            self.sel[k, a : a + T.shape[0]] = 1.0
         self.row_sizes = np.array([T.shape[0] for T in Ts])
         self.rows = [slice(a, a + n) for a, n in zip(self.row_starts, self.row_sizes)]  # term k's reduced rows
+        # Q_k' as one block-diagonal map from the costs' stacked d to the reduced ones
+        # (an identity block where R_k is kept as is)
+        self.QT_block = np.zeros((self.R_all.shape[0], sum(t.R.shape[0] for t in terms)))
+        col = 0
+        for k, (t, Q) in enumerate(zip(terms, self.Q)):
+            rows, p = self.rows[k], t.R.shape[0]
+            self.QT_block[rows, col : col + p] = np.eye(p) if Q is None else Q.T
+            col += p
         self.full_R = np.vstack([t.R for t in terms])
         self.abs_full_R = np.abs(self.full_R)
         self.full_starts = _starts([t.R.shape[0] for t in terms])
@@ -144,19 +156,12 @@ class Costs:
         self.L = lifted
         self.K = len(terms)
         self.terms = terms
-        ds, cs = [], []
-        for t, Q in zip(terms, lifted.Q):
-            if Q is None:
-                ds.append(t.d)
-                cs.append(t.c)
-            else:
-                e = Q.T @ t.d
-                ds.append(e)
-                cs.append(t.c + float(np.sum((t.d - Q @ e) ** 2)))
-        self.d = np.concatenate(ds)
-        self.c = np.array(cs)
         self.full_d = np.concatenate([t.d for t in terms])
         self.full_c = np.array([t.c for t in terms])
+        # reduced: d_k -> Q_k'd_k, and c_k gains |d_k - Q_k Q_k'd_k|^2 (no cancellation)
+        self.d = lifted.QT_block @ self.full_d
+        lost = self.full_d - lifted.QT_block.T @ self.d
+        self.c = self.full_c + np.add.reduceat(lost * lost, lifted.full_starts)
 
     def centre(self, weights: np.ndarray) -> np.ndarray:
         """The free moves minimising `sum_k w_k |R_k z + d_k|^2` (no bounds, no L1)."""
@@ -272,8 +277,10 @@ class NashProduct:
             return None, None, None
         coef = self.w / s
         g = coef @ g_k
-        v = g_k * (self._sqrt_w / s)[:, None]  # (w / s^2) g g' without forming s^2
-        H = self.costs.hessian(coef) + v.T @ v
+        H = None
+        if not full:  # the certificate needs no Hessian
+            v = g_k * (self._sqrt_w / s)[:, None]  # (w / s^2) g g' without forming s^2
+            H = self.costs.hessian(coef) + v.T @ v
         size = None
         if sizes or full:
             # a term's size: its gradient's own, and the error of s_k = beta_k - kappa_k
@@ -418,33 +425,49 @@ def active_set(obj, lifted: Lifted, b: np.ndarray, x0: np.ndarray, active: list[
     return _finish(A, x, W, lam, it, True, initial)
 
 
-def _newton_free(obj, x: np.ndarray, max_iter: int = 60) -> tuple[np.ndarray, int] | None:
-    """Damped Newton on `f` with no constraint but the log's domain, from x inside it:
-    step `1 / (1 + delta)` while the decrement `delta` (of the self-concordant f/min w)
-    exceeds 1/4, full steps after; it stops one step after `delta^2 < 1e-14` (the next
-    one is below 1e-28). None if it does not converge."""
+def _newton_free(obj: "NashProduct", x: np.ndarray, max_iter: int = 60) -> tuple[np.ndarray, int] | None:
+    """Newton on `f` with no constraint but the log's domain, from x inside it: the step
+    halved until it stays in the domain and, while the decrement `delta` (of the
+    self-concordant f/min w) exceeds 1/4, decreases f by a quarter of what the slope
+    promises (Armijo); full steps after. It stops one step after `delta^2 < 1e-14` (the
+    next one is below 1e-28). None if it does not converge.
+
+    Only for costs without L1 rows (x is z). The loop works on the reduced residuals
+    `r = T z + d` directly, and carries each trial point's residuals and slacks over to
+    the next iteration: the numbers of `NashProduct.derivatives`, without its layers. A
+    non-finite gradient or Hessian shows as a non-finite decrement."""
+    L, costs = obj.costs.L, obj.costs
+    R, R2, sel, RtR, n = L.R_all, L.R2_all, L.sel, L.RtR_flat, L.n
+    d, c, betas, w, sqrt_w, scw = costs.d, costs.c, obj.betas, obj.w, obj._sqrt_w, obj.sc_weight
+    r = R @ x + d
+    s = betas - (sel @ (r * r) + c)
     for it in range(1, max_iter + 1):
-        g, H, _ = obj.derivatives(x)
-        if not (np.isfinite(H).all() and np.isfinite(g).all()):
-            return None
+        gk = (sel * r) @ R2  # (K, n): each cost's gradient
+        coef = w / s
+        g = coef @ gk
+        v = gk * (sqrt_w / s)[:, None]  # (w / s^2) g g' without forming s^2
+        H = (coef @ RtR).reshape(n, n) + v.T @ v
         try:
             p = _lin_solve(H, -g)
         except np.linalg.LinAlgError:
             return None
-        dec2 = -float(g @ p) / obj.sc_weight
+        dec2 = -float(g @ p) / scw
         if not math.isfinite(dec2) or dec2 < 0:
             return None
         if dec2 <= 1e-28:
             return x, it
-        t = 1.0 if dec2 < 0.0625 else 1.0 / (1.0 + np.sqrt(dec2))
+        t = 1.0
+        f = -float(w @ np.log(s))
         for _ in range(60):
             xt = x + t * p
-            if obj.in_domain(xt):
+            rt = R @ xt + d
+            st = betas - (sel @ (rt * rt) + c)
+            if (st > 0).all() and (dec2 < 0.0625 or -float(w @ np.log(st)) <= f - 0.25 * t * dec2 * scw):
                 break
             t *= 0.5
         else:
             return None
-        x = xt
+        x, r, s = xt, rt, st
         if dec2 < 1e-14:
             return x, it
     return None
@@ -465,12 +488,16 @@ def kkt_residual(obj, lifted: Lifted, b: np.ndarray, fin: Finish) -> float:
     g, _, size = obj.derivatives(x, full=True)
     if g is None:
         return np.inf  # outside the log's domain
-    scale = size + aA.T @ np.abs(lam)
-    smax = max(float(scale.max()), _TINY)
-    stat = np.abs(g + A.T @ lam) / np.maximum(scale, 1e-14 * smax)
     rows = np.maximum(aA @ np.abs(x) + np.abs(b), _TINY)
     gap = (A @ x - b) / rows
     primal = max(float(gap.max(initial=0.0)), 0.0)
+    if not lam.any():  # no multiplier: stationarity is the gradient alone
+        smax = max(float(size.max()), _TINY)
+        stat = np.abs(g) / np.maximum(size, 1e-14 * smax)
+        return max(float(stat.max(initial=0.0)), primal)
+    scale = size + aA.T @ np.abs(lam)
+    smax = max(float(scale.max()), _TINY)
+    stat = np.abs(g + A.T @ lam) / np.maximum(scale, 1e-14 * smax)
     on = lam != 0
     compl = float(np.abs(gap[on]).max(initial=0.0))
     dual = max(float((-lam * lifted.row_norm).max(initial=0.0)) / smax, 0.0)

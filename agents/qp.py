@@ -49,8 +49,10 @@ class QPResult:
 
 
 class QuadProgram:
-    def __init__(self, terms: list[LsqCost], bounds: Bounds, solver: str = QP_SOLVER):
-        self.L = Lifted(terms, bounds.G)
+    def __init__(self, terms: list[LsqCost], bounds: Bounds, solver: str = QP_SOLVER, lifted: Lifted | None = None):
+        """`lifted`: the layout of these terms and bounds when another program already
+        built it (the bargain's, for its phase-one test)."""
+        self.L = lifted or Lifted(terms, bounds.G)
         self.n = self.L.n
         self.solver = solver
         self._unit = np.ones(len(terms))
@@ -59,17 +61,19 @@ class QuadProgram:
     @without_raising(lambda detail: QPResult(Outcome.FAILED, None, float("nan"), detail=detail))
     def solve(
         self, terms: list[LsqCost], bounds: Bounds, weights: np.ndarray | None = None,
-        warm: np.ndarray | None = None,
+        warm: np.ndarray | None = None, costs: Costs | None = None, b: np.ndarray | None = None,
     ) -> QPResult:
         """The certified optimum. `warm` (free moves inside the bounds, e.g. the previous
         plan's) is where the finish begins when the centre is outside the bounds; the
-        solver runs only when neither finish certifies. A numerical error is FAILED,
+        solver runs only when neither finish certifies. `costs` and `b`: these terms'
+        `Costs` and bounds' `b` on this program's layout, when the caller has them (a
+        phase-one test solves one step's terms many times). A numerical error is FAILED,
         never raised."""
         w = self._unit if weights is None else np.asarray(weights, dtype=float)
         L = self.L
-        costs = Costs(L, terms)
+        costs = costs or Costs(L, terms)
         obj = WeightedSum(costs, w)
-        b = L.b(terms, bounds)
+        b = L.b(terms, bounds) if b is None else b
         xc = L.lift(terms, costs.centre(w))
         tries = []
         if (L.A @ xc <= b).all():
