@@ -37,7 +37,7 @@ from ..agents.costs import Bounds, LsqCost
 from ..agents.exact import Outcome
 from ..agents.qp import QuadProgram
 from ..scenarios.schema import Scenario
-from .simulate import simulate
+from .simulate import settle_heap, simulate
 
 
 @dataclass(frozen=True)
@@ -248,8 +248,8 @@ def bench_emulate(scenario: Scenario, clock: str, progress=None) -> dict:
 
 def bench_simulate(scenario: Scenario, repeat: int = 3, progress=None) -> dict:
     """`coopcruise bench simulate`: one scenario simulated `repeat` times, each run recorded
-    to an MCAP file as `coopcruise simulate` and a sweep point do, then read back with
-    its metrics. Figures are medians over the runs (the spread is in `run_wall_s_range`).
+    to an MCAP file as `coopcruise simulate` and a sweep point do (the heap settled
+    before, the run kept as written), then its metrics. Figures are medians over the runs (the spread is in `run_wall_s_range`).
 
     Per control step (all vehicles of the platoon) the wall time splits into the
     controllers' decisions (`decide_ms`: the certified solves, `solve_ms`, and the costs,
@@ -265,7 +265,7 @@ def bench_simulate(scenario: Scenario, repeat: int = 3, progress=None) -> dict:
     from ..bus.network import NetworkModel
     from ..bus.recorder import McapRecorder, read_log
     from .metrics import compute_metrics
-    from .runlog import load_run
+    from .runlog import written_run
 
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -288,10 +288,11 @@ def bench_simulate(scenario: Scenario, repeat: int = 3, progress=None) -> dict:
                 c._solve_bargain = timed(c._solve_bargain, "solve")
                 c._solve_qp = timed(c._solve_qp, "solve")
 
-            with McapRecorder.to_path(out) as rec:
+            settle_heap()
+            with McapRecorder.to_path(out, keep=True) as rec:  # as a sweep's point and `coopcruise simulate` do
                 summary = simulate(scenario, timed(rec.write, "record"), agent_hook=hook)
             t0 = stopwatch()
-            run = load_run(out)
+            run = written_run(out, rec.kept)
             compute_metrics(run)
             read_s = stopwatch() - t0
             rows.append((summary.wall_s, acc, read_s, summary))

@@ -79,9 +79,10 @@ def cmd_simulate(args) -> int:
     from ..bus.recorder import McapRecorder
     from .metrics import compute_metrics
     from .runlog import written_run
-    from .simulate import new_run_id, simulate
+    from .simulate import new_run_id, settle_heap, simulate
 
     sc = load_scenario(args.scenario, args.overrides, args.seed)
+    settle_heap()
     run_id = new_run_id()
     out = Path(args.out) if args.out else _default_out(sc, run_id)
     progress = Progress(sc.duration_s, sc.dt, args.quiet)

@@ -3,6 +3,7 @@ in-memory bus, in virtual time (SPEC §5). Fast and deterministic."""
 
 from __future__ import annotations
 
+import gc
 from dataclasses import dataclass
 from typing import Callable
 
@@ -17,6 +18,15 @@ from ..bus.messages import Command, RunEnd
 from ..bus.network import NetworkModel
 from ..plant.node import PlantNode
 from ..scenarios.schema import Scenario
+
+
+def settle_heap() -> None:
+    """Collect, then exempt what is alive from the cyclic collector for good
+    (`gc.freeze`): the imports' objects, which a run's collections would otherwise walk
+    again and again (about 4% of a 60 s run). For a process that runs simulations (the
+    CLI, a sweep's worker, the bench) before each run, not for a library call."""
+    gc.collect()
+    gc.freeze()
 
 
 @dataclass(frozen=True)

@@ -519,8 +519,9 @@ def _run(task: dict, path: Path) -> dict:
         deadline = _Deadline(task["timeout_s"])
         if task["engine"] == "simulate":
             from ..bus.recorder import McapRecorder
-            from .simulate import simulate
+            from .simulate import settle_heap, simulate
 
+            settle_heap()
             with McapRecorder.to_path(path, keep=True) as rec:
                 summary = simulate(sc, rec.write, progress=deadline)
             kept = rec.kept
