@@ -23,6 +23,7 @@ Choices the paper leaves open, made here and in docs/design.md:
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field, replace
 from typing import Mapping
 
@@ -122,7 +123,10 @@ def initial_plan_view(platoon: Platoon, j: int, x0: np.ndarray) -> PlanView:
 def plan_view(sender: int, seq: int, plan_step: int, step: int, plan_x, plan_u, beta) -> PlanView:
     """A received plan re-indexed to `step` (it predicts from `plan_step + 1`)."""
     age = step - plan_step
-    px = np.asarray(plan_x, dtype=float).reshape(-1, 2)
+    if isinstance(plan_x, list):  # a message's (s, v) pairs: flattened without a nested-sequence walk
+        px = np.fromiter(itertools.chain.from_iterable(plan_x), float, 2 * len(plan_x)).reshape(-1, 2)
+    else:
+        px = np.asarray(plan_x, dtype=float).reshape(-1, 2)
     pu = np.asarray(plan_u, dtype=float)
     X, U = shift_plan(px, pu, age)
     x_now = state_now(px, age)

@@ -7,6 +7,8 @@ of the `Nu` free moves for the rest of the horizon. Built once per vehicle.
 
 from __future__ import annotations
 
+import functools
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -70,9 +72,15 @@ def shift_plan(plan_x: np.ndarray, plan_u: np.ndarray, age: int) -> tuple[np.nda
     `plan_x[m] = x(k'+1+m)`, `plan_u[m] = u(k'+m)`; the result predicts `x(k+1..k+Np)` and
     `u(k..k+Np-1)` with `k = k' + age`, the last entry held to fill the horizon.
     """
-    Np = plan_x.shape[0]
-    idx = np.minimum(np.arange(Np) + age, Np - 1)
+    idx = _shifted(plan_x.shape[0], age)
     return plan_x[idx], plan_u[idx]
+
+
+@functools.lru_cache(maxsize=256)
+def _shifted(Np: int, age: int) -> np.ndarray:
+    idx = np.minimum(np.arange(Np) + age, Np - 1)
+    idx.flags.writeable = False
+    return idx
 
 
 def state_now(plan_x: np.ndarray, age: int) -> np.ndarray:

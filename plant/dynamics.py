@@ -83,11 +83,16 @@ def trapezoid_step(
     difference Jacobian of f, exact for the linear part). Raises `ArithmeticError` when
     Newton does not converge (a diverging run, reported by the caller).
     """
+    if f is None:
+        # the 2x2 system `(I - A h/2) x+ = (I + A h/2) x + b h u` solved in closed form
+        a1, a2, k = model.a1, model.a2, h / 2.0
+        s, v = float(x[0]), float(x[1])
+        r1 = s + k * v
+        r2 = v + k * (a1 * s + a2 * v) + model.b1 * h * u
+        det = (1.0 - k * a2) - k * k * a1
+        return np.array([((1.0 - k * a2) * r1 + k * r2) / det, (r2 + k * a1 * r1) / det])
     A, b = model.A, model.b
     I = np.eye(2)
-    if f is None:
-        rhs = (I + A * h / 2.0) @ x + b * (h * u)
-        return np.linalg.solve(I - A * h / 2.0, rhs)
     Fx = A @ x + b * (u + f(x))
     y = x + h * Fx  # explicit Euler as the first guess
     for _ in range(max_iter):

@@ -23,10 +23,13 @@ from ..scenarios.schema import Scenario
 def settle_heap() -> None:
     """Collect, then exempt what is alive from the cyclic collector for good
     (`gc.freeze`): the imports' objects, which a run's collections would otherwise walk
-    again and again (about 4% of a 60 s run). For a process that runs simulations (the
-    CLI, a sweep's worker, the bench) before each run, not for a library call."""
+    again and again; and collect the youngest generation every 20,000 allocations
+    instead of 700 (a run makes few cycles). Together about 6% of a 60 s run. For a
+    process that runs simulations (the CLI, a sweep's worker, the bench), before each
+    run; not for a library call."""
     gc.collect()
     gc.freeze()
+    gc.set_threshold(20_000, *gc.get_threshold()[1:])
 
 
 @dataclass(frozen=True)

@@ -524,7 +524,9 @@ def _run(task: dict, path: Path) -> dict:
             settle_heap()
             with McapRecorder.to_path(path, keep=True) as rec:
                 summary = simulate(sc, rec.write, progress=deadline)
-            kept = rec.kept
+            # the run's messages go with this frame: the run's objects refer to the
+            # recorder in cycles, and the collector would have to walk them all to free them
+            kept, rec.kept = rec.kept, None
         else:
             from .emulate import EmulationError, emulate
 
