@@ -177,7 +177,7 @@ class BargainProgram:
         def starts():  # the centre's least squares only when the warm start did not finish
             if warm is not None:
                 yield warm
-            yield costs.centre(1.0 / np.abs(betas))
+            yield costs.centre(1.0 / np.abs(betas), exact=False)  # a start: the finish makes it exact
 
         for z0 in starts():
             x0 = L.lift(terms, np.asarray(z0, dtype=float))
@@ -236,7 +236,11 @@ class BargainProgram:
             return r, v, float(theta @ v)
 
         x = None if start is None else start[: self.n]
-        for k in range(K):
+        order = range(K)
+        if x is not None:  # the cost furthest above its beta at the start first: most often the proof
+            order = np.argsort([-(t.value(x) - bk) / sk for t, bk, sk in zip(terms, betas, S)], kind="stable")
+        for k in order:
+            k = int(k)
             theta = np.zeros(K)
             theta[k] = 1.0
             r, v, g = trial(theta, x)

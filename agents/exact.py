@@ -72,15 +72,13 @@ class Lifted:
         # Np = 30): |R z + d|^2 = |T z + Q'd|^2 + |d - Q Q'd|^2. The certificate uses R.
         self.Q = [np.linalg.qr(t.R, mode="reduced")[0] if t.R.shape[0] > t.R.shape[1] else None for t in terms]
         Ts = [t.R if Q is None else Q.T @ t.R for t, Q in zip(terms, self.Q)]
-        self.R_all = np.vstack(Ts)
-        self.abs_R_all = np.abs(self.R_all)
-        self.row_starts = _starts([T.shape[0] for T in Ts])
-        self.R2_all = 2.0 * self.R_all
-        self.sel = np.zeros((len(terms), self.R_all.shape[0]))  # term k's rows: kappa = sel @ r^2 + c
-        for k, (a, T) in enumerate(zip(self.row_starts, Ts)):
-            self.sel[k, a : a + T.shape[0]] = 1.0
+        self.reduced = _Rows(Ts)
+        self.full = _Rows([t.R for t in terms])
+        self.R_all = self.reduced.R
         self.row_sizes = np.array([T.shape[0] for T in Ts])
+        self.row_starts = _starts(list(self.row_sizes))
         self.rows = [slice(a, a + n) for a, n in zip(self.row_starts, self.row_sizes)]  # term k's reduced rows
+        self.full_starts = _starts([t.R.shape[0] for t in terms])
         # Q_k' as one block-diagonal map from the costs' stacked d to the reduced ones
         # (an identity block where R_k is kept as is)
         self.QT_block = np.zeros((self.R_all.shape[0], sum(t.R.shape[0] for t in terms)))
@@ -89,9 +87,6 @@ class Lifted:
             rows, p = self.rows[k], t.R.shape[0]
             self.QT_block[rows, col : col + p] = np.eye(p) if Q is None else Q.T
             col += p
-        self.full_R = np.vstack([t.R for t in terms])
-        self.abs_full_R = np.abs(self.full_R)
-        self.full_starts = _starts([t.R.shape[0] for t in terms])
         # L1 slacks: each x_l entry's term, and the terms' weights lam_k
         self.lam = np.array([t.lam if p else 0.0 for t, p in zip(terms, self.l_sizes)])
         self.l_owner = np.repeat(np.arange(len(terms)), self.l_sizes)
@@ -111,6 +106,23 @@ class Lifted:
             if sl.stop > sl.start:
                 x[sl] = np.abs(t.E @ z + t.e)
         return x
+
+
+class _Rows:
+    """The costs' residual rows stacked, `R = [R_1; ...; R_K]`, with what evaluating them
+    needs: `2R`, `|R|`, `2|R|`, and the selector `sel` (K, rows) whose product with a
+    per-row vector sums it per term (`kappa = sel @ r^2 + c`, gradients `(sel * r) @ 2R`)."""
+
+    def __init__(self, Rs: list[np.ndarray]):
+        self.R = np.vstack(Rs)
+        self.R2 = 2.0 * self.R
+        self.abs_R = np.abs(self.R)
+        self.abs_R2 = 2.0 * self.abs_R
+        self.sel = np.zeros((len(Rs), self.R.shape[0]))
+        a = 0
+        for k, R in enumerate(Rs):
+            self.sel[k, a : a + R.shape[0]] = 1.0
+            a += R.shape[0]
 
 
 try:  # the kernel behind np.linalg.solve(a, b) for a vector b (numpy >= 1.8 has it here)
@@ -163,41 +175,46 @@ class Costs:
         lost = self.full_d - lifted.QT_block.T @ self.d
         self.c = self.full_c + np.add.reduceat(lost * lost, lifted.full_starts)
 
-    def centre(self, weights: np.ndarray) -> np.ndarray:
-        """The free moves minimising `sum_k w_k |R_k z + d_k|^2` (no bounds, no L1)."""
+    def centre(self, weights: np.ndarray, exact: bool = True) -> np.ndarray:
+        """The free moves minimising `sum_k w_k |R_k z + d_k|^2` (no bounds, no L1):
+        by least squares, or (`exact=False`, a starting point only) from the normal
+        equations, which square the condition number but cost a fifth."""
         L = self.L
+        if not exact:
+            H = (weights @ L.RtR_flat).reshape(L.n, L.n)
+            z = _lin_solve(H, -(weights @ ((L.reduced.sel * self.d) @ L.reduced.R2)))
+            if np.isfinite(z).all():
+                return z
         sw = np.repeat(np.sqrt(weights), L.row_sizes)
         return np.linalg.lstsq(L.R_all * sw[:, None], -sw * self.d, rcond=None)[0]
 
     def values(self, x: np.ndarray) -> np.ndarray:
         L = self.L
         r = L.R_all @ x[: L.n] + self.d
-        out = np.add.reduceat(r * r, L.row_starts) + self.c
+        out = L.reduced.sel @ (r * r) + self.c
         if L.m > L.n:
             out += L.lam * np.bincount(L.l_owner, weights=x[L.n :], minlength=self.K)
         return out
 
     def evaluate_full(self, x: np.ndarray):
         """`evaluate(x, sizes=True)` from the unreduced `R_k, d_k`: the certificate's."""
-        L = self.L
-        return self._evaluate(x, True, L.full_R, L.abs_full_R, L.full_starts, self.full_d, self.full_c)
+        return self._evaluate(x, True, self.L.full, self.full_d, self.full_c)
 
     def evaluate(self, x: np.ndarray, sizes: bool = False):
         """Values (K,), gradients (K, m) and, if asked, the gradients' floating-point
         sizes (K, m): `2|R|'(|R||z| + |d|)` and `lam`."""
-        L = self.L
-        return self._evaluate(x, sizes, L.R_all, L.abs_R_all, L.row_starts, self.d, self.c)
+        return self._evaluate(x, sizes, self.L.reduced, self.d, self.c)
 
-    def _evaluate(self, x, sizes, R, abs_R, starts, d, c):
+    def _evaluate(self, x, sizes, rows: _Rows, d, c):
         L = self.L
         n, z = L.n, x[: L.n]
-        r = R @ z + d
-        kap = np.add.reduceat(r * r, starts) + c
-        g = _widen(2.0 * np.add.reduceat(R * r[:, None], starts, axis=0), L.m)
+        r = rows.R @ z + d
+        kap = rows.sel @ (r * r) + c
+        g = _widen((rows.sel * r) @ rows.R2, L.m)
         s = None
         if sizes:
-            rs = abs_R @ np.abs(z) + np.abs(d)
-            s = _widen(2.0 * np.add.reduceat(abs_R * rs[:, None], starts, axis=0), L.m)
+            rs = rows.abs_R @ np.abs(z) + np.abs(d)
+            s = _widen((rows.sel * rs) @ rows.abs_R2, L.m)
         if L.m > n:
             kap += L.lam * np.bincount(L.l_owner, weights=x[n:], minlength=self.K)
             cols = np.arange(n, L.m)
@@ -437,7 +454,7 @@ def _newton_free(obj: "NashProduct", x: np.ndarray, max_iter: int = 60) -> tuple
     the next iteration: the numbers of `NashProduct.derivatives`, without its layers. A
     non-finite gradient or Hessian shows as a non-finite decrement."""
     L, costs = obj.costs.L, obj.costs
-    R, R2, sel, RtR, n = L.R_all, L.R2_all, L.sel, L.RtR_flat, L.n
+    R, R2, sel, RtR, n = L.reduced.R, L.reduced.R2, L.reduced.sel, L.RtR_flat, L.n
     d, c, betas, w, sqrt_w, scw = costs.d, costs.c, obj.betas, obj.w, obj._sqrt_w, obj.sc_weight
     r = R @ x + d
     s = betas - (sel @ (r * r) + c)
