@@ -49,8 +49,8 @@ def main(listen: list[str], run_id: str | None = None, log=print, keys: str | No
             log(f"router: listening on {', '.join(listen)}" + (f", until run {run_id} ends" if run_id else "")
                 + (" (authenticated, access rules on)" if keys else ""))
             if not run_id:
-                while True:
-                    signal.pause()
+                while True:  # not signal.pause(): a SIGTERM taken by one of Zenoh's threads
+                    sleep(0.2)  # would never wake it; the handler runs here within 0.2 s
             bus = ZenohBus(session, stopwatch)
             bus.subscribe(topics.nodes(run_id))
             reason = _until_the_run_ends(bus, _Reporter(bus, run_id, log))

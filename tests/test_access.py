@@ -353,3 +353,25 @@ def test_a_tls_router_without_its_certificate_says_so_in_one_line(tmp_path):
     assert r.stderr.strip().splitlines() == [
         f"coopcruise: router: --listen tls/127.0.0.1:0: {keys / access.ROUTER_KEY}: no such file "
         "(a tls/ endpoint needs the keys folder of coopcruise keys, --zenoh-keys)"]
+
+
+def test_a_router_ends_on_sigterm_whichever_of_its_threads_takes_it(tmp_path):
+    """The kernel hands a process's SIGTERM to any of its threads: one of Zenoh's must not
+    leave the router serving (a main thread in signal.pause() is never woken)."""
+    import ctypes
+    import signal
+
+    port = free_ports(1)[0]
+    router = subprocess.Popen([sys.executable, "-m", "coopcruise.tools.cli", "router", "--listen",
+                               f"tcp/127.0.0.1:{port}"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        while "listening on" not in (line := router.stdout.readline()):
+            assert line, "the router ended"
+        others = sorted(int(t) for t in os.listdir(f"/proc/{router.pid}/task") if int(t) != router.pid)
+        assert others, "a Zenoh session runs threads of its own"
+        tgkill = 234 if os.uname().machine == "x86_64" else 131  # the syscall's number (aarch64: 131)
+        assert ctypes.CDLL(None, use_errno=True).syscall(tgkill, router.pid, others[0], signal.SIGTERM) == 0
+        assert router.wait(timeout=10) == 0
+    finally:
+        router.kill()
+        router.wait()
