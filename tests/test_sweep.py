@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -18,7 +19,7 @@ from coopcruise.tools import cli
 from coopcruise.tools.metrics import compute_metrics
 from coopcruise.tools.runlog import load_run
 from coopcruise.tools.sweep import (
-    TIMING_COLUMNS, Grid, SweepError, axis_label, parse_grid, plan_sweep, plot_sweep, summarize,
+    TIMING_COLUMNS, FigureHelper, Grid, SweepError, axis_label, parse_grid, plan_sweep, plot_sweep, summarize,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -139,6 +140,16 @@ def test_summary_is_mean_and_std_over_the_seeds_of_the_runs_that_completed(tmp_p
         "sync_error_rms", "agreement_time_s", "string_stability_gain", "disagreement_steps", "min_gap_m"))
     assert all(p.read_bytes()[:8] == PNG for p in written)
     assert plot_sweep(Grid(plan.grid.axes[:0]), rows[:1], tmp_path / "none") == []  # one point: nothing to draw
+    # a helper process draws every other figure, the same files, in the same order
+    helper = FigureHelper()
+    helper.warm()
+    try:
+        (tmp_path / "helped").mkdir()
+        helped = plot_sweep(plan.grid, rows, tmp_path / "helped", helper)
+    finally:
+        helper.close()
+    assert helper.drawn == 2 and [p.name for p in helped] == [p.name for p in written]
+    assert all(p.read_bytes() == (tmp_path / p.name).read_bytes() for p in helped)
 
 
 def test_the_dask_compose_file_starts_a_scheduler_and_two_workers_from_the_node_image():

@@ -731,11 +731,19 @@ def run_sweep(plan: Plan, out: str | Path, *, jobs: int | None = None, scheduler
                 "figures": _read_manifest(out).get("figures", [])}
     progress = SweepProgress(len(plan.runs), skipped, quiet, stream)
     ran = 0
+    workers = jobs or default_jobs(plan.engine)
+    helper = FigureHelper() if plan.engine == "simulate" and plan.grid.varying else None  # an emulated run wants every core
+
+    def core_idle(left: int) -> bool:  # no run needs one of the cores from now on
+        return (os.cpu_count() or 1) > (0 if client else min(workers, left))
+
     try:
+        if helper and core_idle(len(tasks)):
+            helper.warm()
         _write_atomic(out / MANIFEST, json.dumps(manifest, indent=2) + "\n")
         if todo:
             progress.update()
-        results = run_dask(tasks, client) if client else run_local(tasks, jobs or default_jobs(plan.engine))
+        results = run_dask(tasks, client) if client else run_local(tasks, workers)
         with (out / JOURNAL).open("a") as journal:
             for task, res in results:
                 run = by_name[task["name"]]
@@ -750,13 +758,19 @@ def run_sweep(plan: Plan, out: str | Path, *, jobs: int | None = None, scheduler
                 records[run.key] = rec
                 ran += 1
                 progress.update(res["status"])
+                if helper and core_idle(len(tasks) - ran):
+                    helper.warm()
     finally:
         if client is not None:
             client.close()
         where = (f"the Dask cluster at {scheduler}" if scheduler else
-                 f"a local pool of {min(jobs or default_jobs(plan.engine), len(tasks))} worker processes")
-        report = write_outputs(plan, out, records, manifest, where if tasks else "nothing left to run",
-                               stopwatch() - t0)
+                 f"a local pool of {min(workers, len(tasks))} worker processes")
+        try:
+            report = write_outputs(plan, out, records, manifest, where if tasks else "nothing left to run",
+                                   stopwatch() - t0, helper)
+        finally:
+            if helper:
+                helper.close()
     failed = sum(1 for r in plan.runs if r.key in records and records[r.key]["status"] != "ok")
     return SweepResult(out, len(plan.runs), ran, skipped, failed, stopwatch() - t0, report)
 
@@ -828,14 +842,14 @@ def _write_atomic(path: Path, data: str | bytes) -> None:
 
 
 def write_outputs(plan: Plan, out: Path, records: dict[str, dict], manifest: dict, where: str,
-                  wall_s: float) -> Path:
+                  wall_s: float, helper: FigureHelper | None = None) -> Path:
     header, rows = metrics_rows(plan.grid, plan.runs, records)
     _write_atomic(out / "metrics.csv", csv_text(header, rows))
     sheader, srows = summarize(plan.grid, plan.runs, records)
     _write_atomic(out / "summary.csv", csv_text(sheader, srows))
     for old in manifest.get("figures", []):
         (out / old).unlink(missing_ok=True)
-    figures = plot_sweep(plan.grid, srows, out)
+    figures = plot_sweep(plan.grid, srows, out, helper)
     manifest["figures"] = [p.name for p in figures]
     _write_atomic(out / MANIFEST, json.dumps(manifest, indent=2) + "\n")
     report = out / "report.md"
@@ -897,34 +911,86 @@ MAX_FACETS = 16
 _MARKS = "\nx: not synchronized (a seed or more); grey: no value"
 
 
-def plot_sweep(grid: Grid, srows: list[dict], out: Path) -> list[Path]:
+def plot_sweep(grid: Grid, srows: list[dict], out: Path, helper: "FigureHelper | None" = None) -> list[Path]:
     """One PNG per figure of FIGURES that the runs have: a heatmap over the two leading
     varying axes (one panel per combination of the further ones, up to MAX_FACETS), or a
     line (mean, std over the seeds as error bars) when one axis varies; none for a single
-    point. An x marks a point where a run did not synchronize."""
-    vary = grid.varying
-    if not vary or not srows:
+    point. An x marks a point where a run did not synchronize. With a started `helper`,
+    it draws every other figure meanwhile (the same file as drawn here)."""
+    if not grid.varying or not srows:
         return []
+    keys = [(key, title, unit) for key, title, unit in FIGURES if f"{key}_mean" in srows[0]]
+    away = helper.draw(grid, srows, out, keys[1::2]) if helper else []
+    written = [draw_figure(grid, srows, out, *spec) for spec in (keys[0::2] if away else keys)]
+    for spec, future in zip(keys[1::2], away):
+        try:
+            written.append(future.result())
+            helper.drawn += 1
+        except Exception:  # noqa: BLE001 - the helper died: the figure is drawn here
+            written.append(draw_figure(grid, srows, out, *spec))
+    order = {k[0]: i for i, k in enumerate(keys)}
+    return sorted(written, key=lambda p: order[p.stem])
+
+
+def draw_figure(grid: Grid, srows: list[dict], out: Path, key: str, title: str, unit: str) -> Path:
+    """One figure of `plot_sweep`, as `out/<key>.png`."""
+    plt, np = _pyplot()
+    vary = grid.varying
+    label = f"{title} ({unit})" if unit else title
+    if len(vary) == 1:
+        fig = _line_plot(plt, np, grid, vary[0], srows, key, label)
+    else:
+        fig = _heatmaps(plt, np, grid, vary, srows, key, label)
+    path = out / f"{key}.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
 
-    written = []
-    for key, title, unit in FIGURES:
-        if f"{key}_mean" not in srows[0]:
-            continue
-        label = f"{title} ({unit})" if unit else title
-        if len(vary) == 1:
-            fig = _line_plot(plt, np, grid, vary[0], srows, key, label)
-        else:
-            fig = _heatmaps(plt, np, grid, vary, srows, key, label)
-        path = out / f"{key}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        written.append(path)
-    return written
+    return plt, np
+
+
+class FigureHelper:
+    """A second process for the report's figures, started (`warm`) once the sweep's last
+    runs leave a core idle: its start and matplotlib's import (about 0.5 s each side) then
+    cost no run anything, and the figures are drawn two at a time. This process imports
+    matplotlib meanwhile too."""
+
+    def __init__(self):
+        self._pool = None
+        self.drawn = 0  # figures it drew
+
+    def warm(self) -> None:
+        if self._pool is not None:
+            return
+        import multiprocessing
+        import threading
+        from concurrent.futures import ProcessPoolExecutor
+
+        self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=_pyplot)
+        self._pool.submit(int)  # the process starts now, not at the first figure
+        threading.Thread(target=_pyplot, name="matplotlib-import", daemon=True).start()
+
+    def draw(self, grid: Grid, srows: list[dict], out: Path, specs: list[tuple[str, str, str]]) -> list:
+        """Futures of `draw_figure` for `specs`; none if the helper was never started."""
+        if self._pool is None:
+            return []
+        try:
+            return [self._pool.submit(draw_figure, grid, srows, out, *spec) for spec in specs]
+        except RuntimeError:  # a broken pool: everything is drawn here
+            return []
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
 
 
 def _numeric_axis(values) -> bool:
