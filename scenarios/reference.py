@@ -24,6 +24,8 @@ from .schema import Leader, Scenario
 
 def reference(scenario: Scenario, t: np.ndarray | float) -> np.ndarray:
     """`x_ref` at times t (s): shape `(len(t), 2)`, or `(2,)` for a scalar t."""
+    if not scenario.leader.profile and isinstance(t, float):
+        return np.zeros(2)
     ts = np.atleast_1d(np.asarray(t, dtype=float))
     out = np.zeros((ts.size, 2))
     if scenario.leader.profile:
@@ -56,4 +58,6 @@ def _segments(leader: Leader) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nd
 
 def horizon_reference(scenario: Scenario, step: int, Np: int) -> np.ndarray:
     """`x_ref(k+1) .. x_ref(k+Np)` as `(Np, 2)`."""
+    if not scenario.leader.profile:  # the cruise slot itself, every step of a run
+        return np.zeros((Np, 2))
     return reference(scenario, (step + 1 + np.arange(Np)) * scenario.dt)
