@@ -34,7 +34,7 @@ import scipy.sparse as sp
 
 from .costs import Bounds, LsqCost
 from .exact import CERTIFIED, Costs, Lifted, NashProduct, Outcome, finish, kkt_residual, without_raising
-from .qp import QuadProgram
+from .qp import QPResult, QuadProgram
 
 
 @dataclass(frozen=True)
@@ -51,6 +51,7 @@ class BargainResult:
     residual: float = np.inf
     finished: bool = False
     detail: str = ""
+    first_alone: QPResult | None = None  # INFEASIBLE: term 0's certified minimum over the bounds, where the test solved it
 
     @property
     def found(self) -> bool:
@@ -239,6 +240,7 @@ class BargainProgram:
         order = range(K)
         if x is not None:  # the cost furthest above its beta at the start first: most often the proof
             order = np.argsort([-(t.value(x) - bk) / sk for t, bk, sk in zip(terms, betas, S)], kind="stable")
+        first = None
         for k in order:
             k = int(k)
             theta = np.zeros(K)
@@ -246,8 +248,10 @@ class BargainProgram:
             r, v, g = trial(theta, x)
             if v is None:
                 return BargainResult(Outcome.FAILED, None, float("nan"), detail=f"phase one: {r.detail}")
+            if k == 0:
+                first = r  # the same optimum as term 0's own program (the weight only scales it)
             if g >= 0:
-                return BargainResult(Outcome.INFEASIBLE, None, float("nan"), detail=(
+                return BargainResult(Outcome.INFEASIBLE, None, float("nan"), first_alone=first, detail=(
                     f"term {k}: beta {betas[k]:.6g} <= min kappa {betas[k] + g * S[k]:.6g}"))
             if (v < 0).all():
                 return r.x
@@ -264,7 +268,7 @@ class BargainProgram:
                 return r.x
             worst = max(worst, g)
             if g > 0:
-                return BargainResult(Outcome.INFEASIBLE, None, float("nan"), detail=(
+                return BargainResult(Outcome.INFEASIBLE, None, float("nan"), first_alone=first, detail=(
                     f"weights {np.round(theta, 6).tolist()}: min over the bounds of "
                     f"sum theta_k (kappa_k - beta_k) / beta_k = {g:.3g} > 0"))
             x = r.z
@@ -279,7 +283,7 @@ class BargainProgram:
                 theta = theta * np.exp(v / max(float(np.max(np.abs(v))), 1e-300) / np.sqrt(it + 1))
                 theta /= theta.sum()
         if worst >= -CERTIFIED:
-            return BargainResult(Outcome.INFEASIBLE, None, float("nan"), detail=(
+            return BargainResult(Outcome.INFEASIBLE, None, float("nan"), first_alone=first, detail=(
                 f"no interior: min_x max_k (kappa_k - beta_k) / beta_k = {worst:.2e} to within {CERTIFIED:g}"))
         return BargainResult(Outcome.FAILED, None, float("nan"), detail="phase one: undecided")
 

@@ -303,7 +303,9 @@ class Bargaining(BaseController):
         betas_arr = np.array(betas)
         warm = self._warm(inp, memory)
         res = self._solve_bargain(tuple(key), terms, np.ones(len(terms)), betas_arr, bounds, warm)
-        cert = self._settle(res, terms, betas_arr, memory, dec, lambda: self.decentralized(inp, memory))
+        # terms[0] is psi_i: the phase-one test's minimum of it alone is the decentralized solution
+        cert = self._settle(res, terms, betas_arr, memory, dec or res.first_alone,
+                            lambda: self.decentralized(inp, memory))
         if cert.z is None:
             U, X = self._fallback(inp, memory)
             psi = None

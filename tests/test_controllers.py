@@ -37,7 +37,9 @@ def test_a_bargain_below_its_floor_applies_the_decentralized_solution():
     dec = make_controller("decentralized", pl, I, sc.controller).decide(inp, Memory())
     assert (d.status, d.certificate) == ("disagreement", "infeasible")
     assert d.detail.startswith("term 0:")
-    assert d.u == dec.u and np.array_equal(d.plan_u, dec.plan_u)
+    # the decentralized optimum, found by the phase-one test's own-term QP: the same certified
+    # optimum of the same strictly convex program, to round-off
+    assert d.u == pytest.approx(dec.u, rel=1e-12) and np.allclose(d.plan_u, dec.plan_u, rtol=1e-12, atol=1e-14)
     assert d.kkt_residual <= CERTIFIED
     c = sc.controller  # beta < psi: the update lands just above psi
     assert d.beta == pytest.approx(d.psi + max(c.eps_abs, c.eps_rel * d.psi), rel=1e-12)
