@@ -4,7 +4,8 @@ Messages are JSON, channels carry the JSON schema of their pydantic model (schem
 encoding `jsonschema`), so Foxglove opens a log as is. The writer caches topic ->
 channel, registers a schema on first use, refuses a second message type on one topic,
 and finishes the file in `__exit__` (also on an exception, so an interrupted run leaves a
-readable file).
+readable file). The file is the one `mcap.writer.Writer` writes, through the leaner
+`bus.mcap_writer.ChunkedWriter`; it is read with the library's reader.
 """
 
 from __future__ import annotations
@@ -16,9 +17,9 @@ from typing import IO, Iterator
 
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
-from mcap.writer import CompressionType, Writer
 from pydantic import BaseModel, ValidationError
 
+from .mcap_writer import ChunkedWriter
 from .messages import LOG_SCHEMA
 from .topics import model_for, schema_name
 
@@ -45,7 +46,7 @@ class McapRecorder:
         self._stream = stream
         self.kept: list[LoggedMessage] | None = [] if keep else None
         # small chunks: a writer killed mid-run loses at most the last 64 KiB
-        self._writer = Writer(stream, compression=CompressionType.NONE, chunk_size=64 * 1024)
+        self._writer = ChunkedWriter(stream, chunk_size=64 * 1024)
         self._writer.start(profile="", library="coopcruise")
         self._schemas: dict[type, int] = {}
         self._channels: dict[str, tuple[int, type]] = {}

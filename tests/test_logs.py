@@ -6,6 +6,8 @@ import json
 import subprocess
 import sys
 
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from mcap.writer import Writer
 
 from coopcruise.bus.recorder import McapRecorder
@@ -139,3 +141,49 @@ def test_a_keeping_recorder_refuses_bytes_without_their_message(tmp_path):
     with McapRecorder.to_path(tmp_path / "a.mcap", keep=True) as rec:
         with pytest.raises(ValueError, match="needs the message"):
             rec.write_raw("coopcruise/r/node/plant/hello", b"{}", 0)
+
+
+_OPS = st.lists(st.one_of(
+    st.tuples(st.just("schema"), st.text(max_size=12), st.binary(max_size=300)),
+    st.tuples(st.just("channel"), st.text(max_size=20), st.integers(0, 5),
+              st.dictionaries(st.text(max_size=5), st.text(max_size=5), max_size=2)),
+    st.tuples(st.just("message"), st.integers(0, 9), st.integers(0, 2**63),
+              st.one_of(st.binary(max_size=40), st.binary(min_size=500, max_size=3000)),
+              st.integers(0, 2**63), st.integers(0, 2**32 - 1)),
+), max_size=120)
+
+
+@settings(max_examples=150, deadline=None)
+@given(ops=_OPS, chunk_size=st.sampled_from([1, 300, 2048, 64 * 1024]), profile=st.text(max_size=6))
+def test_the_lean_writer_writes_the_librarys_file_byte_for_byte(ops, chunk_size, profile):
+    """Schemas, channels and messages in any order (log times out of order, messages larger
+    than a chunk, channels never used): the same bytes as mcap's own Writer."""
+    import io
+
+    from mcap.writer import CompressionType
+
+    from coopcruise.bus.mcap_writer import ChunkedWriter
+
+    ours, theirs = io.BytesIO(), io.BytesIO()
+    a, b = ChunkedWriter(ours, chunk_size=chunk_size), Writer(theirs, compression=CompressionType.NONE,
+                                                             chunk_size=chunk_size)
+    for w in (a, b):
+        w.start(profile=profile, library="coopcruise")
+    schemas = channels = 0
+    for op in ops:
+        if op[0] == "schema":
+            assert a.register_schema(name=op[1], encoding="jsonschema", data=op[2]) == \
+                b.register_schema(name=op[1], encoding="jsonschema", data=op[2])
+            schemas += 1
+        elif op[0] == "channel":
+            sid = min(op[2], schemas)
+            assert a.register_channel(topic=op[1], message_encoding="json", schema_id=sid, metadata=op[3]) == \
+                b.register_channel(topic=op[1], message_encoding="json", schema_id=sid, metadata=op[3])
+            channels += 1
+        elif channels:
+            _, c, log, data, pub, seq = op
+            for w in (a, b):
+                w.add_message(c % channels + 1, log_time=log, data=data, publish_time=pub, sequence=seq)
+    a.finish()
+    b.finish()
+    assert ours.getvalue() == theirs.getvalue()
