@@ -101,21 +101,35 @@ def own_cost(
     """
     Np = p.Np
     qs = _q_sqrt(p, w)
-    targets = [(wij, Xj.reshape(-1)) for wij, Xj in neighbours]
-    if g:
-        targets.append((g, Xref.reshape(-1)))
-    W = sum(t[0] for t in targets)
-    cbar = sum(t[0] * t[1] for t in targets) / W
-    spread = sum(t[0] * float(((qs * (t[1] - cbar)) ** 2).sum()) for t in targets)
+    targets = [*neighbours, (g, Xref)] if g else neighbours
+    if len(targets) == 1:  # one target is its own mean, with nothing spread around it
+        W, cbar, spread = targets[0][0], targets[0][1].reshape(-1), 0.0
+    else:
+        ws = np.array([t[0] for t in targets])
+        T = np.stack([t[1].reshape(-1) for t in targets])
+        W = float(ws.sum())
+        cbar = ws @ T / W
+        dev = qs * (T - cbar)
+        spread = float(ws @ (dev * dev).sum(axis=1))
     sw = np.sqrt(W)
-    R = p.cached(("own_R", W, w), lambda: np.vstack([sw * qs[:, None] * p.Gu, np.sqrt(w.r) * p.M]))
+    R, sq = p.cached(("own_R", W, w), lambda: (np.vstack([sw * qs[:, None] * p.Gu, np.sqrt(w.r) * p.M]), sw * qs))
     free = p.Phi @ x
-    d = np.concatenate([sw * qs * (free - cbar), np.zeros(Np)])
+    d = np.zeros(3 * Np)  # the input rows' residual is the input itself
+    d[: 2 * Np] = sq * (free - cbar)
     if w.lam > 0:
         E, e = p.cached("speed_rows", lambda: p.Gu[1::2]), free[1::2] - Xref[:, 1]
     else:
-        E, e = np.zeros((0, p.Nu)), np.zeros(0)
+        E, e = _no_rows(p)
     return LsqCost(R=R, d=d, c=spread, E=E, e=e, lam=w.lam)
+
+
+def _no_rows(p: Predictor) -> tuple[np.ndarray, np.ndarray]:
+    """An L1 part with no rows (read-only, shared)."""
+    def make():
+        E, e = np.zeros((0, p.Nu)), np.zeros(0)
+        E.flags.writeable = e.flags.writeable = False
+        return E, e
+    return p.cached("no_l1_rows", make)
 
 
 def neighbour_cost(
@@ -126,14 +140,9 @@ def neighbour_cost(
     of psi_r, evaluated on the plans."""
     qs = _q_sqrt(p, w)
     s = np.sqrt(w_ri)
-    return LsqCost(
-        R=p.cached(("neighbour_R", w_ri, w.Q), lambda: s * qs[:, None] * p.Gu),
-        d=s * qs * (p.Phi @ x - X_r.reshape(-1)),
-        c=rest,
-        E=np.zeros((0, p.Nu)),
-        e=np.zeros(0),
-        lam=0.0,
-    )
+    R, sq = p.cached(("neighbour_R", w_ri, w.Q), lambda: (s * qs[:, None] * p.Gu, s * qs))
+    E, e = _no_rows(p)
+    return LsqCost(R=R, d=sq * (p.Phi @ x - X_r.reshape(-1)), c=rest, E=E, e=e, lam=0.0)
 
 
 def central_cost(
