@@ -186,11 +186,11 @@ class AgentNode:
         cmd = Command(header=header, vehicle=self.i, u=d.u)
         m = d.memory
         # tolist() gives the same Python floats as float() per entry, without a numpy
-        # scalar per entry
+        # scalar per entry; the (s, v) pairs become the model's tuples in its validation
         plan = Plan(
             header=header, vehicle=self.i, x_measured=st.x,
             plan_u=np.asarray(d.plan_u, dtype=float).tolist(),
-            plan_x=[(a, b) for a, b in np.asarray(d.plan_x, dtype=float).tolist()],
+            plan_x=np.asarray(d.plan_x, dtype=float).tolist(),
             beta=d.beta, psi=d.psi, status=d.status, certificate=d.certificate,
             kkt_residual=d.kkt_residual, detail=d.detail, solve_ms=solve_ms, used=used,
             controller=self.controller.kind, cost_scale=m.cost_scale,

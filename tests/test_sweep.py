@@ -148,7 +148,7 @@ def test_summary_is_mean_and_std_over_the_seeds_of_the_runs_that_completed(tmp_p
         helped = plot_sweep(plan.grid, rows, tmp_path / "helped", helper)
     finally:
         helper.close()
-    assert helper.drawn == 2 and [p.name for p in helped] == [p.name for p in written]
+    assert helper.drawn == 3 and [p.name for p in helped] == [p.name for p in written]
     assert all(p.read_bytes() == (tmp_path / p.name).read_bytes() for p in helped)
 
 

@@ -916,13 +916,14 @@ def plot_sweep(grid: Grid, srows: list[dict], out: Path, helper: "FigureHelper |
     varying axes (one panel per combination of the further ones, up to MAX_FACETS), or a
     line (mean, std over the seeds as error bars) when one axis varies; none for a single
     point. An x marks a point where a run did not synchronize. With a started `helper`,
-    it draws every other figure meanwhile (the same file as drawn here)."""
+    it draws every other figure meanwhile, the first among them (the same file as drawn
+    here)."""
     if not grid.varying or not srows:
         return []
     keys = [(key, title, unit) for key, title, unit in FIGURES if f"{key}_mean" in srows[0]]
-    away = helper.draw(grid, srows, out, keys[1::2]) if helper else []
-    written = [draw_figure(grid, srows, out, *spec) for spec in (keys[0::2] if away else keys)]
-    for spec, future in zip(keys[1::2], away):
+    away = helper.draw(grid, srows, out, keys[0::2]) if helper else []  # the larger half: this process has the tables too
+    written = [draw_figure(grid, srows, out, *spec) for spec in (keys[1::2] if away else keys)]
+    for spec, future in zip(keys[0::2], away):
         try:
             written.append(future.result())
             helper.drawn += 1
