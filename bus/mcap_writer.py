@@ -3,10 +3,11 @@ every index, statistics, summary offsets, CRCs), byte for byte, at a fraction of
 per message.
 
 The library writes a message through a record object and six small writes into a
-seekable buffer (about 10 us, 7-10% of a simulated run's wall time); here a message is
-one `struct.pack` onto the open chunk. Every other record (header, schemas, channels,
-chunks, their indexes, the summary, the footer) is the library's own record class, written
-where and as its writer writes it. `tests/test_logs.py` holds the two writers to the same
+seekable buffer, and a chunk's message index with two writes per message (together about
+10 us a message, 7-10% of a simulated run's wall time); here a message is one
+`struct.pack` onto the open chunk, and each channel's message index one `struct.pack`.
+Every other record (header, schemas, channels, chunks, chunk indexes, the summary, the
+footer) is the library's own record class, written where and as its writer writes it. `tests/test_logs.py` holds the two writers to the same
 bytes over random sequences of schemas, channels and messages.
 """
 
@@ -19,7 +20,7 @@ from typing import IO
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
 from mcap.records import (
-    Channel, Chunk, ChunkIndex, DataEnd, Footer, Header, McapRecord, MessageIndex, Schema, Statistics, SummaryOffset,
+    Channel, Chunk, ChunkIndex, DataEnd, Footer, Header, McapRecord, Schema, Statistics, SummaryOffset,
 )
 
 MAGIC = struct.pack("<8B", 137, 77, 67, 65, 80, 48, 13, 10)
@@ -45,7 +46,7 @@ class ChunkedWriter:
 
     def _reset_chunk(self) -> None:
         self._chunk = bytearray()  # the open chunk's records
-        self._index: dict[int, list[tuple[int, int]]] = {}  # per channel: (log time, offset in the chunk)
+        self._index: dict[int, list[int]] = {}  # per channel: log time, offset in the chunk, log time, ...
         self._in_chunk = 0
         self._chunk_first = self._chunk_last = 0
 
@@ -100,7 +101,7 @@ class ChunkedWriter:
         index = self._index.get(channel_id)
         if index is None:
             index = self._index[channel_id] = []
-        index.append((log_time, len(chunk)))
+        index += (log_time, len(chunk))
         self._in_chunk += 1
         chunk += _MESSAGE.pack(Opcode.MESSAGE, 22 + len(data), channel_id, sequence, log_time, publish_time)
         chunk += data
@@ -121,12 +122,13 @@ class ChunkedWriter:
                            message_index_length=0, compression="", compressed_size=len(data),
                            uncompressed_size=len(data))
         at = self._out.tell()
-        rb = RecordBuilder()
-        for cid, entries in self._index.items():
-            index.message_index_offsets[cid] = at + rb.count
-            MessageIndex(channel_id=cid, records=entries).write(rb)
-        index.message_index_length = rb.count
-        self._out.write(rb.end())
+        records = bytearray()
+        for cid, entries in self._index.items():  # MessageIndex records, each packed at once
+            index.message_index_offsets[cid] = at + len(records)
+            n = 8 * len(entries)
+            records += struct.pack(f"<BQHI{len(entries)}Q", Opcode.MESSAGE_INDEX, 6 + n, cid, n, *entries)
+        index.message_index_length = len(records)
+        self._out.write(records)
         self._chunk_indexes.append(index)
         self._reset_chunk()
 
