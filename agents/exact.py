@@ -182,7 +182,10 @@ class Costs:
         L = self.L
         if not exact:
             H = (weights @ L.RtR_flat).reshape(L.n, L.n)
-            z = _lin_solve(H, -(weights @ ((L.reduced.sel * self.d) @ L.reduced.R2)))
+            try:
+                z = _lin_solve(H, -(weights @ ((L.reduced.sel * self.d) @ L.reduced.R2)))
+            except np.linalg.LinAlgError:  # singular (numpy's public solve raises): least squares
+                z = np.full(L.n, np.nan)
             if np.isfinite(z).all():
                 return z
         sw = np.repeat(np.sqrt(weights), L.row_sizes)
