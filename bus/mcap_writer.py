@@ -3,12 +3,13 @@ every index, statistics, summary offsets, CRCs), byte for byte, at a fraction of
 per message.
 
 The library writes a message through a record object and six small writes into a
-seekable buffer, and a chunk's message index with two writes per message (together about
-10 us a message, 7-10% of a simulated run's wall time); here a message is one
-`struct.pack` onto the open chunk, and each channel's message index one `struct.pack`.
-Every other record (header, schemas, channels, chunks, chunk indexes, the summary, the
-footer) is the library's own record class, written where and as its writer writes it. `tests/test_logs.py` holds the two writers to the same
-bytes over random sequences of schemas, channels and messages.
+seekable buffer, and a chunk's message index with two writes per message: 6-10 us a
+message, 5-10% of a simulated run's wall time. Here a message is one `struct.pack` onto
+the open chunk, and each channel's message index one more (2.5-2.9 us a message). Every
+other record (header, schemas, channels, chunks, chunk indexes, the summary, the footer)
+is the library's own record class, written where and as its writer writes it.
+`tests/test_logs.py` holds the two writers to the same bytes over random sequences of
+schemas, channels and messages.
 """
 
 from __future__ import annotations
