@@ -20,7 +20,7 @@ from pydantic import BaseModel, ValidationError
 from . import denials, topics
 from .clock import RunClock, sleep
 from .delivery import Receiver
-from .messages import Bye, Diagnostics, Header, Hello, RunMeta
+from .messages import Bye, Diagnostics, Header, Hello, NetEvent, RunMeta
 from .network import NetworkModel
 from .zenoh_bus import Received, ZenohBus, ZenohEndpoints, decode_attachment, own_riders, zenoh_config
 from ..scenarios.load import validate
@@ -83,7 +83,8 @@ class NodeRuntime:
         self.name = name
         self.pid = pid
         self.receiver = Receiver(run_id, name, network) if network is not None else None
-        self.seen: dict[str, int] = {}  # topic -> highest seq received
+        self.seen: dict[str, int] = {}  # topic -> highest seq received (the recorder's network events: without a gap)
+        self._ahead: dict[str, set[int]] = {}  # the recorder's network events taken past a gap
         # topic -> highest seq an earlier incarnation of this node already has (a restarted
         # recorder's earlier segments): a repeat of those is expected, not bad traffic
         self.logged: dict[str, int] = {}
@@ -141,15 +142,37 @@ class NodeRuntime:
         seq = msg.header.seq
         if seq <= self.logged.get(raw.topic, -1):
             return None
-        if seq <= self.seen.get(raw.topic, -1):  # one sender per topic, in order: a repeat or a stale copy
+        if self.take_riders and isinstance(msg, NetEvent):
+            if not self._take_event(raw.topic, seq):
+                return self._drop("old sequence number", raw.wall)
+        elif seq <= self.seen.get(raw.topic, -1):  # one sender per topic, in order: a repeat or a stale copy
             return self._drop("old sequence number", raw.wall)
-        self.seen[raw.topic] = seq
+        else:
+            self.seen[raw.topic] = seq
         if not raw.attachment:
             return Incoming(raw.topic, msg, raw.wall, raw.payload)
         att = decode_attachment(raw.attachment)
         if att.riders and self.take_riders:
             self._take_riders(raw, att.riders)
         return Incoming(raw.topic, msg, raw.wall, raw.payload, att.barrier)
+
+    def _take_event(self, topic: str, seq: int) -> bool:
+        """A network event reaching the recorder. They ride on their node's puts, and come
+        alone where nothing is left to ride on (what is held when the run ends); after a
+        restart the caches give them back topic by topic, so an event can come before
+        earlier ones riding on the commands. Only a repeat is old here, and `seen` is the
+        end of the seqs taken without a gap, so that the recorder waits for the rest
+        (`has_all`) rather than stop at the last one."""
+        ahead = self._ahead.setdefault(topic, set())
+        top = self.seen.get(topic, -1)
+        if seq <= top or seq in ahead:
+            return False
+        ahead.add(seq)
+        while top + 1 in ahead:
+            top += 1
+            ahead.discard(top)
+        self.seen[topic] = top
+        return True
 
     def _take_riders(self, carrier: Received, riders) -> None:
         """The messages that rode on `carrier`, each judged as if it had come alone, set

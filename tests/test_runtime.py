@@ -146,6 +146,33 @@ def test_messages_riding_on_a_put_are_read_by_the_recorder_as_if_sent_alone(one_
     assert plant.drain() == [] and plant.rejected == {}
 
 
+def test_the_recorder_takes_network_events_out_of_order_and_waits_for_the_gap(one_session):
+    """After a restart the caches give the run back topic by topic: an agent's last event,
+    sent alone at the end, can come before the earlier ones riding on its commands. The
+    recorder takes those too (only a repeat is old), and has all only once the gap is
+    filled (it stopped at the last one and lost the rest before)."""
+    topic = topics.net_events(RUN, "agent/1")
+    recorder = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", None, 1)
+    recorder.take_riders = True
+
+    def alone(seq):
+        return Received(topic, _event("agent/1", seq).model_dump_json().encode(), 0.3)
+
+    def riding(seq, events):
+        h = Header(run_id=RUN, sender="agent/1", seq=seq, step=seq, t=0.1 * seq)
+        done = ClockDone(header=h, sent={})
+        return Received(topics.command(RUN, 1), Command(header=h, vehicle=1, u=0.0).model_dump_json().encode(),
+                        0.3, encode_attachment(done, [(topic, _event("agent/1", e)) for e in events]))
+
+    assert recorder._decode(alone(4)).msg.header.seq == 4
+    assert not recorder.has_all({topic: 4})
+    for seq, events in ((0, [0, 1]), (1, [2, 3])):
+        assert recorder._decode(riding(seq, events)) is not None
+    assert [r.msg.header.seq for r in recorder.drain()] == [0, 1, 2, 3]
+    assert recorder.has_all({topic: 4}) and recorder.rejected == {}
+    assert recorder._decode(alone(2)) is None and recorder.rejected == {"old sequence number": 1}  # a repeat
+
+
 def test_a_put_carries_its_riders_and_counts_them_sent(one_session):
     """What `publish` puts in the attachment is what the recorder reads back; the riders'
     topics count as sent (a bye lists them, so the recorder waits for them)."""
