@@ -78,7 +78,6 @@ class Lifted:
         self.row_sizes = np.array([T.shape[0] for T in Ts])
         self.row_starts = _starts(list(self.row_sizes))
         self.rows = [slice(a, a + n) for a, n in zip(self.row_starts, self.row_sizes)]  # term k's reduced rows
-        self.full_starts = _starts([t.R.shape[0] for t in terms])
         # Q_k' as one block-diagonal map from the costs' stacked d to the reduced ones
         # (an identity block where R_k is kept as is)
         self.QT_block = np.zeros((self.R_all.shape[0], sum(t.R.shape[0] for t in terms)))
@@ -173,7 +172,7 @@ class Costs:
         # reduced: d_k -> Q_k'd_k, and c_k gains |d_k - Q_k Q_k'd_k|^2 (no cancellation)
         self.d = lifted.QT_block @ self.full_d
         lost = self.full_d - lifted.QT_block.T @ self.d
-        self.c = self.full_c + np.add.reduceat(lost * lost, lifted.full_starts)
+        self.c = self.full_c + lifted.full.sel @ (lost * lost)
 
     def centre(self, weights: np.ndarray, exact: bool = True) -> np.ndarray:
         """The free moves minimising `sum_k w_k |R_k z + d_k|^2` (no bounds, no L1):
@@ -181,9 +180,8 @@ class Costs:
         equations, which square the condition number but cost a fifth."""
         L = self.L
         if not exact:
-            H = (weights @ L.RtR_flat).reshape(L.n, L.n)
             try:
-                z = _lin_solve(H, -(weights @ ((L.reduced.sel * self.d) @ L.reduced.R2)))
+                z = _lin_solve(self.hessian_z(weights), -(weights @ ((L.reduced.sel * self.d) @ L.reduced.R2)))
             except np.linalg.LinAlgError:  # singular (numpy's public solve raises): least squares
                 z = np.full(L.n, np.nan)
             if np.isfinite(z).all():
@@ -226,9 +224,13 @@ class Costs:
                 s[L.l_owner, cols] = L.lam[L.l_owner]
         return kap, g, s
 
+    def hessian_z(self, weights: np.ndarray) -> np.ndarray:
+        """`sum_k w_k 2 R_k'R_k`, over the free moves alone."""
+        return (weights @ self.L.RtR_flat).reshape(self.L.n, self.L.n)
+
     def hessian(self, weights: np.ndarray) -> np.ndarray:
         L = self.L
-        Hz = (weights @ L.RtR_flat).reshape(L.n, L.n)
+        Hz = self.hessian_z(weights)
         if L.m == L.n:
             return Hz
         H = np.zeros((L.m, L.m))
@@ -477,12 +479,13 @@ def _newton_free(obj: "NashProduct", x: np.ndarray, max_iter: int = 60) -> tuple
         if dec2 <= 1e-28:
             return x, it
         t = 1.0
-        f = -float(w @ np.log(s))
+        damped = dec2 >= 0.0625
+        f = -float(w @ np.log(s)) if damped else 0.0  # Armijo's reference, while damped
         for _ in range(60):
             xt = x + t * p
             rt = R @ xt + d
             st = betas - (sel @ (rt * rt) + c)
-            if (st > 0).all() and (dec2 < 0.0625 or -float(w @ np.log(st)) <= f - 0.25 * t * dec2 * scw):
+            if (st > 0).all() and (not damped or -float(w @ np.log(st)) <= f - 0.25 * t * dec2 * scw):
                 break
             t *= 0.5
         else:

@@ -249,7 +249,8 @@ def bench_emulate(scenario: Scenario, clock: str, progress=None) -> dict:
 def bench_simulate(scenario: Scenario, repeat: int = 3, progress=None) -> dict:
     """`coopcruise bench simulate`: one scenario simulated `repeat` times, each run recorded
     to an MCAP file as `coopcruise simulate` and a sweep point do (the heap settled
-    before, the run kept as written), then its metrics. Figures are medians over the runs (the spread is in `run_wall_s_range`).
+    before, the run kept as written), then its metrics. Figures are medians over the
+    runs (the spread is in `run_wall_s_range`).
 
     Per control step (all vehicles of the platoon) the wall time splits into the
     controllers' decisions (`decide_ms`: the certified solves, `solve_ms`, and the costs,
