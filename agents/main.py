@@ -84,10 +84,10 @@ def _run_events(node: AgentNode, ev: EventQueue, rt: NodeRuntime, ok, send_time=
 def _lockstep(node: AgentNode, rt: NodeRuntime, sc: Scenario, run_id: str, my_topics: set[str], timeout: float) -> None:
     """Window k starts with `clock/go` for k, which rides on the agent's own state (or
     comes alone: the final one). Once every message it lists is in, the window's events
-    run in virtual-time order; what they send goes out at the end: first the last command
-    with `clock/done` riding on it (alone when there is none), listing all the agent has
-    sent, this window's plans included, and the network events of the window, then the
-    rest."""
+    run in virtual-time order; what they send goes out at the end: first the plans and the
+    rest, then the last command with `clock/done` riding on it (alone when there is none),
+    listing all the agent has sent, this window's plans included, and the network events
+    of the window."""
     rt.held = []  # its network events ride on its last put of each window
     with Trace(node.name) as trace:
         _lockstep_windows(node, rt, sc, run_id, my_topics, timeout, trace)
@@ -128,14 +128,17 @@ def _lockstep_windows(node: AgentNode, rt: NodeRuntime, sc: Scenario, run_id: st
             sent[topic] = max(sent.get(topic, -1), msg.header.seq)
         done = ClockDone(header=header, sent=sent)
         last = max((n for n, (topic, _) in enumerate(out) if topic.endswith("/command")), default=None)
-        if last is None:
-            rt.bus.publish(topics.done(run_id, node.name), done, riders=rt.riders())
-        else:  # the plant waits for this one: it goes first, the plans right after it
-            rt.bus.publish(*out[last], barrier=done, riders=rt.riders())
-        trace.mark("sent", k)
+        # the done goes last: it lists this window's plans, and a node killed between the
+        # done and a plan would leave the agents that wait for that plan stuck (the plant
+        # would declare them dead with it). The bus keeps a node's puts in order.
         for n, (topic, msg) in enumerate(out):
             if n != last:
                 rt.bus.publish(topic, msg)
+        if last is None:
+            rt.bus.publish(topics.done(run_id, node.name), done, riders=rt.riders())
+        else:
+            rt.bus.publish(*out[last], barrier=done, riders=rt.riders())
+        trace.mark("sent", k)
 
 
 def _realtime(node: AgentNode, rt: NodeRuntime, rc: RunClock) -> None:

@@ -1,6 +1,7 @@
 """The distributed emulator: every node its own process on a real Zenoh bus (loopback,
 explicit endpoints, no scouting), against the in-process engine."""
 
+import json
 import os
 import signal
 import subprocess
@@ -38,6 +39,29 @@ def test_lockstep_equals_simulate(tmp_path, overrides):
     assert s.reason == "completed" and s.steps == sc.n_steps
     _same_run(run_log("paper-emu-nonsymmetric", *over), out)
     same_run_data(s.run, load_run(out))  # the recorder's hand-over is its log, not read back
+    if not overrides:
+        _dones_go_after_the_plans(out, sc.n_vehicles)
+
+
+def _dones_go_after_the_plans(out: Path, n: int) -> None:
+    """An agent's clock/done rides on its last command, which it puts after its plans, so
+    a done never lists a plan a killed node never sent: on the one router link the
+    recorder receives an agent's plan of window k before its command of window k (the
+    MCAP sequence is the recorder's receipt order)."""
+    from mcap.reader import make_reader
+    first: dict[tuple[str, int], int] = {}
+    with out.open("rb") as f:
+        for _, channel, message in make_reader(f).iter_messages():
+            kind = channel.topic.rsplit("/", 1)[1]
+            if kind in ("plan", "command") and "/vehicle/" in channel.topic:
+                step = json.loads(message.data)["header"]["step"]
+                first.setdefault((channel.topic, step), message.sequence)
+    for i in range(n):
+        plan = {k: q for (t, k), q in first.items() if t.endswith(f"vehicle/{i}/plan")}
+        command = {k: q for (t, k), q in first.items() if t.endswith(f"vehicle/{i}/command")}
+        both = sorted(plan.keys() & command.keys())
+        assert len(both) > 100
+        assert all(plan[k] < command[k] for k in both), i
 
 
 def test_two_concurrent_emulations_do_not_interfere(tmp_path):
