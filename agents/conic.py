@@ -28,9 +28,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
-import clarabel
 import numpy as np
-import scipy.sparse as sp
 
 from .costs import Bounds, LsqCost
 from .exact import CERTIFIED, Costs, Lifted, NashProduct, Outcome, finish, kkt_residual, without_raising
@@ -64,8 +62,6 @@ class BargainResult:
 # capped point is inside them.
 BOUND_CAP = 1e4
 
-_SOLVED = {clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved}
-
 
 class BargainProgram:
     """A bargaining conic program whose structure is fixed by the terms' `R`, `E` and
@@ -77,15 +73,21 @@ class BargainProgram:
         self.weights = np.asarray(weights, dtype=float)
         self.L = Lifted(terms, bounds.G)  # the layout [z, l], A, and each R_k's thin QR
         self._nG = bounds.G.shape[0]
-        self._build(terms)
-        self._solver: clarabel.DefaultSolver | None = None
+        self._terms = terms  # the structure Clarabel's layout is built from, on its first use
+        self._built = False
+        self._solver = None  # clarabel.DefaultSolver
         self._qp: QuadProgram | None = None  # the phase-one test's weighted QPs
 
     def _build(self, terms: list[LsqCost]) -> None:
         """Clarabel's layout `[z, s, t, l]`: the lifted rows `A [z; l] <= b` as a
         nonnegative cone, then per term the exponential cone `(s_k, 1, t_k)` and the
         second-order cone of `|T_k z + e_k|^2 <= beta_k - c_k - t_k - lam 1'l_k` on the
-        thin-QR factor `T_k` (rank(R) + 2 rows, not one per predicted state)."""
+        thin-QR factor `T_k` (rank(R) + 2 rows, not one per predicted state). Built on
+        Clarabel's first use (most runs never need it; clarabel and scipy.sparse are
+        imported here)."""
+        import clarabel
+        import scipy.sparse as sp
+
         L, n, K = self.L, self.n, self.K
         nl = L.m - n
         nx = n + 2 * K + nl
@@ -295,6 +297,12 @@ class BargainProgram:
 
     def _clarabel(self, costs: Costs, lifted_b: np.ndarray, betas) -> tuple[np.ndarray | None, str]:
         """Clarabel on the scaled program: its z (or None) and how it ended."""
+        import clarabel
+        import scipy.sparse as sp
+
+        if not self._built:
+            self._build(self._terms)
+            self._built = True
         S = np.maximum(np.abs(betas), 1e-300)
         sigma = float(np.sqrt(np.max(S)))
         values = self._values(sigma, S)
@@ -317,10 +325,10 @@ class BargainProgram:
             self._solver = None
             return None, repr(exn)
         z = np.asarray(sol.x[: self.n]) * sigma
-        how = "solved" if sol.status in _SOLVED else str(sol.status)
+        how = "solved" if sol.status in (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved) else str(sol.status)
         return (z if np.all(np.isfinite(z)) else None), how
 
 
-def _csc_positions(A: sp.csc_matrix) -> tuple[np.ndarray, np.ndarray]:
+def _csc_positions(A) -> tuple[np.ndarray, np.ndarray]:
     cols = np.repeat(np.arange(A.shape[1]), np.diff(A.indptr))
     return A.indices.copy(), cols

@@ -20,8 +20,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import qpsolvers
-import scipy.sparse as sp
 
 from .costs import Bounds, LsqCost
 from .exact import CERTIFIED, Costs, Finish, Lifted, Outcome, WeightedSum, finish, kkt_residual, without_raising
@@ -56,7 +54,7 @@ class QuadProgram:
         self.n = self.L.n
         self.solver = solver
         self._unit = np.ones(len(terms))
-        self._A = sp.csc_matrix(self.L.A)
+        self._A = None  # the bounds as a sparse matrix, for the solver (rarely needed)
 
     @without_raising(lambda detail: QPResult(Outcome.FAILED, None, float("nan"), detail=detail))
     def solve(
@@ -105,7 +103,12 @@ class QuadProgram:
         the objective's own Hessian and its gradient at the centre (~0 there; kept
         exact), lifted back."""
         L = self.L
+        import qpsolvers  # here, like scipy.sparse: most runs never need the solver
+        import scipy.sparse as sp
+
         g, H, _ = obj.derivatives(xc)
+        if self._A is None:
+            self._A = sp.csc_matrix(self.L.A)
         try:
             problem = qpsolvers.Problem(sp.csc_matrix(H), g, self._A, b - L.A @ xc)
             sol = qpsolvers.solve_problem(problem, solver=self.solver)

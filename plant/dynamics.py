@@ -20,7 +20,6 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
-from scipy.linalg import expm
 
 Uncertainty = Callable[[np.ndarray], float]
 
@@ -55,6 +54,8 @@ def zoh(model: VehicleModel, T: float) -> Discrete:
     M = np.zeros((3, 3))
     M[:2, :2] = model.A
     M[:2, 2] = model.b
+    from scipy.linalg import expm  # here: its import is a quarter of a second, which a sweep's parent need not pay
+
     E = expm(M * T)
     return Discrete(Ad=E[:2, :2], Bd=E[:2, 2].copy())
 
