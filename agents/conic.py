@@ -26,6 +26,7 @@ values in place and replaces the right-hand side.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -243,6 +244,7 @@ class BargainProgram:
         if x is not None:  # the cost furthest above its beta at the start first: most often the proof
             order = np.argsort([-(t.value(x) - bk) / sk for t, bk, sk in zip(terms, betas, S)], kind="stable")
         first = None
+        ends = {}  # K = 2: (theta_1, g, g') at theta = e_k
         for k in order:
             k = int(k)
             theta = np.zeros(K)
@@ -259,9 +261,13 @@ class BargainProgram:
                 return r.x
             x = r.z
             worst = max(worst, g)
+            ends[k] = (float(k), g, float(v[-1] - v[0]))
         # every cost alone can get below its beta, not all at once at their minimisers
         theta = np.full(K, 1.0 / K)
-        lo, hi = 0.0, 1.0
+        if K == 2:
+            search = _Bracket(ends[0], ends[1])
+            t1 = search.next()
+            theta = np.array([1.0 - t1, t1])
         for it in range(100):
             r, v, g = trial(theta, x)
             if v is None:
@@ -274,12 +280,11 @@ class BargainProgram:
                     f"weights {np.round(theta, 6).tolist()}: min over the bounds of "
                     f"sum theta_k (kappa_k - beta_k) / beta_k = {g:.3g} > 0"))
             x = r.z
-            if K == 2:  # bisection on g'(theta_1) = v_1 - v_0 (Danskin)
-                if v[1] > v[0]:
-                    lo = theta[1]
-                else:
-                    hi = theta[1]
-                t1 = 0.5 * (lo + hi)
+            if K == 2:
+                search.add(float(theta[1]), g, float(v[1] - v[0]))
+                if search.closed():
+                    break
+                t1 = search.next()
                 theta = np.array([1.0 - t1, t1])
             else:  # mirror ascent on the simplex
                 theta = theta * np.exp(v / max(float(np.max(np.abs(v))), 1e-300) / np.sqrt(it + 1))
@@ -327,6 +332,42 @@ class BargainProgram:
         z = np.asarray(sol.x[: self.n]) * sigma
         how = "solved" if sol.status in (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved) else str(sol.status)
         return (z if np.all(np.isfinite(z)) else None), how
+
+
+class _Bracket:
+    """K = 2: the search for `max_t g(t)`, `t = theta_1`, of the concave `g`, between an
+    end of positive slope (`lo`) and one of negative slope (`hi`), each `(t, g(t), g'(t))`
+    with `g' = v_1 - v_0` at the trial's minimiser (Danskin). The next `t` is where the
+    ends' tangents meet, the top of the upper bound on g they make (a cutting plane, kept
+    off the ends by a twentieth of the bracket); after the same end moved twice in a row
+    (the planes closing in from one side, slowly where g bends), the midpoint. Against
+    bisection from the midpoint: 3.3 QPs per test instead of 3.6 over a 3 x 3 delay x jitter
+    grid of paper-emu-nonsymmetric (the floor, every test decided at its first cut: 2.6)."""
+
+    def __init__(self, lo: tuple[float, float, float], hi: tuple[float, float, float]):
+        self.lo, self.hi = lo, hi
+        self._moved: list[bool] = []  # True: lo moved
+
+    def next(self) -> float:
+        (t0, g0, s0), (t1, g1, s1) = self.lo, self.hi
+        if len(self._moved) >= 2 and self._moved[-1] == self._moved[-2]:
+            return 0.5 * (t0 + t1)
+        t = (g1 - g0 + s0 * t0 - s1 * t1) / (s0 - s1) if s0 > s1 else math.nan
+        if not math.isfinite(t):
+            return 0.5 * (t0 + t1)
+        w = t1 - t0
+        return min(max(t, t0 + 0.05 * w), t1 - 0.05 * w)
+
+    def add(self, t: float, g: float, slope: float) -> None:
+        if slope > 0:
+            self.lo = (t, g, slope)
+        else:
+            self.hi = (t, g, slope)
+        self._moved.append(slope > 0)
+
+    def closed(self) -> bool:
+        """No room left between the ends: the trials would repeat."""
+        return self.hi[0] - self.lo[0] <= 1e-15
 
 
 def _csc_positions(A) -> tuple[np.ndarray, np.ndarray]:

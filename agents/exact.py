@@ -174,14 +174,22 @@ class Costs:
         lost = self.full_d - lifted.QT_block.T @ self.d
         self.c = self.full_c + lifted.full.sel @ (lost * lost)
 
-    def centre(self, weights: np.ndarray, exact: bool = True) -> np.ndarray:
+    def centre(self, weights: np.ndarray, exact: bool = True, refine: bool = False) -> np.ndarray:
         """The free moves minimising `sum_k w_k |R_k z + d_k|^2` (no bounds, no L1):
-        by least squares, or (`exact=False`, a starting point only) from the normal
-        equations, which square the condition number but cost a fifth."""
+        by least squares, or (`exact=False`) from the normal equations, which square the
+        condition number but cost a third (a starting point), and with `refine` one step
+        of iterative refinement after them (a Newton step from their solution: the error
+        back to about the condition number's, below 1/sqrt(eps)); a caller that takes it
+        for the answer certifies it, and has least squares where that fails."""
         L = self.L
         if not exact:
+            rows = L.reduced
+            H = self.hessian_z(weights)
             try:
-                z = _lin_solve(self.hessian_z(weights), -(weights @ ((L.reduced.sel * self.d) @ L.reduced.R2)))
+                z = _lin_solve(H, -(weights @ ((rows.sel * self.d) @ rows.R2)))
+                if refine:
+                    r = rows.R @ z + self.d
+                    z = z - _lin_solve(H, weights @ ((rows.sel * r) @ rows.R2))
             except np.linalg.LinAlgError:  # singular (numpy's public solve raises): least squares
                 z = np.full(L.n, np.nan)
             if np.isfinite(z).all():

@@ -5,9 +5,10 @@
 over the lifted `x = [z, l]` of `exact` (the L1 terms in epigraph form). The solve is
 exact and certified:
 
-1. The centre `x_c`: z minimising the least-squares part `sum_k w_k |R_k z + d_k|^2`,
-   each L1 slack at `|E z + e|`. Where no
-   row binds there, it is the optimum, and no solver runs (most steps of a run).
+1. The centre `x_c`: z minimising the least-squares part `sum_k w_k |R_k z + d_k|^2`
+   (by the normal equations refined once; by least squares where that is not
+   certified), each L1 slack at `|E z + e|`. Where no row binds there, it is the
+   optimum, and no solver runs (most steps of a run).
 2. Otherwise Clarabel, through qpsolvers, solves the problem in the deviation
    `y = x - x_c`: `min |R y|^2 + a'y`. The cost's constant `|R z_c + d|^2 + c`, which can
    dwarf what the bounds add (1.7e7 against 287 at step 0 of paper-emu-nonsymmetric),
@@ -72,10 +73,12 @@ class QuadProgram:
         costs = costs or Costs(L, terms)
         obj = WeightedSum(costs, w)
         b = L.b(terms, bounds) if b is None else b
-        xc = L.lift(terms, costs.centre(w))
+        # the centre from the normal equations refined once (a third of least squares'
+        # cost); least squares where that is not certified
+        xc = L.lift(terms, costs.centre(w, exact=False, refine=True))
         tries = []
         if (L.A @ xc <= b).all():
-            tries.append(("centre", xc))
+            tries += [("centre", xc), ("least squares", None)]
         elif warm is not None:
             x0 = L.lift(terms, np.asarray(warm, dtype=float))
             if (L.A @ x0 <= b).all():
@@ -83,11 +86,15 @@ class QuadProgram:
         tries.append(("solver", None))
         detail = ""
         for how, x0 in tries:
-            if x0 is None:
+            if how == "least squares":
+                x0 = xc = L.lift(terms, costs.centre(w))
+                if not (L.A @ x0 <= b).all():
+                    continue
+            elif x0 is None:
                 x0, detail = self._clarabel(terms, obj, b, xc)
                 if x0 is None:
                     break
-            if how == "centre" and L.m == L.n:  # no bound binds: the centre is the optimum
+            if how in ("centre", "least squares") and L.m == L.n:  # no bound binds: the centre is the optimum
                 fin = Finish(x0, (), np.zeros(L.A.shape[0]), 0, True, ())
             else:
                 fin = finish(obj, L, b, x0)

@@ -228,6 +228,55 @@ def test_qp_is_certified_and_no_feasible_point_does_better(seed):
         assert sum(t.value(z) for t in terms) >= res.objective * (1 - 1e-12)
 
 
+def _ill_conditioned_qp(rng, decades: float, n=5):
+    """Two least-squares costs whose R have singular values from 1 to 10^-decades, in
+    bounds that never bind: the optimum is the centre."""
+    terms = []
+    for _ in range(2):
+        U = np.linalg.qr(rng.normal(size=(12, n)))[0]
+        V = np.linalg.qr(rng.normal(size=(n, n)))[0]
+        R = (U * np.logspace(0, -decades, n)) @ V.T
+        terms.append(LsqCost(R, 3.0 * rng.normal(size=12), 0.0, np.zeros((0, n)), np.zeros(0), 0.0))
+    G = np.vstack([np.eye(n), -np.eye(n)])
+    return terms, Bounds(G, np.full(2 * n, 1e30))
+
+
+def _stacked_minimum(terms) -> float:
+    """The minimum of the costs' sum by least squares on their stacked, unreduced rows."""
+    z = np.linalg.lstsq(np.vstack([t.R for t in terms]), -np.concatenate([t.d for t in terms]), rcond=None)[0]
+    return sum(t.value(z) for t in terms)
+
+
+@given(st.integers(0, 2**31 - 1), st.floats(0.0, 12.0))
+def test_an_ill_conditioned_centre_is_certified_and_minimal(seed, decades):
+    """The centre from the refined normal equations, against least squares on the
+    unreduced rows: certified, and the same minimum up to round-off of the conditioning
+    (1e-11 relative at a condition of 1e12)."""
+    terms, bounds = _ill_conditioned_qp(np.random.default_rng(seed), decades)
+    res = QuadProgram(terms, bounds).solve(terms, bounds)
+    assert res.found and res.residual <= CERTIFIED
+    best = _stacked_minimum(terms)
+    assert abs(res.objective - best) <= 1e-10 * best
+
+
+def test_a_centre_the_certificate_rejects_is_redone_by_least_squares(monkeypatch):
+    """Where the refined normal equations' centre does not certify (here: moved off the
+    optimum), the QP takes least squares' centre, not the solver."""
+    from coopcruise.agents import exact
+
+    terms, bounds = _ill_conditioned_qp(np.random.default_rng(7), 2.0)
+    true_centre = exact.Costs.centre
+
+    def off(self, weights, exact=True, refine=False):
+        z = true_centre(self, weights, exact, refine)
+        return z if exact else z + 1e-3
+    monkeypatch.setattr(exact.Costs, "centre", off)
+    res = QuadProgram(terms, bounds).solve(terms, bounds)
+    assert res.found and res.detail == "least squares" and res.residual <= CERTIFIED
+    best = _stacked_minimum(terms)
+    assert abs(res.objective - best) <= 1e-12 * best
+
+
 # -- instances harvested from whole runs ---------------------------------------------
 
 PAPER = ["paper-sim-symmetric", "paper-sim-nonsymmetric", "paper-emu-symmetric", "paper-emu-nonsymmetric"]
