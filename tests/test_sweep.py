@@ -152,6 +152,22 @@ def test_summary_is_mean_and_std_over_the_seeds_of_the_runs_that_completed(tmp_p
     assert all(p.read_bytes() == (tmp_path / p.name).read_bytes() for p in helped)
 
 
+@pytest.mark.parametrize("user", [None, "2"])
+def test_the_workers_get_one_blas_thread_unless_the_user_set_it(monkeypatch, user):
+    """What a process the pool starts sees while the sweep runs, and nothing left after."""
+    from coopcruise.tools.sweep import _one_blas_thread
+
+    if user is None:
+        monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    else:
+        monkeypatch.setenv("OPENBLAS_NUM_THREADS", user)
+    probe = [sys.executable, "-c", "import os; print(os.environ.get('OPENBLAS_NUM_THREADS'))"]
+    with _one_blas_thread():
+        seen = subprocess.run(probe, capture_output=True, text=True, check=True).stdout.strip()
+    assert seen == (user or "1")
+    assert os.environ.get("OPENBLAS_NUM_THREADS") == user
+
+
 def test_the_dask_compose_file_starts_a_scheduler_and_two_workers_from_the_node_image():
     doc = yaml.safe_load((ROOT / "docker-compose.dask.yml").read_text())
     svc = doc["services"]

@@ -33,6 +33,7 @@ the rest is the shell that runs the points, writes the folder and draws the figu
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import io
@@ -575,12 +576,36 @@ def run_local(tasks: list[dict], jobs: int) -> Iterator[tuple[dict, dict]]:
     flight, so a worker that dies (the pool breaks) is pinned on the runs it held: they are
     redone in a new pool, and a run that breaks the pool twice is recorded failed."""
     import multiprocessing
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-    from concurrent.futures.process import BrokenProcessPool
 
     ctx = multiprocessing.get_context("spawn")
     queue = deque(tasks)
     strikes: Counter = Counter()
+    with _one_blas_thread():
+        yield from _pools(ctx, queue, strikes, jobs)
+
+
+@contextlib.contextmanager
+def _one_blas_thread():
+    """The workers' OpenBLAS with one thread (a value the user set stands), as the
+    emulator's nodes have (`starter`): the solves' small products still wake its pool at
+    times, and on a sweep's shared cores those threads run on the other worker's time
+    (with them a 5 x 5 grid on 2 cores took 29.0-29.6 s, without 27.8-27.9 s). A worker
+    reads it when it loads numpy, so it is set for as long as the pools may start one."""
+    key = "OPENBLAS_NUM_THREADS"
+    if key in os.environ:
+        yield
+        return
+    os.environ[key] = "1"
+    try:
+        yield
+    finally:
+        os.environ.pop(key, None)
+
+
+def _pools(ctx, queue: deque, strikes: Counter, jobs: int) -> Iterator[tuple[dict, dict]]:
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
+
     while queue:
         pool = ProcessPoolExecutor(max_workers=max(1, min(jobs, len(queue))), mp_context=ctx)
         inflight: dict = {}
