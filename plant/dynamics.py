@@ -16,6 +16,7 @@ Pure functions over numpy arrays: no clock, no I/O.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Callable
 
@@ -54,10 +55,33 @@ def zoh(model: VehicleModel, T: float) -> Discrete:
     M = np.zeros((3, 3))
     M[:2, :2] = model.A
     M[:2, 2] = model.b
-    from scipy.linalg import expm  # here: its import is a quarter of a second, which a sweep's parent need not pay
-
-    E = expm(M * T)
+    E = _expm(M * T)
     return Discrete(Ad=E[:2, :2], Bd=E[:2, 2].copy())
+
+
+TAYLOR_NORM = 4.0  # above this 1-norm, scipy's expm: that many squarings would cost accuracy
+
+
+def _expm(M: np.ndarray) -> np.ndarray:
+    """`e^M` for a discretisation's small matrix (3 x 3, 1-norm about 0.1-1 at T = 0.1 s):
+    the Taylor series to degree 18 of `M / 2^s`, scaled to a 1-norm at most 1/2 (the
+    truncation below 1e-22), squared s times. scipy.linalg.expm (Pade) beyond
+    TAYLOR_NORM; here it would cost every run's start a quarter of a second for its
+    import. The tests hold it against scipy's discretisation."""
+    norm = float(np.abs(M).sum(axis=0).max())
+    if norm > TAYLOR_NORM:
+        from scipy.linalg import expm
+
+        return expm(M)
+    s = max(0, math.ceil(math.log2(norm / 0.5))) if norm > 0.5 else 0
+    A = M / 2.0**s
+    E = term = np.eye(M.shape[0])
+    for k in range(1, 19):
+        term = term @ A / k
+        E = E + term
+    for _ in range(s):
+        E = E @ E
+    return E
 
 
 def tustin(model: VehicleModel, T: float) -> Discrete:

@@ -27,6 +27,16 @@ def test_discretisation_matches_scipy(method, ours, a1, a2, b1, T):
     assert np.allclose(d.Bd, bd[:, 0], atol=1e-12, rtol=0)
 
 
+@given(st.floats(0.01, 30.0))
+def test_zoh_is_scipys_on_either_side_of_the_series_limit(T):
+    """Up to TAYLOR_NORM the series, beyond it scipy's expm itself: the same to 1e-12."""
+    m = VehicleModel(-1.5, -2.5, 1.0)
+    ad, bd, *_ = cont2discrete((m.A, m.b[:, None], np.eye(2), np.zeros((2, 1))), T, method="zoh")
+    d = zoh(m, T)
+    assert np.allclose(d.Ad, ad, atol=1e-12, rtol=1e-12)
+    assert np.allclose(d.Bd, bd[:, 0], atol=1e-12, rtol=1e-12)
+
+
 def test_zoh_handles_singular_A():
     """a1 = 0 makes A singular: the paper's A^-1 formula fails, the augmented exponential
     gives the double-integrator-with-damping answer."""
