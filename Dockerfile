@@ -13,7 +13,5 @@ COPY wheelhouse/project /wheelhouse/project
 RUN /opt/coopcruise/bin/pip install --quiet --no-index --no-deps /wheelhouse/project/*.whl \
  && rm -rf /wheelhouse /root/.cache
 WORKDIR /work
-# one OpenBLAS thread per node, as the local emulator's nodes have: the nodes share the cores
-ENV OPENBLAS_NUM_THREADS=1
 ENTRYPOINT ["coopcruise"]
 CMD ["--help"]

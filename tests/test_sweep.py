@@ -152,20 +152,17 @@ def test_summary_is_mean_and_std_over_the_seeds_of_the_runs_that_completed(tmp_p
     assert all(p.read_bytes() == (tmp_path / p.name).read_bytes() for p in helped)
 
 
-@pytest.mark.parametrize("user", [None, "2"])
-def test_the_workers_get_one_blas_thread_unless_the_user_set_it(monkeypatch, user):
-    """What a process the pool starts sees while the sweep runs, and nothing left after."""
-    from coopcruise.tools.sweep import _one_blas_thread
-
-    if user is None:
-        monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
-    else:
-        monkeypatch.setenv("OPENBLAS_NUM_THREADS", user)
-    probe = [sys.executable, "-c", "import os; print(os.environ.get('OPENBLAS_NUM_THREADS'))"]
-    with _one_blas_thread():
-        seen = subprocess.run(probe, capture_output=True, text=True, check=True).stdout.strip()
-    assert seen == (user or "1")
-    assert os.environ.get("OPENBLAS_NUM_THREADS") == user
+@pytest.mark.parametrize("user,threads", [(None, 1), ("2", 2)])
+def test_a_coopcruise_process_runs_one_blas_thread_unless_the_user_set_it(user, threads):
+    """Set before numpy loads, it shows in the process's threads: OpenBLAS starts one per
+    extra thread it may use (what a sweep's workers and emulated nodes inherit)."""
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    if user is not None:
+        env["OPENBLAS_NUM_THREADS"] = user
+    probe = ("import os, coopcruise.tools.cli, numpy; "
+             "print(os.environ['OPENBLAS_NUM_THREADS'], len(os.listdir('/proc/self/task')))")
+    seen = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True, env=env)
+    assert seen.stdout.split() == [user or "1", str(threads)]
 
 
 def test_the_dask_compose_file_starts_a_scheduler_and_two_workers_from_the_node_image():
@@ -229,6 +226,28 @@ def test_a_lockstep_emulation_gives_the_same_metrics_as_simulate(delay_sweep, tm
     emu, ref = read_csv(out / "metrics.csv"), read_csv(sim / "metrics.csv")
     assert {r["engine"] for r in emu} == {"emulate"} and {r["clock"] for r in emu} == {"lockstep"}
     assert comparable(emu) == comparable(ref)
+
+
+@pytest.mark.slow
+def test_the_command_forks_its_workers_and_they_run_what_spawned_ones_do(tmp_path, monkeypatch):
+    """The `coopcruise` process runs one thread (OpenBLAS's is off), so its pool forks;
+    the runs of a forked pool are those of a spawned one."""
+    probe = ("import coopcruise.tools.cli; from coopcruise.tools.sweep import pool_context; "
+             "print(pool_context({'simulate'}).get_start_method())")
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    started = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True, env=env)
+    assert started.stdout.strip() == "fork"
+    grid = ["--set", "duration_s=4", "--set", "network.v2v.delay_ms=0,150", "--jobs", "2", "--quiet"]
+    forked = subprocess.run([sys.executable, "-m", "coopcruise.tools.cli", "sweep", "paper-emu-nonsymmetric", *grid, "--out", str(tmp_path / "fork")],
+                            capture_output=True, text=True, env=env)
+    assert forked.returncode == 0, forked.stderr
+    from coopcruise.tools import sweep as sweep_module
+
+    monkeypatch.setattr(sweep_module, "_single_threaded", lambda: False)
+    assert sweep_module.pool_context({"simulate"}).get_start_method() == "spawn"
+    assert sweep(*grid, "--out", str(tmp_path / "spawn")) == 0
+    a, b = read_csv(tmp_path / "fork" / "metrics.csv"), read_csv(tmp_path / "spawn" / "metrics.csv")
+    assert len(a) == 2 and comparable(a) == comparable(b)
 
 
 @pytest.mark.slow

@@ -9,10 +9,17 @@ import os
 import sys
 from pathlib import Path
 
-from ..bus.clock import stopwatch
-from .progress import ProgressLine
-from ..scenarios.load import ScenarioError, load_scenario, preset_names
-from ..scenarios.schema import CONTROLLER_KINDS
+# One OpenBLAS thread in every coopcruise process, set before numpy loads (a value the
+# user set stands): the solves' products are of a few dozen rows, and OpenBLAS's threads
+# only take the cores from the other processes of a sweep or an emulation (a 5 x 5 sweep
+# on 2 cores, 2 workers: 29.0-29.6 s with them, 27.8-27.9 s without). Every process the
+# command starts inherits it: sweep workers, emulated nodes, containers' commands.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+from ..bus.clock import stopwatch  # noqa: E402
+from .progress import ProgressLine  # noqa: E402
+from ..scenarios.load import ScenarioError, load_scenario, preset_names  # noqa: E402
+from ..scenarios.schema import CONTROLLER_KINDS  # noqa: E402
 
 EXIT_USAGE = 2
 

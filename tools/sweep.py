@@ -33,7 +33,6 @@ the rest is the shell that runs the points, writes the folder and draws the figu
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import hashlib
 import io
@@ -571,43 +570,18 @@ def _failed(reason: str) -> dict:
 # --------------------------------------------------------------------------- executors (shell)
 
 def run_local(tasks: list[dict], jobs: int) -> Iterator[tuple[dict, dict]]:
-    """Run the tasks on a process pool of `jobs` workers ('spawn': fresh interpreters, the
-    same on every platform), yielding (task, result) as they finish. At most `jobs` are in
-    flight, so a worker that dies (the pool breaks) is pinned on the runs it held: they are
-    redone in a new pool, and a run that breaks the pool twice is recorded failed."""
-    import multiprocessing
-
-    ctx = multiprocessing.get_context("spawn")
-    queue = deque(tasks)
-    strikes: Counter = Counter()
-    with _one_blas_thread():
-        yield from _pools(ctx, queue, strikes, jobs)
-
-
-@contextlib.contextmanager
-def _one_blas_thread():
-    """The workers' OpenBLAS with one thread (a value the user set stands), as the
-    emulator's nodes have (`starter`): the solves' small products still wake its pool at
-    times, and on a sweep's shared cores those threads run on the other worker's time
-    (with them a 5 x 5 grid on 2 cores took 29.0-29.6 s, without 27.8-27.9 s). A worker
-    reads it when it loads numpy, so it is set for as long as the pools may start one."""
-    key = "OPENBLAS_NUM_THREADS"
-    if key in os.environ:
-        yield
-        return
-    os.environ[key] = "1"
-    try:
-        yield
-    finally:
-        os.environ.pop(key, None)
-
-
-def _pools(ctx, queue: deque, strikes: Counter, jobs: int) -> Iterator[tuple[dict, dict]]:
+    """Run the tasks on a process pool of `jobs` workers (see `pool_context`), yielding
+    (task, result) as they finish. At most `jobs` are in flight, so a worker that dies
+    (the pool breaks) is pinned on the runs it held: they are redone in a new pool, and a
+    run that breaks the pool twice is recorded failed."""
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from concurrent.futures.process import BrokenProcessPool
 
+    queue = deque(tasks)
+    strikes: Counter = Counter()
+    engines = {t["engine"] for t in tasks}
     while queue:
-        pool = ProcessPoolExecutor(max_workers=max(1, min(jobs, len(queue))), mp_context=ctx)
+        pool = ProcessPoolExecutor(max_workers=max(1, min(jobs, len(queue))), mp_context=pool_context(engines))
         inflight: dict = {}
         broken: list[dict] = []
         try:
@@ -634,6 +608,33 @@ def _pools(ctx, queue: deque, strikes: Counter, jobs: int) -> Iterator[tuple[dic
                 yield t, _failed("crash: its worker process died (twice)")
             else:
                 queue.appendleft(t)
+
+
+def pool_context(engines: set[str]):
+    """How the pool starts its workers: forked from this process where that is safe
+    (Linux, and this process runs no other thread, Python's or native, whose locks a fork
+    could copy held: OpenBLAS has one unless it runs one thread, as the CLI has it), after
+    importing what the runs of `engines` need, so that a worker starts with it all (and
+    shares its pages): its first run then starts about 0.9 s sooner than in a fresh
+    interpreter (spawn), which imports it all again. Spawn elsewhere."""
+    import multiprocessing
+
+    if not _single_threaded():
+        return multiprocessing.get_context("spawn")
+    from . import metrics, runlog  # noqa: F401 - every run's
+    from ..bus import recorder  # noqa: F401
+    if "simulate" in engines:
+        from . import simulate  # noqa: F401
+    if "emulate" in engines:
+        from . import emulate  # noqa: F401
+    return multiprocessing.get_context("fork")
+
+
+def _single_threaded() -> bool:
+    try:
+        return sys.platform == "linux" and len(os.listdir("/proc/self/task")) == 1
+    except OSError:
+        return False
 
 
 DASK_CONNECT_S = 10.0  # to reach the scheduler
