@@ -627,6 +627,8 @@ def pool_context(engines: set[str]):
         from . import simulate  # noqa: F401
     if "emulate" in engines:
         from . import emulate  # noqa: F401
+    sys.stdout.flush()  # a fork copies what is buffered, and each worker would write it again
+    sys.stderr.flush()
     return multiprocessing.get_context("fork")
 
 
