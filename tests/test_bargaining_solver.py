@@ -228,6 +228,27 @@ def test_qp_is_certified_and_no_feasible_point_does_better(seed):
         assert sum(t.value(z) for t in terms) >= res.objective * (1 - 1e-12)
 
 
+@given(st.floats(0.02, 0.98), st.floats(0.1, 10.0), st.floats(0.0, 3.0))
+def test_the_two_term_search_closes_in_on_the_top_of_a_concave_g(top, curve, kink):
+    """`_Bracket` on `g(t) = -curve (t - top)^2 - kink |t - top|` (smooth, or with a kink at
+    its top, as the phase-one g can have): every trial strictly inside the bracket, the
+    ends' slopes keep their signs, and the top is found to 1e-6 within 60 trials."""
+    from coopcruise.agents.conic import _Bracket
+
+    def g(t):
+        return -curve * (t - top) ** 2 - kink * abs(t - top), -2 * curve * (t - top) - kink * np.sign(t - top)
+
+    search = _Bracket((0.0, *g(0.0)), (1.0, *g(1.0)))
+    for _ in range(60):
+        t = search.next()
+        assert search.lo[0] < t < search.hi[0]
+        search.add(t, *g(t))
+        assert search.lo[2] > 0 >= search.hi[2]
+        if search.hi[0] - search.lo[0] <= 1e-6 or abs(t - top) <= 1e-6:
+            break
+    assert min(abs(search.lo[0] - top), abs(search.hi[0] - top), abs(t - top)) <= 1e-6
+
+
 def _ill_conditioned_qp(rng, decades: float, n=5):
     """Two least-squares costs whose R have singular values from 1 to 10^-decades, in
     bounds that never bind: the optimum is the centre."""
