@@ -109,10 +109,10 @@ class QuadProgram:
         """Clarabel's answer in the deviation y from the centre, `min y'Hy/2 + g'y` with
         the objective's own Hessian and its gradient at the centre (~0 there; kept
         exact), lifted back."""
-        L = self.L
         import qpsolvers  # here, like scipy.sparse: most runs never need the solver
         import scipy.sparse as sp
 
+        L = self.L
         g, H, _ = obj.derivatives(xc)
         if self._A is None:
             self._A = sp.csc_matrix(self.L.A)
