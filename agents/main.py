@@ -12,6 +12,13 @@ once every message arriving at its instant is in, exactly as in `simulate`:
 
 from __future__ import annotations
 
+# The solvers' backends, which the programs import on first use (a simulation seldom needs
+# them), are imported with the node: its first fallback to Clarabel must not stall a
+# real-time step for the imports (0.2-0.4 s). The starter forks nodes with them in.
+import clarabel  # noqa: F401
+import qpsolvers  # noqa: F401
+import scipy.sparse  # noqa: F401
+
 from ..bus import topics
 from ..bus.clock import RunClock, stopwatch
 from ..bus.events import PRIORITY_COMPUTE, EventQueue, delivery_priority

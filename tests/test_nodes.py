@@ -135,3 +135,21 @@ def test_the_purity_walk_follows_relative_and_transitive_imports():
     assert "bus/recorder.py" in internal and "tools/rundata.py" in internal
     ext, _ = _imports("bus/recorder.py")
     assert "mcap" in ext
+
+
+def test_an_agent_node_starts_with_the_solvers_backends_and_a_simulation_without():
+    """The programs import Clarabel, qpsolvers and scipy.sparse on first use; an agent
+    node has them from its start (as the starter that forks it), so a real-time step that
+    first falls back to the solver does not stall on the imports."""
+    import subprocess
+    import sys
+
+    probe = ("import sys, importlib; importlib.import_module(sys.argv[1]); "
+             "print(' '.join(m for m in ('clarabel', 'qpsolvers', 'scipy.sparse') if m in sys.modules))")
+
+    def loaded(module: str) -> list[str]:
+        out = subprocess.run([sys.executable, "-c", probe, module], capture_output=True, text=True, check=True)
+        return out.stdout.split()
+
+    assert loaded("coopcruise.agents.main") == ["clarabel", "qpsolvers", "scipy.sparse"]
+    assert loaded("coopcruise.tools.simulate") == []
