@@ -76,9 +76,17 @@ class QuadProgram:
         # the centre from the normal equations refined once (a third of least squares'
         # cost); least squares where that is not certified
         xc = L.lift(terms, costs.centre(w, exact=False, refine=True))
+        refined = (L.A @ xc <= b).all()
+        if not refined:
+            # least squares' centre, as the warm finish and the solver had it: near-singular
+            # normal equations (one term alone) can throw the centre far off, and the solver
+            # works in the deviation from it
+            xc = L.lift(terms, costs.centre(w))
         tries = []
-        if (L.A @ xc <= b).all():
+        if refined:
             tries += [("centre", xc), ("least squares", None)]
+        elif (L.A @ xc <= b).all():
+            tries.append(("centre", xc))
         elif warm is not None:
             x0 = L.lift(terms, np.asarray(warm, dtype=float))
             if (L.A @ x0 <= b).all():
