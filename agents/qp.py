@@ -7,7 +7,7 @@ exact and certified:
 
 1. The centre `x_c`: z minimising the least-squares part `sum_k w_k |R_k z + d_k|^2`
    (by the normal equations refined once; by least squares where that is not
-   certified), each L1 slack at `|E z + e|`. Where no row binds there, it is the
+   certified or lies outside the bounds), each L1 slack at `|E z + e|`. Where no row binds there, it is the
    optimum, and no solver runs (most steps of a run).
 2. Otherwise Clarabel, through qpsolvers, solves the problem in the deviation
    `y = x - x_c`: `min |R y|^2 + a'y`. The cost's constant `|R z_c + d|^2 + c`, which can
