@@ -6,9 +6,9 @@ over the lifted `x = [z, l]` of `exact` (the L1 terms in epigraph form). The sol
 exact and certified:
 
 1. The centre `x_c`: z minimising the least-squares part `sum_k w_k |R_k z + d_k|^2`
-   (by the normal equations refined once; by least squares where that is not
-   certified or lies outside the bounds), each L1 slack at `|E z + e|`. Where no row binds there, it is the
-   optimum, and no solver runs (most steps of a run).
+   (by the normal equations refined once; by least squares where that is not certified
+   or lies outside the bounds), each L1 slack at `|E z + e|`. Where no row binds there,
+   it is the optimum, and no solver runs (most steps of a run).
 2. Otherwise Clarabel, through qpsolvers, solves the problem in the deviation
    `y = x - x_c`: `min |R y|^2 + a'y`. The cost's constant `|R z_c + d|^2 + c`, which can
    dwarf what the bounds add (1.7e7 against 287 at step 0 of paper-emu-nonsymmetric),
@@ -74,23 +74,22 @@ class QuadProgram:
         obj = WeightedSum(costs, w)
         b = L.b(terms, bounds) if b is None else b
         # the centre from the normal equations refined once (a third of least squares'
-        # cost); least squares where that is not certified
+        # cost), least squares where that is not certified
         xc = L.lift(terms, costs.centre(w, exact=False, refine=True))
-        refined = (L.A @ xc <= b).all()
-        if not refined:
-            # least squares' centre, as the warm finish and the solver had it: near-singular
-            # normal equations (one term alone) can throw the centre far off, and the solver
-            # works in the deviation from it
-            xc = L.lift(terms, costs.centre(w))
         tries = []
-        if refined:
+        if (L.A @ xc <= b).all():
             tries += [("centre", xc), ("least squares", None)]
-        elif (L.A @ xc <= b).all():
-            tries.append(("centre", xc))
-        elif warm is not None:
-            x0 = L.lift(terms, np.asarray(warm, dtype=float))
-            if (L.A @ x0 <= b).all():
-                tries.append(("warm", x0))
+        else:
+            # least squares' centre for the warm finish and the solver: near-singular normal
+            # equations (one term alone) can throw the centre far off, and the solver works
+            # in the deviation from it
+            xc = L.lift(terms, costs.centre(w))
+            if (L.A @ xc <= b).all():
+                tries.append(("centre", xc))
+            elif warm is not None:
+                x0 = L.lift(terms, np.asarray(warm, dtype=float))
+                if (L.A @ x0 <= b).all():
+                    tries.append(("warm", x0))
         tries.append(("solver", None))
         detail = ""
         for how, x0 in tries:
