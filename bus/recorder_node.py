@@ -174,15 +174,12 @@ def _resume(rt: NodeRuntime, earlier: list, byes: dict, lost: set) -> RunMeta:
     """Take up where the earlier segments end: what they hold is not written again (a
     repeat of it is expected, not counted as bad traffic), the byes and the agents the run
     went on without count, and this node's own topics go on with their sequence numbers."""
+    rt.already_logged(earlier)
     for m in earlier:
-        seq = m.msg.header.seq
-        if seq > rt.logged.get(m.topic, -1):
-            rt.logged[m.topic] = seq
         if isinstance(m.msg, Bye):
             byes[m.msg.header.sender] = m.msg
         if isinstance(m.msg, RunEnd):
             lost.update(m.msg.lost)
-    rt.seen.update(rt.logged)
     rt.meta = meta = next(m.msg for m in earlier if isinstance(m.msg, RunMeta))
     rt.meta_seen = True
     rt.resume_seqs()

@@ -87,7 +87,9 @@ class NodeRuntime:
         self._ahead: dict[str, set[int]] = {}  # the recorder's network events taken past a gap
         # topic -> highest seq an earlier incarnation of this node already has (a restarted
         # recorder's earlier segments): a repeat of those is expected, not bad traffic
+        # (`already_logged`); network events past a gap in them, seq by seq
         self.logged: dict[str, int] = {}
+        self._logged_past: dict[str, set[int]] = {}
         self._backlog: deque[Incoming] = deque()  # read before the bus
         self._hello_seq = 0
         self._net_topic = topics.net_events(run_id, name)
@@ -140,7 +142,9 @@ class NodeRuntime:
             if not first and isinstance(msg, RunMeta):
                 return None
         seq = msg.header.seq
-        if seq <= self.logged.get(raw.topic, -1):
+        if seq <= self.logged.get(raw.topic, -1) or seq in self._logged_past.get(raw.topic, ()):
+            if raw.attachment and self.take_riders:  # its riders may not be: a torn file can end among them
+                self._take_riders(raw, decode_attachment(raw.attachment).riders)
             return None
         if self.take_riders and isinstance(msg, NetEvent):
             if not self._take_event(raw.topic, seq):
@@ -155,6 +159,29 @@ class NodeRuntime:
         if att.riders and self.take_riders:
             self._take_riders(raw, att.riders)
         return Incoming(raw.topic, msg, raw.wall, raw.payload, att.barrier)
+
+    def already_logged(self, msgs) -> None:
+        """What an earlier incarnation of this node logged (a restarted recorder's earlier
+        segments, LoggedMessage): a repeat of it is expected, is not handed on and counts as
+        received. A node's network events are logged as they come, so a segment written
+        after an earlier restart can hold them past a gap: those above the gap are kept one
+        by one, and the gap is waited for (`_take_event`)."""
+        seqs: dict[str, set[int]] = {}
+        events = set()
+        for m in msgs:
+            seqs.setdefault(m.topic, set()).add(m.msg.header.seq)
+            if isinstance(m.msg, NetEvent):
+                events.add(m.topic)
+        for topic, got in seqs.items():
+            top = max(got)
+            if topic in events:
+                top = -1
+                while top + 1 in got:
+                    top += 1
+                self._logged_past[topic] = {s for s in got if s > top}
+                self._ahead[topic] = set(self._logged_past[topic])
+            self.logged[topic] = max(self.logged.get(topic, -1), top)
+        self.seen.update(self.logged)
 
     def _take_event(self, topic: str, seq: int) -> bool:
         """A network event reaching the recorder. They ride on their node's puts, and come

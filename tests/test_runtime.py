@@ -173,6 +173,44 @@ def test_the_recorder_takes_network_events_out_of_order_and_waits_for_the_gap(on
     assert recorder._decode(alone(2)) is None and recorder.rejected == {"old sequence number": 1}  # a repeat
 
 
+def test_a_restarted_recorder_takes_the_riders_its_torn_file_lacks_and_fills_earlier_gaps(one_session):
+    """A killed recorder's file can end among a command's riders: the command is logged and
+    some of its events are not. The restarted recorder gets the command again from its
+    cache: a repeat, but its missing riders are taken. A segment written after an earlier
+    restart can hold events past a gap (they are taken out of order): those are repeats one
+    by one, and the gap below them is waited for and filled."""
+    from coopcruise.bus.recorder import LoggedMessage
+
+    topic = topics.net_events(RUN, "agent/1")
+
+    def command(seq):
+        h = Header(run_id=RUN, sender="agent/1", seq=seq, step=seq, t=0.1 * seq)
+        return Command(header=h, vehicle=1, u=0.0)
+
+    def riding(seq, events):
+        done = ClockDone(header=command(seq).header, sent={})
+        return Received(topics.command(RUN, 1), command(seq).model_dump_json().encode(), 0.3,
+                        encode_attachment(done, [(topic, _event("agent/1", e)) for e in events]))
+
+    earlier = [LoggedMessage(topics.command(RUN, 1), 0, command(0)),
+               *(LoggedMessage(topic, 0, _event("agent/1", e)) for e in (0, 1)),
+               LoggedMessage(topics.command(RUN, 1), 0, command(1)),
+               LoggedMessage(topic, 0, _event("agent/1", 2)),  # the file ends here: event 3 of command 1 is lost
+               LoggedMessage(topic, 0, _event("agent/1", 5))]  # past a gap (4), from a segment before
+    recorder = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", None, 1)
+    recorder.take_riders = True
+    recorder.already_logged(earlier)
+    assert not recorder.has_all({topic: 2, topics.command(RUN, 1): 2})
+
+    assert recorder._decode(riding(0, [0, 1])) is None  # the caches give the run back from the start
+    assert recorder._decode(riding(1, [2, 3])) is None
+    assert recorder._decode(riding(2, [4])).msg == command(2)
+    assert recorder._decode(Received(topic, _event("agent/1", 5).model_dump_json().encode(), 0.3)) is None
+    assert [r.msg.header.seq for r in recorder.drain()] == [3, 4]
+    assert recorder.has_all({topic: 5, topics.command(RUN, 1): 2})
+    assert recorder.rejected == {}  # the repeats are expected
+
+
 def test_a_put_carries_its_riders_and_counts_them_sent(one_session):
     """What `publish` puts in the attachment is what the recorder reads back; the riders'
     topics count as sent (a bye lists them, so the recorder waits for them)."""
