@@ -58,6 +58,7 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
         bus = ZenohBus(session, rc.now)
         rt = NodeRuntime(bus, run_id, NAME, None, os.getpid())
         rt.take_riders = True  # a lockstep node's network events ride on its puts
+        rt.take_barriers = False  # (which it passes by: the log holds the message alone)
         byes: dict[str, Bye] = {}
         lost: set[int] = set()
         # until run/meta says which clock the run keeps, what comes waits: then run/meta

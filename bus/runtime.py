@@ -112,6 +112,7 @@ class NodeRuntime:
         # instead of being a put each; None (real time): each is published at once
         self.held: list[tuple[str, BaseModel]] | None = None
         self.take_riders = False  # read the messages riding on a put (the recorder)
+        self.take_barriers = True  # read the lockstep barrier riding on a put (not the recorder: it logs the message alone)
 
     # -- receiving -------------------------------------------------------------------
     def _decode(self, raw) -> Incoming | None:
@@ -155,7 +156,7 @@ class NodeRuntime:
             self.seen[raw.topic] = seq
         if not raw.attachment:
             return Incoming(raw.topic, msg, raw.wall, raw.payload)
-        att = decode_attachment(raw.attachment)
+        att = decode_attachment(raw.attachment, barrier=self.take_barriers)
         if att.riders and self.take_riders:
             self._take_riders(raw, att.riders)
         return Incoming(raw.topic, msg, raw.wall, raw.payload, att.barrier)

@@ -139,7 +139,7 @@ class ZenohBus:
     def __init__(self, session: zenoh.Session, now, history: int = HISTORY_SAMPLES):
         self.session = session
         self.now = now
-        self.inbox: queue.Queue[Received] = queue.Queue()
+        self.inbox: queue.SimpleQueue[Received] = queue.SimpleQueue()  # (C: a sixth of Queue's CPU a message)
         self.sent: dict[str, int] = {}
         self._subs: list = []
         self.history = history  # samples kept per topic for late joiners (0: plain puts, nothing kept)
@@ -259,21 +259,22 @@ def encode_attachment(barrier: BaseModel | None = None, riders=()) -> bytes:
     return b"\n".join(parts)
 
 
-def decode_attachment(att: bytes) -> Attachment:
-    """A put's attachment; a barrier that does not parse, or an unknown record, is left out."""
+def decode_attachment(att: bytes, barrier: bool = True) -> Attachment:
+    """A put's attachment; a barrier that does not parse, or an unknown record, is left out
+    (and, without `barrier`, any barrier: it is not read)."""
     lines = att.split(b"\n")
-    barrier, riders = None, []
+    found, riders = None, []
     for head, body in zip(lines[0::2], lines[1::2]):
         if head.startswith(RIDER + b" "):
             riders.append((head[len(RIDER) + 1:].decode(errors="replace"), body))
             continue
-        model = _BARRIERS.get(head)
-        if model is not None and barrier is None:
+        model = _BARRIERS.get(head) if barrier else None
+        if model is not None and found is None:
             try:
-                barrier = model.model_validate_json(body)
+                found = model.model_validate_json(body)
             except ValueError:
                 pass
-    return Attachment(barrier, tuple(riders))
+    return Attachment(found, tuple(riders))
 
 
 def own_riders(carrier: str, riders) -> tuple[list[tuple[str, bytes]], int]:

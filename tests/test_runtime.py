@@ -50,7 +50,13 @@ def test_messages_before_the_start_are_kept_and_the_start_still_seen(two_session
     wanted = {topics.state(RUN, 0), topics.state(RUN, 1)}
     seq = 0
     t0 = time.monotonic()
-    while not wanted <= {r.topic for r in list(bus.inbox.queue)}:
+    def peek() -> set[str]:  # the topics the inbox holds, left in it
+        held = [bus.inbox.get_nowait() for _ in range(bus.inbox.qsize())]
+        for r in held:
+            bus.inbox.put(r)
+        return {r.topic for r in held}
+
+    while not wanted <= peek():
         assert time.monotonic() - t0 < 5.0
         for i in (0, 1):
             other.publish(topics.state(RUN, i), state(i, seq))
@@ -144,6 +150,12 @@ def test_messages_riding_on_a_put_are_read_by_the_recorder_as_if_sent_alone(one_
     got = plant._decode(raw)
     assert got.msg == cmd and got.barrier == done
     assert plant.drain() == [] and plant.rejected == {}
+
+    logger = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", None, 1)
+    logger.take_riders, logger.take_barriers = True, False  # as the recorder node reads: the barrier passed by
+    got = logger._decode(raw)
+    assert got.msg == cmd and got.barrier is None
+    assert [(r.topic, r.msg) for r in logger.drain()] == mine
 
 
 def test_the_recorder_takes_network_events_out_of_order_and_waits_for_the_gap(one_session):
