@@ -188,10 +188,13 @@ def _crash(s: Stack, service: str) -> None:
 
 
 def test_a_crashed_agent_and_recorder_are_restarted_and_nothing_is_lost(stack):
-    """agent-2 and the recorder crash mid-run: their restart policies start them again,
+    """agent-1 and the recorder crash mid-run: their restart policies start them again,
     the agent rejoins the run (its partners bargained without it meanwhile), the recorder
     continues the log in a second segment, and the run completes with every message in
-    the segments and the platoon synchronized."""
+    the segments and the platoon synchronized. (Vehicle 1 coasts while its container
+    restarts, about 2 s: its open-loop modes grow 2.7x in that time. Vehicle 2's grow 100x,
+    and after about 2 s away it could not be brought back within its input bound: the run
+    diverged whenever the restart was slow.)"""
     from coopcruise.bus.messages import Bye
     from coopcruise.tools.runlog import read_run
 
@@ -199,7 +202,7 @@ def test_a_crashed_agent_and_recorder_are_restarted_and_nothing_is_lost(stack):
     p = subprocess.Popen(s.cmd("up", "--no-color", "--exit-code-from", "coordinator"), cwd=s.dir, env=s.env,
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     s.wait_for_log(300_000, 180)  # until states are being recorded
-    _crash(s, "agent-2")
+    _crash(s, "agent-1")
     time.sleep(3.0)
     _crash(s, "recorder")
     out, _ = p.communicate(timeout=300)
@@ -208,8 +211,8 @@ def test_a_crashed_agent_and_recorder_are_restarted_and_nothing_is_lost(stack):
     assert len(first) == 1 and first[0].with_name(first[0].stem + ".seg1.mcap").exists()
     msgs, _meta, _sc = read_run(first[0])
     plans = [m.msg for m in msgs if isinstance(m.msg, Plan)]
-    assert any(p.left_out == [2] for p in plans)  # bargained without the dead agent
-    seqs = [p.header.seq for p in plans if p.vehicle == 2]
+    assert any(p.left_out == [1] for p in plans)  # bargained without the dead agent
+    seqs = [p.header.seq for p in plans if p.vehicle == 1]
     assert sorted(seqs) == list(range(len(seqs))) and len(seqs) < 400  # rejoined with unbroken numbers, after a gap
     byes = [m.msg for m in msgs if isinstance(m.msg, Bye)]
     for topic, last in {t: q for b in byes for t, q in b.sent.items()}.items():

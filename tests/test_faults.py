@@ -96,17 +96,19 @@ def test_a_dead_plant_is_noticed_named_and_the_log_kept(tmp_path, clock):
 
 @pytest.mark.slow
 def test_a_killed_agent_is_restarted_rejoins_and_the_platoon_still_synchronizes(tmp_path):
-    """Agent 2 hung, then SIGKILLed, a few seconds into a real-time run with --restart 1: the plant
+    """Agent 1 hung, then SIGKILLed, a few seconds into a real-time run with --restart 1: the plant
     holds its fallback over the gap, its partners bargain without it once its plan is
     stale, the restarted agent goes on from its last plan (its sequence numbers and beta)
-    and bargains again, and the platoon synchronizes."""
+    and bargains again, and the platoon synchronizes. (Vehicle 1, whose open-loop modes grow
+    2.7x in 2 s of coasting. Vehicle 2's grow 100x: hung 1.5 s it came back, hung 2 s it
+    could not be brought back within its input bound, so a slow restart made it diverge.)"""
     sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=40", "faults.fallback=coast",
                                                    "controller.max_plan_age_steps=4"])
     run_id = "agentdies"
     out = tmp_path / "run.mcap"
 
-    def kill_agent_2():
-        pid = wait_for_node(run_id, "agent/2")[0]
+    def kill_agent_1():
+        pid = wait_for_node(run_id, "agent/1")[0]
         time.sleep(6.0)  # a few seconds into the run
         # it hangs for a second first: a restart forked warm is back within steps, before
         # its partners would count its plan stale
@@ -114,23 +116,23 @@ def test_a_killed_agent_is_restarted_rejoins_and_the_platoon_still_synchronizes(
         time.sleep(1.0)
         os.kill(pid, signal.SIGKILL)
 
-    t = threading.Thread(target=kill_agent_2)
+    t = threading.Thread(target=kill_agent_1)
     t.start()
     s = emulate(sc, clock="realtime", out=out, run_id=run_id, timeout=30, restart=1)
     t.join()
-    assert s.reason == "completed" and s.restarts == {"agent/2": 1}
+    assert s.reason == "completed" and s.restarts == {"agent/1": 1}
     msgs = list(read_log(out))
-    plan_steps = sorted(lm.msg.header.step for lm in msgs if lm.topic.endswith("/vehicle/2/plan"))
+    plan_steps = sorted(lm.msg.header.step for lm in msgs if lm.topic.endswith("/vehicle/1/plan"))
     gaps = [b - a for a, b in zip(plan_steps, plan_steps[1:]) if b - a > 1]
     assert len(gaps) == 1 and gaps[0] > 5, gaps  # one gap: the restart
-    seqs = [lm.msg.header.seq for lm in msgs if lm.topic.endswith("/vehicle/2/plan")]
+    seqs = [lm.msg.header.seq for lm in msgs if lm.topic.endswith("/vehicle/1/plan")]
     assert seqs == list(range(len(seqs)))  # the restarted agent went on from its predecessor's numbers
-    coasting = [lm.msg for lm in msgs if isinstance(lm.msg, PlantState) and lm.msg.vehicle == 2 and lm.msg.fallback]
+    coasting = [lm.msg for lm in msgs if isinstance(lm.msg, PlantState) and lm.msg.vehicle == 1 and lm.msg.fallback]
     assert coasting and all(m.fallback == "coast" and m.u_applied == 0.0 for m in coasting)
-    partners = [lm.msg for lm in msgs if isinstance(lm.msg, Plan) and lm.msg.vehicle != 2]
-    dropped = sorted({p.header.step for p in partners if p.left_out == [2]})  # bargained without the dead agent
+    partners = [lm.msg for lm in msgs if isinstance(lm.msg, Plan) and lm.msg.vehicle != 1]
+    dropped = sorted({p.header.step for p in partners if p.left_out == [1]})  # bargained without the dead agent
     assert dropped and all(p.left_out == [] for p in partners if p.header.step > dropped[-1] + 1)
-    after = [lm.msg for lm in msgs if lm.topic.endswith("/vehicle/2/plan") and lm.msg.header.step > plan_steps[-1] - 50]
+    after = [lm.msg for lm in msgs if lm.topic.endswith("/vehicle/1/plan") and lm.msg.header.step > plan_steps[-1] - 50]
     assert any(p.status == "agreed" for p in after)  # it bargains again
     from coopcruise.tools.metrics import compute_metrics
     from coopcruise.tools.runlog import load_run
