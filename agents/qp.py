@@ -18,6 +18,7 @@ exact and certified:
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -125,11 +126,18 @@ class QuadProgram:
             self._A = sp.csc_matrix(self.L.A)
         try:
             problem = qpsolvers.Problem(sp.csc_matrix(H), g, self._A, b - L.A @ xc)
-            sol = qpsolvers.solve_problem(problem, solver=self.solver)
+            # qpsolvers warns of every status but solved, on stderr; the status goes into
+            # the result instead (an infeasible QP: a rejoined agent far from its last plan)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                sol = qpsolvers.solve_problem(problem, solver=self.solver)
         except (KeyboardInterrupt, SystemExit):
             raise
         except BaseException as exn:  # backend errors and panics become a result
             return None, f"solver: {exn!r}"
-        if sol.x is None or not np.all(np.isfinite(sol.x)):
+        status = str(sol.extras.get("status", ""))
+        if status in ("PrimalInfeasible", "DualInfeasible"):  # certified so: its point starts no finish
+            return None, f"solver: {status}"
+        if sol.x is None or not np.all(np.isfinite(sol.x)):  # other statuses: the finish judges the point
             return None, "solver: no point"
         return L.lift(terms, xc[: L.n] + np.asarray(sol.x[: L.n])), ""

@@ -377,3 +377,20 @@ def test_costs_near_the_floating_point_floor_never_crash(scale):
     assert res.outcome in set(Outcome) and qp.outcome in set(Outcome)
     if scale >= 1e-120:
         assert res.found and qp.found
+
+
+def test_an_infeasible_qp_says_why_in_its_result_and_warns_nobody():
+    """Bounds no point meets (z <= -1 and z >= 1): the solver's status is the result's
+    detail, and qpsolvers' warning of it does not reach stderr (a rejoined agent far from
+    its last plan printed it on every such step)."""
+    import warnings
+
+    rng = np.random.default_rng(7)
+    terms, _w, _b, bounds = random_instance(rng, K=1)
+    n = bounds.G.shape[1]
+    bad = Bounds(bounds.G[: 2 * n], np.full(2 * n, -1.0))
+    with warnings.catch_warnings(record=True) as said:
+        warnings.simplefilter("always")
+        res = QuadProgram(terms, bad).solve(terms, bad)
+    assert not res.found and "Infeasible" in res.detail, res.detail
+    assert [str(w.message) for w in said] == []
