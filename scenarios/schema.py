@@ -19,7 +19,7 @@ CONTROLLER_KINDS: tuple[str, ...] = ControllerKind.__args__  # type: ignore[attr
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)  # NaN or inf: refused at once
 
 
 class Uncertainty(_Strict):

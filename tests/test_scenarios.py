@@ -43,6 +43,8 @@ def test_overrides_reach_nested_fields_and_list_items():
     ("graph.edges=[[0,1],[1,9],[2,3]]", "graph.edges.1"),
     ("graph.edges=[[1,2],[2,3]]", "graph.edges"),
     ("controller.kind=magic", "controller.kind"),
+    ("network.v2v.delay_ms=NaN", "network.v2v.delay_ms: Input should be a finite number"),
+    ("vehicles.1.a1=-inf", "vehicles.1.a1: Input should be a finite number"),
 ])
 def test_bad_values_name_the_field(override, field):
     with pytest.raises(ScenarioError) as e:

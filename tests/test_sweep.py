@@ -94,6 +94,10 @@ def test_over_ten_thousand_runs_needs_force():
     (["--set", "network.v2v.delay_ms=0,1", "--seeds", "0"], "at least one seed"),
     (["--set", "network.v2v.delay_ms=0,1", "--clock", "lockstep"], "--clock is for --engine emulate"),
     (["--set", "network.v2v.delay_ms=0,1", "--jobs", "2", "--scheduler", "tcp://127.0.0.1:1"], "--jobs is for"),
+    (["--set", "network.v2v.delay_ms=0,NaN"], "network.v2v.delay_ms: Input should be a finite number"),
+    (["--set", "network.v2v.jitter_ms=0,1e400"], "network.v2v.jitter_ms: Input should be a finite number"),
+    (["--set", "network.v2v.delay_ms=0,1", "--scheduler", "foo"], "--scheduler foo: not an address"),
+    (["--set", "network.v2v.delay_ms=0,1", "--scheduler", "tcp://host:port"], "not an address"),
 ])
 def test_bad_input_is_one_line_exit_2_before_any_run(tmp_path, capsys, monkeypatch, args, says):
     def no_run(*a, **k):
@@ -105,7 +109,14 @@ def test_bad_input_is_one_line_exit_2_before_any_run(tmp_path, capsys, monkeypat
     assert sweep(*args, "--out", str(out)) == 2
     err = capsys.readouterr().err
     assert err.startswith("coopcruise: ") and err.count("\n") == 1 and says in err, err
-    assert not any(out.glob("*.mcap")) and not (out / "metrics.csv").exists()
+    assert not out.exists()  # nothing made either
+
+
+def test_an_out_folder_that_cannot_be_made_is_one_line_exit_2(tmp_path, capsys):
+    (tmp_path / "file").write_text("")
+    assert sweep("--set", "network.v2v.delay_ms=0,1", "--out", str(tmp_path / "file" / "sweep")) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("coopcruise: sweep: --out ") and "cannot make the folder" in err and err.count("\n") == 1, err
 
 
 def test_axis_labels_name_the_override_and_its_unit():
@@ -384,6 +395,8 @@ def test_lockstep_emulations_on_a_dask_cluster_give_the_same_metrics_as_simulate
 
 def test_no_scheduler_at_the_address_is_one_line(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr("coopcruise.tools.sweep.DASK_CONNECT_S", 1.0)
-    assert sweep("--set", "duration_s=0.5", "--scheduler", "tcp://127.0.0.1:9", "--out", str(tmp_path)) == 2
+    out = tmp_path / "sweep"
+    assert sweep("--set", "duration_s=0.5", "--scheduler", "tcp://127.0.0.1:9", "--out", str(out)) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--scheduler tcp://127.0.0.1:9: cannot connect" in err, err
+    assert not out.exists()  # the folder it made for the sweep is gone again

@@ -643,6 +643,19 @@ DASK_CONNECT_S = 10.0  # to reach the scheduler
 DASK_WORKER_S = 60.0  # for a first worker to join it
 
 
+def _check_address(address: str) -> None:
+    """A scheduler's address is [PROTOCOL://]HOST:PORT (SweepError otherwise, before any wait)."""
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(address if "://" in address else f"tcp://{address}")
+    try:
+        port = parts.port
+    except ValueError:
+        port = None
+    if not parts.hostname or port is None or parts.path not in ("", "/"):
+        raise SweepError(f"--scheduler {address}: not an address: give tcp://HOST:PORT")
+
+
 def connect_dask(address: str):
     """A `distributed.Client` of the cluster at `address`, once it has a worker; SweepError
     (one line) when there is no scheduler there or no worker joins in time."""
@@ -745,7 +758,13 @@ def run_sweep(plan: Plan, out: str | Path, *, jobs: int | None = None, scheduler
         raise SweepError(f"--jobs {jobs}: need at least one")
     if timeout is not None and timeout <= 0:
         raise SweepError(f"--timeout {timeout:g}: must be positive")
-    out.mkdir(parents=True, exist_ok=True)
+    if scheduler:
+        _check_address(scheduler)
+    created = not out.exists()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exn:
+        raise SweepError(f"--out {out}: cannot make the folder: {exn.strerror or exn}") from None
     records = _open_folder(plan, out, force)
     todo = [r for r in plan.runs if not _done(records.get(r.key), out)]
     skipped = len(plan.runs) - len(todo)
@@ -753,7 +772,12 @@ def run_sweep(plan: Plan, out: str | Path, *, jobs: int | None = None, scheduler
     tasks = [{"name": r.name, "scenario": r.scenario, "engine": plan.engine, "clock": plan.clock,
               "timeout_s": timeout or default_timeout(r.scenario["duration_s"]),
               "out_dir": None if scheduler else str(out.resolve())} for r in todo]
-    client = connect_dask(scheduler) if scheduler and tasks else None
+    try:
+        client = connect_dask(scheduler) if scheduler and tasks else None
+    except SweepError:
+        if created and not any(out.iterdir()):  # nothing ran: leave no empty folder behind
+            out.rmdir()
+        raise
     manifest = {"version": MANIFEST_VERSION, "scenario": plan.ref, **plan.identity(),
                 "command": command_line(plan, out, timeout), "runs": plan.grid.n_runs,
                 "figures": _read_manifest(out).get("figures", [])}
