@@ -10,6 +10,7 @@ import math
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -400,3 +401,35 @@ def test_no_scheduler_at_the_address_is_one_line(tmp_path, capsys, monkeypatch):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--scheduler tcp://127.0.0.1:9: cannot connect" in err, err
     assert not out.exists()  # the folder it made for the sweep is gone again
+
+
+def test_a_pool_worker_lets_ctrl_c_pass_between_runs_and_takes_it_during_one():
+    """Ctrl-C reaches the whole process group. A worker waiting for work lets it pass (it
+    printed a traceback of its wait, and the pool broke); during a run it interrupts the
+    run as before."""
+    import multiprocessing
+    import signal
+    from concurrent.futures import ProcessPoolExecutor
+
+    from coopcruise.tools import sweep as sw
+
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork"), initializer=sw._interrupts_off) as pool:
+        pid = pool.submit(os.getpid).result(timeout=30)
+        os.kill(pid, signal.SIGINT)  # idle
+        time.sleep(0.2)
+        assert pool.submit(os.getpid).result(timeout=30) == pid  # the same worker, alive
+        assert pool.submit(signal.getsignal, signal.SIGINT).result(timeout=30) == signal.SIG_IGN
+
+
+def test_a_run_in_a_pool_worker_takes_ctrl_c_and_lets_it_pass_after(monkeypatch):
+    import signal
+
+    from coopcruise.tools import sweep as sw
+
+    monkeypatch.setattr(sw, "run_point", lambda task: signal.getsignal(signal.SIGINT))
+    before = signal.getsignal(signal.SIGINT)
+    try:
+        assert sw._run_point_here({}) is signal.default_int_handler  # the run is interruptible
+        assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN  # and the worker's wait is not
+    finally:
+        signal.signal(signal.SIGINT, before)

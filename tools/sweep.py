@@ -42,6 +42,7 @@ import math
 import os
 import re
 import shlex
+import signal
 import sys
 from collections import Counter, deque
 from dataclasses import dataclass
@@ -581,14 +582,15 @@ def run_local(tasks: list[dict], jobs: int) -> Iterator[tuple[dict, dict]]:
     strikes: Counter = Counter()
     engines = {t["engine"] for t in tasks}
     while queue:
-        pool = ProcessPoolExecutor(max_workers=max(1, min(jobs, len(queue))), mp_context=pool_context(engines))
+        pool = ProcessPoolExecutor(max_workers=max(1, min(jobs, len(queue))), mp_context=pool_context(engines),
+                                   initializer=_interrupts_off)
         inflight: dict = {}
         broken: list[dict] = []
         try:
             while (queue or inflight) and not broken:
                 while queue and len(inflight) < jobs:
                     t = queue.popleft()
-                    inflight[pool.submit(run_point, t)] = t
+                    inflight[pool.submit(_run_point_here, t)] = t
                 done, _ = wait(inflight, return_when=FIRST_COMPLETED)
                 for f in done:
                     t = inflight.pop(f)
@@ -608,6 +610,22 @@ def run_local(tasks: list[dict], jobs: int) -> Iterator[tuple[dict, dict]]:
                 yield t, _failed("crash: its worker process died (twice)")
             else:
                 queue.appendleft(t)
+
+
+def _interrupts_off() -> None:
+    """A pool worker between runs lets Ctrl-C pass (the sweep stops the pool): taken while
+    idle, it printed a traceback of the worker's wait for work."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _run_point_here(task: dict) -> dict:
+    """`run_point` in a local pool's worker: Ctrl-C interrupts the run (which ends its log
+    as interrupted), and is let pass again once it is over."""
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        return run_point(task)
+    finally:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def pool_context(engines: set[str]):
@@ -1000,6 +1018,12 @@ def draw_figure(grid: Grid, srows: list[dict], out: Path, key: str, title: str, 
     return path
 
 
+def _quiet_pyplot():
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+    return _pyplot()
+
+
 def _pyplot():
     import matplotlib
 
@@ -1027,8 +1051,14 @@ class FigureHelper:
         import threading
         from concurrent.futures import ProcessPoolExecutor
 
-        self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=_pyplot)
-        self._pool.submit(int)  # the process starts now, not at the first figure
+        self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=_quiet_pyplot)
+        # the process starts now, not at the first figure, with Ctrl-C blocked until it
+        # ignores it (the sweep stops it): it printed a traceback of its imports otherwise
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+        try:
+            self._pool.submit(int)
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
         threading.Thread(target=_pyplot, name="matplotlib-import", daemon=True).start()
 
     def draw(self, grid: Grid, srows: list[dict], out: Path, specs: list[tuple[str, str, str]]) -> list:
