@@ -834,7 +834,7 @@ def run_sweep(plan: Plan, out: str | Path, *, jobs: int | None = None, scheduler
         if client is not None:
             client.close()
         where = (f"the Dask cluster at {scheduler}" if scheduler else
-                 f"a local pool of {min(workers, len(tasks))} worker processes")
+                 f"a local pool of {_count(min(workers, len(tasks)), 'worker process', 'worker processes')}")
         try:
             report = write_outputs(plan, out, records, manifest, where if tasks else "nothing left to run",
                                    stopwatch() - t0, helper)
@@ -927,6 +927,10 @@ def write_outputs(plan: Plan, out: Path, records: dict[str, dict], manifest: dic
     return report
 
 
+def _count(n: int, one: str, many: str | None = None) -> str:
+    return f"{n:,} {one if n == 1 else many or one + 's'}"
+
+
 def report_text(plan: Plan, command: str, records: dict[str, dict], srows: list[dict], figures: list[Path],
                 where: str, wall_s: float) -> str:
     g = plan.grid
@@ -938,7 +942,7 @@ def report_text(plan: Plan, command: str, records: dict[str, dict], srows: list[
                      f"{', ...' if len(a.values) > 12 else ''})" for a in g.axes) or "none"
     engine = plan.engine + (f", clock {plan.clock}" if plan.engine == "emulate" else "")
     seeds = "1 seed (the scenario's)" if g.seeds == 1 else f"{g.seeds} seeds (the scenario's seed + 0..{g.seeds - 1})"
-    lines += [f"* grid: {axes}; {g.n_points} points x {seeds} = {g.n_runs} runs",
+    lines += [f"* grid: {axes}; {_count(g.n_points, 'point')} x {seeds} = {_count(g.n_runs, 'run')}",
               f"* engine: {engine}; the last invocation: {where}, {_duration(wall_s)}",
               f"* runs recorded: {len(recs)} of {g.n_runs}: {len(recs) - len(failed)} ok, {len(failed)} failed", ""]
     unsynced = [", ".join(assignment(g.axes[k].path, row[g.axes[k].path]) for k in g.varying) or "the point"
@@ -953,8 +957,13 @@ def report_text(plan: Plan, command: str, records: dict[str, dict], srows: list[
             lines.append(f"* ... and {len(failed) - 30} more (metrics.csv has them all)")
         lines.append("")
     if figures:
-        kind = "Heatmaps over the two leading axes" if len(g.varying) >= 2 else "Against the one axis"
-        lines += [f"## Figures", "", f"{kind}; x: not synchronized (in at least one seed); grey: no run completed.", ""]
+        if len(g.varying) >= 2:
+            key = ("Heatmaps over the two leading axes; x: not synchronized (in at least one seed); grey: no value "
+                   "(no run completed, or a figure the point has none of, such as an agreement never reached).")
+        else:
+            key = ("Against the one axis; x: not synchronized (in at least one seed); a dotted line: every run of "
+                   "the point failed.")
+        lines += ["## Figures", "", key, ""]
         lines += [f"![{p.stem}]({p.name})" for p in figures]
         lines.append("")
     lines += ["## Per point", "", "Mean over the seeds of the runs that completed (all of them in `summary.csv`, "
