@@ -98,6 +98,8 @@ def test_over_ten_thousand_runs_needs_force():
     (["--set", "network.v2v.delay_ms=0,NaN"], "network.v2v.delay_ms: Input should be a finite number"),
     (["--set", "network.v2v.jitter_ms=0,1e400"], "network.v2v.jitter_ms: Input should be a finite number"),
     (["--set", "network.v2v.delay_ms=0,1", "--scheduler", "foo"], "--scheduler foo: not an address"),
+    (["--set", "seed=1,2", "--seeds", "2"], "seed=1_seed=2 and seed=2_seed=2 are the same run"),
+    (["--set", "duration_s=1,1.0"], "are the same run"),
     (["--set", "network.v2v.delay_ms=0,1", "--scheduler", "tcp://host:port"], "not an address"),
 ])
 def test_bad_input_is_one_line_exit_2_before_any_run(tmp_path, capsys, monkeypatch, args, says):
@@ -435,3 +437,13 @@ def test_a_run_in_a_pool_worker_takes_ctrl_c_and_lets_it_pass_after(monkeypatch)
         assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN  # and the worker's wait is not
     finally:
         signal.signal(signal.SIGINT, before)
+
+
+def test_a_value_written_another_way_is_the_same_run(tmp_path, capsys):
+    """A rerun with `duration_s=1.0` where the sweep had `duration_s=1` resumes it: the runs
+    are known by the scenario they run, not by how its values were written."""
+    out = tmp_path / "sweep"
+    assert sweep("--set", "duration_s=1", "--set", "network.v2v.delay_ms=0,50", "--quiet", "--out", str(out)) == 0
+    capsys.readouterr()
+    assert sweep("--set", "duration_s=1.0", "--set", "network.v2v.delay_ms=0.0,50", "--out", str(out)) == 0
+    assert "0 ran (0 failed), 2 done before" in capsys.readouterr().out

@@ -263,10 +263,10 @@ def axis_label(path: str) -> str:
     return f"{name} ({unit})" if unit else name
 
 
-def run_key(engine: str, clock: str, scenario_digest: str, assignments: list[str], seed: int) -> str:
-    """What identifies a run across sweeps: its engine, clock, the resolved base scenario,
-    its overrides in order and its seed."""
-    text = json.dumps([engine, clock, scenario_digest, assignments, seed])
+def run_key(engine: str, clock: str, run_scenario: dict) -> str:
+    """What identifies a run across sweeps: its engine, clock and the scenario it runs,
+    resolved (its seed included), so that two spellings of one value (10, 10.0) are one run."""
+    text = json.dumps([engine, clock, scenario_digest(run_scenario)])
     return hashlib.sha1(text.encode()).hexdigest()
 
 
@@ -434,7 +434,12 @@ def plan_sweep(ref: str, sets: list[str], seeds: int = 1, engine: str = "simulat
             if name in names:  # two values that read the same in a file name
                 name = f"{name}_{p}"
             names[name] = p
-            runs.append(RunSpec(p, values, seed, name, run_key(engine, clock, digest, assigns, seed), data))
+            runs.append(RunSpec(p, values, seed, name, run_key(engine, clock, data), data))
+    seen: dict[str, str] = {}
+    for r in runs:
+        if r.key in seen:  # e.g. `--set seed=1,2 --seeds 2`, or one value written twice
+            raise SweepError(f"runs {seen[r.key]} and {r.name} are the same run (the same resolved scenario)")
+        seen[r.key] = r.name
     return Plan(ref, grid, engine, clock, digest, runs, tuple(s.strip() for s in sets))
 
 
