@@ -226,6 +226,7 @@ def test_delay_sweep_shows_the_error_grow_and_the_agreement_break(delay_sweep):
             f"--out {out}") in report
     assert "Not synchronized (in a seed or more): `network.v2v.delay_ms=4000`" in report
     assert "| v2v delay (ms) |" in report and "![sync_error_rms](sync_error_rms.png)" in report
+    assert "| agreement time (s) |" in report and "| minimum gap (m) |" in report  # the table's units
     assert "3 points x 1 seed (the scenario's) = 3 runs" in report and "a local pool of 2 worker processes" in report
     assert "a dotted line: every run of the point failed" in report and "grey" not in report  # one axis: line plots
     manifest = json.loads((out / "sweep.json").read_text())

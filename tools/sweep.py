@@ -976,7 +976,7 @@ def report_text(plan: Plan, command: str, records: dict[str, dict], srows: list[
     cols = [a.path for a in g.axes if len(a.values) > 1] or [a.path for a in g.axes]
     figs = [("synchronized_mean", "synchronized (share)"), ("bargain_reached_mean", "bargain reached (share)"),
             ("string_stable_mean", "string stable (share)"),
-            *[(f"{k}_mean", title) for k, title, _ in FIGURES]]
+            *[(f"{k}_mean", f"{title} ({unit})" if unit else title) for k, title, unit in FIGURES]]
     figs = [(c, t) for c, t in figs if srows and c in srows[0]]
     head = [*[axis_label(c) for c in cols], "runs", "failed", *[t for _, t in figs]]
     lines += ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
