@@ -448,3 +448,10 @@ def test_a_value_written_another_way_is_the_same_run(tmp_path, capsys):
     capsys.readouterr()
     assert sweep("--set", "duration_s=1.0", "--set", "network.v2v.delay_ms=0.0,50", "--out", str(out)) == 0
     assert "0 ran (0 failed), 2 done before" in capsys.readouterr().out
+
+
+def test_a_heatmap_cell_reads_as_a_number_a_person_writes():
+    from coopcruise.tools.sweep import cell_text
+
+    assert [cell_text(v) for v in (1008.0, 250.4, 99.94, 0.01234, 2.5e-7, 3.2e6, -1500.0)] == [
+        "1008", "250", "99.9", "0.0123", "2.5e-07", "3.2e+06", "-1500"]

@@ -355,6 +355,12 @@ def csv_text(header: list[str], rows: list[dict]) -> str:
     return buf.getvalue()
 
 
+def cell_text(v: float) -> str:
+    """A heatmap cell's value: 3 significant digits, without an exponent from 100 up to a
+    million (1008 disagreement steps read 1008, not 1.01e+03)."""
+    return f"{v:.0f}" if 100 <= abs(v) < 1e6 else f"{v:.3g}"
+
+
 def _fmt(v: Any) -> str:
     if v is None:
         return ""
@@ -1160,7 +1166,7 @@ def _heatmaps(plt, np, grid, vary, srows, key, label):
                 for ix in range(Z.shape[1]):
                     text = "failed" if dead[iy, ix] else ("never" if key == "agreement_time_s" else "")
                     if np.isfinite(Z[iy, ix]):
-                        text = f"{Z[iy, ix]:.3g}"
+                        text = cell_text(float(Z[iy, ix]))
                     light = np.isfinite(Z[iy, ix]) and (Z[iy, ix] - vmin) <= 0.6 * (vmax - vmin)
                     ax.text(ix, iy + 0.28, text, ha="center", va="center", fontsize=8,
                             color="white" if light else "black")
