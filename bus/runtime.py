@@ -145,7 +145,7 @@ class NodeRuntime:
         seq = msg.header.seq
         if seq <= self.logged.get(raw.topic, -1) or seq in self._logged_past.get(raw.topic, ()):
             if raw.attachment and self.take_riders:  # its riders may not be: a torn file can end among them
-                self._take_riders(raw, decode_attachment(raw.attachment).riders)
+                self._take_riders(raw, decode_attachment(raw.attachment, barrier=False).riders)
             return None
         if self.take_riders and isinstance(msg, NetEvent):
             if not self._take_event(raw.topic, seq):
@@ -176,11 +176,10 @@ class NodeRuntime:
         for topic, got in seqs.items():
             top = max(got)
             if topic in events:
-                top = -1
-                while top + 1 in got:
-                    top += 1
+                for seq in sorted(got):
+                    self._take_event(topic, seq)
+                top = self.seen[topic]
                 self._logged_past[topic] = {s for s in got if s > top}
-                self._ahead[topic] = set(self._logged_past[topic])
             self.logged[topic] = max(self.logged.get(topic, -1), top)
         self.seen.update(self.logged)
 

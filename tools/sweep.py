@@ -673,16 +673,14 @@ DASK_WORKER_S = 60.0  # for a first worker to join it
 
 
 def _check_address(address: str) -> None:
-    """A scheduler's address is [PROTOCOL://]HOST:PORT (SweepError otherwise, before any wait)."""
-    from urllib.parse import urlsplit
+    """A scheduler's address is [PROTOCOL://]HOST:PORT, as Dask parses it (SweepError
+    otherwise, before any wait)."""
+    from distributed.comm.addressing import get_address_host_port
 
-    parts = urlsplit(address if "://" in address else f"tcp://{address}")
     try:
-        port = parts.port
+        get_address_host_port(address if "://" in address else f"tcp://{address}")
     except ValueError:
-        port = None
-    if not parts.hostname or port is None or parts.path not in ("", "/"):
-        raise SweepError(f"--scheduler {address}: not an address: give tcp://HOST:PORT")
+        raise SweepError(f"--scheduler {address}: not an address: give tcp://HOST:PORT") from None
 
 
 def connect_dask(address: str):
