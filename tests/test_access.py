@@ -128,7 +128,9 @@ def test_a_node_drops_and_counts_a_message_whose_sender_does_not_own_its_topic()
         deadline = time.monotonic() + 5
         while len(taken) < len(good) and time.monotonic() < deadline:
             inc = rt.get(timeout=0.1)
-            if inc is not None:
+            # the node's own report of its first drop reaches its subscription too, before
+            # or after the good messages (two sessions race): it is no message taken
+            if inc is not None and inc.topic != topics.diagnostics(RUN, "plant"):
                 taken.append((inc.topic, inc.msg))
         time.sleep(0.2)
         rest = rt.drain()
