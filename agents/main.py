@@ -12,13 +12,6 @@ once every message arriving at its instant is in, exactly as in `simulate`:
 
 from __future__ import annotations
 
-# The solvers' backends, which the programs import on first use (a simulation seldom needs
-# them), are imported with the node: its first fallback to Clarabel must not stall a
-# real-time step for the imports (0.2-0.4 s). The starter forks nodes with them in.
-import clarabel  # noqa: F401
-import qpsolvers  # noqa: F401
-import scipy.sparse  # noqa: F401
-
 from ..bus import topics
 from ..bus.clock import RunClock, stopwatch
 from ..bus.events import PRIORITY_COMPUTE, EventQueue, delivery_priority
@@ -43,6 +36,8 @@ def main(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float = 
     def keys(meta, sc):
         if not 0 <= vehicle < sc.n_vehicles:
             raise NoSuchVehicle(f"node agent: --vehicle {vehicle}: the run has vehicles 0..{sc.n_vehicles - 1}")
+        if meta.clock == "realtime":
+            import_solvers()  # before the start is acknowledged
         node = found["node"] = AgentNode(sc, vehicle, run_id, stopwatch=stopwatch)
         found["topics"] = set(node.subscriptions())
         return [*sorted(found["topics"]), topics.go(run_id)]
@@ -59,6 +54,17 @@ def main(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float = 
             rt.rejected.update(node.ignored)  # reported with what was dropped on decoding
             rt.bye(rc.now() if meta.clock == "realtime" else 0.0)
     return 0
+
+
+def import_solvers() -> None:
+    """The solvers' backends, which the programs import on first use (a run seldom needs
+    them), imported now: in real time, an agent's first fallback to Clarabel must not stall
+    its step for the imports (0.2-0.4 s). In lockstep a stall costs no virtual time, so
+    they wait for their first use there. A node the starter forked for a real-time run has
+    them already (tools.starter)."""
+    import clarabel  # noqa: F401
+    import qpsolvers  # noqa: F401
+    import scipy.sparse  # noqa: F401
 
 
 class NoSuchVehicle(ValueError):
@@ -202,6 +208,7 @@ def _rejoin(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float
     from ..scenarios.load import validate
 
     name = agent_name(vehicle)
+    import_solvers()  # only a real-time run can be rejoined
     with zenoh.open(zenoh_config(endpoints, name)) as session:
         rc = RunClock()
         bus = ZenohBus(session, rc.now)

@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -15,6 +16,7 @@ import pytest
 from coopcruise.bus.messages import Plan, PlantState, RunMeta
 from coopcruise.bus.recorder import read_log
 from coopcruise.scenarios.load import load_scenario
+from coopcruise.bus.coordinator import new_run_id
 from coopcruise.tools.emulate import emulate
 from coopcruise.tools.metrics import compute_metrics
 from coopcruise.tools.runlog import load_run
@@ -86,8 +88,27 @@ def test_two_concurrent_emulations_do_not_interfere(tmp_path):
 def test_realtime_run_each_vehicle_its_own_process(tmp_path):
     sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=20"])
     out = tmp_path / "rt.mcap"
-    s = emulate(sc, clock="realtime", out=out, timeout=30)
+    run_id = new_run_id()
+    solvers: dict[int, bool] = {}  # agent pid: Clarabel loaded (in real time, from its start on)
+    ended = threading.Event()
+
+    def look() -> None:
+        while not ended.wait(0.5):
+            for pid in _procs_with(f"node agent --run-id {run_id}"):
+                try:
+                    solvers[pid] = "clarabel" in Path(f"/proc/{pid}/maps").read_text()
+                except OSError:  # gone since
+                    pass
+
+    watcher = threading.Thread(target=look, daemon=True)
+    watcher.start()
+    try:
+        s = emulate(sc, clock="realtime", out=out, timeout=30, run_id=run_id)
+    finally:
+        ended.set()
+        watcher.join()
     assert s.reason == "completed"
+    assert len(solvers) == 4 and all(solvers.values()), solvers
     msgs = list(read_log(out))
     meta = next(m.msg for m in msgs if isinstance(m.msg, RunMeta))
     assert meta.engine == "emulate" and meta.clock == "realtime"

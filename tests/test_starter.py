@@ -109,3 +109,52 @@ def test_lockstep_agents_go_in_blocks_one_processor_each_only_when_they_outnumbe
     assert agent_cpus(4, [0]) == [None] * 4  # nowhere else to go
     monkeypatch.setenv(PIN_SWITCH, "0")
     assert agent_cpus(4, [0, 1]) == [None] * 4
+
+
+def _maps_solvers(pid: int) -> bool:
+    """Does the process have Clarabel's extension loaded (imported)?"""
+    return "clarabel" in open(f"/proc/{pid}/maps").read()
+
+
+def test_the_starter_imports_the_solvers_only_once_asked_and_every_later_fork_has_them(tmp_path):
+    s = starter.Starter()  # a fresh one: the shared one may have been asked already
+    env = {**os.environ, "COOPCRUISE_ZENOH_GOSSIP": "0"}
+    argv = ["node", "plant", "--run-id", "nobody", "--listen", "tcp/127.0.0.1:0", "--timeout", "60"]
+    forks = []
+    try:
+        forks.append(s.start(argv, env, str(tmp_path / "before.log")))
+        assert not _maps_solvers(s.proc.pid) and not _maps_solvers(forks[0].pid)
+        s.import_solvers()
+        s.import_solvers()  # once is enough: asked again, nothing more is sent
+        forks.append(s.start(argv, env, str(tmp_path / "after.log")))
+        assert _maps_solvers(forks[1].pid) and _maps_solvers(s.proc.pid)
+        assert not _maps_solvers(forks[0].pid)  # a fork made before keeps what it had
+    finally:
+        for f in forks:
+            f.kill()
+            f.wait(timeout=10)
+        s.close()
+
+
+def test_emulate_starts_the_starter_before_the_command_line_imports_and_asks_solvers_for_real_time_only():
+    code = """if True:
+        import sys
+        from coopcruise.tools import console, starter
+        seen = []
+        def spy(solvers=False):
+            seen.append(("coopcruise.tools.cli" in sys.modules, solvers))
+            raise SystemExit(0)
+        starter.shared = spy
+        for argv in (["emulate", "x", "--clock", "lockstep"], ["emulate", "x"], ["bench", "emulate", "--clock=lockstep"],
+                     ["emulate", "--help"], ["simulate", "x"]):
+            try:
+                console.main(argv)
+            except SystemExit:
+                pass
+        print(seen)
+    """
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                       env={**os.environ, starter.ENV_SWITCH: "1"})
+    # emulate and bench emulate: the starter first; --help and simulate: never (their
+    # --help and runs exit from the command line's own parsing, past the spy)
+    assert r.stdout.strip().splitlines()[-1] == "[(False, False), (False, True), (False, False)]", r

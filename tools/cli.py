@@ -129,8 +129,8 @@ def _print_summary(sc, summary, m, out, as_json: bool, extra: dict | None = None
 def cmd_emulate(args) -> int:
     from . import starter
 
-    if starter.enabled():
-        starter.shared()  # its imports (half a second) go on beside the launcher's own
+    if starter.enabled():  # started already by the console command (tools.console), or here
+        starter.shared(solvers=args.clock == "realtime")  # its imports go on beside the launcher's own
     from .emulate import EmulationError, emulate
     from .metrics import compute_metrics
 

@@ -93,8 +93,10 @@ class _Children:
         self.say = say or (lambda line: None)
         self.left_behind: list[str] | None = [] if leave_behind else None  # lockstep: agents the run went on without
 
-    def start(self, name: str, argv: list[str], nice: int = 0, cpus: list[int] | None = None) -> None:
-        """`cpus`: the only processors it (and every thread it starts) may run on."""
+    def start(self, name: str, argv: list[str], nice: int = 0, cpus: list[int] | None = None,
+              solvers: bool = False) -> None:
+        """`cpus`: the only processors it (and every thread it starts) may run on;
+        `solvers`: it needs the solvers' backends imported at its start (a real-time agent)."""
         again = name in self.argv  # a restart: its output goes on in the same file
         self.argv[name] = argv
         self.nice[name] = nice
@@ -107,8 +109,8 @@ class _Children:
 
         if starter.enabled() and argv[:3] == CLI:  # forked warm (tools.starter)
             try:
-                self.procs[name] = starter.shared().start(argv[3:], env, str(log.name), append=True, nice=nice,
-                                                          cpus=cpus)
+                self.procs[name] = starter.shared(solvers).start(argv[3:], env, str(log.name), append=True,
+                                                                 nice=nice, cpus=cpus)
                 log.close()
                 return
             except starter.StarterGone as exn:  # started cold instead
@@ -146,7 +148,7 @@ class _Children:
                 self.say(f"{name} exited with status {rc}; restarting it "
                          f"({self.restarted[name]} of {self.restarts_left}): it rejoins the run")
                 self.start(name, [*self.argv[name], "--rejoin"] if "--rejoin" not in self.argv[name] else self.argv[name],
-                           cpus=self.cpus.get(name))
+                           cpus=self.cpus.get(name), solvers=True)  # a rejoin is real time's
             bad = self.failed()
         if bad:
             raise error(f"{bad[0]} exited with status {bad[1]}: {self.tail(bad[0], 1)}")
@@ -316,7 +318,8 @@ def _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, r
         place = agent_cpus(scenario.n_vehicles) if clock == "lockstep" else [None] * scenario.n_vehicles
         for i in range(scenario.n_vehicles):
             a = topics.agent(i)
-            kids.start(a, cli + ["agent", *common, "--vehicle", str(i), *links(a)], cpus=place[i])
+            kids.start(a, cli + ["agent", *common, "--vehicle", str(i), *links(a)], cpus=place[i],
+                       solvers=clock == "realtime")
         started = stopwatch()
         def watch(error) -> None:
             kids.check(error)

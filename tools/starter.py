@@ -5,7 +5,10 @@ clarabel, pydantic and zenoh (about 0.6 s of CPU each, so about 2 s on two cores
 seven processes of a 4-vehicle run, more than a third of a lockstep minute). The starter
 is one process that imports all of it once and then forks a node per request: a fork
 costs milliseconds. A launcher keeps one starter for its life (`shared()`), so a sweep
-pays the imports once per worker, not seven times per run.
+pays the imports once per worker, not seven times per run. The solvers' backends (a third
+of the imports) only a real-time run's agents need at their start: the starter imports
+them when a launcher first asks for them (`shared(solvers=True)`), so a lockstep run's
+nodes are forked that much sooner.
 
 The starter never opens a Zenoh session and runs no thread of its own (its BLAS is held
 to one thread), so a fork of it is a clean process: it sets up its output file and
@@ -85,24 +88,36 @@ class Starter:
         self.changed = threading.Condition()
         self.exits: dict[int, int] = {}
         self._pids: list[int] = []
+        self.solvers = False  # asked to import the solvers' backends (every later fork has them)
         threading.Thread(target=self._replies, daemon=True, name="starter").start()
 
     def alive(self) -> bool:
         return self.proc.poll() is None
 
+    def import_solvers(self) -> None:
+        """Have the starter import the solvers' backends before its next fork
+        (agents.main.import_solvers), once."""
+        with self.lock:
+            if not self.solvers:
+                self._send({"import": "solvers"})
+                self.solvers = True
+
+    def _send(self, req: dict) -> None:
+        try:
+            self.proc.stdin.write((json.dumps(req) + "\n").encode())
+            self.proc.stdin.flush()
+        except (BrokenPipeError, OSError):
+            raise StarterGone("the node starter is gone") from None
+
     def start(self, argv: list[str], env: dict[str, str], log: str, append: bool = False, nice: int = 0,
               timeout: float = 30.0, cpus: list[int] | None = None) -> Started:
         """Fork `coopcruise <argv>` with this environment, its output (both streams) to
         `log` (appended to with `append`)."""
-        req = json.dumps({"argv": argv, "env": env, "log": log, "append": append, "nice": nice, "cpus": cpus}) + "\n"
+        req = {"argv": argv, "env": env, "log": log, "append": append, "nice": nice, "cpus": cpus}
         with self.lock:
             with self.changed:
                 n = len(self._pids)
-                try:
-                    self.proc.stdin.write(req.encode())
-                    self.proc.stdin.flush()
-                except (BrokenPipeError, OSError):
-                    raise StarterGone("the node starter is gone") from None
+                self._send(req)
                 if not self.changed.wait_for(lambda: len(self._pids) > n or not self.alive(), timeout):
                     raise StarterGone(f"the node starter did not answer within {timeout:.0f} s")
                 if len(self._pids) <= n:
@@ -135,14 +150,18 @@ _shared: tuple[int, Starter] | None = None  # the process it is for, and it
 _shared_lock = threading.Lock()
 
 
-def shared() -> Starter:
+def shared(solvers: bool = False) -> Starter:
     """This process's starter, started on first use (and again if it died; a forked copy
-    of a process never uses its parent's)."""
+    of a process never uses its parent's); with `solvers`, one whose forks have the
+    solvers' backends imported (a real-time run's agents)."""
     global _shared
     with _shared_lock:
         if _shared is None or _shared[0] != os.getpid() or not _shared[1].alive():
             _shared = (os.getpid(), Starter())
-        return _shared[1]
+        s = _shared[1]
+    if solvers:
+        s.import_solvers()
+    return s
 
 
 def die_with_parent() -> None:
@@ -199,6 +218,12 @@ def _serve() -> int:
             *lines, buf = (buf + chunk).split(b"\n")
             for line in lines:
                 req = json.loads(line)
+                if "import" in req:  # the solvers' backends, for every fork from now on
+                    from coopcruise.agents.main import import_solvers
+
+                    import_solvers()
+                    gc.freeze()
+                    continue
                 sys.stdout.flush()
                 sys.stderr.flush()
                 pid = os.fork()
