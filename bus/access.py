@@ -92,9 +92,10 @@ def _matches(expr: str, key: str) -> bool:
     return match(expr.split("/"), key.split("/"))
 
 
-def write_keys(folder: str | Path, names: list[str]) -> Path:
+def write_keys(folder: str | Path, names: list[str], tls: bool = True) -> Path:
     """Fresh random passwords for every role, the dictionary and the rules, into `folder`
-    (created private: 0700, files 0600)."""
+    (created private: 0700, files 0600); with `tls`, the router's certificate and its
+    authority too (a bus on loopback, the local launcher's, has no router)."""
     d = Path(folder)
     d.mkdir(parents=True, exist_ok=True)
     os.chmod(d, 0o700)
@@ -109,6 +110,8 @@ def write_keys(folder: str | Path, names: list[str]) -> Path:
     for u, p in creds.items():
         private(d / f"{u}.json", json.dumps({"user": u, "password": p}) + "\n")
     private(d / ACL, json.dumps(acl(names), indent=2) + "\n")
+    if not tls:
+        return d
     ca, cert, key = tls_material()
     private(d / CA, ca)
     private(d / ROUTER_CERT, cert)

@@ -59,6 +59,12 @@ def test_keys_are_private_and_fresh(tmp_path):
     assert (a / "credentials.txt").read_text() != (b / "credentials.txt").read_text()
     assert {ln.split(":")[0] for ln in (a / "credentials.txt").read_text().split()} == {
         access.user(r) for r in access.roles(2)}
+    assert {access.CA, access.ROUTER_CERT, access.ROUTER_KEY} <= {f.name for f in a.iterdir()}
+    # the launcher's folder for a bus on loopback: no router, so no certificate
+    c = access.write_keys(tmp_path / "c", access.roles(2), tls=False)
+    assert {f.name for f in c.iterdir()} == {access.DICTIONARY, access.ACL} | {
+        f"{access.user(r)}.json" for r in access.roles(2)}
+    assert "transport/link/tls/root_ca_certificate" not in access.zenoh_auth(c, "plant")
 
 
 def _session(port, keys, name, mode="client", link="tcp"):

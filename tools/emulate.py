@@ -30,7 +30,7 @@ import zenoh
 
 from ..bus import topics
 from ..bus.access import roles, write_keys
-from ..bus.clock import RunClock, sleep, stopwatch
+from ..bus.clock import RunClock, stopwatch
 from ..bus.coordinator import NAME, RunFailed, StartFailed, close, coordinate, keys, new_run_id, node_names
 from ..bus.runtime import NodeRuntime
 from ..bus.zenoh_bus import ZenohBus, ZenohEndpoints, free_ports, zenoh_config
@@ -47,7 +47,7 @@ START_ATTEMPTS = 3
 USAGE_STATUS = 2  # a node's bad input (one line): launching again would not help
 RECORDER_NICE = 10
 PIN_SWITCH = "COOPCRUISE_PIN"  # 0: no agent pinned to a processor in lockstep (agent_cpus)
-RUN_DATA = "run.pickle"  # the recorder's hand-over of the run it logged, beside its ready file
+RUN_DATA = "run.pickle"  # the recorder's hand-over of the run it logged, in the launch's private folder
 CLI = [sys.executable, "-m", "coopcruise.tools.cli"]  # how a node is started (forked warm where it can be)
 
 
@@ -206,7 +206,7 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
         tmpd = Path(tmp)
         names = node_names(scenario.n_vehicles)
         if keys is True:
-            key_dir = write_keys(tmpd / "keys", roles(scenario.n_vehicles))
+            key_dir = write_keys(tmpd / "keys", roles(scenario.n_vehicles), tls=False)  # loopback, no router
         else:
             key_dir = Path(keys).resolve() if keys else None
         # an explicit full mesh on loopback: every node listens on its own port (fresh ones
@@ -223,7 +223,6 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
 
         common = ["--run-id", run_id, "--timeout", str(timeout)]
         cli = [*CLI, "node"]
-        ready = tmpd / "recorder.ready"
         interrupted: list[int] = []
 
         def on_signal(signum, frame):
@@ -244,7 +243,7 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                         kids.start("view", [*cli[:-1], "view", "--run-id", run_id, "--port", str(view_port),
                                             "--vehicles", str(scenario.n_vehicles),
                                             *(a for n in names for a in ("--connect", ep[n]))])
-                    summary = _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, ready,
+                    summary = _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, tmpd / RUN_DATA,
                                       progress, timeout, interrupted, t_start, key_dir, deadline)
                 except _StartFailed as exn:
                     bad = kids.failed()
@@ -256,7 +255,6 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                         raise EmulationError(f"{exn} (after {attempt} attempts; logs in {kept})") from exn
                     if progress is not None:
                         print(f"coopcruise: start failed ({exn}; logs in {kept}); launching again", file=sys.stderr)
-                    ready.unlink(missing_ok=True)
                     (tmpd / RUN_DATA).unlink(missing_ok=True)
                     continue
                 except BaseException:
@@ -293,12 +291,12 @@ def agent_cpus(n: int, cpus: list[int] | None = None) -> list[list[int] | None]:
 
 
 def _keep_logs(tmpd: Path, dest: Path) -> Path:
-    """Copy the children's output (not the scenario file, the ready flag or the keys) to `dest`."""
-    shutil.copytree(tmpd, dest, dirs_exist_ok=True, ignore=shutil.ignore_patterns("*.json", "*.ready", "*.pickle*", "keys"))
+    """Copy the children's output (not the scenario file, the run data or the keys) to `dest`."""
+    shutil.copytree(tmpd, dest, dirs_exist_ok=True, ignore=shutil.ignore_patterns("*.json", "*.pickle*", "keys"))
     return dest
 
 
-def _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, ready, progress, timeout,
+def _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, run_data, progress, timeout,
             interrupted, t_start, key_dir, deadline=None) -> EmulateSummary:
     mine = ZenohEndpoints(mode="peer", listen=(ep[NAME],), gossip=False, keys=str(key_dir) if key_dir else None)
     with zenoh.open(zenoh_config(mine, NAME)) as session:  # listening before any child starts
@@ -309,11 +307,13 @@ def _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, r
         rt = NodeRuntime(bus, run_id, NAME, None, os.getpid())
         # in lockstep the recorder is off the critical path (the run ends when it has caught
         # up): it yields the CPU to the plant and agents. In real time its receipt times are
-        # the latency figures, so it runs at normal priority.
+        # the latency figures, so it runs at normal priority. The others start at once, not
+        # once it listens: nothing but hellos goes out before every node has heard every
+        # other (the recorder too: it has subscribed by then), and it asks a publisher it
+        # finds for what that one sent before (ZenohBus.subscribe's history)
         kids.start("recorder", cli + ["recorder", *common, *links("recorder"), "--out", str(out),
-                                      "--ready-file", str(ready), "--run-data", str(ready.parent / RUN_DATA)],
+                                      "--run-data", str(run_data)],
                    nice=RECORDER_NICE if clock == "lockstep" else 0)
-        _wait_file(ready, kids, timeout)
         kids.start("plant", cli + ["plant", *common, *links("plant")])
         place = agent_cpus(scenario.n_vehicles) if clock == "lockstep" else [None] * scenario.n_vehicles
         for i in range(scenario.n_vehicles):
@@ -338,11 +338,3 @@ def _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, r
                           startup_s=started - t_start + outcome.startup_s, out=str(out), pids=outcome.pids,
                           run_s=outcome.run_s)
 
-
-def _wait_file(path: Path, kids: _Children, timeout: float) -> None:
-    t0 = stopwatch()
-    while not path.exists():
-        kids.check(EmulationError)
-        if stopwatch() - t0 > timeout:
-            raise EmulationError("recorder did not start")
-        sleep(0.02)
