@@ -278,9 +278,6 @@ def _child(req: dict) -> None:
             os.nice(req["nice"])
         if req.get("cpus"):
             os.sched_setaffinity(0, req["cpus"])
-        _b = os.environ.get("COOPCRUISE_BATCH", "")
-        if _b and any(w in " ".join(req["argv"]) for w in _b.split(",")):
-            os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
         from coopcruise.tools import cli
 
         import setproctitle  # what ps and /proc/<pid>/cmdline show: the node's own command line
