@@ -12,6 +12,8 @@ once every message arriving at its instant is in, exactly as in `simulate`:
 
 from __future__ import annotations
 
+import os
+
 from ..bus import topics
 from ..bus.clock import RunClock, stopwatch
 from ..bus.events import PRIORITY_COMPUTE, EventQueue, delivery_priority
@@ -22,6 +24,8 @@ from ..bus.zenoh_bus import ZenohEndpoints
 from ..scenarios.schema import Scenario
 from .node import AgentNode, agent_name, window
 
+FORKED = "COOPCRUISE_FORKED"  # set in every node the node starter forked (tools.starter)
+
 
 def main(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float = 60.0, rejoin: bool = False) -> int:
     """Vehicle `vehicle`'s controller in the run that the coordinator's run/meta describes;
@@ -30,6 +34,10 @@ def main(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float = 
     first asks the bus whether its run is going, and rejoins it if it is."""
     if rejoin or (endpoints.mode == "client" and _going(run_id, endpoints, agent_name(vehicle))):
         return _rejoin(run_id, vehicle, endpoints, timeout)
+    if not os.environ.get(FORKED):
+        # started cold (a container, COOPCRUISE_WARM_START=0): the imports go with the
+        # process's own, before the run's start handshake, whatever its clock
+        import_solvers()
     name = agent_name(vehicle)
     found: dict = {}
 
@@ -37,7 +45,7 @@ def main(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float = 
         if not 0 <= vehicle < sc.n_vehicles:
             raise NoSuchVehicle(f"node agent: --vehicle {vehicle}: the run has vehicles 0..{sc.n_vehicles - 1}")
         if meta.clock == "realtime":
-            import_solvers()  # before the start is acknowledged
+            import_solvers()  # before the start is acknowledged (forked with them, a no-op)
         node = found["node"] = AgentNode(sc, vehicle, run_id, stopwatch=stopwatch)
         found["topics"] = set(node.subscriptions())
         return [*sorted(found["topics"]), topics.go(run_id)]
@@ -59,9 +67,9 @@ def main(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float = 
 def import_solvers() -> None:
     """The solvers' backends, which the programs import on first use (a run seldom needs
     them), imported now: in real time, an agent's first fallback to Clarabel must not stall
-    its step for the imports (0.2-0.4 s). In lockstep a stall costs no virtual time, so
-    they wait for their first use there. A node the starter forked for a real-time run has
-    them already (tools.starter)."""
+    its step for the imports (0.2-0.4 s). In lockstep a stall costs no virtual time, so an
+    agent the starter forked for a lockstep run leaves them for their first use; one forked
+    for a real-time run has them already (tools.starter)."""
     import clarabel  # noqa: F401
     import qpsolvers  # noqa: F401
     import scipy.sparse  # noqa: F401
@@ -198,8 +206,6 @@ def _rejoin(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float
     """A restarted controller back in its running run (real time): the scenario, its own
     last plan (memory and sequence numbers) and its last network event come from the run's
     catch-up store (bus.catchup); its partners' plans come with their next step."""
-    import os
-
     import zenoh
 
     from ..bus.catchup import fetch

@@ -158,3 +158,33 @@ def test_emulate_starts_the_starter_before_the_command_line_imports_and_asks_sol
     # emulate and bench emulate: the starter first; --help and simulate: never (their
     # --help and runs exit from the command line's own parsing, past the spy)
     assert r.stdout.strip().splitlines()[-1] == "[(False, False), (False, True), (False, False)]", r
+
+
+def _agents_with_solvers(argv: list[str], env: dict) -> dict[int, bool]:
+    """Run `coopcruise <argv>` (an emulation) in a session of its own; for each of its
+    agents, whether Clarabel was loaded the last time it was looked at."""
+    seen: dict[int, bool] = {}
+    proc = subprocess.Popen([sys.executable, "-m", "coopcruise.tools.console", *argv], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, env=env, text=True, start_new_session=True)
+    while proc.poll() is None:
+        for d in os.listdir("/proc"):
+            if d.isdigit():
+                try:
+                    stat = open(f"/proc/{d}/stat").read()
+                    in_session = int(stat[stat.rindex(")") + 2:].split()[3]) == proc.pid
+                    if in_session and b"node agent" in open(f"/proc/{d}/cmdline", "rb").read().replace(b"\0", b" "):
+                        seen[int(d)] = _maps_solvers(int(d))
+                except OSError:  # gone since
+                    pass
+        time.sleep(0.1)
+    assert proc.returncode == 0, proc.stderr.read()
+    return seen
+
+
+@pytest.mark.slow
+def test_a_lockstep_agent_forked_warm_leaves_the_solvers_for_their_first_use_and_one_started_cold_has_them(tmp_path):
+    argv = ["emulate", "paper-emu-nonsymmetric", "--clock", "lockstep", "--quiet", "--set", "duration_s=30"]
+    warm = _agents_with_solvers([*argv, "--out", str(tmp_path / "warm.mcap")], {**os.environ, starter.ENV_SWITCH: "1"})
+    cold = _agents_with_solvers([*argv, "--out", str(tmp_path / "cold.mcap")], {**os.environ, starter.ENV_SWITCH: "0"})
+    assert len(warm) == 4 and not any(warm.values()), warm  # this run never needs them
+    assert len(cold) == 4 and all(cold.values()), cold  # a container's agent: imported with its own

@@ -272,6 +272,9 @@ def _child(req: dict) -> None:
         os.close(null)
         os.environ.clear()
         os.environ.update(req["env"])
+        from coopcruise.agents.main import FORKED
+
+        os.environ[FORKED] = "1"  # it has what the starter imported
         signal.signal(signal.SIGINT, signal.default_int_handler)
         die_with_parent()
         if req["nice"]:
