@@ -42,7 +42,7 @@ class _Stop(Exception):
 
 
 def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float = 60.0,
-         ready_file: str | None = None, hand_over=None) -> int:
+         hand_over=None) -> int:
     """`hand_over(out, kept)`: called with the log's messages as written (LoggedMessage),
     once the file is complete and before the bye that says so, so that whoever waits for
     the log can have the run without reading it back (the launcher). Not for a log that
@@ -83,9 +83,6 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
             _publishers_back(session, run_id, {topics.node_of(t) for t in rt.logged} - gone)
         bus.subscribe(topics.everything(run_id), history=True, late_publishers=not earlier)
         with McapRecorder.to_path(out, keep=hand_over is not None and not earlier) as rec:
-            if ready_file:
-                Path(ready_file).write_text("ready\n")
-
             last_t = [0.0]  # the latest send time written
 
             def write(inc) -> None:

@@ -137,19 +137,24 @@ def test_the_purity_walk_follows_relative_and_transitive_imports():
     assert "mcap" in ext
 
 
-def test_an_agent_node_starts_with_the_solvers_backends_and_a_simulation_without():
-    """The programs import Clarabel, qpsolvers and scipy.sparse on first use; an agent
-    node has them from its start (as the starter that forks it), so a real-time step that
-    first falls back to the solver does not stall on the imports."""
+def test_the_solvers_backends_come_only_when_asked_for():
+    """The programs import Clarabel, qpsolvers and scipy.sparse on first use: a simulation
+    and the nodes' code start without them (the starter forks a lockstep run's agents so);
+    `import_solvers` brings all three, which a real-time agent calls before it acknowledges
+    the start (and one started cold at its start), so a step that first falls back to the
+    solver does not stall on the imports."""
     import subprocess
     import sys
 
-    probe = ("import sys, importlib; importlib.import_module(sys.argv[1]); "
+    probe = ("import sys, importlib; m = importlib.import_module(sys.argv[1]); "
+             "sys.argv[2:] and getattr(m, sys.argv[2])(); "
              "print(' '.join(m for m in ('clarabel', 'qpsolvers', 'scipy.sparse') if m in sys.modules))")
 
-    def loaded(module: str) -> list[str]:
-        out = subprocess.run([sys.executable, "-c", probe, module], capture_output=True, text=True, check=True)
+    def loaded(module: str, *call: str) -> list[str]:
+        out = subprocess.run([sys.executable, "-c", probe, module, *call], capture_output=True, text=True, check=True)
         return out.stdout.split()
 
-    assert loaded("coopcruise.agents.main") == ["clarabel", "qpsolvers", "scipy.sparse"]
     assert loaded("coopcruise.tools.simulate") == []
+    assert loaded("coopcruise.agents.main") == []
+    assert loaded("coopcruise.tools.starter") == []
+    assert loaded("coopcruise.agents.main", "import_solvers") == ["clarabel", "qpsolvers", "scipy.sparse"]

@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -125,7 +126,7 @@ def test_the_starter_imports_the_solvers_only_once_asked_and_every_later_fork_ha
         forks.append(s.start(argv, env, str(tmp_path / "before.log")))
         assert not _maps_solvers(s.proc.pid) and not _maps_solvers(forks[0].pid)
         s.import_solvers()
-        s.import_solvers()  # once is enough: asked again, nothing more is sent
+        s.import_solvers()  # asked again: once was enough
         forks.append(s.start(argv, env, str(tmp_path / "after.log")))
         assert _maps_solvers(forks[1].pid) and _maps_solvers(s.proc.pid)
         assert not _maps_solvers(forks[0].pid)  # a fork made before keeps what it had
@@ -160,13 +161,19 @@ def test_emulate_starts_the_starter_before_the_command_line_imports_and_asks_sol
     assert r.stdout.strip().splitlines()[-1] == "[(False, False), (False, True), (False, False)]", r
 
 
-def _agents_with_solvers(argv: list[str], env: dict) -> dict[int, bool]:
-    """Run `coopcruise <argv>` (an emulation) in a session of its own; for each of its
-    agents, whether Clarabel was loaded the last time it was looked at."""
+def _agents_with_solvers(argv: list[str], env: dict, err: Path, limit_s: float = 120.0) -> dict[int, bool]:
+    """Run `coopcruise <argv>` (an emulation) in a session of its own, its errors to `err`;
+    for each of its agents, whether Clarabel was loaded the last time it was looked at."""
     seen: dict[int, bool] = {}
-    proc = subprocess.Popen([sys.executable, "-m", "coopcruise.tools.console", *argv], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, env=env, text=True, start_new_session=True)
+    with err.open("w") as out:
+        proc = subprocess.Popen([sys.executable, "-m", "coopcruise.tools.console", *argv], stdout=subprocess.DEVNULL,
+                                stderr=out, env=env, start_new_session=True)
+    deadline = time.monotonic() + limit_s
     while proc.poll() is None:
+        if time.monotonic() > deadline:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+            pytest.fail(f"coopcruise {' '.join(argv)} still running after {limit_s:.0f} s")
         for d in os.listdir("/proc"):
             if d.isdigit():
                 try:
@@ -177,14 +184,16 @@ def _agents_with_solvers(argv: list[str], env: dict) -> dict[int, bool]:
                 except OSError:  # gone since
                     pass
         time.sleep(0.1)
-    assert proc.returncode == 0, proc.stderr.read()
+    assert proc.returncode == 0, err.read_text()
     return seen
 
 
 @pytest.mark.slow
 def test_a_lockstep_agent_forked_warm_leaves_the_solvers_for_their_first_use_and_one_started_cold_has_them(tmp_path):
     argv = ["emulate", "paper-emu-nonsymmetric", "--clock", "lockstep", "--quiet", "--set", "duration_s=30"]
-    warm = _agents_with_solvers([*argv, "--out", str(tmp_path / "warm.mcap")], {**os.environ, starter.ENV_SWITCH: "1"})
-    cold = _agents_with_solvers([*argv, "--out", str(tmp_path / "cold.mcap")], {**os.environ, starter.ENV_SWITCH: "0"})
+    warm = _agents_with_solvers([*argv, "--out", str(tmp_path / "warm.mcap")], {**os.environ, starter.ENV_SWITCH: "1"},
+                                tmp_path / "warm.err")
+    cold = _agents_with_solvers([*argv, "--out", str(tmp_path / "cold.mcap")], {**os.environ, starter.ENV_SWITCH: "0"},
+                                tmp_path / "cold.err")
     assert len(warm) == 4 and not any(warm.values()), warm  # this run never needs them
     assert len(cold) == 4 and all(cold.values()), cold  # a container's agent: imported with its own

@@ -308,7 +308,7 @@ def _run_node(args) -> int:
         from .runlog import kept_run, save_run
 
         hand_over = lambda path, kept: save_run(kept_run(path, kept), args.run_data)  # noqa: E731
-    return recorder_main(run_id, out, ep, args.timeout, args.ready_file, hand_over)
+    return recorder_main(run_id, out, ep, args.timeout, hand_over)
 
 
 def _run_coordinator(args, run_id: str, ep) -> int:
@@ -599,7 +599,6 @@ def build_parser() -> argparse.ArgumentParser:
                     "dictionary, check the others and apply the access rules")
     p.add_argument("--out", help="recorder: the MCAP file (default runs/<run id>.mcap)")
     p.add_argument("--out-dir", help="recorder: a folder for <start time>-<run id>.mcap")
-    p.add_argument("--ready-file", help="recorder: file written once it listens")
     p.add_argument("--run-data", metavar="FILE", help="recorder: once the log is complete, also write the run "
                    "as read from it (tools.runlog.save_run), for a launcher that need not read it back")
     p.add_argument("--timeout", type=float, default=60.0)
