@@ -425,6 +425,7 @@ def plan_sweep(ref: str, sets: list[str], seeds: int = 1, engine: str = "simulat
     digest = scenario_digest(base.model_dump(mode="json"))
     runs: list[RunSpec] = []
     names: dict[str, int] = {}
+    by_key: dict[str, str] = {}  # run key: its name
     for p, values in enumerate(grid.points()):
         assigns = grid.assignments(values)
         try:
@@ -440,12 +441,11 @@ def plan_sweep(ref: str, sets: list[str], seeds: int = 1, engine: str = "simulat
             if name in names:  # two values that read the same in a file name
                 name = f"{name}_{p}"
             names[name] = p
-            runs.append(RunSpec(p, values, seed, name, run_key(engine, clock, data), data))
-    seen: dict[str, str] = {}
-    for r in runs:
-        if r.key in seen:  # e.g. `--set seed=1,2 --seeds 2`, or one value written twice
-            raise SweepError(f"runs {seen[r.key]} and {r.name} are the same run (the same resolved scenario)")
-        seen[r.key] = r.name
+            key = run_key(engine, clock, data)
+            if key in by_key:  # e.g. `--set seed=1,2 --seeds 2`, or one value written twice
+                raise SweepError(f"runs {by_key[key]} and {name} are the same run (the same resolved scenario)")
+            by_key[key] = name
+            runs.append(RunSpec(p, values, seed, name, key, data))
     return Plan(ref, grid, engine, clock, digest, runs, tuple(s.strip() for s in sets))
 
 
