@@ -223,6 +223,7 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
 
         common = ["--run-id", run_id, "--timeout", str(timeout)]
         cli = [*CLI, "node"]
+        run_data = tmpd / RUN_DATA
         interrupted: list[int] = []
 
         def on_signal(signum, frame):
@@ -243,7 +244,7 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                         kids.start("view", [*cli[:-1], "view", "--run-id", run_id, "--port", str(view_port),
                                             "--vehicles", str(scenario.n_vehicles),
                                             *(a for n in names for a in ("--connect", ep[n]))])
-                    summary = _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, tmpd / RUN_DATA,
+                    summary = _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, run_data,
                                       progress, timeout, interrupted, t_start, key_dir, deadline)
                 except _StartFailed as exn:
                     bad = kids.failed()
@@ -255,7 +256,7 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                         raise EmulationError(f"{exn} (after {attempt} attempts; logs in {kept})") from exn
                     if progress is not None:
                         print(f"coopcruise: start failed ({exn}; logs in {kept}); launching again", file=sys.stderr)
-                    (tmpd / RUN_DATA).unlink(missing_ok=True)
+                    run_data.unlink(missing_ok=True)
                     continue
                 except BaseException:
                     bad = kids.failed()
@@ -269,7 +270,7 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                     kids.stop_all()
                 summary.restarts = dict(kids.restarted)
                 if "recorder" not in summary.restarts:
-                    summary.run = saved_run(tmpd / RUN_DATA)
+                    summary.run = saved_run(run_data)
                 summary.wall_s = stopwatch() - t_start
                 summary.attempts = attempt
                 return summary
