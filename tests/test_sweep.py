@@ -20,7 +20,8 @@ from coopcruise.tools import cli
 from coopcruise.tools.metrics import compute_metrics
 from coopcruise.tools.runlog import load_run
 from coopcruise.tools.sweep import (
-    TIMING_COLUMNS, FigureHelper, Grid, SweepError, axis_label, parse_grid, plan_sweep, plot_sweep, summarize,
+    TIMING_COLUMNS, FigureHelper, Grid, SweepError, _pyplot, axis_label, figure, figure_context, parse_grid,
+    plan_sweep, plot_sweep, summarize,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -164,6 +165,28 @@ def test_summary_is_mean_and_std_over_the_seeds_of_the_runs_that_completed(tmp_p
         helper.close()
     assert helper.drawn == 3 and [p.name for p in helped] == [p.name for p in written]
     assert all(p.read_bytes() == (tmp_path / p.name).read_bytes() for p in helped)
+
+
+def test_every_figure_names_what_the_sweep_holds_fixed():
+    """A figure read alone says its scenario, engine, one-value overrides and seeds (a
+    one-axis line plot had no title at all)."""
+    plan = plan_sweep("paper-emu-nonsymmetric", ["duration_s=10", "network.v2v.delay_ms=0,100",
+                                                 "network.v2v.jitter_ms=20"], seeds=3)
+    context = figure_context(plan)
+    assert context == "paper-emu-nonsymmetric, simulate; duration (s) = 10, v2v jitter (ms) = 20; 3 seeds"
+    lockstep = plan_sweep("paper-emu-nonsymmetric", ["network.v2v.delay_ms=0,100"], engine="emulate", clock="lockstep")
+    assert figure_context(lockstep) == "paper-emu-nonsymmetric, emulate (lockstep); 1 seed"
+    rows = [{"runs": 1, "failed": 0, "synchronized_mean": 1.0, "min_gap_m_mean": 10.0, "min_gap_m_std": 0.0}] * 2
+    plt, _ = _pyplot()
+    two = plan_sweep("paper-emu-nonsymmetric", ["network.v2v.delay_ms=0,100", "network.v2v.jitter_ms=0,5",
+                                                "network.v2v.loss=0.1"])
+    titles = []
+    for grid, rs, ctx in ((plan.grid, rows, context), (two.grid, rows * 2, figure_context(two))):
+        fig = figure(grid, rs, "min_gap_m", "minimum gap", "m", ctx)
+        titles.append(" ".join([fig.get_suptitle(), *(ax.get_title() for ax in fig.axes)]).replace("\n", " "))
+        plt.close(fig)
+    assert "duration (s) = 10, v2v jitter (ms) = 20; 3 seeds" in titles[0]
+    assert "v2v loss (drop probability) = 0.1; 1 seed" in titles[1]
 
 
 @pytest.mark.parametrize("user,threads", [(None, 1), ("2", 2)])

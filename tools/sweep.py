@@ -928,7 +928,7 @@ def write_outputs(plan: Plan, out: Path, records: dict[str, dict], manifest: dic
     _write_atomic(out / "summary.csv", csv_text(sheader, srows))
     for old in manifest.get("figures", []):
         (out / old).unlink(missing_ok=True)
-    figures = plot_sweep(plan.grid, srows, out, helper)
+    figures = plot_sweep(plan.grid, srows, out, helper, figure_context(plan))
     manifest["figures"] = [p.name for p in figures]
     _write_atomic(out / MANIFEST, json.dumps(manifest, indent=2) + "\n")
     report = out / "report.md"
@@ -999,41 +999,61 @@ MAX_FACETS = 16
 _MARKS = "\nx: not synchronized (a seed or more); grey: no value"
 
 
-def plot_sweep(grid: Grid, srows: list[dict], out: Path, helper: "FigureHelper | None" = None) -> list[Path]:
+def figure_context(plan: Plan) -> str:
+    """What every figure of a sweep holds fixed, in its title: the scenario, the engine,
+    the overrides of one value and the seeds, e.g. `paper-emu-nonsymmetric, simulate; v2v
+    jitter (ms) = 20; 3 seeds`."""
+    name = Path(plan.ref).stem if plan.ref.endswith(".toml") else plan.ref
+    engine = plan.engine if plan.engine == "simulate" else f"{plan.engine} ({plan.clock})"
+    fixed = ", ".join(f"{axis_label(a.path)} = {format_value(a.values[0])}" for a in plan.grid.axes
+                      if len(a.values) == 1)
+    return "; ".join(x for x in (f"{name}, {engine}", fixed, _count(plan.grid.seeds, "seed")) if x)
+
+
+def plot_sweep(grid: Grid, srows: list[dict], out: Path, helper: "FigureHelper | None" = None,
+               context: str = "") -> list[Path]:
     """One PNG per figure of FIGURES that the runs have: a heatmap over the two leading
     varying axes (one panel per combination of the further ones, up to MAX_FACETS), or a
     line (mean, std over the seeds as error bars) when one axis varies; none for a single
-    point. An x marks a point where a run did not synchronize. With a started `helper`,
-    it draws every other figure meanwhile, the first among them (the same file as drawn
+    point. An x marks a point where a run did not synchronize; `context` (what the sweep
+    holds fixed: `figure_context`) is in each figure's title. With a started `helper`, it
+    draws every other figure meanwhile, the first among them (the same file as drawn
     here)."""
     if not grid.varying or not srows:
         return []
     keys = [(key, title, unit) for key, title, unit in FIGURES if f"{key}_mean" in srows[0]]
-    away = helper.draw(grid, srows, out, keys[0::2]) if helper else []  # the larger half: this process has the tables too
-    written = [draw_figure(grid, srows, out, *spec) for spec in (keys[1::2] if away else keys)]
+    # the larger half goes to the helper: this process has the tables too
+    away = helper.draw(grid, srows, out, keys[0::2], context) if helper else []
+    written = [draw_figure(grid, srows, out, *spec, context) for spec in (keys[1::2] if away else keys)]
     for spec, future in zip(keys[0::2], away):
         try:
             written.append(future.result())
             helper.drawn += 1
         except Exception:  # noqa: BLE001 - the helper died: the figure is drawn here
-            written.append(draw_figure(grid, srows, out, *spec))
+            written.append(draw_figure(grid, srows, out, *spec, context))
     order = {k[0]: i for i, k in enumerate(keys)}
     return sorted(written, key=lambda p: order[p.stem])
 
 
-def draw_figure(grid: Grid, srows: list[dict], out: Path, key: str, title: str, unit: str) -> Path:
+def draw_figure(grid: Grid, srows: list[dict], out: Path, key: str, title: str, unit: str, context: str = "") -> Path:
     """One figure of `plot_sweep`, as `out/<key>.png`."""
-    plt, np = _pyplot()
-    vary = grid.varying
-    label = f"{title} ({unit})" if unit else title
-    if len(vary) == 1:
-        fig = _line_plot(plt, np, grid, vary[0], srows, key, label)
-    else:
-        fig = _heatmaps(plt, np, grid, vary, srows, key, label)
+    plt, _ = _pyplot()
+    fig = figure(grid, srows, key, title, unit, context)
     path = out / f"{key}.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def figure(grid: Grid, srows: list[dict], key: str, title: str, unit: str, context: str = ""):
+    """The matplotlib figure `draw_figure` saves: a line plot for one varying axis,
+    heatmaps for more."""
+    plt, np = _pyplot()
+    vary = grid.varying
+    label = f"{title} ({unit})" if unit else title
+    if len(vary) == 1:
+        return _line_plot(plt, np, grid, vary[0], srows, key, label, context)
+    return _heatmaps(plt, np, grid, vary, srows, key, label, context)
 
 
 def _quiet_pyplot():
@@ -1079,12 +1099,13 @@ class FigureHelper:
             signal.pthread_sigmask(signal.SIG_SETMASK, old)
         threading.Thread(target=_pyplot, name="matplotlib-import", daemon=True).start()
 
-    def draw(self, grid: Grid, srows: list[dict], out: Path, specs: list[tuple[str, str, str]]) -> list:
+    def draw(self, grid: Grid, srows: list[dict], out: Path, specs: list[tuple[str, str, str]],
+             context: str = "") -> list:
         """Futures of `draw_figure` for `specs`; none if the helper was never started."""
         if self._pool is None:
             return []
         try:
-            return [self._pool.submit(draw_figure, grid, srows, out, *spec) for spec in specs]
+            return [self._pool.submit(draw_figure, grid, srows, out, *spec, context) for spec in specs]
         except RuntimeError:  # a broken pool: everything is drawn here
             return []
 
@@ -1098,12 +1119,23 @@ def _numeric_axis(values) -> bool:
     return all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
 
 
+def _wrap(text: str, width: int) -> str:
+    """A figure's context on lines of at most `width` characters, broken after its parts."""
+    lines: list[str] = []
+    for part in re.split(r"(?<=[;,]) ", text):
+        if lines and len(lines[-1]) + 1 + len(part) <= width:
+            lines[-1] += " " + part
+        else:
+            lines.append(part)
+    return "\n".join(lines)
+
+
 def _unsynced(row: dict) -> bool:
     s = row.get("synchronized_mean")
     return row["runs"] > row["failed"] and (s is None or s < 1.0)
 
 
-def _line_plot(plt, np, grid, k, srows, key, label):
+def _line_plot(plt, np, grid, k, srows, key, label, context=""):
     ax_def = grid.axes[k]
     xs = list(ax_def.values) if _numeric_axis(ax_def.values) else list(range(len(ax_def.values)))
     y = np.array([np.nan if r.get(f"{key}_mean") is None else r[f"{key}_mean"] for r in srows], float)
@@ -1123,14 +1155,15 @@ def _line_plot(plt, np, grid, k, srows, key, label):
         ax.set_xticks(xs, [format_value(v) for v in ax_def.values])
     ax.set_xlabel(axis_label(ax_def.path))
     ax.set_ylabel(label)
-    if failed:
-        ax.set_title("dotted: every run of the point failed", fontsize=10)
+    note = "dotted: every run of the point failed" if failed else ""
+    if context or note:
+        ax.set_title("\n".join(x for x in (_wrap(context, 72), note) if x), fontsize=9)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     return fig
 
 
-def _heatmaps(plt, np, grid, vary, srows, key, label):
+def _heatmaps(plt, np, grid, vary, srows, key, label, context=""):
     kx, ky, rest = vary[0], vary[1], vary[2:]
     points = grid.points()
     facets = list(itertools.product(*(grid.axes[k].values for k in rest))) or [()]
@@ -1176,13 +1209,13 @@ def _heatmaps(plt, np, grid, vary, srows, key, label):
         ax.set_xlabel(axis_label(grid.axes[kx].path))
         ax.set_ylabel(axis_label(grid.axes[ky].path))
         sub = ", ".join(f"{axis_label(grid.axes[k].path)} = {format_value(v)}" for k, v in zip(rest, facet))
-        ax.set_title((sub or label) + ("" if rest else _MARKS), fontsize=10)
+        ax.set_title(sub if rest else "\n".join(x for x in (label, _wrap(context, 64)) if x) + _MARKS, fontsize=10)
         fig.colorbar(im, ax=ax, label=label)
     for n in range(len(cells), nrow * ncol):
         axs[n // ncol][n % ncol].axis("off")
     if rest:
         more = f" (first {MAX_FACETS} of {len(facets)} panels)" if len(facets) > MAX_FACETS else ""
-        fig.suptitle(label + more + _MARKS)
+        fig.suptitle(label + more + (f"\n{_wrap(context, 40 + 30 * ncol)}" if context else "") + _MARKS)
     fig.tight_layout()
     return fig
 
