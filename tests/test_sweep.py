@@ -314,6 +314,25 @@ def test_a_rerun_skips_the_runs_done_and_redoes_the_failed_ones(tmp_path, capsys
     assert len((tmp_path / "runs.jsonl").read_text().splitlines()) == 3
 
 
+def test_a_rerun_with_nothing_left_to_run_keeps_the_report_and_figures_unless_one_is_missing(tmp_path, capsys):
+    grid = ["--set", "duration_s=2", "--set", "network.v2v.delay_ms=0,100", "--quiet", "--out", str(tmp_path)]
+    assert sweep(*grid) == 0
+    report = (tmp_path / "report.md").read_text()
+    figures = sorted(tmp_path.glob("*.png"))
+    assert figures and "the last invocation: a local pool" in report
+    stamps = {p: p.stat().st_mtime_ns for p in [*figures, tmp_path / "summary.csv"]}
+    summary = (tmp_path / "summary.csv").read_text()
+    assert sweep(*grid) == 0
+    assert "0 ran (0 failed), 2 done before" in capsys.readouterr().out
+    assert (tmp_path / "report.md").read_text() == report  # still says how the runs were made
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps  # nothing drawn or written again
+    figures[0].unlink()
+    (tmp_path / "summary.csv").write_text("torn")
+    assert sweep(*grid) == 0
+    assert figures[0].read_bytes()[:8] == PNG and (tmp_path / "summary.csv").read_text() == summary
+    assert "nothing left to run" in (tmp_path / "report.md").read_text()
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("engine,limit", [(["--engine", "simulate"], "0.01"),
                                           (["--engine", "emulate", "--clock", "lockstep"], "0.05")])

@@ -845,8 +845,7 @@ def run_sweep(plan: Plan, out: str | Path, *, jobs: int | None = None, scheduler
         where = (f"the Dask cluster at {scheduler}" if scheduler else
                  f"a local pool of {_count(min(workers, len(tasks)), 'worker process', 'worker processes')}")
         try:
-            report = write_outputs(plan, out, records, manifest, where if tasks else "nothing left to run",
-                                   stopwatch() - t0, helper)
+            report = write_outputs(plan, out, records, manifest, where if tasks else None, stopwatch() - t0, helper)
         finally:
             if helper:
                 helper.close()
@@ -920,20 +919,41 @@ def _write_atomic(path: Path, data: str | bytes) -> None:
     os.replace(tmp, path)
 
 
-def write_outputs(plan: Plan, out: Path, records: dict[str, dict], manifest: dict, where: str,
+def write_outputs(plan: Plan, out: Path, records: dict[str, dict], manifest: dict, where: str | None,
                   wall_s: float, helper: FigureHelper | None = None) -> Path:
+    """metrics.csv, summary.csv, the figures and report.md. `where` None: nothing ran
+    (a rerun of a finished sweep), so what the folder holds is kept where it is already
+    what these records give: the figures are not drawn again, and report.md still says
+    how the runs were made."""
     header, rows = metrics_rows(plan.grid, plan.runs, records)
-    _write_atomic(out / "metrics.csv", csv_text(header, rows))
     sheader, srows = summarize(plan.grid, plan.runs, records)
-    _write_atomic(out / "summary.csv", csv_text(sheader, srows))
+    tables = {"metrics.csv": csv_text(header, rows), "summary.csv": csv_text(sheader, srows)}
+    report = out / "report.md"
+    if where is None and _current(out, tables, manifest, expected_figures(plan.grid, srows)) and report.is_file():
+        return report
+    for name, text in tables.items():
+        _write_atomic(out / name, text)
     for old in manifest.get("figures", []):
         (out / old).unlink(missing_ok=True)
     figures = plot_sweep(plan.grid, srows, out, helper, figure_context(plan))
     manifest["figures"] = [p.name for p in figures]
     _write_atomic(out / MANIFEST, json.dumps(manifest, indent=2) + "\n")
-    report = out / "report.md"
-    _write_atomic(report, report_text(plan, manifest["command"], records, srows, figures, where, wall_s))
+    _write_atomic(report, report_text(plan, manifest["command"], records, srows, figures,
+                                      where or "nothing left to run", wall_s))
     return report
+
+
+def _current(out: Path, tables: dict[str, str], manifest: dict, figures: list[str]) -> bool:
+    """Does `out` hold these tables, and the figures they give (listed in its manifest,
+    which is written once they are all drawn)?"""
+    def same(name: str) -> bool:
+        try:
+            return (out / name).read_text() == tables[name]
+        except OSError:
+            return False
+
+    return (all(same(name) for name in tables) and manifest.get("figures") == figures
+            and all((out / f).is_file() for f in figures))
 
 
 def _count(n: int, one: str, many: str | None = None) -> str:
@@ -1010,6 +1030,17 @@ def figure_context(plan: Plan) -> str:
     return "; ".join(x for x in (f"{name}, {engine}", fixed, _count(plan.grid.seeds, "seed")) if x)
 
 
+def _figure_specs(grid: Grid, srows: list[dict]) -> list[tuple[str, str, str]]:
+    if not grid.varying or not srows:
+        return []
+    return [(key, title, unit) for key, title, unit in FIGURES if f"{key}_mean" in srows[0]]
+
+
+def expected_figures(grid: Grid, srows: list[dict]) -> list[str]:
+    """The files `plot_sweep` writes for these rows, in its order."""
+    return [f"{key}.png" for key, _, _ in _figure_specs(grid, srows)]
+
+
 def plot_sweep(grid: Grid, srows: list[dict], out: Path, helper: "FigureHelper | None" = None,
                context: str = "") -> list[Path]:
     """One PNG per figure of FIGURES that the runs have: a heatmap over the two leading
@@ -1019,9 +1050,9 @@ def plot_sweep(grid: Grid, srows: list[dict], out: Path, helper: "FigureHelper |
     holds fixed: `figure_context`) is in each figure's title. With a started `helper`, it
     draws every other figure meanwhile, the first among them (the same file as drawn
     here)."""
-    if not grid.varying or not srows:
+    keys = _figure_specs(grid, srows)
+    if not keys:
         return []
-    keys = [(key, title, unit) for key, title, unit in FIGURES if f"{key}_mean" in srows[0]]
     # the larger half goes to the helper: this process has the tables too
     away = helper.draw(grid, srows, out, keys[0::2], context) if helper else []
     written = [draw_figure(grid, srows, out, *spec, context) for spec in (keys[1::2] if away else keys)]
