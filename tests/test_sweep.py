@@ -64,7 +64,8 @@ def test_value_lists_are_json_items_and_name_the_runs():
     first = g.points()[0]
     assert g.assignments(first) == ["controller.kind=bargaining", "vehicles.2.x0=[1,0.5]", "duration_s=15",
                                     "network.v2v.distribution=uniform"]
-    assert g.run_name(first, 3) == "controller.kind=bargaining_vehicles.2.x0=-1-0.5-_network.v2v.distribution=uniform_seed=3"
+    assert g.run_name(first, 3) == "controller.kind=bargaining_vehicles.2.x0=1,0.5_network.v2v.distribution=uniform_seed=3"
+    assert g.run_name(g.points()[4], 0).startswith("controller.kind=bargaining_vehicles.2.x0=-1,2_")
 
 
 def test_seeds_are_the_scenario_seed_and_the_next_ones():

@@ -116,7 +116,7 @@ class Grid:
 
     def run_name(self, values: tuple[Any, ...], seed: int) -> str:
         """The log's file name without `.mcap`: the varying axes' `path=value`, then the seed."""
-        parts = [f"{self.axes[k].path}={_file_safe(format_value(values[k]))}" for k in self.varying]
+        parts = [f"{self.axes[k].path}={_file_value(values[k])}" for k in self.varying]
         return "_".join([*parts, f"seed={seed}"])
 
     def to_json(self) -> dict:
@@ -134,8 +134,14 @@ def assignment(path: str, v: Any) -> str:
     return f"{path}={format_value(v)}"
 
 
-def _file_safe(text: str) -> str:
-    return re.sub(r"[^A-Za-z0-9._+-]", "-", text)
+def _file_value(v: Any) -> str:
+    """A value as a file name shows it: its `--set` text, a list without its brackets
+    (`[-1,0.5]` is `-1,0.5`), any other character a shell or a file system treats
+    specially as `-`."""
+    text = format_value(v)
+    if isinstance(v, list) and text.startswith("[") and text.endswith("]"):
+        text = text[1:-1]
+    return re.sub(r"[^A-Za-z0-9._+,-]", "-", text)
 
 
 def split_items(raw: str) -> list[str]:
