@@ -1029,11 +1029,15 @@ def figure_context(plan: Plan) -> str:
     """What every figure of a sweep holds fixed, in its title: the scenario, the engine,
     the overrides of one value and the seeds, e.g. `paper-emu-nonsymmetric, simulate; v2v
     jitter (ms) = 20; 3 seeds`."""
-    name = Path(plan.ref).stem if plan.ref.endswith(".toml") else plan.ref
+    name = plan.runs[0].scenario["name"]  # the scenario's own (a file's stem unless it names itself)
     engine = plan.engine if plan.engine == "simulate" else f"{plan.engine} ({plan.clock})"
-    fixed = ", ".join(f"{axis_label(a.path)} = {format_value(a.values[0])}" for a in plan.grid.axes
-                      if len(a.values) == 1)
+    fixed = ", ".join(_setting(a.path, a.values[0]) for a in plan.grid.axes if len(a.values) == 1)
     return "; ".join(x for x in (f"{name}, {engine}", fixed, _count(plan.grid.seeds, "seed")) if x)
+
+
+def _setting(path: str, v: Any) -> str:
+    """An override as a figure's title gives it: `v2v jitter (ms) = 20`."""
+    return f"{axis_label(path)} = {format_value(v)}"
 
 
 def _figure_specs(grid: Grid, srows: list[dict]) -> list[tuple[str, str, str]]:
@@ -1245,7 +1249,7 @@ def _heatmaps(plt, np, grid, vary, srows, key, label, context=""):
         ax.set_yticks(range(len(yv)), [format_value(v) for v in yv])
         ax.set_xlabel(axis_label(grid.axes[kx].path))
         ax.set_ylabel(axis_label(grid.axes[ky].path))
-        sub = ", ".join(f"{axis_label(grid.axes[k].path)} = {format_value(v)}" for k, v in zip(rest, facet))
+        sub = ", ".join(_setting(grid.axes[k].path, v) for k, v in zip(rest, facet))
         ax.set_title(sub if rest else "\n".join(x for x in (label, _wrap(context, 64)) if x) + _MARKS, fontsize=10)
         fig.colorbar(im, ax=ax, label=label)
     for n in range(len(cells), nrow * ncol):
