@@ -935,7 +935,7 @@ def write_outputs(plan: Plan, out: Path, records: dict[str, dict], manifest: dic
     sheader, srows = summarize(plan.grid, plan.runs, records)
     tables = {"metrics.csv": csv_text(header, rows), "summary.csv": csv_text(sheader, srows)}
     report = out / "report.md"
-    if where is None and _current(out, tables, manifest, expected_figures(plan.grid, srows)) and report.is_file():
+    if where is None and _current(out, tables, manifest, expected_figures(plan.grid, srows)):
         return report
     for name, text in tables.items():
         _write_atomic(out / name, text)
@@ -950,8 +950,8 @@ def write_outputs(plan: Plan, out: Path, records: dict[str, dict], manifest: dic
 
 
 def _current(out: Path, tables: dict[str, str], manifest: dict, figures: list[str]) -> bool:
-    """Does `out` hold these tables, and the figures they give (listed in its manifest,
-    which is written once they are all drawn)?"""
+    """Does `out` hold these tables, the figures they give (listed in its manifest, which
+    is written once they are all drawn) and a report?"""
     def same(name: str) -> bool:
         try:
             return (out / name).read_text() == tables[name]
@@ -959,7 +959,7 @@ def _current(out: Path, tables: dict[str, str], manifest: dict, figures: list[st
             return False
 
     return (all(same(name) for name in tables) and manifest.get("figures") == figures
-            and all((out / f).is_file() for f in figures))
+            and all((out / f).is_file() for f in [*figures, "report.md"]))
 
 
 def _count(n: int, one: str, many: str | None = None) -> str:
