@@ -130,15 +130,19 @@ def coordinate(scenario: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc:
             catch_up.close()
 
 
-def close(rt: NodeRuntime, rc: RunClock, timeout: float, watch=None) -> bool:
+def close(rt: NodeRuntime, rc: RunClock, timeout: float, watch=None, interrupted=lambda: False) -> bool:
     """After run/end: wait for the recorder's bye (the log is complete), then say the run is
     closed (or failed). The nodes wait for that word before they exit (NodeRuntime.linger):
     until then their publishers' caches are what a restarted recorder recovers the run
     from. True when the recorder finished. `watch()` is called while waiting (the launcher
-    restarts a recorder that died there)."""
+    restarts a recorder that died there); `interrupted()` true raises KeyboardInterrupt, as
+    in `coordinate` (a recorder that is slow to finish must not hold a Ctrl-C for
+    `timeout`)."""
     t = stopwatch()
     recorded = False
     while stopwatch() - t < timeout and not recorded:
+        if interrupted():
+            raise KeyboardInterrupt
         if watch is not None:
             watch()
         inc = rt.get(timeout=0.2)

@@ -164,3 +164,52 @@ def test_killing_the_launcher_leaves_nothing_behind(tmp_path, sig):
     if sig != signal.SIGKILL:  # a launcher that can clean up removes its folder, keys and all
         assert list(tmp.iterdir()) == []
 
+
+
+def test_ctrl_c_while_the_launcher_waits_for_the_recorder_stops_it(tmp_path):
+    """Once the run has ended the launcher waits for the recorder to finish the log (up to
+    --timeout). A recorder that does not (stopped here, as a debugger or an overloaded
+    machine would leave it) must not hold a Ctrl-C for that long: the launcher stops every
+    node and exits 130."""
+    out = tmp_path / "held.mcap"
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    p = subprocess.Popen([sys.executable, "-m", "coopcruise.tools.cli", "emulate", "paper-emu-nonsymmetric",
+                          "--clock", "lockstep", "--set", "duration_s=2", "--timeout", "600", "--out", str(out)],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                         env={**os.environ, "TMPDIR": str(tmp)})
+    recorder = None
+    try:
+        t0 = time.monotonic()
+        while recorder is None and time.monotonic() - t0 < 60:
+            recorder = next((pid for pid in _procs_with(str(out)) if pid != p.pid and "recorder" in
+                             Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")), None)
+            time.sleep(0.05)
+        assert recorder is not None
+        lines = []
+        for line in p.stderr:  # the progress: the run has started (a recorder stopped before
+            lines.append(line)  # it acknowledged the start would only make the launch retry)
+            if line.startswith("step "):
+                os.kill(recorder, signal.SIGSTOP)  # the run goes on without it
+            if "step 20/20" in line:
+                break
+        assert any("step 20/20" in line for line in lines), lines
+        # run/end follows the last tick at once: a second on, the launcher waits in `close`
+        # for the recorder's bye (a signal that came sooner would only make this test weaker)
+        time.sleep(1.0)
+        p.send_signal(signal.SIGINT)
+        rest = p.communicate(timeout=60)[1]  # the grace a stopped child gets, not the 600 s
+        assert p.returncode == 130, (p.returncode, rest[-2000:])
+        assert "interrupted" in rest
+    finally:
+        if p.poll() is None:
+            p.kill()
+        if recorder is not None:
+            try:
+                os.kill(recorder, signal.SIGCONT)
+            except ProcessLookupError:
+                pass
+    deadline = time.monotonic() + 15
+    while _procs_with(str(out)) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert _procs_with(str(out)) == []

@@ -164,14 +164,18 @@ class _Children:
         text = (self.logdir / (name.replace("/", "-") + ".log")).read_text(errors="replace").strip().splitlines()
         return " | ".join(text[-lines:])
 
-    def wait_all(self, timeout: float) -> None:
-        t0 = stopwatch()
+    def wait_all(self, timeout: float, interrupted=lambda: False) -> None:
+        """Until every child has exited, or `timeout` seconds; `interrupted()` true raises
+        KeyboardInterrupt (checked every 0.2 s)."""
+        deadline = stopwatch() + timeout
         for p in self.procs.values():
-            left = max(0.1, timeout - (stopwatch() - t0))
-            try:
-                p.wait(timeout=left)
-            except subprocess.TimeoutExpired:
-                pass
+            while p.poll() is None and stopwatch() < deadline:
+                if interrupted():
+                    raise KeyboardInterrupt
+                try:
+                    p.wait(timeout=min(0.2, max(0.01, deadline - stopwatch())))
+                except subprocess.TimeoutExpired:
+                    pass
 
     def stop_all(self, grace: float = 10.0) -> None:
         for p in self.procs.values():
@@ -329,9 +333,9 @@ def _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, r
 
         outcome = coordinate(scenario, run_id, clock, rt, rc, names, timeout, watch=watch, progress=progress,
                              interrupted=lambda: bool(interrupted))
-        if not close(rt, rc, timeout, watch=lambda: kids.check(EmulationError)):
+        if not close(rt, rc, timeout, watch=lambda: kids.check(EmulationError), interrupted=lambda: bool(interrupted)):
             raise EmulationError(f"the recorder did not finish the log within {timeout:.0f} s")
-        kids.wait_all(timeout)
+        kids.wait_all(timeout, interrupted=lambda: bool(interrupted))
         kids.check(EmulationError)
         bus.close()
     end = outcome.end
