@@ -15,7 +15,7 @@ from __future__ import annotations
 import os
 
 from ..bus import topics
-from ..bus.clock import RunClock, stopwatch
+from ..bus.clock import RunClock, stalls_count, stopwatch
 from ..bus.events import PRIORITY_COMPUTE, EventQueue, delivery_priority
 from ..bus.messages import ClockDone, ClockGo, Header, Plan, PlantState, RunEnd
 from ..bus.runtime import NodeRuntime, NodeTimeout, zenoh_node
@@ -44,7 +44,7 @@ def main(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float = 
     def keys(meta, sc):
         if not 0 <= vehicle < sc.n_vehicles:
             raise NoSuchVehicle(f"node agent: --vehicle {vehicle}: the run has vehicles 0..{sc.n_vehicles - 1}")
-        if meta.clock == "realtime":
+        if stalls_count(meta.clock):
             import_solvers()  # before the start is acknowledged (forked with them, a no-op)
         node = found["node"] = AgentNode(sc, vehicle, run_id, stopwatch=stopwatch)
         found["topics"] = set(node.subscriptions())

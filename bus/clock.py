@@ -11,6 +11,15 @@ from __future__ import annotations
 import time
 
 
+def stalls_count(clock: str) -> bool:
+    """Does a node that stalls cost its run time on this clock? In real time it does (its
+    step misses the tick); in lockstep the window waits for it, so a stall costs only wall
+    time. What a node leaves to first use follows from it: an agent imports the solvers'
+    backends at its start only where this holds (agents.main.import_solvers), and a
+    launcher asks its node starter for them only then (tools.starter)."""
+    return clock == "realtime"
+
+
 def stopwatch() -> float:
     """Monotonic seconds (arbitrary origin), for durations only."""
     return time.perf_counter()

@@ -16,7 +16,7 @@ from pathlib import Path
 # command starts inherits it: sweep workers, emulated nodes, containers' commands.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from ..bus.clock import stopwatch  # noqa: E402
+from ..bus.clock import stalls_count, stopwatch  # noqa: E402
 from .progress import ProgressLine  # noqa: E402
 from ..scenarios.load import ScenarioError, load_scenario, preset_names  # noqa: E402
 from ..scenarios.schema import CONTROLLER_KINDS  # noqa: E402
@@ -130,7 +130,7 @@ def cmd_emulate(args) -> int:
     from . import starter
 
     if starter.enabled():  # started already by the console command (tools.console), or here
-        starter.shared(solvers=args.clock == "realtime")  # its imports go on beside the launcher's own
+        starter.shared(solvers=stalls_count(args.clock))  # its imports go on beside the launcher's own
     from .emulate import EmulationError, emulate
     from .metrics import compute_metrics
 

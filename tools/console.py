@@ -11,10 +11,11 @@ import sys
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if _launches_nodes(argv):
+        from ..bus.clock import stalls_count
         from . import starter
 
         if starter.enabled():
-            starter.shared(solvers=not _lockstep(argv))
+            starter.shared(solvers=stalls_count(_clock(argv)))
     from .cli import main as cli_main
 
     return cli_main(argv)
@@ -24,10 +25,12 @@ def _launches_nodes(argv: list[str]) -> bool:
     return (argv[:1] == ["emulate"] or argv[:2] == ["bench", "emulate"]) and not {"-h", "--help"} & set(argv)
 
 
-def _lockstep(argv: list[str]) -> bool:
-    """`--clock lockstep` as written in full (otherwise the starter imports the solvers
-    too, which costs only time)."""
-    return "--clock=lockstep" in argv or any(a == "--clock" and b == "lockstep" for a, b in zip(argv, argv[1:]))
+def _clock(argv: list[str]) -> str:
+    """The run's clock: `lockstep` where the command line says so in full, else `realtime`,
+    the default (a clock it does not read here costs only time: the starter imports the
+    solvers' backends too)."""
+    lockstep = "--clock=lockstep" in argv or any(a == "--clock" and b == "lockstep" for a, b in zip(argv, argv[1:]))
+    return "lockstep" if lockstep else "realtime"
 
 
 if __name__ == "__main__":

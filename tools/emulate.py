@@ -30,7 +30,7 @@ import zenoh
 
 from ..bus import topics
 from ..bus.access import roles, write_keys
-from ..bus.clock import RunClock, stopwatch
+from ..bus.clock import RunClock, stalls_count, stopwatch
 from ..bus.coordinator import NAME, RunFailed, StartFailed, close, coordinate, keys, new_run_id, node_names
 from ..bus.runtime import NodeRuntime
 from ..bus.zenoh_bus import ZenohBus, ZenohEndpoints, free_ports, zenoh_config
@@ -324,7 +324,7 @@ def _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, r
         for i in range(scenario.n_vehicles):
             a = topics.agent(i)
             kids.start(a, cli + ["agent", *common, "--vehicle", str(i), *links(a)], cpus=place[i],
-                       solvers=clock == "realtime")
+                       solvers=stalls_count(clock))
         started = stopwatch()
         def watch(error) -> None:
             kids.check(error)
