@@ -109,6 +109,10 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
             try:
                 _record(rt, write, byes, lost, start)
             except (_Stop, KeyboardInterrupt):
+                # one stop is enough (a Ctrl-C at a terminal reaches every node, and the
+                # launcher's SIGTERM follows it): another must not tear the file being finished
+                signal.signal(signal.SIGTERM, signal.SIG_IGN)
+                signal.signal(signal.SIGINT, signal.SIG_IGN)
                 for inc in rt.drain():
                     write(inc)
                 interrupted = True
@@ -121,6 +125,12 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
                 if rt.dropped():  # its own last report, which it does not hear
                     msg = rt.report(last_t[0])
                     write(Incoming(topics.diagnostics(run_id, NAME), msg, rc.now(), msg.model_dump_json().encode()))
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)  # nor, the run complete, while the file is finished
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+        # the file is finished: a stop from now on loses nothing, and ends the process
+        # without a word (it came as a Python exception, out of the Zenoh session's close)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
         if not interrupted:
             if rec.kept is not None:
                 try:

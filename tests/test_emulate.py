@@ -213,3 +213,31 @@ def test_ctrl_c_while_the_launcher_waits_for_the_recorder_stops_it(tmp_path):
     while _procs_with(str(out)) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert _procs_with(str(out)) == []
+
+
+@pytest.mark.parametrize("clock", ["realtime", "lockstep"])
+def test_ctrl_c_at_a_terminal_stops_every_node_without_a_traceback(tmp_path, clock):
+    """A Ctrl-C at a terminal reaches the whole process group: the launcher and every node.
+    Each stops, the launcher says so and exits 130, the log is readable, and no node's
+    output (kept beside the log) holds a traceback: the recorder took the launcher's SIGTERM
+    that follows the Ctrl-C as an exception, out of its Zenoh session's close."""
+    out = tmp_path / f"stopped-{clock}.mcap"
+    p = subprocess.Popen([sys.executable, "-m", "coopcruise.tools.cli", "emulate", "paper-emu-nonsymmetric",
+                          "--clock", clock, "--set", "duration_s=600", "--out", str(out)],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        for line in p.stderr:  # the progress: the run is under way
+            if line.startswith("step "):
+                break
+        os.killpg(p.pid, signal.SIGINT)
+        rest = p.communicate(timeout=60)[1]
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+    assert p.returncode == 130, rest
+    assert "coopcruise: interrupted" in rest
+    assert any(isinstance(m.msg, PlantState) for m in read_log(out))
+    logs = sorted(out.with_suffix(".logs").glob("*.log"))
+    assert {f.stem for f in logs} >= {"recorder", "plant", "agent-0"}, logs
+    for f in logs:
+        assert "Traceback" not in f.read_text(errors="replace"), f"{f.name}:\n{f.read_text(errors='replace')}"

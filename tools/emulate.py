@@ -208,27 +208,12 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
     t_start = stopwatch()
     with tempfile.TemporaryDirectory(prefix="coopcruise-") as tmp:
         tmpd = Path(tmp)
-        names = node_names(scenario.n_vehicles)
         if keys is True:
             key_dir = write_keys(tmpd / "keys", roles(scenario.n_vehicles), tls=False)  # loopback, no router
         else:
             key_dir = Path(keys).resolve() if keys else None
-        # an explicit full mesh on loopback: every node listens on its own port (fresh ones
-        # for every launch attempt) and connects to the nodes started before it
-        ep: dict[str, str] = {}
-
-        def links(me: str) -> list[str]:
-            """Listen on its own port, connect to every node started before it: exactly one
-            link per pair (two nodes dialling each other at once can lose both links)."""
-            out = ["--listen", ep[me]]
-            for other in names[: names.index(me)]:
-                out += ["--connect", ep[other]]
-            return out
-
-        common = ["--run-id", run_id, "--timeout", str(timeout)]
-        cli = [*CLI, "node"]
-        run_data = tmpd / RUN_DATA
-        interrupted: list[int] = []
+        launch = _Launch(scenario, run_id, clock, out, timeout, tmpd / RUN_DATA, key_dir, t_start, progress, deadline)
+        names, run_data, interrupted = launch.names, launch.run_data, launch.interrupted
 
         def on_signal(signum, frame):
             interrupted.append(signum)
@@ -239,17 +224,18 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
         old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)} if in_main else {}
         try:
             for attempt in range(1, START_ATTEMPTS + 1):
-                ep.update({n: f"tcp/127.0.0.1:{p}" for n, p in zip(names, free_ports(len(names)))})
+                # an explicit full mesh on loopback: every node listens on its own port,
+                # fresh ones for every launch attempt (_Launch.node)
+                ep = {n: f"tcp/127.0.0.1:{p}" for n, p in zip(names, free_ports(len(names)))}
                 kids = _Children(tmpd, key_dir, restart,
                                  say=lambda line: print(f"coopcruise: {line}", file=sys.stderr, flush=True),
                                  leave_behind=clock == "lockstep" and restart > 0)
                 try:
                     if view_port is not None:  # a Zenoh peer of every node, not a node of the run's mesh
-                        kids.start("view", [*cli[:-1], "view", "--run-id", run_id, "--port", str(view_port),
+                        kids.start("view", [*CLI, "view", "--run-id", run_id, "--port", str(view_port),
                                             "--vehicles", str(scenario.n_vehicles),
                                             *(a for n in names for a in ("--connect", ep[n]))])
-                    summary = _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, run_data,
-                                      progress, timeout, interrupted, t_start, key_dir, deadline)
+                    summary = launch.attempt(ep, kids)
                 except _StartFailed as exn:
                     bad = kids.failed()
                     kids.stop_all()
@@ -301,45 +287,79 @@ def _keep_logs(tmpd: Path, dest: Path) -> Path:
     return dest
 
 
-def _launch(scenario, run_id, clock, out, ep, names, links, common, cli, kids, run_data, progress, timeout,
-            interrupted, t_start, key_dir, deadline=None) -> EmulateSummary:
-    mine = ZenohEndpoints(mode="peer", listen=(ep[NAME],), gossip=False, keys=str(key_dir) if key_dir else None)
-    with zenoh.open(zenoh_config(mine, NAME)) as session:  # listening before any child starts
-        rc = RunClock()
-        bus = ZenohBus(session, rc.now)
-        for key in keys(run_id, progress is not None):  # the ticks only to show progress
-            bus.subscribe(key)
-        rt = NodeRuntime(bus, run_id, NAME, None, os.getpid())
-        # in lockstep the recorder is off the critical path (the run ends when it has caught
-        # up): it yields the CPU to the plant and agents. In real time its receipt times are
-        # the latency figures, so it runs at normal priority. The others start at once, not
-        # once it listens: nothing but hellos goes out before every node has heard every
-        # other (the recorder too: it has subscribed by then), and it asks a publisher it
-        # finds for what that one sent before (ZenohBus.subscribe's history)
-        kids.start("recorder", cli + ["recorder", *common, *links("recorder"), "--out", str(out),
-                                      "--run-data", str(run_data)],
-                   nice=RECORDER_NICE if clock == "lockstep" else 0)
-        kids.start("plant", cli + ["plant", *common, *links("plant")])
-        place = agent_cpus(scenario.n_vehicles) if clock == "lockstep" else [None] * scenario.n_vehicles
-        for i in range(scenario.n_vehicles):
-            a = topics.agent(i)
-            kids.start(a, cli + ["agent", *common, "--vehicle", str(i), *links(a)], cpus=place[i],
-                       solvers=stalls_count(clock))
-        started = stopwatch()
-        def watch(error) -> None:
-            kids.check(error)
-            if deadline is not None:
-                deadline()
+@dataclass
+class _Launch:
+    """What every launch attempt of one emulation shares; `attempt` starts the nodes and
+    runs the protocol to the end."""
+    scenario: Scenario
+    run_id: str
+    clock: str
+    out: Path
+    timeout: float  # the nodes' patience, and the launcher's for the log and the exits
+    run_data: Path  # where the recorder hands over the run it logged
+    key_dir: Path | None
+    t_start: float  # when the emulation began (its start-up counts from there)
+    progress: object = None  # progress(k, n) on every tick
+    deadline: object = None  # deadline() while it waits (a sweep's wall-time limit)
+    interrupted: list[int] = field(default_factory=list)  # the signals taken (Ctrl-C, SIGTERM)
 
-        outcome = coordinate(scenario, run_id, clock, rt, rc, names, timeout, watch=watch, progress=progress,
-                             interrupted=lambda: bool(interrupted))
-        if not close(rt, rc, timeout, watch=lambda: kids.check(EmulationError), interrupted=lambda: bool(interrupted)):
-            raise EmulationError(f"the recorder did not finish the log within {timeout:.0f} s")
-        kids.wait_all(timeout, interrupted=lambda: bool(interrupted))
-        kids.check(EmulationError)
-        bus.close()
-    end = outcome.end
-    return EmulateSummary(run_id=run_id, steps=end.steps, reason=end.reason, detail=end.detail, wall_s=0.0,
-                          startup_s=started - t_start + outcome.startup_s, out=str(out), pids=outcome.pids,
-                          run_s=outcome.run_s)
+    @property
+    def names(self) -> list[str]:
+        return node_names(self.scenario.n_vehicles)
 
+    def stopped(self) -> bool:
+        return bool(self.interrupted)
+
+    def node(self, kind: str, name: str, ep: dict[str, str], *extra: str) -> list[str]:
+        """The command line of node `name` (`coopcruise node <kind>`): it listens on its own
+        port and connects to every node started before it, exactly one link per pair (two
+        nodes dialling each other at once can lose both links)."""
+        names = self.names
+        links = ["--listen", ep[name]]
+        for other in names[: names.index(name)]:
+            links += ["--connect", ep[other]]
+        return [*CLI, "node", kind, "--run-id", self.run_id, "--timeout", str(self.timeout), *extra, *links]
+
+    def attempt(self, ep: dict[str, str], kids: _Children) -> EmulateSummary:
+        sc, clock, timeout = self.scenario, self.clock, self.timeout
+        mine = ZenohEndpoints(mode="peer", listen=(ep[NAME],), gossip=False,
+                              keys=str(self.key_dir) if self.key_dir else None)
+        with zenoh.open(zenoh_config(mine, NAME)) as session:  # listening before any child starts
+            rc = RunClock()
+            bus = ZenohBus(session, rc.now)
+            for key in keys(self.run_id, self.progress is not None):  # the ticks only to show progress
+                bus.subscribe(key)
+            rt = NodeRuntime(bus, self.run_id, NAME, None, os.getpid())
+            # in lockstep the recorder is off the critical path (the run ends when it has caught
+            # up): it yields the CPU to the plant and agents. In real time its receipt times are
+            # the latency figures, so it runs at normal priority. The others start at once, not
+            # once it listens: nothing but hellos goes out before every node has heard every
+            # other (the recorder too: it has subscribed by then), and it asks a publisher it
+            # finds for what that one sent before (ZenohBus.subscribe's history)
+            kids.start("recorder", self.node("recorder", "recorder", ep, "--out", str(self.out),
+                                             "--run-data", str(self.run_data)),
+                       nice=RECORDER_NICE if clock == "lockstep" else 0)
+            kids.start("plant", self.node("plant", "plant", ep))
+            place = agent_cpus(sc.n_vehicles) if clock == "lockstep" else [None] * sc.n_vehicles
+            for i in range(sc.n_vehicles):
+                a = topics.agent(i)
+                kids.start(a, self.node("agent", a, ep, "--vehicle", str(i)), cpus=place[i],
+                           solvers=stalls_count(clock))
+            started = stopwatch()
+
+            def watch(error) -> None:
+                kids.check(error)
+                if self.deadline is not None:
+                    self.deadline()
+
+            outcome = coordinate(sc, self.run_id, clock, rt, rc, self.names, timeout, watch=watch,
+                                 progress=self.progress, interrupted=self.stopped)
+            if not close(rt, rc, timeout, watch=lambda: kids.check(EmulationError), interrupted=self.stopped):
+                raise EmulationError(f"the recorder did not finish the log within {timeout:.0f} s")
+            kids.wait_all(timeout, interrupted=self.stopped)
+            kids.check(EmulationError)
+            bus.close()
+        end = outcome.end
+        return EmulateSummary(run_id=self.run_id, steps=end.steps, reason=end.reason, detail=end.detail, wall_s=0.0,
+                              startup_s=started - self.t_start + outcome.startup_s, out=str(self.out),
+                              pids=outcome.pids, run_s=outcome.run_s)
