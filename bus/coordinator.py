@@ -122,6 +122,8 @@ def coordinate(scenario: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc:
                 progress(inc.msg.header.step + 1, n)
             elif isinstance(inc.msg, RunEnd):
                 end = inc.msg
+                if progress:  # the steps done, whatever ticks are still on their way
+                    progress(end.steps, n)
         ended = stopwatch()
         rt.bye(rc.now() if clock == "realtime" else end.header.t)
         return RunOutcome(end=end, startup_s=started - t_start, run_s=ended - started, pids=pids)

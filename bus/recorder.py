@@ -227,7 +227,10 @@ def _in_log_time_order(reader, topics) -> list:
 
 
 def _parse(topic: str, data: bytes) -> BaseModel:
-    model = model_for(topic)
+    try:
+        model = model_for(topic)
+    except KeyError:
+        raise LogSchemaError(f"{topic}: not a coopcruise topic (not a coopcruise run log)") from None
     if topic.endswith("/run/meta"):  # its version first: a newer log may not even parse
         try:
             version = json.loads(data).get("schema_version", 1)

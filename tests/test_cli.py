@@ -107,3 +107,32 @@ def test_the_compose_file_is_the_generated_one(tmp_path):
     mine.write_text((ROOT / "scenarios" / "presets" / "paper-emu-symmetric.toml").read_text())
     r = cli("compose", str(mine))  # the coordinator's container could not see it
     assert r.returncode == 2 and "must lie under scenarios/" in r.stderr
+
+
+def test_ctrl_c_during_simulate_names_the_partial_log(tmp_path):
+    """A run interrupted without --out: its log went to a name the user never typed, so
+    the interruption says where it is; what is there is a readable log of the steps done."""
+    import signal
+    import time
+
+    from coopcruise.bus.messages import PlantState
+    from coopcruise.bus.recorder import read_log
+
+    p = subprocess.Popen([sys.executable, "-m", "coopcruise.tools.cli", "simulate", "paper-sim-nonsymmetric",
+                          "--set", "duration_s=600"], cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                         text=True, start_new_session=True)
+    try:
+        for line in p.stderr:  # the progress: the run is under way
+            if line.startswith("step "):
+                break
+        time.sleep(0.3)
+        os.killpg(p.pid, signal.SIGINT)
+        err = p.communicate(timeout=60)[1]
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, err
+    line = next(ln for ln in err.splitlines() if ln.startswith("coopcruise: interrupted"))
+    logs = list((tmp_path / "runs").glob("paper-sim-nonsymmetric-bargaining-*.mcap"))
+    assert len(logs) == 1 and line == f"coopcruise: interrupted; the log so far: {logs[0].relative_to(tmp_path)}"
+    assert any(isinstance(m.msg, PlantState) for m in read_log(logs[0]))

@@ -187,3 +187,30 @@ def test_the_lean_writer_writes_the_librarys_file_byte_for_byte(ops, chunk_size,
     a.finish()
     b.finish()
     assert ours.getvalue() == theirs.getvalue()
+
+
+def test_a_file_that_is_no_run_log_says_why_in_one_line(tmp_path):
+    """Each in words naming the file, exit 2, no traceback: an empty file, a text file, a
+    folder, a log cut before its first message (the run/meta), and another program's MCAP."""
+    whole, _ = _cut(tmp_path)
+    (tmp_path / "empty.mcap").write_bytes(b"")
+    (tmp_path / "text.mcap").write_text("hello\n")
+    (tmp_path / "folder.mcap").mkdir()
+    (tmp_path / "head.mcap").write_bytes(whole.read_bytes()[:1000])  # the header and schemas only
+    other = tmp_path / "other.mcap"
+    with other.open("wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema(name="x", encoding="jsonschema", data=b"{}")
+        cid = w.register_channel(topic="/camera/info", message_encoding="json", schema_id=sid)
+        w.add_message(cid, log_time=1, data=b"{}", publish_time=1)
+        w.finish()
+    expected = {"empty.mcap": "an empty file", "text.mcap": "not an MCAP file", "folder.mcap": "a folder",
+                "head.mcap": "truncated after 0 complete messages (EndOfFile); it holds no run/meta",
+                "other.mcap": "/camera/info: not a coopcruise topic"}
+    for name, words in expected.items():
+        for cmd in ("metrics", "plot", "replay"):
+            extra = {"metrics": [], "plot": ["--out", str(tmp_path / "figures")], "replay": ["--check"]}[cmd]
+            r = cli(cmd, str(tmp_path / name), *extra)
+            assert r.returncode == 2 and r.stderr.count("\n") == 1, (cmd, name, r.stderr)
+            assert r.stderr.startswith(f"coopcruise: {tmp_path / name}: {words}"), (cmd, name, r.stderr)

@@ -25,3 +25,13 @@ def test_on_a_terminal_every_call_redraws_in_place_and_the_last_ends_the_line():
         line.show(n, 3, f"step {n}")
     text = out.getvalue()
     assert text.count("\r") == 4 and text.endswith("step 3\x1b[K\n") and text.count("\n") == 1
+
+
+def test_the_last_line_is_drawn_once_however_often_it_is_reported():
+    """An emulation reports its last step from the tick and again from run/end (whichever
+    comes first): the line ends once, on a terminal or off it."""
+    for out in (io.StringIO(), _Terminal()):
+        line = ProgressLine(out)
+        for n in (0, 2, 3, 3):
+            line.show(n, 3, f"step {n}")
+        assert out.getvalue().count("step 3") == 1 and out.getvalue().endswith("\n")

@@ -78,23 +78,26 @@ def _endpoints(args):
     return endpoints_from_env(args.mode, args.connect, args.listen, args.zenoh_config, getattr(args, "zenoh_keys", None))
 
 
-def _default_out(scenario, run_id: str) -> Path:
-    return Path("runs") / f"{scenario.name}-{scenario.controller.kind}-{run_id}.mcap"
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C, with where the run's partial output is (the message)."""
 
 
 def cmd_simulate(args) -> int:
     from ..bus.recorder import McapRecorder
     from .metrics import compute_metrics
-    from .runlog import written_run
+    from .runlog import default_log, written_run
     from .simulate import new_run_id, settle_heap, simulate
 
     sc = load_scenario(args.scenario, args.overrides, args.seed)
     settle_heap()
     run_id = new_run_id()
-    out = Path(args.out) if args.out else _default_out(sc, run_id)
+    out = Path(args.out) if args.out else default_log(sc, run_id)
     progress = Progress(sc.duration_s, sc.dt, args.quiet)
-    with McapRecorder.to_path(out, keep=True) as rec:  # the run as written: not read back
-        summary = simulate(sc, rec.write, run_id=run_id, progress=progress)
+    try:
+        with McapRecorder.to_path(out, keep=True) as rec:  # the run as written: not read back
+            summary = simulate(sc, rec.write, run_id=run_id, progress=progress)
+    except KeyboardInterrupt:
+        raise Interrupted(f"the log so far: {out}") from None
     m = compute_metrics(written_run(out, rec.kept))
     _print_summary(sc, summary, m, out, args.json, {"messages": summary.messages})
     return 0
@@ -131,18 +134,24 @@ def cmd_emulate(args) -> int:
 
     if starter.enabled():  # started already by the console command (tools.console), or here
         starter.shared(solvers=stalls_count(args.clock))  # its imports go on beside the launcher's own
+    from ..bus.coordinator import new_run_id
     from .emulate import EmulationError, emulate
     from .metrics import compute_metrics
+    from .runlog import default_log
 
     sc = load_scenario(args.scenario, args.overrides, args.seed)
     view_port = _view_port(args)
     progress = None if args.quiet else Progress(sc.duration_s, sc.dt, False)
+    run_id = new_run_id()
+    out = Path(args.out) if args.out else default_log(sc, run_id)
     try:
-        summary = emulate(sc, clock=args.clock, out=args.out, progress=progress, timeout=args.timeout,
+        summary = emulate(sc, clock=args.clock, out=out, run_id=run_id, progress=progress, timeout=args.timeout,
                           view_port=view_port, keys=args.keys or not args.no_auth, restart=args.restart)
     except EmulationError as exn:
         print(f"coopcruise: emulate: {exn}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        raise Interrupted(f"the log so far: {out}; the nodes' output: {out.with_suffix('.logs')}") from None
     m = compute_metrics(summary.run_data())
     extra = {"clock": args.clock, "startup_s": round(summary.startup_s, 3), "launch_attempts": summary.attempts,
              "restarts": summary.restarts,
@@ -723,8 +732,8 @@ def main(argv: list[str] | None = None) -> int:
     except (ScenarioError, LogError, UsageError, KeysError) as exn:
         print(f"coopcruise: {exn}", file=sys.stderr)
         return EXIT_USAGE
-    except KeyboardInterrupt:
-        print("coopcruise: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as exn:  # Interrupted says where what was done so far is
+        print(f"coopcruise: interrupted{'; ' + str(exn) if isinstance(exn, Interrupted) else ''}", file=sys.stderr)
         return 130
     except BrokenPipeError:  # `coopcruise ... | head`: the reader has what it wanted
         sys.stderr.close()

@@ -37,7 +37,7 @@ from ..bus.zenoh_bus import ZenohBus, ZenohEndpoints, free_ports, zenoh_config
 from ..scenarios.schema import Scenario
 from . import starter
 from .rundata import RunData
-from .runlog import load_run, saved_run
+from .runlog import default_log, load_run, saved_run
 from .starter import die_with_parent
 
 EmulationError = RunFailed  # a child failed or the run could not complete (one line)
@@ -151,7 +151,8 @@ class _Children:
                            cpus=self.cpus.get(name), solvers=True)  # a rejoin is real time's
             bad = self.failed()
         if bad:
-            raise error(f"{bad[0]} exited with status {bad[1]}: {self.tail(bad[0], 1)}")
+            last = self.tail(bad[0], 1)
+            raise error(f"{bad[0]} exited with status {bad[1]}" + (f": {last}" if last else " (no output)"))
 
     def failed(self) -> tuple[str, int] | None:
         for name, p in self.procs.items():
@@ -203,7 +204,7 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
     while the launch and the run go, without the ticks: an exception it raises stops the
     run (a sweep's wall-time limit)."""
     run_id = run_id or new_run_id()
-    out = Path(out or Path("runs") / f"{scenario.name}-{scenario.controller.kind}-{run_id}.mcap").resolve()
+    out = Path(out or default_log(scenario, run_id)).resolve()
     out.parent.mkdir(parents=True, exist_ok=True)
     t_start = stopwatch()
     with tempfile.TemporaryDirectory(prefix="coopcruise-") as tmp:
@@ -248,13 +249,15 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                         print(f"coopcruise: start failed ({exn}; logs in {kept}); launching again", file=sys.stderr)
                     run_data.unlink(missing_ok=True)
                     continue
-                except BaseException:
+                except BaseException as exn:
                     bad = kids.failed()
                     if bad is not None and bad[0] == "plant" and clock == "realtime":
                         # the agents notice the silence and stop by themselves (faults.plant_silence_periods)
                         kids.wait_all(scenario.faults.plant_silence_periods * scenario.dt + 2.0)
                     kids.stop_all()
-                    _keep_logs(tmpd, out.with_suffix(".logs"))  # for whoever looks into it
+                    kept = _keep_logs(tmpd, out.with_suffix(".logs"))  # for whoever looks into it
+                    if isinstance(exn, EmulationError):
+                        raise EmulationError(f"{exn} (logs in {kept})") from exn
                     raise
                 finally:
                     kids.stop_all()

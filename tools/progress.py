@@ -11,13 +11,15 @@ class ProgressLine:
         self.stream = stream or sys.stderr
         self.tty = self.stream.isatty()
         self._tenth = -1
+        self._ended = False
 
     def show(self, n: int, total: int, line: str) -> None:
-        """`line` for `n` of `total` done; the last one (n >= total) ends the line."""
+        """`line` for `n` of `total` done; the last one (n >= total) ends the line, once."""
         tenth = (10 * n) // max(total, 1)
-        if not self.tty and tenth == self._tenth:
+        if self._ended or (not self.tty and tenth == self._tenth):
             return
         self._tenth = tenth
+        self._ended = n >= total
         if self.tty:
             self.stream.write("\r" + line + "\x1b[K" + ("\n" if n >= total else ""))
         else:

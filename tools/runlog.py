@@ -9,10 +9,15 @@ import sys
 from pathlib import Path
 
 from ..bus.messages import RunMeta
-from ..bus.recorder import LogSchemaError, read_log, read_segments
+from ..bus.recorder import MAGIC, LogSchemaError, read_log, read_segments
 from ..scenarios.load import validate
 from ..scenarios.schema import Scenario
 from .rundata import RunData, run_data
+
+
+def default_log(scenario: Scenario, run_id: str) -> Path:
+    """Where a run's log goes when the command names none: `runs/<scenario>-<controller>-<run id>.mcap`."""
+    return Path("runs") / f"{scenario.name}-{scenario.controller.kind}-{run_id}.mcap"
 
 
 class LogError(ValueError):
@@ -30,11 +35,18 @@ def read_run(path: str | Path, warn=_warn) -> tuple[list, RunMeta, Scenario]:
     restarted recorder continued into segments (bus.recorder.segments) is read as one run:
     the segments merged in log-time order, each message once."""
     path = str(path)
+    torn: list[str] = []  # where the newest file ends, if its writer was killed
 
     def read(f, last: bool) -> list:  # only the newest file's torn end is worth a word
-        return _read_file(str(f), (lambda detail: warn(f"{f}: {detail}")) if last else (lambda detail: None))
+        return _read_file(str(f), (lambda detail: torn.append(f"{f}: {detail}")) if last else (lambda detail: None))
 
-    return _run_of(path, read_segments(path, read))
+    msgs = read_segments(path, read)
+    if torn and not any(isinstance(m.msg, RunMeta) for m in msgs):  # one line: nothing of a run is there
+        raise LogError(f"{torn[0]}; it holds no run/meta (not a coopcruise run log, or its writer stopped "
+                       "before the run began)")
+    for line in torn:
+        warn(line)
+    return _run_of(path, msgs)
 
 
 def _run_of(path: str, msgs: list) -> tuple[list, RunMeta, Scenario]:
@@ -50,10 +62,27 @@ def _read_file(path: str, on_truncated) -> list:
         return list(read_log(path, on_truncated=on_truncated))
     except FileNotFoundError as exn:
         raise LogError(f"{path}: no such file") from exn
+    except IsADirectoryError as exn:
+        raise LogError(f"{path}: a folder, not a log") from exn
     except LogSchemaError as exn:
         raise LogError(f"{path}: {exn}") from None
     except Exception as exn:  # noqa: BLE001 - any unreadable file becomes one line
-        raise LogError(f"{path}: not a readable coopcruise MCAP log ({type(exn).__name__}: {exn})") from exn
+        raise LogError(f"{path}: {_not_readable(path, exn)}") from exn
+
+
+def _not_readable(path: str, exn: Exception) -> str:
+    """Why a file that is there is not a log, in words (the reader's own exception only
+    where the file is an MCAP file and the words run out)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(MAGIC))
+    except OSError as err:
+        return f"cannot be read ({err.strerror or type(err).__name__})"
+    if not head:
+        return "an empty file, not an MCAP log"
+    if head != MAGIC:
+        return "not an MCAP file (a coopcruise log starts with MCAP's magic bytes)"
+    return f"not a readable coopcruise MCAP log ({type(exn).__name__}: {exn})"
 
 
 def load_run(path: str | Path, warn=_warn) -> RunData:
