@@ -100,8 +100,10 @@ def test_over_ten_thousand_runs_needs_force():
     (["--set", "network.v2v.delay_ms=0,NaN"], "network.v2v.delay_ms: Input should be a finite number"),
     (["--set", "network.v2v.jitter_ms=0,1e400"], "network.v2v.jitter_ms: Input should be a finite number"),
     (["--set", "network.v2v.delay_ms=0,1", "--scheduler", "foo"], "--scheduler foo: not an address"),
-    (["--set", "seed=1,2", "--seeds", "2"], "seed=1_seed=2 and seed=2_seed=2 are the same run"),
-    (["--set", "duration_s=1,1.0"], "are the same run"),
+    (["--set", "seed=1,2", "--seeds", "2"], "the point seed=1 with seed 2 and the point seed=2 with seed 2 are one "
+                                            "run (the same resolved scenario); --set seed=... and --seeds overlap"),
+    (["--set", "duration_s=1,1.0"], "the point duration_s=1 with seed 0 and the point duration_s=1.0 with seed 0 are "
+                                    "one run"),
     (["--set", "network.v2v.delay_ms=0,1", "--scheduler", "tcp://host:port"], "not an address"),
 ])
 def test_bad_input_is_one_line_exit_2_before_any_run(tmp_path, capsys, monkeypatch, args, says):

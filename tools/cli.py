@@ -118,8 +118,9 @@ def _print_summary(sc, summary, m, out, as_json: bool, extra: dict | None = None
         print(f"  bargain {verdict}; vehicle-steps agreed "
               f"{m['agreed_steps']}, disagreement {m['disagreement_steps']}, fallback {m['fallback_steps']}")
     if m["max_kkt_residual"] is not None:
+        what = "bargains" if sc.controller.kind in ("bargaining", "centralized-bargaining") else "QPs"
         print(f"  certified vehicle-steps: {m['certified_optimal_steps']} optimal, {m['certified_infeasible_steps']} "
-              f"infeasible bargains; max KKT residual {m['max_kkt_residual']:.1e}")
+              f"infeasible {what}; max KKT residual {m['max_kkt_residual']:.1e}")
     line = f"  solve p50 {m['solve_ms_p50']:.3f} ms, p99 {m['solve_ms_p99']:.3f} ms; deadline misses {m['deadline_misses']}"
     if m["min_gap_m"] is not None:
         line += f"; min gap {m['min_gap_m']:.2f} m; max speed {m['speed_max']:.2f} m/s"

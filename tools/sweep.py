@@ -431,7 +431,7 @@ def plan_sweep(ref: str, sets: list[str], seeds: int = 1, engine: str = "simulat
     digest = scenario_digest(base.model_dump(mode="json"))
     runs: list[RunSpec] = []
     names: dict[str, int] = {}
-    by_key: dict[str, str] = {}  # run key: its name
+    by_key: dict[str, tuple[str, int]] = {}  # run key: its point (the assignments) and seed
     for p, values in enumerate(grid.points()):
         assigns = grid.assignments(values)
         try:
@@ -449,8 +449,12 @@ def plan_sweep(ref: str, sets: list[str], seeds: int = 1, engine: str = "simulat
             names[name] = p
             key = run_key(engine, clock, data)
             if key in by_key:  # e.g. `--set seed=1,2 --seeds 2`, or one value written twice
-                raise SweepError(f"runs {by_key[key]} and {name} are the same run (the same resolved scenario)")
-            by_key[key] = name
+                where, seed0 = by_key[key]
+                hint = ("; --set seed=... and --seeds overlap: give the seeds one way"
+                        if seeds > 1 and any(a.startswith("seed=") for a in assigns) else "")
+                raise SweepError(f"the point {where} with seed {seed0} and the point {' '.join(assigns)} with seed "
+                                 f"{seed} are one run (the same resolved scenario){hint}")
+            by_key[key] = (' '.join(assigns), seed)
             runs.append(RunSpec(p, values, seed, name, key, data))
     return Plan(ref, grid, engine, clock, digest, runs, tuple(s.strip() for s in sets))
 
