@@ -229,6 +229,7 @@ def test_ctrl_c_at_a_terminal_stops_every_node_without_a_traceback(tmp_path, clo
         for line in p.stderr:  # the progress: the run is under way
             if line.startswith("step "):
                 break
+        time.sleep(1.0)  # some steps in, so that the log has states to keep
         os.killpg(p.pid, signal.SIGINT)
         rest = p.communicate(timeout=60)[1]
     finally:
