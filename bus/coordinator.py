@@ -123,7 +123,7 @@ def coordinate(scenario: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc:
             elif isinstance(inc.msg, RunEnd):
                 end = inc.msg
                 if progress:  # the steps done, whatever ticks are still on their way
-                    progress(end.steps, n)
+                    progress(end.steps, n, final=True)
         ended = stopwatch()
         rt.bye(rc.now() if clock == "realtime" else end.header.t)
         return RunOutcome(end=end, startup_s=started - t_start, run_s=ended - started, pids=pids)

@@ -47,11 +47,25 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
     once the file is complete and before the bye that says so, so that whoever waits for
     the log can have the run without reading it back (the launcher). Not for a log that
     continues earlier segments (it would be only part of the run), nor an interrupted one."""
-    def on_term(signum, frame):
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second one must not tear the file it is finishing
-        raise _Stop()
+    # One handler for SIGINT and SIGTERM, never swapped (a signal that comes while a handler
+    # is being changed is lost, or is an error): a Ctrl-C at a terminal reaches every node
+    # and the launcher's SIGTERM follows it. The first stop while recording ends the
+    # recording, though never in the middle of writing a message (it is taken once the
+    # message is whole); later ones do nothing while the file is finished; once it is
+    # finished, a stop ends the process at once (nothing is left to lose).
+    phase = ["recording"]  # then "finishing", then "finished"
+    stops: list[int] = []
+    writing = [False]
 
-    signal.signal(signal.SIGTERM, on_term)
+    def on_stop(signum, frame):
+        if phase[0] == "finished":
+            os._exit(0)
+        stops.append(signum)
+        if phase[0] == "recording" and len(stops) == 1 and not writing[0]:
+            raise _Stop()
+
+    signal.signal(signal.SIGTERM, on_stop)
+    signal.signal(signal.SIGINT, on_stop)
     earlier = _earlier(run_id, out)
     with zenoh.open(zenoh_config(endpoints, NAME)) as session:
         rc = RunClock()
@@ -86,6 +100,15 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
             last_t = [0.0]  # the latest send time written
 
             def write(inc) -> None:
+                writing[0] = True
+                try:
+                    _take(inc)
+                finally:
+                    writing[0] = False
+                if stops and phase[0] == "recording":  # a stop came while the message was written
+                    raise _Stop()
+
+            def _take(inc) -> None:
                 last_t[0] = max(last_t[0], inc.msg.header.t)
                 if not realtime:
                     if not isinstance(inc.msg, RunMeta):
@@ -108,11 +131,8 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
                 start = lambda: rt.handshake({topics.COORDINATOR}, rc.now, timeout, tap=write)  # noqa: E731
             try:
                 _record(rt, write, byes, lost, start)
-            except (_Stop, KeyboardInterrupt):
-                # one stop is enough (a Ctrl-C at a terminal reaches every node, and the
-                # launcher's SIGTERM follows it): another must not tear the file being finished
-                signal.signal(signal.SIGTERM, signal.SIG_IGN)
-                signal.signal(signal.SIGINT, signal.SIG_IGN)
+            except _Stop:
+                phase[0] = "finishing"
                 for inc in rt.drain():
                     write(inc)
                 interrupted = True
@@ -121,16 +141,16 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
                 Path(out).unlink(missing_ok=True)
                 raise
             else:
+                phase[0] = "finishing"
                 interrupted = False
                 if rt.dropped():  # its own last report, which it does not hear
                     msg = rt.report(last_t[0])
                     write(Incoming(topics.diagnostics(run_id, NAME), msg, rc.now(), msg.model_dump_json().encode()))
-            signal.signal(signal.SIGTERM, signal.SIG_IGN)  # nor, the run complete, while the file is finished
-            signal.signal(signal.SIGINT, signal.SIG_IGN)
-        # the file is finished: a stop from now on loses nothing, and ends the process
-        # without a word (it came as a Python exception, out of the Zenoh session's close)
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
-        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        phase[0] = "finished"
+        if stops and not interrupted:  # stopped while it finished a complete log: nothing more is wanted
+            os._exit(0)
+        if interrupted and not realtime:  # stopped before run/meta: the file holds no run
+            Path(out).unlink(missing_ok=True)
         if not interrupted:
             if rec.kept is not None:
                 try:

@@ -35,3 +35,16 @@ def test_the_last_line_is_drawn_once_however_often_it_is_reported():
         for n in (0, 2, 3, 3):
             line.show(n, 3, f"step {n}")
         assert out.getvalue().count("step 3") == 1 and out.getvalue().endswith("\n")
+
+
+def test_work_that_ends_short_of_its_total_ends_the_line_there():
+    """A run that stops early (it diverged, or was stopped) says where, and ends the line
+    (what is printed next starts a line of its own), on a terminal or off it."""
+    for out in (io.StringIO(), _Terminal()):
+        line = ProgressLine(out)
+        for n in (0, 41, 42):  # 41 and 42 are in the same tenth
+            line.show(n, 100, f"step {n}")
+        line.show(42, 100, "step 42", final=True)
+        line.show(43, 100, "step 43")  # nothing after the end
+        assert out.getvalue().rstrip("\n").endswith("step 42\x1b[K" if isinstance(out, _Terminal) else "step 42")
+        assert out.getvalue().endswith("\n") and "step 43" not in out.getvalue()

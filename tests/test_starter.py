@@ -197,3 +197,19 @@ def test_a_lockstep_agent_forked_warm_leaves_the_solvers_for_their_first_use_and
                                 tmp_path / "cold.err")
     assert len(warm) == 4 and not any(warm.values()), warm  # this run never needs them
     assert len(cold) == 4 and all(cold.values()), cold  # a container's agent: imported with its own
+
+
+@pytest.mark.slow
+def test_a_coopcruise_folder_where_the_command_is_typed_does_not_shadow_the_nodes(tmp_path):
+    """The nodes and the starter are `python -m ...` processes, which would put the
+    directory the command was typed in first on their import path: a `coopcruise` folder
+    there (a checkout's parent, a user's own) must not be what they import."""
+    shadow = tmp_path / "coopcruise"
+    shadow.mkdir()
+    (shadow / "__init__.py").write_text("raise ImportError('the shadow package was imported')\n")
+    console = Path(sys.executable).parent / "coopcruise"
+    r = subprocess.run([str(console), "emulate", "paper-emu-nonsymmetric", "--clock", "lockstep", "--quiet",
+                        "--set", "duration_s=1", "--out", "run.mcap"], cwd=tmp_path, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "run.mcap").exists() and "shadow" not in r.stderr

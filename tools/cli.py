@@ -40,7 +40,8 @@ class Progress:
         self._started = False
         self._k0 = 0
 
-    def __call__(self, k: int, n: int) -> None:
+    def __call__(self, k: int, n: int, final: bool = False) -> None:
+        """Step k of n done (`final`: the run ended there)."""
         if self.quiet:
             return
         if not self._started:
@@ -49,7 +50,7 @@ class Progress:
             self._k0 = k
         wall = stopwatch() - self.t0
         rtf = ((k - self._k0) * self.dt) / wall if wall > 0 else float("inf")
-        self._line.show(k, n, f"step {k}/{n}  t={k * self.dt:.1f}s  {rtf:.1f}x real time")
+        self._line.show(k, n, f"step {k}/{n}  t={k * self.dt:.1f}s  {rtf:.1f}x real time", final)
 
 
 def _add_scenario_args(p: argparse.ArgumentParser) -> None:
@@ -82,6 +83,15 @@ class Interrupted(KeyboardInterrupt):
     """Ctrl-C, with where the run's partial output is (the message)."""
 
 
+def _left_behind(log: Path, logs: Path | None = None) -> str:
+    """What an interrupted run leaves, as it is: its log (none when it was stopped before
+    the run began), and the nodes' output."""
+    said = [f"the log so far: {log}" if log.exists() else "stopped before the run began: no log"]
+    if logs is not None and logs.exists():
+        said.append(f"the nodes' output: {logs}")
+    return "; ".join(said)
+
+
 def cmd_simulate(args) -> int:
     from ..bus.recorder import McapRecorder
     from .metrics import compute_metrics
@@ -97,7 +107,7 @@ def cmd_simulate(args) -> int:
         with McapRecorder.to_path(out, keep=True) as rec:  # the run as written: not read back
             summary = simulate(sc, rec.write, run_id=run_id, progress=progress)
     except KeyboardInterrupt:
-        raise Interrupted(f"the log so far: {out}") from None
+        raise Interrupted(_left_behind(out)) from None
     m = compute_metrics(written_run(out, rec.kept))
     _print_summary(sc, summary, m, out, args.json, {"messages": summary.messages})
     return 0
@@ -149,10 +159,11 @@ def cmd_emulate(args) -> int:
         summary = emulate(sc, clock=args.clock, out=out, run_id=run_id, progress=progress, timeout=args.timeout,
                           view_port=view_port, keys=args.keys or not args.no_auth, restart=args.restart)
     except EmulationError as exn:
-        print(f"coopcruise: emulate: {exn}", file=sys.stderr)
+        logs = getattr(exn, "logs", None)
+        print(f"coopcruise: emulate: {exn}" + (f" (logs in {logs})" if logs else ""), file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        raise Interrupted(f"the log so far: {out}; the nodes' output: {out.with_suffix('.logs')}") from None
+        raise Interrupted(_left_behind(out, out.with_suffix(".logs"))) from None
     m = compute_metrics(summary.run_data())
     extra = {"clock": args.clock, "startup_s": round(summary.startup_s, 3), "launch_attempts": summary.attempts,
              "restarts": summary.restarts,

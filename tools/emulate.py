@@ -48,7 +48,9 @@ USAGE_STATUS = 2  # a node's bad input (one line): launching again would not hel
 RECORDER_NICE = 10
 PIN_SWITCH = "COOPCRUISE_PIN"  # 0: no agent pinned to a processor in lockstep (agent_cpus)
 RUN_DATA = "run.pickle"  # the recorder's hand-over of the run it logged, in the launch's private folder
-CLI = [sys.executable, "-m", "coopcruise.tools.cli"]  # how a node is started (forked warm where it can be)
+# how a node is started (forked warm where it can be); -P: not from a `coopcruise` folder
+# that happens to be in the directory the command was typed in
+CLI = [sys.executable, "-P", "-m", "coopcruise.tools.cli"]
 
 
 @dataclass
@@ -107,9 +109,9 @@ class _Children:
         if self.keys is not None:
             env["COOPCRUISE_ZENOH_KEYS"] = str(self.keys)
 
-        if starter.enabled() and argv[:3] == CLI:  # forked warm (tools.starter)
+        if starter.enabled() and argv[:len(CLI)] == CLI:  # forked warm (tools.starter)
             try:
-                self.procs[name] = starter.shared(solvers).start(argv[3:], env, str(log.name), append=True,
+                self.procs[name] = starter.shared(solvers).start(argv[len(CLI):], env, str(log.name), append=True,
                                                                  nice=nice, cpus=cpus)
                 log.close()
                 return
@@ -257,7 +259,7 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                     kids.stop_all()
                     kept = _keep_logs(tmpd, out.with_suffix(".logs"))  # for whoever looks into it
                     if isinstance(exn, EmulationError):
-                        raise EmulationError(f"{exn} (logs in {kept})") from exn
+                        exn.logs = kept  # the command says where (a sweep's point does not: on a cluster it is gone)
                     raise
                 finally:
                     kids.stop_all()

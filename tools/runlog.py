@@ -52,7 +52,7 @@ def read_run(path: str | Path, warn=_warn) -> tuple[list, RunMeta, Scenario]:
 def _run_of(path: str, msgs: list) -> tuple[list, RunMeta, Scenario]:
     metas = [m.msg for m in msgs if isinstance(m.msg, RunMeta)]
     if not metas:
-        raise LogError(f"{path}: run/meta: missing (not a coopcruise run log)")
+        raise LogError(f"{path}: run/meta: missing (not a coopcruise run log, or its writer stopped before the run began)")
     meta = metas[0]
     return msgs, meta, validate(meta.scenario, f"{path}:run/meta.scenario")
 

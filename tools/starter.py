@@ -82,7 +82,7 @@ class Starter:
         env = {**os.environ, "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "1")}
         # it ends when this process does (its standard input closes), not by a death signal:
         # that one follows the thread that started it, and a sweep's worker threads come and go
-        self.proc = subprocess.Popen([sys.executable, "-m", "coopcruise.tools.starter"], stdin=subprocess.PIPE,
+        self.proc = subprocess.Popen([sys.executable, "-P", "-m", "coopcruise.tools.starter"], stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, env=env)
         self.lock = threading.Lock()  # one request at a time: the next pid reply is its
         self.changed = threading.Condition()
