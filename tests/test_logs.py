@@ -31,6 +31,18 @@ def _cut(tmp_path, fraction=0.5):
     return whole, cut
 
 
+def _another_programs_log(path):
+    """A whole MCAP file of one message on a topic that is not coopcruise's."""
+    with path.open("wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema(name="x", encoding="jsonschema", data=b"{}")
+        cid = w.register_channel(topic="/camera/info", message_encoding="json", schema_id=sid)
+        w.add_message(cid, log_time=1, data=b"{}", publish_time=1)
+        w.finish()
+    return path
+
+
 def test_a_log_cut_in_half_is_read_to_its_torn_end(tmp_path):
     whole, cut = _cut(tmp_path)
     r = cli("metrics", str(cut), "--json")
@@ -53,14 +65,7 @@ def test_replay_of_a_cut_log_checks_every_decision_it_holds(tmp_path):
 
 
 def test_an_mcap_of_another_program_is_one_line_and_exit_2(tmp_path):
-    other = tmp_path / "other.mcap"
-    with other.open("wb") as f:
-        w = Writer(f)
-        w.start()
-        sid = w.register_schema(name="x", encoding="jsonschema", data=b"{}")
-        cid = w.register_channel(topic="/camera/info", message_encoding="json", schema_id=sid)
-        w.add_message(cid, log_time=1, data=b"{}", publish_time=1)
-        w.finish()
+    other = _another_programs_log(tmp_path / "other.mcap")
     for cmd in (["metrics", str(other)], ["replay", str(other), "--check"]):
         r = cli(*cmd)
         assert r.returncode == 2 and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, r.stderr
@@ -197,14 +202,7 @@ def test_a_file_that_is_no_run_log_says_why_in_one_line(tmp_path):
     (tmp_path / "text.mcap").write_text("hello\n")
     (tmp_path / "folder.mcap").mkdir()
     (tmp_path / "head.mcap").write_bytes(whole.read_bytes()[:1000])  # the header and schemas only
-    other = tmp_path / "other.mcap"
-    with other.open("wb") as f:
-        w = Writer(f)
-        w.start()
-        sid = w.register_schema(name="x", encoding="jsonschema", data=b"{}")
-        cid = w.register_channel(topic="/camera/info", message_encoding="json", schema_id=sid)
-        w.add_message(cid, log_time=1, data=b"{}", publish_time=1)
-        w.finish()
+    _another_programs_log(tmp_path / "other.mcap")
     expected = {"empty.mcap": "an empty file", "text.mcap": "not an MCAP file", "folder.mcap": "a folder",
                 "head.mcap": "truncated after 0 complete messages (EndOfFile); it holds no run/meta",
                 "other.mcap": "/camera/info: not a coopcruise topic"}
