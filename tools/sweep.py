@@ -434,10 +434,11 @@ def plan_sweep(ref: str, sets: list[str], seeds: int = 1, engine: str = "simulat
     by_key: dict[str, tuple[str, int]] = {}  # run key: its point (the assignments) and seed
     for p, values in enumerate(grid.points()):
         assigns = grid.assignments(values)
+        point = " ".join(assigns)
         try:
             sc = load_scenario(ref, assigns)
         except ScenarioError as exn:
-            raise ScenarioError(f"sweep point {' '.join(assigns)}: {exn}") from None
+            raise ScenarioError(f"sweep point {point}: {exn}") from None
         for j in range(seeds):
             seed = sc.seed + j
             data = sc.model_dump(mode="json") | {"seed": seed}
@@ -452,9 +453,9 @@ def plan_sweep(ref: str, sets: list[str], seeds: int = 1, engine: str = "simulat
                 where, seed0 = by_key[key]
                 hint = ("; --set seed=... and --seeds overlap: give the seeds one way"
                         if seeds > 1 and any(a.startswith("seed=") for a in assigns) else "")
-                raise SweepError(f"the point {where} with seed {seed0} and the point {' '.join(assigns)} with seed "
+                raise SweepError(f"the point {where} with seed {seed0} and the point {point} with seed "
                                  f"{seed} are one run (the same resolved scenario){hint}")
-            by_key[key] = (' '.join(assigns), seed)
+            by_key[key] = (point, seed)
             runs.append(RunSpec(p, values, seed, name, key, data))
     return Plan(ref, grid, engine, clock, digest, runs, tuple(s.strip() for s in sets))
 
