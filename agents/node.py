@@ -21,7 +21,7 @@ from typing import Callable
 import numpy as np
 
 from ..bus import topics
-from ..bus.messages import Command, Header, MsgRef, Plan, PlantState
+from ..bus.messages import STALE_PLAN, STALE_STATE, Command, Header, MsgRef, Plan, PlantState
 from ..plant.dynamics import VehicleModel
 from ..scenarios.reference import horizon_reference, reference
 from ..scenarios.schema import Scenario
@@ -44,11 +44,6 @@ class _Heard:
     arrival: float
     topic: str
     msg: object
-
-
-# why a message is kept out of every decision (counted in AgentNode.ignored)
-STALE_PLAN = "stale plan (a newer one came first)"
-STALE_STATE = "stale state (a newer one came first)"
 
 
 class AgentNode:

@@ -183,6 +183,10 @@ class Bye(_Msg):
 
 
 DENIED_BY_ZENOH = "denied by Zenoh:"  # how the reasons begin of what Zenoh's access rules denied (bus.denials)
+# why an agent kept a message out of every decision (the network model reordered it, or it
+# came late): counted with the drops, but not bad traffic (tools.metrics)
+STALE_PLAN = "stale plan (a newer one came first)"
+STALE_STATE = "stale state (a newer one came first)"
 
 
 class Diagnostics(_Msg):

@@ -283,7 +283,7 @@ def test_plans_and_states_overtaken_by_newer_ones_are_counted_as_the_network_reo
     """With jitter larger than the period, the network reorders messages: every plan that
     arrives after a newer one of its sender is counted as stale, exactly as many as the
     logged deliveries (send time plus the model's draw) put behind a newer one."""
-    from coopcruise.agents.node import STALE_PLAN
+    from coopcruise.bus.messages import STALE_PLAN
     from coopcruise.bus.messages import NetEvent
 
     sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=8", "network.v2v.delay_ms=150",

@@ -128,6 +128,25 @@ def test_core_imports_no_clock_no_io_no_bus():
         assert not reached, (rel, sorted(reached))
 
 
+def _reached(rel: str) -> set[str]:
+    """Every coopcruise file `rel` imports, directly or in turn (lazy imports included)."""
+    seen, todo = set(), [rel]
+    while todo:
+        f = todo.pop()
+        if f not in seen:
+            seen.add(f)
+            todo += sorted(_imports(f)[1] - seen)
+    return seen
+
+
+def test_the_figures_of_a_log_need_no_controller():
+    """`coopcruise metrics`, and a launcher computing an emulation's figures, import no
+    controller: the reasons metrics sorts the drops by live with the messages. (They lived
+    in the agent node, and every emulate command imported the controllers for them.)"""
+    for rel in ("tools/metrics.py", "tools/runlog.py"):
+        assert not {f for f in _reached(rel) if f.startswith("agents/")}, rel
+
+
 def test_the_purity_walk_follows_relative_and_transitive_imports():
     """The walk must see through `from .x import y` chains: runlog reaches mcap (through
     bus/recorder.py), so anything importing runlog is impure."""
