@@ -127,6 +127,14 @@ def coordinate(scenario: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc:
         ended = stopwatch()
         rt.bye(rc.now() if clock == "realtime" else end.header.t)
         return RunOutcome(end=end, startup_s=started - t_start, run_s=ended - started, pids=pids)
+    except StartFailed:
+        raise  # the launch is redone: nothing of it is logged
+    except RunFailed as exn:
+        # its last word, so that the log says the run failed rather than that it was stopped
+        # (the recorder finishes the log on it); in lockstep, stamped at the run's last
+        # instant, the newest its clock can reach
+        rt.bye(rc.now() if clock == "realtime" else scenario.duration_s, reason=f"failed: {exn}")
+        raise
     finally:
         if catch_up is not None:
             catch_up.close()

@@ -130,7 +130,7 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
             else:
                 start = lambda: rt.handshake({topics.COORDINATOR}, rc.now, timeout, tap=write)  # noqa: E731
             try:
-                _record(rt, write, byes, lost, start)
+                failed = _record(rt, write, byes, lost, start)
             except _Stop:
                 phase[0] = "finishing"
                 for inc in rt.drain():
@@ -159,7 +159,8 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
                     print(f"recorder: the run not handed over ({type(exn).__name__}: {exn}); "
                           "the log is read back instead", flush=True)
             rt.bye(rc.now() + shift[0], reason="log complete")  # the coordinator waits for this one
-            rt.linger(timeout, caches=False)
+            if not failed:  # (the coordinator's failure was its last word)
+                rt.linger(timeout, caches=False)
         bus.close()
     return 0
 
@@ -222,8 +223,10 @@ def _write(rec: McapRecorder, inc, realtime: bool) -> None:
         rec.write_raw(inc.topic, inc.payload, sent, msg=inc.msg)
 
 
-def _record(rt: NodeRuntime, write, byes: dict, lost: set, start) -> None:
-    """Everything until every node of run/meta has said bye and what their byes list is in."""
+def _record(rt: NodeRuntime, write, byes: dict, lost: set, start) -> bool:
+    """Everything until every node of run/meta has said bye and what their byes list is in
+    (False), or until the coordinator gives the run up (True: a node died, and the launcher
+    stops the others; its bye, which says why, is the log's last message)."""
     start()  # writes what it reads as it goes, run/meta included
     others = set(rt.meta.nodes) - {NAME} - {topics.agent(i) for i in lost}
     one_process = rt.meta.engine == "simulate"  # a replayed simulate log: no byes, run/end is its last word
@@ -235,11 +238,15 @@ def _record(rt: NodeRuntime, write, byes: dict, lost: set, start) -> None:
             rt.wait_for(expect, 10.0, write)
             for m in rt.drain():
                 write(m)
-            return
+            return False
         inc = rt.get(timeout=0.2)
         if inc is None:
             continue
         write(inc)
+        if topics.gave_up(inc.msg):
+            for m in rt.drain():  # what came before it
+                write(m)
+            return True
         if one_process and isinstance(inc.msg, RunEnd):
             return
         if isinstance(inc.msg, RunEnd):  # controllers the run went on without say no bye

@@ -34,13 +34,9 @@ class RunAborted(NodeTimeout):
     """The coordinator said the run will not start or go on (its bye: "failed: ...")."""
 
 
-def _gave_up(msg) -> bool:
-    return isinstance(msg, Bye) and msg.header.sender == topics.COORDINATOR and msg.reason.startswith("failed")
-
-
 def _closing(msg) -> bool:
     """The coordinator's last word: the run is over (closed) or will not go on (failed)."""
-    return _gave_up(msg) or (isinstance(msg, Bye) and msg.header.sender == topics.COORDINATOR
+    return topics.gave_up(msg) or (isinstance(msg, Bye) and msg.header.sender == topics.COORDINATOR
                              and msg.reason == CLOSED)
 
 
@@ -281,7 +277,7 @@ class NodeRuntime:
             inc = self.get(timeout=0.05)
             if inc is None or isinstance(inc.msg, Hello):
                 continue
-            if _gave_up(inc.msg):
+            if topics.gave_up(inc.msg):
                 self._abort(inc.msg)
             if quiet:
                 deadline = self.bus.now() + seconds
@@ -398,7 +394,7 @@ class NodeRuntime:
                 if isinstance(inc.msg, Hello):
                     if self.note_hello(inc.msg):  # a node heard for the first time: say so at once
                         last_sent = -1.0
-                elif _gave_up(inc.msg):
+                elif topics.gave_up(inc.msg):
                     self._abort(inc.msg)
                 elif tap is None:
                     self._backlog.append(inc)

@@ -12,6 +12,12 @@ PREFIX = "coopcruise"
 COORDINATOR = "coordinator"  # the node that runs the run protocol (hellos, run/meta, start, end)
 
 
+def gave_up(msg) -> bool:
+    """The coordinator's word that the run will not start or go on: its bye, whose reason
+    begins "failed" and says why."""
+    return isinstance(msg, m.Bye) and msg.header.sender == COORDINATOR and msg.reason.startswith("failed")
+
+
 def root(run_id: str) -> str:
     return f"{PREFIX}/{run_id}"
 

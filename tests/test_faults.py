@@ -9,10 +9,12 @@ import time
 
 import pytest
 
-from coopcruise.bus.messages import Command, Plan, PlantState
+from coopcruise.bus.messages import Bye, Command, Plan, PlantState
 from coopcruise.bus.recorder import McapRecorder, read_log
 from coopcruise.scenarios.load import load_scenario
 from coopcruise.tools.emulate import EmulationError, emulate
+from coopcruise.tools.metrics import compute_metrics
+from coopcruise.tools.runlog import load_run
 from coopcruise.tools.simulate import simulate
 
 from procs import wait_for_node
@@ -86,8 +88,13 @@ def test_a_dead_plant_is_noticed_named_and_the_log_kept(tmp_path, clock):
     with pytest.raises(EmulationError, match=r"plant exited with status -9"):
         emulate(sc, clock=clock, out=out, run_id=run_id, timeout=20)
     t.join()
-    states = [lm.msg for lm in read_log(out, on_truncated=lambda d: None) if isinstance(lm.msg, PlantState)]
+    msgs = list(read_log(out))  # whole: the recorder finished it on the coordinator's word
+    states = [lm.msg for lm in msgs if isinstance(lm.msg, PlantState)]
     assert 10 < max(s.header.step for s in states) < sc.n_steps
+    # and the log says the run failed, and why, where a stopped one says interrupted
+    said = [lm.msg.reason for lm in msgs if isinstance(lm.msg, Bye) and lm.msg.header.sender == "coordinator"]
+    assert said and "plant exited with status -9" in said[-1], said
+    assert compute_metrics(load_run(out))["end_reason"] == "failed"
     if clock == "realtime":
         logs = out.with_suffix(".logs")
         for i in range(sc.n_vehicles):

@@ -56,6 +56,31 @@ def test_a_log_cut_in_half_is_read_to_its_torn_end(tmp_path):
     assert 0 < m["duration_s"] < full["duration_s"]
 
 
+def test_a_run_the_coordinator_gave_up_reads_failed_and_one_stopped_interrupted(tmp_path):
+    """Neither log has run/end. One ends with the coordinator's word that the run failed
+    (a node died and the launcher stopped the rest), the other without (Ctrl-C): metrics
+    tell them apart."""
+    from coopcruise.bus import topics
+    from coopcruise.bus.messages import Bye, Header, RunEnd
+    from coopcruise.tools.metrics import compute_metrics
+    from coopcruise.tools.runlog import load_run
+
+    msgs = []
+    simulate(load_scenario("paper-emu-nonsymmetric", ["duration_s=3"]), lambda topic, msg: msgs.append((topic, msg)))
+    short = [(t, m) for t, m in msgs if not isinstance(m, RunEnd) and m.header.t < 2.0]
+    run_id = short[0][1].header.run_id
+    bye = Bye(header=Header(run_id=run_id, sender=topics.COORDINATOR, seq=0, step=0, t=3.0), sent={},
+              reason="failed: plant exited with status -9")
+    figures = {}
+    for name, last in (("failed", [(topics.bye(run_id, topics.COORDINATOR), bye)]), ("stopped", [])):
+        with McapRecorder.to_path(tmp_path / f"{name}.mcap") as rec:
+            for topic, msg in short + last:
+                rec.write(topic, msg)
+        figures[name] = compute_metrics(load_run(tmp_path / f"{name}.mcap", warn=lambda *a: None))
+    assert figures["failed"]["end_reason"] == "failed" and figures["stopped"]["end_reason"] == "interrupted"
+    assert all(f["synchronized"] is None and not f["completed"] for f in figures.values())
+
+
 def test_replay_of_a_cut_log_checks_every_decision_it_holds(tmp_path):
     _, cut = _cut(tmp_path, 0.7)
     r = cli("replay", str(cut), "--check", "--json")

@@ -46,6 +46,7 @@ _StartFailed = StartFailed  # the nodes did not all come up and start: the launc
 START_ATTEMPTS = 3
 USAGE_STATUS = 2  # a node's bad input (one line): launching again would not help
 RECORDER_NICE = 10
+RECORDER_FINISH_S = 2.0  # a failed run: how long the recorder may take to finish the log on the coordinator's word
 PIN_SWITCH = "COOPCRUISE_PIN"  # 0: no agent pinned to a processor in lockstep (agent_cpus)
 RUN_DATA = "run.pickle"  # the recorder's hand-over of the run it logged, in the launch's private folder
 # how a node is started (forked warm where it can be); -P: not from a `coopcruise` folder
@@ -167,11 +168,11 @@ class _Children:
         text = (self.logdir / (name.replace("/", "-") + ".log")).read_text(errors="replace").strip().splitlines()
         return " | ".join(text[-lines:])
 
-    def wait_all(self, timeout: float, interrupted=lambda: False) -> None:
-        """Until every child has exited, or `timeout` seconds; `interrupted()` true raises
-        KeyboardInterrupt (checked every 0.2 s)."""
+    def wait_all(self, timeout: float, interrupted=lambda: False, names=None) -> None:
+        """Until every child (of `names`) has exited, or `timeout` seconds; `interrupted()`
+        true raises KeyboardInterrupt (checked every 0.2 s)."""
         deadline = stopwatch() + timeout
-        for p in self.procs.values():
+        for p in (p for name, p in self.procs.items() if names is None or name in names):
             while p.poll() is None and stopwatch() < deadline:
                 if interrupted():
                     raise KeyboardInterrupt
@@ -256,6 +257,8 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                     if bad is not None and bad[0] == "plant" and clock == "realtime":
                         # the agents notice the silence and stop by themselves (faults.plant_silence_periods)
                         kids.wait_all(scenario.faults.plant_silence_periods * scenario.dt + 2.0)
+                    elif isinstance(exn, EmulationError):  # the coordinator said so: the recorder finishes the log
+                        kids.wait_all(RECORDER_FINISH_S, names={"recorder"})
                     kids.stop_all()
                     kept = _keep_logs(tmpd, out.with_suffix(".logs"))  # for whoever looks into it
                     if isinstance(exn, EmulationError):

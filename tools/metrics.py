@@ -4,8 +4,9 @@ Edges are the graph's edges plus the leader's pinning to its reference, so the p
 synchronized only if it also holds the reference. The error on an edge is the Euclidean
 norm `|x_i - x_j|` of the state difference.
 
-* `end_reason`: the plant's run/end (`completed`, `diverged`, `failed`), or `interrupted`
-  when the log has none (the run was stopped, or its writer killed). Such a run gets no
+* `end_reason`: the plant's run/end (`completed`, `diverged`, `failed`); where the log has
+  none, `failed` when the coordinator gave the run up (a node died: its bye says why) and
+  `interrupted` otherwise (the run was stopped, or its writer killed). Such a run gets no
   verdict: `synchronized` and `bargain_reached` are null.
 * `sync_error_final`: max over edges and over the last 10% of the run.
 * `sync_error_peak`: the largest edge error over the run: the initial spread (the largest
@@ -213,7 +214,7 @@ def compute_metrics(run: RunData) -> dict:
         "duration_s": float(run.t[-1]),
         "completed": completed,
         "diverged": diverged,
-        "end_reason": run.end.reason if run.end else "interrupted",
+        "end_reason": run.end.reason if run.end else "failed" if run.failed else "interrupted",
         "synchronized": bool(completed and final <= 0.05 * peak) if finished else None,
         "agreement_time_s": agreement,
         "sync_error_initial": spread0,

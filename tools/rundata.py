@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..bus.messages import Bye, Diagnostics, NetEvent, Plan, PlantState, RunEnd, RunMeta, Tick
+from ..bus.topics import gave_up
 from ..scenarios.schema import Scenario
 
 
@@ -86,6 +87,7 @@ class RunData:
     latency_ms: np.ndarray  # send -> recorder receipt of every networked message (real time), else empty
     net: NetEvents  # what the network model did to each message (empty on an ideal network)
     rejected: dict[str, int]  # reason -> messages the nodes (and the router) dropped on receipt, their last reports summed
+    failed: str = ""  # no run/end: why the coordinator gave the run up (its bye, "failed: ..."), "" if it did not
 
     @property
     def kind(self) -> str:
@@ -107,7 +109,7 @@ def run_data(path: str, msgs: list, meta: RunMeta, scenario: Scenario) -> RunDat
     status = np.full((steps, n), "", dtype=object)
     cert = np.full((steps, n), "", dtype=object)
     kkt = np.full((steps, n), np.nan)
-    late, end, last = 0, None, 0
+    late, end, last, failed = 0, None, 0, ""
     tick_err, latency = [], []
     reports: dict[str, dict[str, int]] = {}  # sender -> its last report of what it dropped
     realtime = meta.clock == "realtime"
@@ -137,6 +139,8 @@ def run_data(path: str, msgs: list, meta: RunMeta, scenario: Scenario) -> RunDat
             end = m
         elif isinstance(m, (Diagnostics, Bye)):
             reports[m.header.sender] = m.rejected
+            if gave_up(m):
+                failed = m.reason
     rejected: dict[str, int] = {}
     for r in reports.values():
         for reason, count in r.items():
@@ -148,5 +152,5 @@ def run_data(path: str, msgs: list, meta: RunMeta, scenario: Scenario) -> RunDat
         u=u[:T], psi=psi[:T], beta=beta[:T], status=status[:T], solve_ms=solve[:T],
         certificate=cert[:T], kkt_residual=kkt[:T],
         late=late, end=end, tick_error_ms=np.array(tick_err), latency_ms=np.array(latency),
-        net=net_events(msgs), rejected=rejected,
+        net=net_events(msgs), rejected=rejected, failed="" if end is not None else failed,
     )
