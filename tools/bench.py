@@ -37,7 +37,8 @@ from ..agents.costs import Bounds, LsqCost
 from ..agents.exact import Outcome
 from ..agents.qp import QuadProgram
 from ..scenarios.schema import Scenario
-from .simulate import settle_heap, simulate
+from .heap import settle_heap
+from .simulate import simulate
 
 
 @dataclass(frozen=True)

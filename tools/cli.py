@@ -96,7 +96,8 @@ def cmd_simulate(args) -> int:
     from ..bus.recorder import McapRecorder
     from .metrics import compute_metrics
     from .runlog import default_log, written_run
-    from .simulate import new_run_id, settle_heap, simulate
+    from .heap import settle_heap
+    from .simulate import new_run_id, simulate
 
     sc = load_scenario(args.scenario, args.overrides, args.seed)
     settle_heap()
@@ -288,7 +289,9 @@ def _run_node_reporting(args) -> int:
 
 def _run_node(args) -> int:
     from ..bus import denials
+    from .heap import settle_heap
 
+    settle_heap()  # the node's loop runs from here (a forked node's imports are frozen already)
     ep = _endpoints(args)
 
     # a peer applies the rules to what reaches it (an intruder reaches only the peer it

@@ -3,7 +3,6 @@ in-memory bus, in virtual time (SPEC §5). Fast and deterministic."""
 
 from __future__ import annotations
 
-import gc
 from dataclasses import dataclass
 from typing import Callable
 
@@ -18,18 +17,6 @@ from ..bus.messages import Command, RunEnd
 from ..bus.network import NetworkModel
 from ..plant.node import PlantNode
 from ..scenarios.schema import Scenario
-
-
-def settle_heap() -> None:
-    """Collect, then exempt what is alive from the cyclic collector for good
-    (`gc.freeze`): the imports' objects, which a run's collections would otherwise walk
-    again and again; and collect the youngest generation every 20,000 allocations
-    instead of 700 (a run makes few cycles). Together about 6% of a 60 s run. For a
-    process that runs simulations (the CLI, a sweep's worker, the bench), before each
-    run; not for a library call."""
-    gc.collect()
-    gc.freeze()
-    gc.set_threshold(20_000, *gc.get_threshold()[1:])
 
 
 @dataclass(frozen=True)

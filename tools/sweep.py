@@ -542,7 +542,8 @@ def _run(task: dict, path: Path) -> dict:
         deadline = _Deadline(task["timeout_s"])
         if task["engine"] == "simulate":
             from ..bus.recorder import McapRecorder
-            from .simulate import settle_heap, simulate
+            from .heap import settle_heap
+            from .simulate import simulate
 
             settle_heap()
             with McapRecorder.to_path(path, keep=True) as rec:
