@@ -330,7 +330,8 @@ class NodeRuntime:
             return "another run"
         if h.sender != topics.owner(topic):
             return "sender does not own the topic"
-        if getattr(msg, "vehicle", None) is not None and msg.vehicle != topics.vehicle_of(topic):
+        vehicle = msg.__dict__.get("vehicle")  # (a getattr that misses costs a model 2 us: most messages have none)
+        if vehicle is not None and vehicle != topics.vehicle_of(topic):
             return "vehicle does not match the topic"
         if isinstance(msg, RunMeta) and not _finite(msg.scenario):  # the one field whose numbers are untyped
             return NOT_FINITE
