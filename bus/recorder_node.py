@@ -44,8 +44,9 @@ class _Stop(Exception):
 def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float = 60.0,
          hand_over=None) -> int:
     """`hand_over(out, kept)`: called with the log's messages as written (LoggedMessage),
-    once the file is complete and before the bye that says so, so that whoever waits for
-    the log can have the run without reading it back (the launcher). Not for a log that
+    once the file is complete and the bye that says so is out, before this process ends, so
+    that whoever waits for the process can have the run without reading the log back (the
+    launcher, which waits for every node's exit anyway). Not for a log that
     continues earlier segments (it would be only part of the run), nor an interrupted one."""
     # One handler for SIGINT and SIGTERM, never swapped (a signal that comes while a handler
     # is being changed is lost, or is an error): a Ctrl-C at a terminal reaches every node
@@ -152,13 +153,15 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
         if interrupted and not realtime:  # stopped before run/meta: the file holds no run
             Path(out).unlink(missing_ok=True)
         if not interrupted:
+            # the log is complete: the coordinator waits for this one, and the nodes end
+            # while the run is handed over (its launcher waits for this process's exit)
+            rt.bye(rc.now() + shift[0], reason="log complete")
             if rec.kept is not None:
                 try:
                     hand_over(out, rec.kept)
                 except Exception as exn:  # noqa: BLE001 - a speed-up only: the log is complete, and is read back
                     print(f"recorder: the run not handed over ({type(exn).__name__}: {exn}); "
                           "the log is read back instead", flush=True)
-            rt.bye(rc.now() + shift[0], reason="log complete")  # the coordinator waits for this one
             if not failed:  # (the coordinator's failure was its last word)
                 rt.linger(timeout, caches=False)
         bus.close()

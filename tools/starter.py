@@ -32,6 +32,8 @@ import threading
 from ..bus.clock import stopwatch
 
 ENV_SWITCH = "COOPCRUISE_WARM_START"
+WAIT_S = 0.5  # the starter's loop looks for exited nodes at least this often (a wake-up missed)
+_EXITED: tuple[int, int] = ()  # the starter's wake-up pipe (read end, write end), closed in every fork
 
 
 def enabled() -> bool:
@@ -208,8 +210,24 @@ def _serve() -> int:
     children: set[int] = set()
     buf = b""
     open_ = True
+    # a node's exit wakes the loop at once (its launcher waits for it: the end of every run)
+    exited, _woken = os.pipe()
+    os.set_blocking(exited, False)
+    os.set_blocking(_woken, False)
+    signal.signal(signal.SIGCHLD, lambda signum, frame: None)
+    signal.set_wakeup_fd(_woken)
+    global _EXITED
+    _EXITED = (exited, _woken)
     while open_ or children:
-        if open_ and select.select([requests], [], [], 0.02)[0]:
+        ready = select.select([requests, exited] if open_ else [exited], [], [], WAIT_S)[0]
+        if exited in ready:
+            while True:
+                try:
+                    if not os.read(exited, 1 << 10):
+                        break
+                except BlockingIOError:
+                    break
+        if open_ and requests in ready:
             chunk = os.read(requests, 1 << 16)
             if not chunk:  # the launcher is gone: its nodes get SIGTERM by their death signal
                 open_ = False
@@ -233,8 +251,6 @@ def _serve() -> int:
                     _child(req)  # never returns
                 children.add(pid)
                 reply({"pid": pid})
-        elif not open_:
-            select.select([], [], [], 0.02)
         while children:
             try:
                 pid, status = os.waitpid(-1, os.WNOHANG)
@@ -262,6 +278,10 @@ def _child(req: dict) -> None:
     """In the fork: become `coopcruise <argv>`; exit with its status."""
     rc = 1
     try:
+        signal.set_wakeup_fd(-1)  # the starter's wake-up on its children's exits is not the node's
+        signal.signal(signal.SIGCHLD, signal.SIG_DFL)
+        for fd in _EXITED:
+            os.close(fd)
         flags = os.O_WRONLY | os.O_CREAT | (os.O_APPEND if req["append"] else os.O_TRUNC)
         log = os.open(req["log"], flags, 0o644)
         null = os.open(os.devnull, os.O_RDONLY)
