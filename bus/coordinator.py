@@ -129,11 +129,12 @@ def coordinate(scenario: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc:
         return RunOutcome(end=end, startup_s=started - t_start, run_s=ended - started, pids=pids)
     except StartFailed:
         raise  # the launch is redone: nothing of it is logged
-    except RunFailed as exn:
+    except Exception as exn:  # a node died, a sweep's wall-time limit passed (not a Ctrl-C)
         # its last word, so that the log says the run failed rather than that it was stopped
         # (the recorder finishes the log on it); in lockstep, stamped at the run's last
         # instant, the newest its clock can reach
         rt.bye(rc.now() if clock == "realtime" else scenario.duration_s, reason=f"failed: {exn}")
+        exn.announced = True  # (the launcher gives the recorder a moment to finish the log on it)
         raise
     finally:
         if catch_up is not None:
@@ -199,7 +200,8 @@ def main(scenario: Scenario, run_id: str, clock: str, endpoints: ZenohEndpoints,
             out = coordinate(scenario, run_id, clock, rt, rc, names, timeout)
         except RunFailed as exn:
             log(f"coordinator: {exn}")
-            rt.bye(rc.now(), reason=f"failed: {exn}")  # the waiting nodes give up
+            if not getattr(exn, "announced", False):  # (a run that went: `coordinate` said it)
+                rt.bye(rc.now(), reason=f"failed: {exn}")  # the waiting nodes give up
             return 1
         log(f"coordinator: run/end: {out.end.reason} after {out.end.steps} steps "
             f"({out.run_s:.1f} s); waiting for the recorder")

@@ -137,9 +137,10 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
                 for inc in rt.drain():
                     write(inc)
                 interrupted = True
-            except RunAborted:  # the run never started: no log of it
+            except RunAborted:  # the coordinator gave up: no log, unless the run had begun
                 rec.close()
-                Path(out).unlink(missing_ok=True)
+                if not realtime:  # (run/meta not written yet)
+                    Path(out).unlink(missing_ok=True)
                 raise
             else:
                 phase[0] = "finishing"
@@ -156,13 +157,15 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
             # the log is complete: the coordinator waits for this one, and the nodes end
             # while the run is handed over (its launcher waits for this process's exit)
             rt.bye(rc.now() + shift[0], reason="log complete")
-            if rec.kept is not None:
+            if rec.kept is not None and not failed:  # (a failed run's figures are not asked for)
                 try:
                     hand_over(out, rec.kept)
                 except Exception as exn:  # noqa: BLE001 - a speed-up only: the log is complete, and is read back
                     print(f"recorder: the run not handed over ({type(exn).__name__}: {exn}); "
                           "the log is read back instead", flush=True)
-            if not failed:  # (the coordinator's failure was its last word)
+            if failed:  # the coordinator's failure was its last word: in containers, it exits first
+                rt.linger_aborted()
+            else:
                 rt.linger(timeout, caches=False)
         bus.close()
     return 0
@@ -247,7 +250,7 @@ def _record(rt: NodeRuntime, write, byes: dict, lost: set, start) -> bool:
             continue
         write(inc)
         if topics.gave_up(inc.msg):
-            for m in rt.drain():  # what came before it
+            for m in rt.drain():  # what came with it
                 write(m)
             return True
         if one_process and isinstance(inc.msg, RunEnd):

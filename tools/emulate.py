@@ -260,7 +260,7 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                     if bad is not None and bad[0] == "plant" and clock == "realtime":
                         # the agents notice the silence and stop by themselves (faults.plant_silence_periods)
                         kids.wait_all(scenario.faults.plant_silence_periods * scenario.dt + 2.0)
-                    elif isinstance(exn, EmulationError):  # the coordinator said so: the recorder finishes the log
+                    elif getattr(exn, "announced", False):  # the coordinator said so: the recorder finishes the log
                         kids.wait_all(RECORDER_FINISH_S, names={"recorder"})
                     kids.stop_all()
                     kept = _keep_logs(tmpd, out.with_suffix(".logs"))  # for whoever looks into it
