@@ -6,7 +6,14 @@ from __future__ import annotations
 
 import os
 import time
+import uuid
 from pathlib import Path
+
+
+def run_id(stem: str) -> str:
+    """A run id no other run on the host has: a test that finds its nodes by their run id
+    (`nodes`) must not find another test run's, as it would where two suites run at once."""
+    return f"{stem}-{uuid.uuid4().hex[:8]}"
 
 
 def nodes(run_id: str) -> dict[str, tuple[int, list[str]]]:

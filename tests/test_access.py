@@ -23,7 +23,7 @@ from coopcruise.tools.emulate import emulate
 from coopcruise.tools.metrics import compute_metrics
 from coopcruise.tools.runlog import load_run
 
-from procs import endpoint, wait_for_node
+from procs import endpoint, run_id as unique_run_id, wait_for_node
 from runs import run_log, same_run
 
 RUN = "r1"
@@ -186,7 +186,7 @@ def test_intruders_do_not_change_a_lockstep_run(tmp_path):
     (stolen / "agent-1.json").write_text(json.dumps({"user": "agent-1", "password": "guess"}))
     over = ["duration_s=8"]
     sc = load_scenario("paper-emu-nonsymmetric", over)
-    run_id = "intruded"
+    run_id = unique_run_id("intruded")
     reports = {}
 
     def intrude():

@@ -19,7 +19,7 @@ from coopcruise.scenarios.load import load_scenario
 from coopcruise.tools.emulate import emulate
 
 from runs import run_log, same_run
-from procs import endpoint, nodes, wait_for_node
+from procs import endpoint, nodes, run_id as unique_run_id, wait_for_node
 
 pytestmark = pytest.mark.slow
 
@@ -110,7 +110,7 @@ FUZZER = textwrap.dedent('''
 def test_fuzz_on_a_running_lockstep_emulation_changes_nothing(tmp_path):
     over = ["duration_s=120", "network.v2v.delay_ms=130", "network.v2v.jitter_ms=60", "network.v2v.loss=0.1", "seed=2"]
     sc = load_scenario("paper-emu-nonsymmetric", over)
-    run_id = "fuzzed"
+    run_id = unique_run_id("fuzzed")
     report = {}
 
     def fuzz():

@@ -17,7 +17,7 @@ from coopcruise.tools.metrics import compute_metrics
 from coopcruise.tools.runlog import load_run
 from coopcruise.tools.simulate import simulate
 
-from procs import wait_for_node
+from procs import run_id as unique_run_id, wait_for_node
 
 SILENT_FROM = 30
 
@@ -70,7 +70,7 @@ def test_a_dead_plant_is_noticed_named_and_the_log_kept(tmp_path, clock):
     the log is readable up to the failure. In real time the agents notice the silence and
     stop by themselves; in lockstep they wait on the barrier, and the launcher stops them."""
     sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=30" if clock == "realtime" else "duration_s=600"])
-    run_id = "plantdies" + clock
+    run_id = unique_run_id("plantdies" + clock)
     out = tmp_path / "run.mcap"
 
     def kill_some_steps_in():
@@ -111,7 +111,7 @@ def test_a_killed_agent_is_restarted_rejoins_and_the_platoon_still_synchronizes(
     could not be brought back within its input bound, so a slow restart made it diverge.)"""
     sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=40", "faults.fallback=coast",
                                                    "controller.max_plan_age_steps=4"])
-    run_id = "agentdies"
+    run_id = unique_run_id("agentdies")
     out = tmp_path / "run.mcap"
 
     def kill_agent_1():
@@ -156,7 +156,7 @@ def test_lockstep_goes_on_without_a_dead_agent(tmp_path):
     divergence bound is lifted to let the run reach its end."""
     sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=60", "divergence_bound=1e300", "faults.lockstep_dead_s=2",
                                                    "faults.fallback=coast"])
-    run_id = "lockstepdeath"
+    run_id = unique_run_id("lockstepdeath")
     out = tmp_path / "run.mcap"
 
     def kill_agent_2():
@@ -215,7 +215,7 @@ def _run_killing_the_recorder(tmp_path, clock, *overrides):
     """A run of paper-emu-nonsymmetric with --restart 1 whose recorder is SIGKILLed some
     steps in; it completes with the recorder restarted once. Returns the log's path."""
     sc = load_scenario("paper-emu-nonsymmetric", list(overrides))
-    run_id, out = "recorderdies" + clock, tmp_path / "run.mcap"
+    run_id, out = unique_run_id("recorderdies" + clock), tmp_path / "run.mcap"
     t = threading.Thread(target=_kill_recorder_midway, args=(run_id, out))
     t.start()
     s = emulate(sc, clock=clock, out=out, run_id=run_id, timeout=30, restart=1)
