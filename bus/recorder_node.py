@@ -254,7 +254,7 @@ def _record(rt: NodeRuntime, write, byes: dict, lost: set, start) -> bool:
                 write(m)
             return True
         if one_process and isinstance(inc.msg, RunEnd):
-            return
+            return False
         if isinstance(inc.msg, RunEnd):  # controllers the run went on without say no bye
             others -= {topics.agent(i) for i in inc.msg.lost}
         if isinstance(inc.msg, Bye):
