@@ -192,6 +192,23 @@ def test_every_figure_names_what_the_sweep_holds_fixed():
     assert "v2v loss (drop probability) = 0.1; 1 seed" in titles[1]
 
 
+
+def test_a_heatmap_without_a_single_value_draws_no_colour_scale():
+    """Where no point has a value (the agreement never reached anywhere: every cell reads
+    "never"), a colour bar would show a scale of nothing; where one has, it is there."""
+    plan = plan_sweep("paper-emu-nonsymmetric", ["network.v2v.delay_ms=0,100", "network.v2v.jitter_ms=0,5"])
+    never = [{"runs": 1, "failed": 0, "synchronized_mean": 0.0, "agreement_time_s_mean": None}] * 4
+    some = [*never[:3], {**never[3], "agreement_time_s_mean": 4.2}]
+    plt, _ = _pyplot()
+    bars = []
+    for rows in (never, some):
+        fig = figure(plan.grid, rows, "agreement_time_s", "agreement time", "s")
+        bars.append([ax.get_ylabel() for ax in fig.axes if ax.get_ylabel() == "agreement time (s)"])
+        texts = [t.get_text() for ax in fig.axes for t in ax.texts]
+        plt.close(fig)
+        assert texts.count("never") == sum(r["agreement_time_s_mean"] is None for r in rows)
+    assert bars == [[], ["agreement time (s)"]]
+
 @pytest.mark.parametrize("user,threads", [(None, 1), ("2", 2)])
 def test_a_coopcruise_process_runs_one_blas_thread_unless_the_user_set_it(user, threads):
     """Set before numpy loads, it shows in the process's threads: OpenBLAS starts one per

@@ -558,7 +558,9 @@ def cmd_sweep(args) -> int:
                         quiet=args.quiet, force=args.force)
     except SweepError as exn:
         raise UsageError(f"sweep: {exn}") from None
-    print(f"sweep: {res.runs} runs: {res.ran} ran ({res.failed} failed), {res.skipped} done before; "
+    from .sweep import counted
+
+    print(f"sweep: {counted(res.runs, 'run')}: {res.ran} ran ({res.failed} failed), {res.skipped} done before; "
           f"{res.wall_s:.1f} s; report: {res.report}")
     return 1 if res.failed else 0
 

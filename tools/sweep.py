@@ -855,7 +855,7 @@ def run_sweep(plan: Plan, out: str | Path, *, jobs: int | None = None, scheduler
         if client is not None:
             client.close()
         where = (f"the Dask cluster at {scheduler}" if scheduler else
-                 f"a local pool of {_count(min(workers, len(tasks)), 'worker process', 'worker processes')}")
+                 f"a local pool of {counted(min(workers, len(tasks)), 'worker process', 'worker processes')}")
         try:
             report = write_outputs(plan, out, records, manifest, where if tasks else None, stopwatch() - t0, helper)
         finally:
@@ -968,7 +968,7 @@ def _current(out: Path, tables: dict[str, str], manifest: dict, figures: list[st
             and all((out / f).is_file() for f in [*figures, "report.md"]))
 
 
-def _count(n: int, one: str, many: str | None = None) -> str:
+def counted(n: int, one: str, many: str | None = None) -> str:
     return f"{n:,} {one if n == 1 else many or one + 's'}"
 
 
@@ -983,7 +983,7 @@ def report_text(plan: Plan, command: str, records: dict[str, dict], srows: list[
                      f"{', ...' if len(a.values) > 12 else ''})" for a in g.axes) or "none"
     engine = plan.engine + (f", clock {plan.clock}" if plan.engine == "emulate" else "")
     seeds = "1 seed (the scenario's)" if g.seeds == 1 else f"{g.seeds} seeds (the scenario's seed + 0..{g.seeds - 1})"
-    lines += [f"* grid: {axes}; {_count(g.n_points, 'point')} x {seeds} = {_count(g.n_runs, 'run')}",
+    lines += [f"* grid: {axes}; {counted(g.n_points, 'point')} x {seeds} = {counted(g.n_runs, 'run')}",
               f"* engine: {engine}; the last invocation: {where}, {_duration(wall_s)}",
               f"* runs recorded: {len(recs)} of {g.n_runs}: {len(recs) - len(failed)} ok, {len(failed)} failed", ""]
     unsynced = [", ".join(assignment(g.axes[k].path, row[g.axes[k].path]) for k in g.varying) or "the point"
@@ -1038,7 +1038,7 @@ def figure_context(plan: Plan) -> str:
     name = plan.runs[0].scenario["name"]  # the scenario's own (a file's stem unless it names itself)
     engine = plan.engine if plan.engine == "simulate" else f"{plan.engine} ({plan.clock})"
     fixed = ", ".join(_setting(a.path, a.values[0]) for a in plan.grid.axes if len(a.values) == 1)
-    return "; ".join(x for x in (f"{name}, {engine}", fixed, _count(plan.grid.seeds, "seed")) if x)
+    return "; ".join(x for x in (f"{name}, {engine}", fixed, counted(plan.grid.seeds, "seed")) if x)
 
 
 def _setting(path: str, v: Any) -> str:
@@ -1257,7 +1257,8 @@ def _heatmaps(plt, np, grid, vary, srows, key, label, context=""):
         ax.set_ylabel(axis_label(grid.axes[ky].path))
         sub = ", ".join(_setting(grid.axes[k].path, v) for k, v in zip(rest, facet))
         ax.set_title(sub if rest else "\n".join(x for x in (label, _wrap(context, 64)) if x) + _MARKS, fontsize=10)
-        fig.colorbar(im, ax=ax, label=label)
+        if finite.size:  # (no cell has a value, e.g. agreement never reached: a scale would mean nothing)
+            fig.colorbar(im, ax=ax, label=label)
     for n in range(len(cells), nrow * ncol):
         axs[n // ncol][n % ncol].axis("off")
     if rest:
