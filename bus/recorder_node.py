@@ -20,6 +20,7 @@ was missed).
 
 from __future__ import annotations
 
+import gc
 import os
 import signal
 from dataclasses import replace
@@ -97,7 +98,13 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
             gone = {NAME, "", *(topics.agent(i) for i in lost)}
             _publishers_back(session, run_id, {topics.node_of(t) for t in rt.logged} - gone)
         bus.subscribe(topics.everything(run_id), history=True, late_publishers=not earlier)
-        with McapRecorder.to_path(out, keep=hand_over is not None and not earlier) as rec:
+        keep = hand_over is not None and not earlier
+        if keep:
+            # what it keeps becomes most of its heap, which every collection walks again;
+            # a run leaves next to no cyclic garbage (885 objects in 60 s of lockstep), and
+            # the process ends with the run
+            gc.disable()
+        with McapRecorder.to_path(out, keep=keep) as rec:
             last_t = [0.0]  # the latest send time written
 
             def write(inc) -> None:
