@@ -29,6 +29,7 @@ import zenoh
 from . import topics
 from .catchup import CatchUp
 from .clock import RunClock, stopwatch, unix_now
+from .failures import RunFailed, StartFailed
 from .messages import Bye, Header, Hello, RunEnd, RunMeta, Tick
 from .runtime import CLOSED, NodeRuntime, NodeTimeout
 from .zenoh_bus import ZenohBus, ZenohEndpoints, zenoh_config
@@ -38,14 +39,6 @@ NAME = topics.COORDINATOR
 START_ACK_S = 3.0  # every node acknowledges the start within this, or the start failed
 START_MARGIN_S = 0.5  # realtime: the run's clock starts this long after run/meta
 MESH_S = 15.0  # every node hears every other within this (containers start in any order)
-
-
-class RunFailed(RuntimeError):
-    """The run could not start or complete; the message is one line."""
-
-
-class StartFailed(RunFailed):
-    """The nodes did not all come up and acknowledge the start (a launcher may retry)."""
 
 
 @dataclass
@@ -134,7 +127,8 @@ def coordinate(scenario: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc:
         # (the recorder finishes the log on it); in lockstep, stamped at the run's last
         # instant, the newest its clock can reach
         rt.bye(rc.now() if clock == "realtime" else scenario.duration_s, reason=f"failed: {exn}")
-        exn.announced = True  # (the launcher gives the recorder a moment to finish the log on it)
+        if isinstance(exn, RunFailed):
+            exn.announced = True  # (the launcher gives the recorder a moment to finish the log on it)
         raise
     finally:
         if catch_up is not None:
@@ -200,7 +194,7 @@ def main(scenario: Scenario, run_id: str, clock: str, endpoints: ZenohEndpoints,
             out = coordinate(scenario, run_id, clock, rt, rc, names, timeout)
         except RunFailed as exn:
             log(f"coordinator: {exn}")
-            if not getattr(exn, "announced", False):  # (a run that went: `coordinate` said it)
+            if not exn.announced:  # (a run that went: `coordinate` said it)
                 rt.bye(rc.now(), reason=f"failed: {exn}")  # the waiting nodes give up
             return 1
         log(f"coordinator: run/end: {out.end.reason} after {out.end.steps} steps "

@@ -194,7 +194,8 @@ def test_a_node_refusing_its_input_is_not_launched_again(tmp_path):
     out = tmp_path / "run.mcap"
     with pytest.raises(EmulationError, match=r"plant exited with status 2: .*no credentials for plant") as err:
         emulate(sc, clock="lockstep", out=out, timeout=20, keys=keys)
-    assert "attempts" not in str(err.value)
+    assert "attempts" not in str(err.value) and "logs in" not in str(err.value)  # (the command says where)
+    assert err.value.logs == out.with_suffix(".logs") / "attempt-1"
     assert (out.with_suffix(".logs") / "attempt-1").is_dir() and not (out.with_suffix(".logs") / "attempt-2").exists()
 
 

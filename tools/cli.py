@@ -160,8 +160,7 @@ def cmd_emulate(args) -> int:
         summary = emulate(sc, clock=args.clock, out=out, run_id=run_id, progress=progress, timeout=args.timeout,
                           view_port=view_port, keys=args.keys or not args.no_auth, restart=args.restart)
     except EmulationError as exn:
-        logs = getattr(exn, "logs", None)
-        print(f"coopcruise: emulate: {exn}" + (f" (logs in {logs})" if logs else ""), file=sys.stderr)
+        print(f"coopcruise: emulate: {exn}" + (f" (logs in {exn.logs})" if exn.logs else ""), file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         raise Interrupted(_left_behind(out, out.with_suffix(".logs"))) from None

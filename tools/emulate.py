@@ -31,7 +31,8 @@ import zenoh
 from ..bus import topics
 from ..bus.access import roles, write_keys
 from ..bus.clock import RunClock, stalls_count, stopwatch
-from ..bus.coordinator import NAME, RunFailed, StartFailed, close, coordinate, keys, new_run_id, node_names
+from ..bus.coordinator import NAME, close, coordinate, keys, new_run_id, node_names
+from ..bus.failures import RunFailed, StartFailed
 from ..bus.runtime import NodeRuntime
 from ..bus.zenoh_bus import ZenohBus, ZenohEndpoints, free_ports, zenoh_config
 from ..scenarios.schema import Scenario
@@ -248,9 +249,9 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                     kids.stop_all()
                     kept = _keep_logs(tmpd, out.with_suffix(".logs") / f"attempt-{attempt}")
                     if bad is not None and bad[1] == USAGE_STATUS:  # a bad input, not a slow start: no retry
-                        raise EmulationError(f"{exn} (logs in {kept})") from exn
+                        raise _kept(EmulationError(str(exn)), kept) from exn
                     if attempt == START_ATTEMPTS:
-                        raise EmulationError(f"{exn} (after {attempt} attempts; logs in {kept})") from exn
+                        raise _kept(EmulationError(f"{exn} (after {attempt} attempts)"), kept.parent) from exn
                     if progress is not None:
                         print(f"coopcruise: start failed ({exn}; logs in {kept}); launching again", file=sys.stderr)
                     run_data.unlink(missing_ok=True)
@@ -260,12 +261,12 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                     if bad is not None and bad[0] == "plant" and clock == "realtime":
                         # the agents notice the silence and stop by themselves (faults.plant_silence_periods)
                         kids.wait_all(scenario.faults.plant_silence_periods * scenario.dt + 2.0)
-                    elif getattr(exn, "announced", False):  # the coordinator said so: the recorder finishes the log
+                    elif isinstance(exn, RunFailed) and exn.announced:  # the coordinator said so: the recorder finishes the log
                         kids.wait_all(RECORDER_FINISH_S, names={"recorder"})
                     kids.stop_all()
-                    kept = _keep_logs(tmpd, out.with_suffix(".logs"))  # for whoever looks into it
-                    if isinstance(exn, EmulationError):
-                        exn.logs = kept  # the command says where (a sweep's point does not: on a cluster it is gone)
+                    kept = _keep_logs(tmpd, out.with_suffix(".logs"))
+                    if isinstance(exn, RunFailed):
+                        _kept(exn, kept)
                     raise
                 finally:
                     kids.stop_all()
@@ -290,6 +291,13 @@ def agent_cpus(n: int, cpus: list[int] | None = None) -> list[list[int] | None]:
     if os.environ.get(PIN_SWITCH, "1") == "0" or len(cpus) >= n or len(cpus) < 2:
         return [None] * n
     return [[cpus[i * len(cpus) // n]] for i in range(n)]
+
+
+def _kept(exn: RunFailed, logs: Path) -> RunFailed:
+    """`exn`, saying where the nodes' output is kept (the command prints it; a sweep's
+    point does not: on a cluster the folder is gone with the worker's)."""
+    exn.logs = logs
+    return exn
 
 
 def _keep_logs(tmpd: Path, dest: Path) -> Path:
