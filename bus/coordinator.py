@@ -127,9 +127,7 @@ def coordinate(scenario: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc:
         # (the recorder finishes the log on it); in lockstep, stamped at the run's last
         # instant, the newest its clock can reach
         rt.bye(rc.now() if clock == "realtime" else scenario.duration_s, reason=f"failed: {exn}")
-        if isinstance(exn, RunFailed):
-            exn.announced = True  # (the launcher gives the recorder a moment to finish the log on it)
-        raise
+        raise  # (`rt.gave_up()` says so: the launcher gives the recorder a moment to finish the log on it)
     finally:
         if catch_up is not None:
             catch_up.close()
@@ -194,7 +192,7 @@ def main(scenario: Scenario, run_id: str, clock: str, endpoints: ZenohEndpoints,
             out = coordinate(scenario, run_id, clock, rt, rc, names, timeout)
         except RunFailed as exn:
             log(f"coordinator: {exn}")
-            if not exn.announced:  # (a run that went: `coordinate` said it)
+            if not rt.gave_up():  # (a run that went: `coordinate` said it)
                 rt.bye(rc.now(), reason=f"failed: {exn}")  # the waiting nodes give up
             return 1
         log(f"coordinator: run/end: {out.end.reason} after {out.end.steps} steps "

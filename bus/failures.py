@@ -9,7 +9,6 @@ from pathlib import Path
 class RunFailed(RuntimeError):
     """The run could not start or complete; the message is one line."""
 
-    announced = False  # the coordinator said so on the bus (its bye "failed: ..."): the recorder ends the log on it
     logs: Path | None = None  # where the launcher kept the nodes' output, for whoever looks into it
 
 

@@ -102,7 +102,7 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
         if keep:
             # what it keeps becomes most of its heap, which every collection walks again;
             # a run leaves next to no cyclic garbage (885 objects in 60 s of lockstep), and
-            # the process ends with the run
+            # once it keeps nothing more (KEEP_MAX) the collector is back
             gc.disable()
         with McapRecorder.to_path(out, keep=keep) as rec:
             last_t = [0.0]  # the latest send time written
@@ -113,6 +113,8 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
                     _take(inc)
                 finally:
                     writing[0] = False
+                if keep and rec.kept is None and not gc.isenabled():  # past KEEP_MAX: the run is read back
+                    gc.enable()
                 if stops and phase[0] == "recording":  # a stop came while the message was written
                     raise _Stop()
 

@@ -103,6 +103,7 @@ class NodeRuntime:
         self._diag_t = -DIAGNOSTICS_S
         self._diag_seq = 0
         self._bye_seq = 0
+        self.last_bye: Bye | None = None  # what this node's latest bye said
         self._denied = denials.generation  # Zenoh's denials in this process, when last reported
         # lockstep: this node's network events wait here to ride on its next put (`riders`)
         # instead of being a put each; None (real time): each is published at once
@@ -471,6 +472,10 @@ class NodeRuntime:
                     sleep(LINGER_AFTER_S)  # the coordinator exits first
                 return
 
+    def gave_up(self) -> bool:
+        """Has this node (the coordinator) said that the run will not go on?"""
+        return self.last_bye is not None and topics.gave_up(self.last_bye)
+
     def bye(self, t: float, reason: str = "done") -> None:
         topic = topics.bye(self.run_id, self.name)
         sent = dict(self.bus.sent)
@@ -479,7 +484,9 @@ class NodeRuntime:
         rejected = self.dropped()
         if rejected:
             self.report(t)
-        self.bus.publish(topic, Bye(header=h, sent=sent, reason=reason, rejected=rejected))
+        msg = Bye(header=h, sent=sent, reason=reason, rejected=rejected)
+        self.bus.publish(topic, msg)
+        self.last_bye = msg
 
 
 @contextmanager

@@ -221,12 +221,13 @@ def test_a_crashed_agent_and_recorder_are_restarted_and_nothing_is_lost(stack):
     assert compute_metrics(load_run(first[0]))["synchronized"]
 
 
-# the host's Python and the image's (Debian's) differ in their patch version only (README: Sweeps)
+# the host's Python and the image's may differ in their patch version (README: Sweeps)
 @pytest.mark.filterwarnings("ignore:Mismatched versions found")
 def test_a_sweep_runs_on_the_dask_cluster_the_compose_file_starts(image, tmp_path):
-    """docker-compose.dask.yml as shipped (only its host ports moved to free ones): a
-    scheduler and two workers from the node image run a sweep's points, simulated and
-    emulated in lockstep, with the metrics of the host's local pool."""
+    """docker-compose.dask.yml as shipped, but for its host ports (the scheduler's on a free
+    loopback port, no dashboard): a scheduler and two workers from the node image run a
+    sweep's points, simulated and emulated in lockstep, with the metrics of the host's local
+    pool."""
     import csv
 
     import yaml
@@ -240,7 +241,6 @@ def test_a_sweep_runs_on_the_dask_cluster_the_compose_file_starts(image, tmp_pat
     doc["services"]["scheduler"]["ports"] = [f"127.0.0.1:{port}:8786"]
     (tmp_path / "docker-compose.yml").write_text(yaml.safe_dump(doc))
     project = ["-p", "cc" + uuid.uuid4().hex[:10]]
-    subprocess.run([*COMPOSE, *project, "up", "-d"], cwd=tmp_path, check=True, capture_output=True, timeout=120)
     grid = ["sweep", "paper-emu-nonsymmetric", "--set", "duration_s=3", "--set", "network.v2v.delay_ms=0,100", "--quiet"]
 
     def rows(folder: Path) -> list[dict]:
@@ -249,6 +249,7 @@ def test_a_sweep_runs_on_the_dask_cluster_the_compose_file_starts(image, tmp_pat
                     for r in csv.DictReader(f)]
 
     try:
+        subprocess.run([*COMPOSE, *project, "up", "-d"], cwd=tmp_path, check=True, capture_output=True, timeout=120)
         assert cli.main([*grid, "--out", str(tmp_path / "local")]) == 0
         for name, engine in (("sim", []), ("lockstep", ["--engine", "emulate", "--clock", "lockstep"])):
             out = tmp_path / name
@@ -257,4 +258,6 @@ def test_a_sweep_runs_on_the_dask_cluster_the_compose_file_starts(image, tmp_pat
             assert "the Dask cluster at tcp://127.0.0.1" in (out / "report.md").read_text()
             assert len(list(out.glob("*.mcap"))) == 2  # the logs came back from the containers
     finally:
-        subprocess.run([*COMPOSE, *project, "down", "-v", "-t", "5"], cwd=tmp_path, capture_output=True, timeout=120)
+        down = subprocess.run([*COMPOSE, *project, "down", "-v", "-t", "5"], cwd=tmp_path, capture_output=True,
+                              text=True, timeout=120)
+        assert down.returncode == 0, down.stderr[-2000:]

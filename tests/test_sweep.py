@@ -192,7 +192,6 @@ def test_every_figure_names_what_the_sweep_holds_fixed():
     assert "v2v loss (drop probability) = 0.1; 1 seed" in titles[1]
 
 
-
 def test_a_heatmap_without_a_single_value_draws_no_colour_scale():
     """Where no point has a value (the agreement never reached anywhere: every cell reads
     "never"), a colour bar would show a scale of nothing; where one has, it is there."""

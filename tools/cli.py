@@ -548,7 +548,7 @@ def cmd_scenario(args) -> int:
 def cmd_sweep(args) -> int:
     """The grid of --set value lists, every point and seed a run; exit 1 when a run failed
     (it is recorded with its reason: a rerun of the same command redoes it)."""
-    from .sweep import SweepError, plan_sweep, run_sweep
+    from .sweep import SweepError, counted, plan_sweep, run_sweep
 
     try:
         plan = plan_sweep(args.scenario, args.axes, seeds=args.seeds, engine=args.engine, clock=args.clock,
@@ -557,8 +557,6 @@ def cmd_sweep(args) -> int:
                         quiet=args.quiet, force=args.force)
     except SweepError as exn:
         raise UsageError(f"sweep: {exn}") from None
-    from .sweep import counted
-
     print(f"sweep: {counted(res.runs, 'run')}: {res.ran} ran ({res.failed} failed), {res.skipped} done before; "
           f"{res.wall_s:.1f} s; report: {res.report}")
     return 1 if res.failed else 0

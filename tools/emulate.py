@@ -251,7 +251,7 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                     if bad is not None and bad[1] == USAGE_STATUS:  # a bad input, not a slow start: no retry
                         raise _kept(EmulationError(str(exn)), kept) from exn
                     if attempt == START_ATTEMPTS:
-                        raise _kept(EmulationError(f"{exn} (after {attempt} attempts)"), kept.parent) from exn
+                        raise _kept(EmulationError(f"{exn}; after {attempt} attempts"), kept.parent) from exn
                     if progress is not None:
                         print(f"coopcruise: start failed ({exn}; logs in {kept}); launching again", file=sys.stderr)
                     run_data.unlink(missing_ok=True)
@@ -261,8 +261,6 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                     if bad is not None and bad[0] == "plant" and clock == "realtime":
                         # the agents notice the silence and stop by themselves (faults.plant_silence_periods)
                         kids.wait_all(scenario.faults.plant_silence_periods * scenario.dt + 2.0)
-                    elif isinstance(exn, RunFailed) and exn.announced:  # the coordinator said so: the recorder finishes the log
-                        kids.wait_all(RECORDER_FINISH_S, names={"recorder"})
                     kids.stop_all()
                     kept = _keep_logs(tmpd, out.with_suffix(".logs"))
                     if isinstance(exn, RunFailed):
@@ -371,8 +369,13 @@ class _Launch:
                 if self.deadline is not None:
                     self.deadline()
 
-            outcome = coordinate(sc, self.run_id, clock, rt, rc, self.names, timeout, watch=watch,
-                                 progress=self.progress, interrupted=self.stopped)
+            try:
+                outcome = coordinate(sc, self.run_id, clock, rt, rc, self.names, timeout, watch=watch,
+                                     progress=self.progress, interrupted=self.stopped)
+            except Exception:
+                if rt.gave_up():  # the coordinator said the run failed: the recorder finishes the log on it
+                    kids.wait_all(RECORDER_FINISH_S, names={"recorder"})
+                raise
             if not close(rt, rc, timeout, watch=lambda: kids.check(EmulationError), interrupted=self.stopped):
                 raise EmulationError(f"the recorder did not finish the log within {timeout:.0f} s")
             kids.wait_all(timeout, interrupted=self.stopped)
