@@ -20,7 +20,6 @@ was missed).
 
 from __future__ import annotations
 
-import gc
 import os
 import signal
 from dataclasses import replace
@@ -44,11 +43,13 @@ class _Stop(Exception):
 
 def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float = 60.0,
          hand_over=None) -> int:
-    """`hand_over(out, kept)`: called with the log's messages as written (LoggedMessage),
-    once the file is complete and the bye that says so is out, before this process ends, so
-    that whoever waits for the process can have the run without reading the log back (the
-    launcher, which waits for every node's exit anyway). Not for a log that
-    continues earlier segments (it would be only part of the run), nor an interrupted one."""
+    """`hand_over`: given every message as it is written (`add(topic, log_time_ns, msg,
+    publish_time_ns)`), and told
+    once the file is complete and the bye that says so is out (`done(out)`), before this
+    process ends, so that whoever waits for the process can have the run without reading
+    the log back (the launcher, which waits for every node's exit anyway: tools.runlog's
+    RunHandOver). Not for a log that continues earlier segments (it would be only part of
+    the run), nor an interrupted or failed one."""
     # One handler for SIGINT and SIGTERM, never swapped (a signal that comes while a handler
     # is being changed is lost, or is an error): a Ctrl-C at a terminal reaches every node
     # and the launcher's SIGTERM follows it. The first stop while recording ends the
@@ -98,13 +99,8 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
             gone = {NAME, "", *(topics.agent(i) for i in lost)}
             _publishers_back(session, run_id, {topics.node_of(t) for t in rt.logged} - gone)
         bus.subscribe(topics.everything(run_id), history=True, late_publishers=not earlier)
-        keep = hand_over is not None and not earlier
-        if keep:
-            # what it keeps becomes most of its heap, which every collection walks again;
-            # a run leaves next to no cyclic garbage (885 objects in 60 s of lockstep), and
-            # once it keeps nothing more (KEEP_MAX) the collector is back
-            gc.disable()
-        with McapRecorder.to_path(out, keep=keep) as rec:
+        keeper = hand_over if not earlier else None
+        with McapRecorder.to_path(out) as rec:
             last_t = [0.0]  # the latest send time written
 
             def write(inc) -> None:
@@ -113,8 +109,6 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
                     _take(inc)
                 finally:
                     writing[0] = False
-                if keep and rec.kept is None and not gc.isenabled():  # past KEEP_MAX: the run is read back
-                    gc.enable()
                 if stops and phase[0] == "recording":  # a stop came while the message was written
                     raise _Stop()
 
@@ -128,12 +122,12 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
                     if realtime[0]:
                         shift[0] = rc.origin - inc.msg.t0_unix
                     for p in (inc, *pending):
-                        _write(rec, replace(p, wall=p.wall + shift[0]), realtime[0])
+                        _write(rec, replace(p, wall=p.wall + shift[0]), realtime[0], keeper)
                     pending.clear()
                     return
                 if inc.msg.header.t < joined[0]:  # from a cache: sent before this recorder was up
                     inc = replace(inc, wall=inc.msg.header.t - shift[0])
-                _write(rec, replace(inc, wall=inc.wall + shift[0]) if shift[0] else inc, realtime[0])
+                _write(rec, replace(inc, wall=inc.wall + shift[0]) if shift[0] else inc, realtime[0], keeper)
 
             if earlier:
                 start = lambda: None  # noqa: E731 - the run started long ago
@@ -166,9 +160,9 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
             # the log is complete: the coordinator waits for this one, and the nodes end
             # while the run is handed over (its launcher waits for this process's exit)
             rt.bye(rc.now() + shift[0], reason="log complete")
-            if rec.kept is not None and not failed:  # (a failed run's figures are not asked for)
+            if keeper is not None and not failed:  # (a failed run's figures are not asked for)
                 try:
-                    hand_over(out, rec.kept)
+                    keeper.done(out)
                 except Exception as exn:  # noqa: BLE001 - a speed-up only: the log is complete, and is read back
                     print(f"recorder: the run not handed over ({type(exn).__name__}: {exn}); "
                           "the log is read back instead", flush=True)
@@ -230,12 +224,15 @@ def _resume(rt: NodeRuntime, earlier: list, byes: dict, lost: set) -> RunMeta:
     return meta
 
 
-def _write(rec: McapRecorder, inc, realtime: bool) -> None:
+def _write(rec: McapRecorder, inc, realtime: bool, keeper=None) -> None:
+    """Log `inc` (and hand it to `keeper`, as its log will read it)."""
     sent = max(0, int(round(inc.msg.header.t * 1e9)))
-    if realtime:  # log time = receipt on the run clock, publish time = the header's send time
-        rec.write_raw(inc.topic, inc.payload, max(0, int(round(inc.wall * 1e9))), sent, msg=inc.msg)
-    else:  # virtual time: the log is ordered by it
-        rec.write_raw(inc.topic, inc.payload, sent, msg=inc.msg)
+    # real time: log time = receipt on the run clock, publish time = the header's send time;
+    # virtual time: both the send time (the log is ordered by it)
+    logged = max(0, int(round(inc.wall * 1e9))) if realtime else sent
+    rec.write_raw(inc.topic, inc.payload, logged, sent)
+    if keeper is not None:
+        keeper.add(inc.topic, logged, inc.msg, sent)
 
 
 def _record(rt: NodeRuntime, write, byes: dict, lost: set, start) -> bool:

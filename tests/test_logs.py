@@ -113,6 +113,39 @@ def test_a_run_kept_as_written_is_the_run_its_log_reads_back(tmp_path):
     same_run_data(kept, read)
 
 
+def test_a_run_built_as_its_messages_come_in_any_order_is_the_run_its_log_reads(tmp_path):
+    """The recorder builds its run as it writes, in the order the bus brings the messages
+    (not their log times): any such order, those of one log time kept in their order (as
+    the file has them), gives the arrays of the log read back."""
+    import random
+
+    from coopcruise.tools.rundata import RunBuilder
+    from coopcruise.tools.runlog import load_run
+
+    sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=8", "network.v2v.delay_ms=120",
+                                                  "network.v2v.jitter_ms=110", "network.v2v.loss=0.2"])
+    path = tmp_path / "run.mcap"
+    with McapRecorder.to_path(path, keep=True) as rec:
+        simulate(sc, rec.write)
+    read = load_run(path)
+    written = rec.kept
+    rng = random.Random(3)
+    for _ in range(3):
+        keys = [rng.random() for _ in written]  # an arrival order, ...
+        by_time: dict[int, list[float]] = {}
+        for lm, k in zip(written, keys):
+            by_time.setdefault(lm.log_time_ns, []).append(k)
+        for group in by_time.values():
+            group.sort(reverse=True)
+        placed = [by_time[lm.log_time_ns].pop() for lm in written]  # ... one log time's in their order
+        order = [lm for _, lm in sorted(zip(placed, written), key=lambda pair: pair[0])]
+        assert order != written
+        run = RunBuilder(read.meta, read.scenario)
+        for lm in order:
+            run.add(lm.topic, lm.log_time_ns, lm.msg, lm.publish_time_ns)
+        same_run_data(run.run(str(path)), read)
+
+
 def test_a_recorder_writing_over_another_runs_log_does_not_read_it_first(tmp_path, monkeypatch):
     """A recorder whose --out already exists reads it only if it is its own run's (it was
     restarted): another run's complete log is told apart by its summary alone, and a torn

@@ -328,9 +328,9 @@ def _run_node(args) -> int:
     print(f"recorder: run {run_id} -> {out}", flush=True)
     hand_over = None
     if args.run_data:
-        from .runlog import kept_run, save_run
+        from .runlog import RunHandOver
 
-        hand_over = lambda path, kept: save_run(kept_run(path, kept), args.run_data)  # noqa: E731
+        hand_over = RunHandOver(args.run_data)
     return recorder_main(run_id, out, ep, args.timeout, hand_over)
 
 

@@ -50,18 +50,18 @@ def _node_key(name: str) -> tuple:
 
 def net_events(msgs: list) -> NetEvents:
     """The `NetEvent`s among a run's logged messages (in log order), as columns."""
-    ev = [lm.msg for lm in msgs if isinstance(lm.msg, NetEvent)]
+    return _net_columns([_event_row(lm.msg) for lm in msgs if isinstance(lm.msg, NetEvent)])
 
-    def col(get, dtype=object):
-        return np.array([get(e) for e in ev], dtype=dtype)
 
-    return NetEvents(
-        step=col(lambda e: e.header.step, np.int64), t=col(lambda e: e.header.t, float),
-        topic=col(lambda e: e.topic), sender=col(lambda e: e.msg_sender), seq=col(lambda e: e.msg_seq, np.int64),
-        receiver=col(lambda e: e.receiver), link=col(lambda e: e.link),
-        delay_ms=col(lambda e: np.nan if e.delay_ms is None else e.delay_ms, float),
-        dropped=col(lambda e: e.dropped, bool), late_ms=col(lambda e: e.late_ms, float),
-    )
+def _event_row(e: NetEvent) -> tuple:
+    return (e.header.step, e.header.t, e.topic, e.msg_sender, e.msg_seq, e.receiver, e.link,
+            np.nan if e.delay_ms is None else e.delay_ms, e.dropped, e.late_ms)
+
+
+def _net_columns(rows: list[tuple]) -> NetEvents:
+    cols = list(zip(*rows)) if rows else [()] * 10
+    types = (np.int64, float, object, object, np.int64, object, object, float, bool, float)
+    return NetEvents(*(np.array(c, dtype=d) for c, d in zip(cols, types)))
 
 
 @dataclass(frozen=True)
@@ -100,57 +100,93 @@ class RunData:
 
 def run_data(path: str, msgs: list, meta: RunMeta, scenario: Scenario) -> RunData:
     """The arrays of a run from its logged messages (in log order), `path` naming it."""
-    n, steps = scenario.n_vehicles, scenario.n_steps
-    x = np.full((steps + 1, n, 2), np.nan)
-    speed = np.full((steps + 1, n), np.nan)
-    gap = np.full((steps + 1, n), np.nan)
-    u = np.full((steps, n), np.nan)
-    psi, beta, solve = (np.full((steps, n), np.nan) for _ in range(3))
-    status = np.full((steps, n), "", dtype=object)
-    cert = np.full((steps, n), "", dtype=object)
-    kkt = np.full((steps, n), np.nan)
-    late, end, last, failed = 0, None, 0, ""
-    tick_err, latency = [], []
-    reports: dict[str, dict[str, int]] = {}  # sender -> its last report of what it dropped
-    realtime = meta.clock == "realtime"
+    run = RunBuilder(meta, scenario)
     for lm in msgs:
-        if realtime and isinstance(lm.msg, (PlantState, Plan)) or (realtime and lm.topic.endswith("/command")):
-            latency.append((lm.log_time_ns - lm.publish_time_ns) / 1e6)
-        m = lm.msg
-        if isinstance(m, PlantState):
+        run.add(lm.topic, lm.log_time_ns, lm.msg, lm.publish_time_ns)
+    return run.run(path)
+
+
+class RunBuilder:
+    """A run's arrays built as its messages are logged (`add`: what a LoggedMessage holds),
+    in any order: what a message says lands where its step says, and what is a sequence
+    (the ticks, the receipts, the network events, the last reports) is put in log order at
+    the end (ties in the order added, as a log's reader has them). A recorder so has its
+    run once the log is complete, without keeping the messages."""
+
+    def __init__(self, meta: RunMeta, scenario: Scenario):
+        n, steps = scenario.n_vehicles, scenario.n_steps
+        self.meta, self.scenario = meta, scenario
+        self.x = np.full((steps + 1, n, 2), np.nan)
+        self.speed = np.full((steps + 1, n), np.nan)
+        self.gap = np.full((steps + 1, n), np.nan)
+        self.u = np.full((steps, n), np.nan)
+        self.psi, self.beta, self.solve = (np.full((steps, n), np.nan) for _ in range(3))
+        self.status = np.full((steps, n), "", dtype=object)
+        self.cert = np.full((steps, n), "", dtype=object)
+        self.kkt = np.full((steps, n), np.nan)
+        self.late, self.last, self.added = 0, 0, 0
+        self.realtime = meta.clock == "realtime"
+        # (log time, order added, value): put in log order by `run`
+        self.ticks: list[tuple] = []
+        self.latency: list[tuple] = []
+        self.events: list[tuple] = []
+        self.reports: dict[str, tuple] = {}  # sender -> (its first report's place, its last one's, what that says it dropped)
+        self.end: tuple | None = None
+        self.failed: tuple | None = None
+
+    def add(self, topic: str, log_time_ns: int, m, publish_time_ns: int) -> None:
+        at = (log_time_ns, self.added)
+        self.added += 1
+        kind = type(m)
+        if self.realtime and (kind is PlantState or kind is Plan or topic.endswith("/command")):
+            self.latency.append((*at, (log_time_ns - publish_time_ns) / 1e6))
+        if kind is NetEvent:
+            self.events.append((*at, _event_row(m)))
+        elif kind is PlantState:
             k = m.header.step
-            x[k, m.vehicle] = m.x
-            speed[k, m.vehicle] = m.speed
-            gap[k, m.vehicle] = np.nan if m.gap is None else m.gap
-            last = max(last, k)
-        elif isinstance(m, Plan):
+            self.x[k, m.vehicle] = m.x
+            self.speed[k, m.vehicle] = m.speed
+            self.gap[k, m.vehicle] = np.nan if m.gap is None else m.gap
+            self.last = max(self.last, k)
+        elif kind is Plan:
             k, i = m.header.step, m.vehicle
-            u[k, i] = m.plan_u[0]
-            psi[k, i] = m.psi
-            beta[k, i] = np.nan if m.beta is None else m.beta
-            status[k, i] = m.status
-            cert[k, i] = m.certificate
-            kkt[k, i] = np.nan if m.kkt_residual is None else m.kkt_residual
-            solve[k, i] = m.solve_ms
-        elif isinstance(m, Tick):
-            late += len(m.late)
-            tick_err.append(m.tick_error_ms)
-        elif isinstance(m, RunEnd):
-            end = m
-        elif isinstance(m, (Diagnostics, Bye)):
-            reports[m.header.sender] = m.rejected
-            if gave_up(m):
-                failed = m.reason
-    rejected: dict[str, int] = {}
-    for r in reports.values():
-        for reason, count in r.items():
-            rejected[reason] = rejected.get(reason, 0) + count
-    T = last + 1
-    return RunData(
-        path=path, meta=meta, scenario=scenario, t=np.arange(T) * scenario.dt, x=x[:T],
-        speed=speed[:T], gap=gap[:T], plan_t=np.arange(min(T, steps)) * scenario.dt,
-        u=u[:T], psi=psi[:T], beta=beta[:T], status=status[:T], solve_ms=solve[:T],
-        certificate=cert[:T], kkt_residual=kkt[:T],
-        late=late, end=end, tick_error_ms=np.array(tick_err), latency_ms=np.array(latency),
-        net=net_events(msgs), rejected=rejected, failed="" if end is not None else failed,
-    )
+            self.u[k, i] = m.plan_u[0]
+            self.psi[k, i] = m.psi
+            self.beta[k, i] = np.nan if m.beta is None else m.beta
+            self.status[k, i] = m.status
+            self.cert[k, i] = m.certificate
+            self.kkt[k, i] = np.nan if m.kkt_residual is None else m.kkt_residual
+            self.solve[k, i] = m.solve_ms
+        elif kind is Tick:
+            self.late += len(m.late)
+            self.ticks.append((*at, m.tick_error_ms))
+        elif kind is RunEnd:
+            if self.end is None or at > self.end[:2]:
+                self.end = (*at, m)
+        elif kind is Diagnostics or kind is Bye:
+            first, last, said = self.reports.get(m.header.sender, (at, at, m.rejected))
+            self.reports[m.header.sender] = (min(first, at), *((at, m.rejected) if at >= last else (last, said)))
+            if gave_up(m) and (self.failed is None or at > self.failed[:2]):
+                self.failed = (*at, m.reason)
+
+    def run(self, path: str) -> RunData:
+        """The run as its log at `path` reads."""
+        def in_order(rows: list[tuple]) -> list:
+            return [r[2] for r in sorted(rows, key=lambda r: r[:2])]
+
+        rejected: dict[str, int] = {}
+        for _, _, r in sorted(self.reports.values(), key=lambda r: r[0]):  # the senders as the log first has them
+            for reason, count in r.items():
+                rejected[reason] = rejected.get(reason, 0) + count
+        end = None if self.end is None else self.end[2]
+        failed = "" if end is not None or self.failed is None else self.failed[2]
+        sc, steps, T = self.scenario, self.scenario.n_steps, self.last + 1
+        return RunData(
+            path=path, meta=self.meta, scenario=sc, t=np.arange(T) * sc.dt, x=self.x[:T],
+            speed=self.speed[:T], gap=self.gap[:T], plan_t=np.arange(min(T, steps)) * sc.dt,
+            u=self.u[:T], psi=self.psi[:T], beta=self.beta[:T], status=self.status[:T], solve_ms=self.solve[:T],
+            certificate=self.cert[:T], kkt_residual=self.kkt[:T],
+            late=self.late, end=end, tick_error_ms=np.array(in_order(self.ticks)),
+            latency_ms=np.array(in_order(self.latency)), net=_net_columns(in_order(self.events)),
+            rejected=rejected, failed=failed,
+        )
