@@ -23,13 +23,13 @@ from __future__ import annotations
 import os
 import uuid
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import zenoh
 
 from . import topics
 from .catchup import CatchUp
 from .clock import RunClock, stopwatch, unix_now
-from .failures import RunFailed, StartFailed
 from .messages import Bye, Header, Hello, RunEnd, RunMeta, Tick
 from .runtime import CLOSED, NodeRuntime, NodeTimeout
 from .zenoh_bus import ZenohBus, ZenohEndpoints, zenoh_config
@@ -39,6 +39,16 @@ NAME = topics.COORDINATOR
 START_ACK_S = 3.0  # every node acknowledges the start within this, or the start failed
 START_MARGIN_S = 0.5  # realtime: the run's clock starts this long after run/meta
 MESH_S = 15.0  # every node hears every other within this (containers start in any order)
+
+
+class RunFailed(RuntimeError):
+    """The run could not start or complete; the message is one line."""
+
+    logs: Path | None = None  # where the launcher kept the nodes' output, for whoever looks into it
+
+
+class StartFailed(RunFailed):
+    """The nodes did not all come up and acknowledge the start (a launcher may retry)."""
 
 
 @dataclass

@@ -31,8 +31,7 @@ import zenoh
 from ..bus import topics
 from ..bus.access import roles, write_keys
 from ..bus.clock import RunClock, stalls_count, stopwatch
-from ..bus.coordinator import NAME, close, coordinate, keys, new_run_id, node_names
-from ..bus.failures import RunFailed, StartFailed
+from ..bus.coordinator import NAME, RunFailed, StartFailed, close, coordinate, keys, new_run_id, node_names
 from ..bus.runtime import NodeRuntime
 from ..bus.zenoh_bus import ZenohBus, ZenohEndpoints, free_ports, zenoh_config
 from ..scenarios.schema import Scenario

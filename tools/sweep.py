@@ -50,7 +50,6 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator
 
 from ..bus.clock import stopwatch
-from ..bus.failures import RunFailed
 from .progress import ProgressLine
 from ..scenarios.load import ScenarioError, load_scenario, parse_value, validate
 
@@ -480,8 +479,8 @@ def command_line(plan: Plan, out: str | Path, timeout: float | None = None) -> s
 
 # --------------------------------------------------------------------------- one run (worker)
 
-class RunTimeout(RunFailed):
-    """A run past its wall-time limit (the sweep's `--timeout`)."""
+class RunTimeout(Exception):
+    pass
 
 
 class _Deadline:
@@ -560,8 +559,6 @@ def _run(task: dict, path: Path) -> dict:
                 # second cost the run 6%); the nodes keep their own patience
                 summary = emulate(sc, clock=task["clock"], out=path, deadline=deadline.check, timeout=NODE_TIMEOUT_S)
                 run = summary.run  # the recorder's hand-over, if it wrote the whole log
-            except RunTimeout:
-                raise
             except EmulationError as exn:
                 raise _Failed(f"emulate: {exn}") from exn
         if summary.reason != "completed":
