@@ -44,12 +44,11 @@ class _Stop(Exception):
 def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float = 60.0,
          hand_over=None) -> int:
     """`hand_over`: given every message as it is written (`add(topic, log_time_ns, msg,
-    publish_time_ns)`), and told
-    once the file is complete and the bye that says so is out (`done(out)`), before this
-    process ends, so that whoever waits for the process can have the run without reading
-    the log back (the launcher, which waits for every node's exit anyway: tools.runlog's
-    RunHandOver). Not for a log that continues earlier segments (it would be only part of
-    the run), nor an interrupted or failed one."""
+    publish_time_ns)`), and told once the file is complete and the bye that says so is out
+    (`done(out)`), before this process ends, so that whoever waits for the process can have
+    the run without reading the log back (the launcher, which waits for every node's exit
+    anyway: tools.runlog's RunHandOver). Not for a log that continues earlier segments (it
+    would be only part of the run), nor an interrupted or failed one."""
     # One handler for SIGINT and SIGTERM, never swapped (a signal that comes while a handler
     # is being changed is lost, or is an error): a Ctrl-C at a terminal reaches every node
     # and the launcher's SIGTERM follows it. The first stop while recording ends the

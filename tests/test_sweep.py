@@ -208,6 +208,7 @@ def test_a_heatmap_without_a_single_value_draws_no_colour_scale():
         assert texts.count("never") == sum(r["agreement_time_s_mean"] is None for r in rows)
     assert bars == [[], ["agreement time (s)"]]
 
+
 @pytest.mark.parametrize("user,threads", [(None, 1), ("2", 2)])
 def test_a_coopcruise_process_runs_one_blas_thread_unless_the_user_set_it(user, threads):
     """Set before numpy loads, it shows in the process's threads: OpenBLAS starts one per

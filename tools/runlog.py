@@ -108,9 +108,8 @@ def written_run(path: str | Path, kept: list | None, warn=_warn) -> RunData:
 class RunHandOver:
     """What a recorder hands its launcher (`coopcruise node recorder --run-data`): the run
     it logs, built as it writes each message (`add`, what a LoggedMessage holds; run/meta
-    comes first),
-    saved to `dest` once the log is complete (`done`), so that the launcher has the run
-    without reading the log back."""
+    comes first), saved to `dest` once the log is complete (`done`), so that the launcher
+    has the run without reading the log back."""
 
     def __init__(self, dest: str | Path):
         self.dest = dest
