@@ -77,3 +77,34 @@ def test_a_message_the_bus_brings_early_is_held_and_a_late_one_counts_from_recei
     late = rx.receive("coopcruise/r/plant/1/state", msg, received=1.0 + delay + 0.007)  # 7 ms past the model
     assert late.arrival == 1.0 + delay + 0.007 and np.isclose(late.event.late_ms, 7.0)
     assert late.event.delay_ms == early.event.delay_ms == delay * 1e3
+
+
+def _decisions(sets: list[str]) -> list[tuple[int, int, tuple[float, ...]]]:
+    """Every plan of a short simulated run: (step, vehicle, its planned inputs)."""
+    sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=8", *sets])
+    out = []
+
+    def record(topic, msg):
+        if topic.endswith("/plan"):
+            out.append((msg.header.step, msg.vehicle, tuple(msg.plan_u)))
+
+    simulate(sc, record)
+    return out
+
+
+def test_a_v2v_delay_counts_in_whole_periods():
+    """A plan counts from the first step after it arrives (SPEC §2), so what a delay changes
+    is how many periods late a plan is: every delay under one period gives the run of an
+    ideal link, and with uniform jitter around one period only the sign of each draw
+    counts, not the jitter's size (why a delay x jitter grid has equal cells: README,
+    Sweeps). A delay of exactly one period reaches the next step in time for it, whatever
+    the round-off of `t + 0.1` (`NetworkModel.arrival`)."""
+    ideal = _decisions([])
+    assert _decisions(["network.v2v.delay_ms=50", "network.v2v.jitter_ms=40"]) == ideal
+    assert _decisions(["network.v2v.delay_ms=100"]) == ideal  # on the next step: in time for it
+    late = _decisions(["network.v2v.delay_ms=150"])
+    assert late != ideal
+    around = _decisions(["network.v2v.delay_ms=100", "network.v2v.jitter_ms=10"])
+    assert around not in (ideal, late)
+    assert _decisions(["network.v2v.delay_ms=100", "network.v2v.jitter_ms=40"]) == around
+    assert _decisions(["network.v2v.delay_ms=150", "network.v2v.jitter_ms=40"]) == late
