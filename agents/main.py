@@ -16,7 +16,7 @@ import os
 
 from ..bus import topics
 from ..bus.clock import RunClock, stalls_count, stopwatch
-from ..bus.events import PRIORITY_COMPUTE, EventQueue, delivery_priority
+from ..bus.events import PRIORITY_COMPUTE, EventQueue, delivery_priority, step_instant
 from ..bus.messages import ClockDone, ClockGo, Header, Plan, PlantState, RunEnd
 from ..bus.runtime import NodeRuntime, NodeTimeout, zenoh_node
 from ..bus.trace import Trace
@@ -143,7 +143,7 @@ def _lockstep_windows(node: AgentNode, rt: NodeRuntime, sc: Scenario, run_id: st
         out: list = []
         _run_events(node, ev, rt, lambda t: window(t, dt) <= k, out=out)
         trace.mark("stepped", k)
-        header = Header(run_id=run_id, sender=node.name, seq=k, step=k, t=k * dt)
+        header = Header(run_id=run_id, sender=node.name, seq=k, step=k, t=step_instant(k, dt))
         sent = dict(rt.bus.sent)
         for topic, msg in out:
             sent[topic] = max(sent.get(topic, -1), msg.header.seq)

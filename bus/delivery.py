@@ -3,8 +3,8 @@
 A message physically reaches a node at `received` (virtual time in `simulate` and
 lockstep, run wall time in realtime); the network model decides, from the message's
 identity alone, whether it is dropped and what delay it gets. It counts as arrived at its
-send time (its header's `t`) plus that delay (on the step instant it reaches, where
-round-off is all that parts them: `NetworkModel.arrival`): one that came in earlier is held until then,
+send time (its header's `t`) plus that delay (an `instant`, so that a delay which reaches a
+step's instant is that instant): one that came in earlier is held until then,
 so the bus's own latency is not added to the model's; one that came in later (the bus was
 slower than the model) counts from its receipt, and the excess is logged (`late_ms`).
 In virtual time a message is received when it is sent, so the delay applied is the draw,
@@ -18,6 +18,7 @@ import zlib
 from dataclasses import dataclass
 
 from . import topics
+from .events import instant
 from .messages import Header, NetEvent
 from .network import PLANT_ID, NetworkModel
 
@@ -79,7 +80,7 @@ class Receiver:
             return Arrival(received, None)
         link, sender_id, receiver_id, kind = route
         fate = self.network.deliver(link, sender_id, receiver_id, kind, h.seq)
-        due = self.network.arrival(h.t, fate.delay_s)
+        due = instant(h.t + fate.delay_s)
         late = 0.0 if fate.dropped else max(0.0, received - due)
         event = NetEvent(
             header=Header(run_id=self.run_id, sender=self._net_sender, seq=self._seq, step=h.step, t=received),

@@ -139,37 +139,16 @@ def sample_delay_ms(link: Link, rng: np.random.Generator) -> float:
     return max(0.0, float(d))
 
 
-# an arrival this close to a step instant, in periods, is that instant (round-off)
-ON_STEP = 1e-9
-
-
 class NetworkModel:
-    def __init__(self, network: Network, seed: int, period: float | None = None):
-        """`period`: the control period, whose instants `n * period` arrivals are put on
-        when round-off is all that parts them (`arrival`); None: arrivals as summed."""
+    def __init__(self, network: Network, seed: int):
         self.network = network
         self.seed = seed
-        self.period = period
         self._prefixes: dict[tuple[int, ...], tuple | None] = {}
 
     @classmethod
     def of(cls, scenario) -> "NetworkModel":
-        """A scenario's network model: its links, drawn from its seed, on its period."""
-        return cls(scenario.network, scenario.seed, scenario.dt)
-
-    def arrival(self, sent: float, delay_s: float) -> float:
-        """When a message sent at `sent` counts as arrived after `delay_s`: their sum, or,
-        within `ON_STEP` periods of a step instant, that instant as every clock computes
-        it (`n * period`). A delay of a whole number of periods then lands on the step it
-        reaches, in time for it (deliveries come first at an instant, bus.events), instead
-        of before or after it by the last bit of the sum: `k * 0.1 + 0.1` is above
-        `(k + 1) * 0.1` for 125 of the first 600 steps, below it for 33."""
-        t = sent + delay_s
-        if self.period is not None:
-            n = round(t / self.period)
-            if abs(t / self.period - n) <= ON_STEP:
-                return n * self.period
-        return t
+        """A scenario's network model: its links, drawn from its seed."""
+        return cls(scenario.network, scenario.seed)
 
     def link(self, name: str) -> Link:
         return getattr(self.network, name)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from ..bus import topics
 from ..bus.clock import RunClock
+from ..bus.events import step_instant
 from ..bus.messages import ClockDone, ClockGo, Command, Header, PlantState, Tick
 from ..bus.runtime import NodeRuntime, zenoh_node
 from ..bus.trace import Trace
@@ -41,7 +42,7 @@ def main(run_id: str, endpoints: ZenohEndpoints, timeout: float = 60.0) -> int:
                 rc.set_origin(rt.t0_unix)  # the start the coordinator announced
                 _realtime(plant, rt, rc, scenario)
         finally:
-            rt.bye(rc.now() if meta.clock == "realtime" else plant.k * scenario.dt)
+            rt.bye(rc.now() if meta.clock == "realtime" else step_instant(plant.k, scenario.dt))
     return 0
 
 
@@ -74,7 +75,7 @@ def _lockstep_windows(plant: PlantNode, rt: NodeRuntime, sc: Scenario, run_id: s
     while True:
         states = [(t, m) for t, m in out if isinstance(m, PlantState)]
         expect.update({t: m.header.seq for t, m in states})
-        go = ClockGo(header=Header(run_id=run_id, sender=NAME, seq=k, step=k, t=k * sc.dt), expect=dict(expect),
+        go = ClockGo(header=Header(run_id=run_id, sender=NAME, seq=k, step=k, t=step_instant(k, sc.dt)), expect=dict(expect),
                      final=plant.done)
         trace.mark("publish", k)
         for topic, msg in out:
@@ -115,7 +116,7 @@ def _realtime(plant: PlantNode, rt: NodeRuntime, rc: RunClock, sc: Scenario) -> 
         rt.bus.publish(topic, msg)
     k = 0
     while not plant.done:
-        target = (k + 1) * sc.dt
+        target = step_instant(k + 1, sc.dt)
         while True:
             left = target - rc.now()
             if left <= 0:

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..bus import topics
+from ..bus.events import step_instant
 from ..bus.messages import Command, Header, PlantState, RunEnd, Tick
 from ..scenarios.schema import Scenario
 from .dynamics import VehicleModel, integrate_period, make_uncertainty
@@ -84,7 +85,7 @@ class PlantNode:
         the tick; the run goes on without them)."""
         self.lost.extend(lost)
         dt, k = self.sc.dt, self.k
-        t0, t1 = k * dt, (k + 1) * dt
+        t0, t1 = step_instant(k, dt), step_instant(k + 1, dt)
         late = []
         diverged = ""
         new_x = self.x.copy()

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from coopcruise.bus.delivery import Receiver, node_id, topic_kind
+from coopcruise.bus.events import instant
 from coopcruise.bus.messages import Header, NetEvent, PlantState
 from coopcruise.bus.network import NetworkModel
 from coopcruise.bus.recorder import McapRecorder, read_log
@@ -73,7 +74,7 @@ def test_a_message_the_bus_brings_early_is_held_and_a_late_one_counts_from_recei
     msg = _state(t=1.0)
     delay = NetworkModel(sc.network, sc.seed).deliver("sensor", node_id("plant"), 1, topic_kind("coopcruise/r/plant/1/state"), 3).delay_s
     early = rx.receive("coopcruise/r/plant/1/state", msg, received=1.002)  # the bus took 2 ms
-    assert early.arrival == 1.0 + delay and early.event.late_ms == 0.0
+    assert early.arrival == instant(1.0 + delay) and early.event.late_ms == 0.0  # (to the nanosecond)
     late = rx.receive("coopcruise/r/plant/1/state", msg, received=1.0 + delay + 0.007)  # 7 ms past the model
     assert late.arrival == 1.0 + delay + 0.007 and np.isclose(late.event.late_ms, 7.0)
     assert late.event.delay_ms == early.event.delay_ms == delay * 1e3
@@ -98,7 +99,8 @@ def test_a_v2v_delay_counts_in_whole_periods():
     ideal link, and with uniform jitter around one period only the sign of each draw
     counts, not the jitter's size (why a delay x jitter grid has equal cells: README,
     Sweeps). A delay of exactly one period reaches the next step in time for it, whatever
-    the round-off of `t + 0.1` (`NetworkModel.arrival`)."""
+    the round-off of `t + 0.1` (`bus.events.instant`), and so does one that adds up to a
+    period with the sensor's."""
     ideal = _decisions([])
     assert _decisions(["network.v2v.delay_ms=50", "network.v2v.jitter_ms=40"]) == ideal
     assert _decisions(["network.v2v.delay_ms=100"]) == ideal  # on the next step: in time for it
@@ -108,3 +110,5 @@ def test_a_v2v_delay_counts_in_whole_periods():
     assert around not in (ideal, late)
     assert _decisions(["network.v2v.delay_ms=100", "network.v2v.jitter_ms=40"]) == around
     assert _decisions(["network.v2v.delay_ms=150", "network.v2v.jitter_ms=40"]) == late
+    sensed = ["network.sensor.delay_ms=40"]  # every step 40 ms into its period
+    assert _decisions([*sensed, "network.v2v.delay_ms=100"]) == _decisions(sensed)

@@ -4,7 +4,7 @@
 from hypothesis import given, strategies as st
 
 from coopcruise.bus.clock import RunClock
-from coopcruise.bus.events import PRIORITY_COMPUTE, PRIORITY_TIMER, EventQueue, delivery_priority
+from coopcruise.bus.events import PRIORITY_COMPUTE, PRIORITY_TIMER, EventQueue, delivery_priority, instant, step_instant
 from coopcruise.bus.memory import MemoryBus, VirtualClock
 from coopcruise.bus.messages import Header, PlantState, Tick
 from coopcruise.bus.network import NetworkModel
@@ -64,3 +64,14 @@ def test_the_memory_bus_delivers_at_arrival_in_the_event_order():
     clock.run(until=lambda: False)
     assert got == [("tick", 0.0, 0.0), ("state", 0.04, 0.04)]
     assert logged == ["plant/1/state", "net/agent/1/events", "plant/tick"]
+
+
+def test_two_ways_to_one_instant_give_one_float():
+    dt = 0.1
+    assert 12 * dt + dt != 13 * dt  # why instants are rounded at all
+    for k in range(1, 36_000):  # an hour of steps
+        for n in (1, 2, 3):
+            assert instant(step_instant(k, dt) + n * dt) == step_instant(k + n, dt)  # a delay of n periods
+        trigger = instant(step_instant(k, dt) + 0.04)  # a state's arrival after a sensor delay
+        assert instant(instant(step_instant(k - 1, dt) + 0.04) + 0.1) == trigger  # a plan sent a period before it
+        assert abs(instant(step_instant(k, dt) + 0.0123456) - (k * dt + 0.0123456)) <= 5e-10

@@ -7,7 +7,6 @@ from hypothesis import strategies as st
 
 from coopcruise.agents.disagreement import update_beta
 from coopcruise.bus.network import NetworkModel
-from coopcruise.scenarios.load import load_scenario
 from coopcruise.scenarios.schema import Link, Network
 
 
@@ -55,14 +54,3 @@ def test_beta_moves_toward_psi_from_above_and_jumps_above_it_from_below(beta, ps
         assert new > psi  # the interior of the next bargain is never empty
         assert np.isclose(new, psi + max(1e-9, 1e-3 * psi))
 
-
-def test_an_arrival_a_whole_number_of_periods_on_is_that_step_exactly():
-    sc = load_scenario("paper-emu-nonsymmetric")
-    net, dt = NetworkModel.of(sc), sc.dt
-    for k in range(6000):
-        for n in (1, 2, 3):
-            assert net.arrival(k * dt, n * dt) == (k + n) * dt  # as the clocks compute a step instant
-        assert net.arrival(net.arrival(k * dt, 0.04), 0.06) == (k + 1) * dt  # sensor, then v2v
-        assert net.arrival(k * dt, 0.05) == k * dt + 0.05  # off the grid: the sum
-    assert NetworkModel(sc.network, sc.seed).arrival(12 * dt, dt) == 12 * dt + dt  # no period: the sum
-    assert 12 * dt + dt != 13 * dt  # (which is why the period is needed)

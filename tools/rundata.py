@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..bus.events import step_instant
 from ..bus.messages import Bye, Diagnostics, NetEvent, Plan, PlantState, RunEnd, RunMeta, Tick
 from ..bus.topics import gave_up
 from ..scenarios.schema import Scenario
@@ -181,9 +182,10 @@ class RunBuilder:
         end = None if self.end is None else self.end[2]
         failed = "" if end is not None or self.failed is None else self.failed[2]
         sc, steps, T = self.scenario, self.scenario.n_steps, self.last + 1
+        t = np.array([step_instant(k, sc.dt) for k in range(T)])  # the states' own times
         return RunData(
-            path=path, meta=self.meta, scenario=sc, t=np.arange(T) * sc.dt, x=self.x[:T],
-            speed=self.speed[:T], gap=self.gap[:T], plan_t=np.arange(min(T, steps)) * sc.dt,
+            path=path, meta=self.meta, scenario=sc, t=t, x=self.x[:T],
+            speed=self.speed[:T], gap=self.gap[:T], plan_t=t[: min(T, steps)],
             u=self.u[:T], psi=self.psi[:T], beta=self.beta[:T], status=self.status[:T], solve_ms=self.solve[:T],
             certificate=self.cert[:T], kkt_residual=self.kkt[:T],
             late=self.late, end=end, tick_error_ms=np.array(in_order(self.ticks)),

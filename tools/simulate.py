@@ -11,7 +11,7 @@ from ..agents.platoon import build_platoon
 from ..bus import topics
 from ..bus.coordinator import new_run_id, run_meta
 from ..bus.clock import stopwatch
-from ..bus.events import PRIORITY_COMPUTE, PRIORITY_TIMER
+from ..bus.events import PRIORITY_COMPUTE, PRIORITY_TIMER, step_instant
 from ..bus.memory import MemoryBus, VirtualClock
 from ..bus.messages import Command, RunEnd
 from ..bus.network import NetworkModel
@@ -84,10 +84,10 @@ def simulate(
         if progress:
             progress(plant.k, n)
         if not plant.done:
-            clock.at((plant.k + 1) * scenario.dt, PRIORITY_TIMER, period_end)
+            clock.at(step_instant(plant.k + 1, scenario.dt), PRIORITY_TIMER, period_end)
 
     publish_all(plant.start())
-    clock.at(scenario.dt, PRIORITY_TIMER, period_end)
+    clock.at(step_instant(1, scenario.dt), PRIORITY_TIMER, period_end)
     clock.run(until=lambda: plant.done)
     end = ended[-1] if ended else None
     return RunSummary(
