@@ -21,6 +21,7 @@ from typing import Callable
 import numpy as np
 
 from ..bus import topics
+from ..bus.events import step_instant
 from ..bus.messages import STALE_PLAN, STALE_STATE, Command, Header, MsgRef, Plan, PlantState
 from ..plant.dynamics import VehicleModel
 from ..scenarios.reference import horizon_reference, reference
@@ -35,8 +36,9 @@ agent_name = topics.agent  # the node name of vehicle i's agent (one home: bus.t
 
 
 def window(t: float, dt: float) -> int:
-    """Index of the sampling window `[k dt, (k+1) dt)` holding t (robust to round-off)."""
-    return int(math.floor(t / dt + 1e-9))
+    """Index of the sampling window `[k dt, (k+1) dt)` holding t (robust to round-off: an
+    instant, a whole number of nanoseconds, is a quarter of one from `t / dt`'s error)."""
+    return int(math.floor((t + 2.5e-10) / dt))
 
 
 @dataclass(frozen=True)
@@ -225,7 +227,7 @@ def decision_inputs(
     est = {j: state_estimate(platoon, sc, j, k, m) for j, m in states.items()}
     Np = sc.controller.Np
     return StepInputs(step=k, x=x, plans=views, Xref=horizon_reference(sc, k, Np),
-                      xref_now=reference(sc, k * sc.dt), states=est)
+                      xref_now=reference(sc, step_instant(k, sc.dt)), states=est)
 
 
 def memory_from_plan(plan: Plan | None) -> Memory:

@@ -29,8 +29,9 @@ def instant(t: float) -> float:
     the first 600 steps and a bit below it for 33: that last bit made the plan late or in
     time. Every arrival (`bus.delivery`) and every step's instant (`step_instant`) is one,
     so an arrival that reaches a step, or another node's trigger time, equals it. Delays
-    and steps are far coarser than a nanosecond, and a run's float error far finer (some
-    1e-11 s after a day)."""
+    and steps are far coarser than a nanosecond (the period is a whole number of them, which
+    the scenario's schema checks), and a run's float error far finer (some 1e-11 s after a
+    day)."""
     return round(t, 9)
 
 

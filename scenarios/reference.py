@@ -19,6 +19,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from ..bus.events import step_instant
 from .schema import Leader, Scenario
 
 
@@ -60,4 +61,4 @@ def horizon_reference(scenario: Scenario, step: int, Np: int) -> np.ndarray:
     """`x_ref(k+1) .. x_ref(k+Np)` as `(Np, 2)`."""
     if not scenario.leader.profile:  # the cruise slot itself, every step of a run
         return np.zeros((Np, 2))
-    return reference(scenario, (step + 1 + np.arange(Np)) * scenario.dt)
+    return reference(scenario, np.array([step_instant(step + 1 + j, scenario.dt) for j in range(Np)]))

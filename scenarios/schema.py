@@ -194,6 +194,8 @@ class Scenario(_Strict):
     def _check(self) -> "Scenario":
         if self.dt <= 0:
             raise ValueError("dt: must be positive")
+        if round(self.dt, 9) != self.dt:  # instants add up only then (bus.events.instant)
+            raise ValueError("dt: must be a whole number of nanoseconds (0.1, 0.05, 0.02)")
         if self.duration_s < self.dt:
             raise ValueError("duration_s: must be at least one period dt")
         if self.u_max <= 0:

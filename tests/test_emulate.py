@@ -32,7 +32,12 @@ NET = ["network.v2v.delay_ms=130", "network.v2v.jitter_ms=60", "network.v2v.loss
        "seed=5"]
 
 
-@pytest.mark.parametrize("overrides", [[], NET], ids=["ideal-network", "delay-jitter-loss"])
+# every plan reaches its reader exactly at that reader's step (40 + 100 ms after the state it
+# answers, as the reader's own state: 40 ms) and every command the plant at the next tick
+ON_THE_STEPS = ["network.sensor.delay_ms=40", "network.v2v.delay_ms=100", "network.actuation.delay_ms=60"]
+
+
+@pytest.mark.parametrize("overrides", [[], NET, ON_THE_STEPS], ids=["ideal-network", "delay-jitter-loss", "delays-on-the-steps"])
 def test_lockstep_equals_simulate(tmp_path, overrides):
     over = ["duration_s=60"] if not overrides else ["duration_s=8", *overrides]
     sc = load_scenario("paper-emu-nonsymmetric", over)

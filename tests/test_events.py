@@ -1,6 +1,7 @@
 """The one event order (bus.events) and the in-memory transport that drives simulate:
 (time, priority, insertion), deliveries before the timer before the steps."""
 
+import pytest
 from hypothesis import given, strategies as st
 
 from coopcruise.bus.clock import RunClock
@@ -66,12 +67,15 @@ def test_the_memory_bus_delivers_at_arrival_in_the_event_order():
     assert logged == ["plant/1/state", "net/agent/1/events", "plant/tick"]
 
 
-def test_two_ways_to_one_instant_give_one_float():
-    dt = 0.1
-    assert 12 * dt + dt != 13 * dt  # why instants are rounded at all
-    for k in range(1, 36_000):  # an hour of steps
+@pytest.mark.parametrize("dt", [0.1, 0.05, 0.02, 0.25])
+def test_two_ways_to_one_instant_give_one_float(dt):
+    assert 12 * 0.1 + 0.1 != 13 * 0.1  # why instants are rounded at all
+    period_ms = round(dt * 1e3, 6)  # a link's delay_ms of one period
+    for k in range(1, 36_000):
         for n in (1, 2, 3):
-            assert instant(step_instant(k, dt) + n * dt) == step_instant(k + n, dt)  # a delay of n periods
-        trigger = instant(step_instant(k, dt) + 0.04)  # a state's arrival after a sensor delay
-        assert instant(instant(step_instant(k - 1, dt) + 0.04) + 0.1) == trigger  # a plan sent a period before it
+            delay_s = n * period_ms / 1e3  # as the network model makes it seconds
+            assert instant(step_instant(k, dt) + delay_s) == step_instant(k + n, dt)  # a delay of n periods
+        trigger = instant(step_instant(k, dt) + 0.013)  # a state's arrival after a sensor delay
+        sent = instant(step_instant(k - 1, dt) + 0.013)  # a plan of the step before, sent on its arrival
+        assert instant(sent + period_ms / 1e3) == trigger
         assert abs(instant(step_instant(k, dt) + 0.0123456) - (k * dt + 0.0123456)) <= 5e-10

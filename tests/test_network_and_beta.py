@@ -53,4 +53,3 @@ def test_beta_moves_toward_psi_from_above_and_jumps_above_it_from_below(beta, ps
     else:
         assert new > psi  # the interior of the next bargain is never empty
         assert np.isclose(new, psi + max(1e-9, 1e-3 * psi))
-

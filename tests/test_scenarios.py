@@ -38,6 +38,7 @@ def test_overrides_reach_nested_fields_and_list_items():
 @pytest.mark.parametrize("override,field", [
     ("controller.Np=0", "controller"),
     ("dt=0", "dt"),
+    ("dt=0.0333333333333", "dt: must be a whole number of nanoseconds"),
     ("vehicles.0.colour=1", "vehicles.0.colour"),
     ("vehicles.1.a1=fast", "vehicles.1.a1"),
     ("graph.edges=[[0,1],[1,9],[2,3]]", "graph.edges.1"),

@@ -8,6 +8,7 @@ import sys
 import numpy as np
 import pytest
 
+from coopcruise.bus.events import step_instant
 from coopcruise.bus.messages import Header, RunEnd, RunMeta
 from coopcruise.bus.recorder import McapRecorder
 from coopcruise.scenarios.load import ScenarioError, load_scenario
@@ -42,7 +43,8 @@ def test_the_position_reference_is_the_integral_of_the_speed_reference():
     integral = np.concatenate(([0.0], np.cumsum(0.5 * (x[1:, 1] + x[:-1, 1]) * np.diff(t))))
     assert np.max(np.abs(x[:, 0] - integral)) < 1e-6
     k, Np = 95, sc.controller.Np  # the horizon straddles the ramp
-    assert np.array_equal(horizon_reference(sc, k, Np), reference(sc, (k + 1 + np.arange(Np)) * sc.dt))
+    steps = np.array([step_instant(k + 1 + j, sc.dt) for j in range(Np)])  # the horizon's instants
+    assert np.array_equal(horizon_reference(sc, k, Np), reference(sc, steps))
 
 
 def test_a_step_profile_holds_each_value_until_the_next_breakpoint():
