@@ -20,7 +20,7 @@ from coopcruise.tools import cli
 from coopcruise.tools.metrics import compute_metrics
 from coopcruise.tools.runlog import load_run
 from coopcruise.tools.sweep import (
-    TIMING_COLUMNS, FigureHelper, Grid, SweepError, _pyplot, axis_label, figure, figure_context, parse_grid,
+    ENGINE_REVISION, TIMING_COLUMNS, FigureHelper, Grid, SweepError, _pyplot, axis_label, figure, figure_context, parse_grid,
     plan_sweep, plot_sweep, summarize,
 )
 
@@ -332,6 +332,22 @@ def test_a_rerun_skips_the_runs_done_and_redoes_the_failed_ones(tmp_path, capsys
     assert ok.stat().st_mtime_ns == before[0] and bad.stat().st_mtime_ns > before[1]
     assert len(read_csv(tmp_path / "metrics.csv")) == 2  # one row per run, the last attempt's
     assert len((tmp_path / "runs.jsonl").read_text().splitlines()) == 3
+
+
+def test_a_rerun_redoes_the_runs_another_revision_of_the_engines_made(tmp_path, capsys):
+    grid = ["--set", "duration_s=1", "--set", "network.v2v.delay_ms=0,100", "--jobs", "1", "--out", str(tmp_path)]
+    assert sweep(*grid, "--quiet") == 0
+    journal = tmp_path / "runs.jsonl"
+    records = [json.loads(line) for line in journal.read_text().splitlines()]
+    assert [r["revision"] for r in records] == [ENGINE_REVISION] * 2
+    records[1].pop("revision")  # as the code before revisions wrote it: revision 1
+    journal.write_text("".join(json.dumps(r) + "\n" for r in records))
+    capsys.readouterr()
+    assert sweep(*grid) == 0
+    cap = capsys.readouterr()
+    assert f"1 run made by another revision of the engines (1; this one is {ENGINE_REVISION}) run again" in cap.err
+    assert "1 ran (0 failed), 1 done before" in cap.out
+    assert json.loads(journal.read_text().splitlines()[-1])["revision"] == ENGINE_REVISION
 
 
 def test_a_rerun_with_nothing_left_to_run_keeps_the_report_and_figures_unless_one_is_missing(tmp_path, capsys):

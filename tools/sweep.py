@@ -58,6 +58,11 @@ MAX_NAME = 200  # a log's name longer than this (file systems allow 255 bytes) i
 MANIFEST = "sweep.json"
 JOURNAL = "runs.jsonl"
 MANIFEST_VERSION = 1
+# What a run of a given scenario computes, as of this code: raised by every change that
+# alters it, so that a rerun redoes the runs an earlier revision made instead of mixing
+# them with new ones (each record says which revision made it; none: 1). 2: instants in
+# whole nanoseconds (bus.events.instant), so a delay that reaches a step is in time for it.
+ENGINE_REVISION = 2
 # the figures drawn as heatmaps (two axes) or line plots (one axis): key, title, unit
 FIGURES: tuple[tuple[str, str, str], ...] = (
     ("sync_error_rms", "synchronization error (RMS over the run)", "m, m/s"),
@@ -515,7 +520,8 @@ def run_point(task: dict) -> dict:
     (write `<name>.mcap` there; None: in a temporary folder, and return its bytes, for a
     worker on another host). Returns `status` (`ok` or `failed`), `reason`, `wall_s`,
     `metrics` (those of `coopcruise metrics`, or None when no log could be read), `log`
-    (whether a log was kept) and `mcap` (the bytes, or None)."""
+    (whether a log was kept), `mcap` (the bytes, or None) and `revision` (the
+    ENGINE_REVISION of the code that ran it: a worker's own)."""
     import tempfile
     import warnings
 
@@ -527,6 +533,7 @@ def run_point(task: dict) -> dict:
             res = _run(task, path)
         res["log"] = path.exists()
         res["mcap"] = path.read_bytes() if res["log"] and not task["out_dir"] else None
+    res["revision"] = ENGINE_REVISION
     return res
 
 
@@ -807,6 +814,12 @@ def run_sweep(plan: Plan, out: str | Path, *, jobs: int | None = None, scheduler
     records = _open_folder(plan, out, force)
     todo = [r for r in plan.runs if not _done(records.get(r.key), out)]
     skipped = len(plan.runs) - len(todo)
+    stale = sorted({records[r.key].get("revision", 1) for r in todo if r.key in records
+                    and records[r.key]["status"] == "ok" and records[r.key].get("revision", 1) != ENGINE_REVISION})
+    if stale and not quiet:
+        n = sum(1 for r in todo if r.key in records and records[r.key].get("revision", 1) in stale)
+        print(f"sweep: {counted(n, 'run')} made by another revision of the engines "
+              f"({', '.join(map(str, stale))}; this one is {ENGINE_REVISION}) run again", file=stream or sys.stderr)
     by_name = {r.name: r for r in todo}
     tasks = [{"name": r.name, "scenario": r.scenario, "engine": plan.engine, "clock": plan.clock,
               "timeout_s": timeout or default_timeout(r.scenario["duration_s"]),
@@ -843,7 +856,8 @@ def run_sweep(plan: Plan, out: str | Path, *, jobs: int | None = None, scheduler
                     _write_atomic(out / log, res["mcap"])
                 rec = {"key": run.key, "name": run.name, "overrides": plan.grid.assignments(run.values),
                        "seed": run.seed, "status": res["status"], "reason": res["reason"], "wall_s": res["wall_s"],
-                       "log": log if res.get("log") else "", "metrics": res["metrics"]}
+                       "log": log if res.get("log") else "", "metrics": res["metrics"],
+                       "revision": res.get("revision", 1)}
                 journal.write(json.dumps(rec) + "\n")
                 journal.flush()
                 records[run.key] = rec
@@ -866,8 +880,10 @@ def run_sweep(plan: Plan, out: str | Path, *, jobs: int | None = None, scheduler
 
 
 def _done(rec: dict | None, out: Path) -> bool:
-    """A run is done when its last record is ok and its log is still there."""
-    return bool(rec and rec["status"] == "ok" and rec.get("log") and (out / rec["log"]).is_file())
+    """A run is done when its last record is ok, of this code's revision, and its log is
+    still there."""
+    return bool(rec and rec["status"] == "ok" and rec.get("revision", 1) == ENGINE_REVISION
+                and rec.get("log") and (out / rec["log"]).is_file())
 
 
 def _read_manifest(out: Path) -> dict:
