@@ -75,8 +75,8 @@ def _lockstep_windows(plant: PlantNode, rt: NodeRuntime, sc: Scenario, run_id: s
     while True:
         states = [(t, m) for t, m in out if isinstance(m, PlantState)]
         expect.update({t: m.header.seq for t, m in states})
-        go = ClockGo(header=Header(run_id=run_id, sender=NAME, seq=k, step=k, t=step_instant(k, sc.dt)), expect=dict(expect),
-                     final=plant.done)
+        go = ClockGo(header=Header(run_id=run_id, sender=NAME, seq=k, step=k, t=step_instant(k, sc.dt)),
+                     expect=dict(expect), final=plant.done)
         trace.mark("publish", k)
         for topic, msg in out:
             rt.bus.publish(topic, msg, barrier=go if isinstance(msg, PlantState) and not plant.done else None,
