@@ -37,7 +37,7 @@ def instant(t: float) -> float:
 
 def step_instant(k: int, dt: float) -> float:
     """The instant of step k: what every clock, the plant and the agents take for it."""
-    return round(k * dt, 9)
+    return instant(k * dt)
 
 
 def delivery_priority(topic: str) -> int:

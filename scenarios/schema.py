@@ -12,6 +12,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from ..bus.events import instant
+
 ControllerKind = Literal[
     "bargaining", "centralized-bargaining", "centralized", "decentralized", "linear-consensus"
 ]
@@ -194,7 +196,7 @@ class Scenario(_Strict):
     def _check(self) -> "Scenario":
         if self.dt <= 0:
             raise ValueError("dt: must be positive")
-        if round(self.dt, 9) != self.dt:  # instants add up only then (bus.events.instant)
+        if instant(self.dt) != self.dt:  # instants add up only then
             raise ValueError("dt: must be a whole number of nanoseconds (0.1, 0.05, 0.02)")
         if self.duration_s < self.dt:
             raise ValueError("duration_s: must be at least one period dt")

@@ -814,12 +814,12 @@ def run_sweep(plan: Plan, out: str | Path, *, jobs: int | None = None, scheduler
     records = _open_folder(plan, out, force)
     todo = [r for r in plan.runs if not _done(records.get(r.key), out)]
     skipped = len(plan.runs) - len(todo)
-    stale = sorted({records[r.key].get("revision", 1) for r in todo if r.key in records
-                    and records[r.key]["status"] == "ok" and records[r.key].get("revision", 1) != ENGINE_REVISION})
+    stale = [rec for rec in (records.get(r.key) for r in todo)
+             if rec and rec["status"] == "ok" and _revision(rec) != ENGINE_REVISION]
     if stale and not quiet:
-        n = sum(1 for r in todo if r.key in records and records[r.key].get("revision", 1) in stale)
-        print(f"sweep: {counted(n, 'run')} made by another revision of the engines "
-              f"({', '.join(map(str, stale))}; this one is {ENGINE_REVISION}) run again", file=stream or sys.stderr)
+        made_by = ", ".join(map(str, sorted({_revision(rec) for rec in stale})))
+        print(f"sweep: {counted(len(stale), 'run')} made by another revision of the engines "
+              f"({made_by}; this one is {ENGINE_REVISION}) run again", file=stream or sys.stderr)
     by_name = {r.name: r for r in todo}
     tasks = [{"name": r.name, "scenario": r.scenario, "engine": plan.engine, "clock": plan.clock,
               "timeout_s": timeout or default_timeout(r.scenario["duration_s"]),
@@ -882,8 +882,13 @@ def run_sweep(plan: Plan, out: str | Path, *, jobs: int | None = None, scheduler
 def _done(rec: dict | None, out: Path) -> bool:
     """A run is done when its last record is ok, of this code's revision, and its log is
     still there."""
-    return bool(rec and rec["status"] == "ok" and rec.get("revision", 1) == ENGINE_REVISION
+    return bool(rec and rec["status"] == "ok" and _revision(rec) == ENGINE_REVISION
                 and rec.get("log") and (out / rec["log"]).is_file())
+
+
+def _revision(rec: dict) -> int:
+    """The ENGINE_REVISION that made a run's record (1: a record from before revisions)."""
+    return rec.get("revision", 1)
 
 
 def _read_manifest(out: Path) -> dict:
