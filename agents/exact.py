@@ -465,10 +465,20 @@ def _newton_free(obj: "NashProduct", x: np.ndarray, max_iter: int = 60) -> tuple
     Only for costs without L1 rows (x is z). The loop works on the reduced residuals
     `r = T z + d` directly, and carries each trial point's residuals and slacks over to
     the next iteration: the numbers of `NashProduct.derivatives`, without its layers. A
-    non-finite gradient or Hessian shows as a non-finite decrement."""
+    non-finite gradient or Hessian shows as a non-finite decrement.
+
+    Where the reduced rows are square (one cost, most often: its T is n x n), `T z = -d`
+    zeroes every residual, so each cost is at its least at once, and so is f: that solve,
+    once, is the answer (the certificate checks it as it checks Newton's), and Newton runs
+    only if it is singular or outside the domain."""
     L, costs = obj.costs.L, obj.costs
     R, R2, sel, RtR, n = L.reduced.R, L.reduced.R2, L.reduced.sel, L.RtR_flat, L.n
     d, c, betas, w, sqrt_w, scw = costs.d, costs.c, obj.betas, obj.w, obj._sqrt_w, obj.sc_weight
+    if R.shape[0] == n:
+        z = _lin_solve(R, -d)
+        r = R @ z + d
+        if np.isfinite(z).all() and (betas - (sel @ (r * r) + c) > 0).all():
+            return z, 1
     r = R @ x + d
     s = betas - (sel @ (r * r) + c)
     for it in range(1, max_iter + 1):

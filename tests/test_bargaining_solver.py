@@ -12,7 +12,7 @@ from scipy.optimize import minimize
 
 from coopcruise.agents.conic import BargainProgram
 from coopcruise.agents.costs import Bounds, LsqCost
-from coopcruise.agents.exact import CERTIFIED, Outcome
+from coopcruise.agents.exact import CERTIFIED, Costs, NashProduct, Outcome, finish
 from coopcruise.agents.qp import QuadProgram
 
 from kkt import kkt_violation
@@ -278,6 +278,51 @@ def test_an_ill_conditioned_centre_is_certified_and_minimal(seed, decades):
     assert res.found and res.residual <= CERTIFIED
     best = _stacked_minimum(terms)
     assert abs(res.objective - best) <= 1e-10 * best
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+@given(st.integers(0, 2**31 - 1), st.floats(0.0, 8.0), st.sampled_from([(30,), (2, 3)]), st.booleans())
+def test_a_bargain_whose_rows_zero_at_once_is_their_least_squares_point(seed, decades, rows, binding):
+    """Where the costs' reduced rows are square (one cost of any rows, or several with n
+    rows in all), the finish solves them once instead of Newton. Its answer against least
+    squares on the unreduced rows, a second method: inside the bounds every cost is at
+    its least there, at any conditioning; where a bound binds the answer is the QP's.
+    Certified either way, and a warm start anywhere in the domain changes nothing."""
+    rng = np.random.default_rng(seed)
+    n = 5
+    terms = []
+    for p in rows:
+        U = np.linalg.qr(rng.normal(size=(max(p, n), n)))[0][:p] if p >= n else rng.normal(size=(p, n))
+        R = U * np.logspace(0, -decades, n) if p >= n else U
+        terms.append(LsqCost(R, 3.0 * rng.normal(size=p), abs(rng.normal()), np.zeros((0, n)), np.zeros(0), 0.0))
+    R_all, d_all = np.vstack([t.R for t in terms]), np.concatenate([t.d for t in terms])
+    z_ls = np.linalg.lstsq(R_all, -d_all, rcond=None)[0]
+    G = np.vstack([np.eye(n), -np.eye(n)])
+    half = 0.5 * float(np.abs(z_ls).max()) if binding else 2.0 * float(np.abs(z_ls).max()) + 1.0
+    bounds = Bounds(G, np.full(2 * n, half))
+    z_in = np.clip(z_ls + rng.uniform(-0.5, 0.5, n), -half, half)  # inside the bounds, off the optimum
+    betas = np.array([t.value(z_in) for t in terms]) + rng.uniform(0.2, 2.0, size=len(terms))
+    weights = rng.uniform(0.3, 1.0, size=len(terms))
+    prog = BargainProgram(terms, weights, bounds)
+    res = prog.solve(terms, betas, bounds)
+    assert res.outcome is Outcome.OPTIMAL and res.residual <= CERTIFIED, res
+    assert np.all(bounds.G @ res.z <= bounds.h * (1 + 1e-12))
+    if binding:
+        if len(terms) == 1:  # one cost: its bargain is its QP
+            qp = QuadProgram(terms, bounds).solve(terms, bounds)
+            assert abs(terms[0].value(res.z) - qp.objective) <= 1e-10 * max(qp.objective, 1.0)
+    else:
+        for t in terms:
+            best = t.value(z_ls)
+            assert abs(t.value(res.z) - best) <= 1e-10 * max(best, 1.0)
+        # and it took the one solve, not Newton's iterations
+        L = prog.L
+        nash = NashProduct(Costs(L, terms), weights, betas)
+        fin = finish(nash, L, L.b(terms, bounds), L.lift(terms, z_in))
+        assert fin.converged and fin.iterations == 1 and not fin.active
+    warm = prog.solve(terms, betas, bounds, warm=z_in)
+    assert warm.outcome is Outcome.OPTIMAL
+    assert abs(warm.objective - res.objective) <= 1e-10 * max(abs(res.objective), 1.0)
 
 
 def test_a_centre_the_certificate_rejects_is_redone_by_least_squares(monkeypatch):

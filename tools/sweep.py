@@ -62,7 +62,9 @@ MANIFEST_VERSION = 1
 # alters it, so that a rerun redoes the runs an earlier revision made instead of mixing
 # them with new ones (each record says which revision made it; none: 1). 2: instants in
 # whole nanoseconds (bus.events.instant), so a delay that reaches a step is in time for it.
-ENGINE_REVISION = 2
+# 3: a bargain whose reduced rows are square is finished by one solve instead of Newton's
+# iterations (agents.exact._newton_free): the same optimum, different in its last bits.
+ENGINE_REVISION = 3
 # the figures drawn as heatmaps (two axes) or line plots (one axis): key, title, unit
 FIGURES: tuple[tuple[str, str, str], ...] = (
     ("sync_error_rms", "synchronization error (RMS over the run)", "m, m/s"),
