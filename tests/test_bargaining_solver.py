@@ -292,8 +292,11 @@ def test_a_bargain_whose_rows_zero_at_once_is_their_least_squares_point(seed, de
     n = 5
     terms = []
     for p in rows:
-        U = np.linalg.qr(rng.normal(size=(max(p, n), n)))[0][:p] if p >= n else rng.normal(size=(p, n))
-        R = U * np.logspace(0, -decades, n) if p >= n else U
+        if p >= n:  # singular values from 1 to 10^-decades
+            U, V = np.linalg.qr(rng.normal(size=(p, n)))[0], np.linalg.qr(rng.normal(size=(n, n)))[0]
+            R = (U * np.logspace(0, -decades, n)) @ V.T
+        else:
+            R = rng.normal(size=(p, n))
         terms.append(LsqCost(R, 3.0 * rng.normal(size=p), abs(rng.normal()), np.zeros((0, n)), np.zeros(0), 0.0))
     R_all, d_all = np.vstack([t.R for t in terms]), np.concatenate([t.d for t in terms])
     z_ls = np.linalg.lstsq(R_all, -d_all, rcond=None)[0]
@@ -312,9 +315,10 @@ def test_a_bargain_whose_rows_zero_at_once_is_their_least_squares_point(seed, de
             qp = QuadProgram(terms, bounds).solve(terms, bounds)
             assert abs(terms[0].value(res.z) - qp.objective) <= 1e-10 * max(qp.objective, 1.0)
     else:
-        for t in terms:
-            best = t.value(z_ls)
-            assert abs(t.value(res.z) - best) <= 1e-10 * max(best, 1.0)
+        for t in terms:  # equal to within the round-off of evaluating |R z + d|^2 at z
+            best, r = t.value(z_ls), t.R @ z_ls + t.d
+            round_off = 2e-15 * float(np.abs(r) @ (np.abs(t.R) @ np.abs(z_ls) + np.abs(t.d)))
+            assert abs(t.value(res.z) - best) <= 1e-12 * max(best, 1.0) + round_off
         # and it took the one solve, not Newton's iterations
         L = prog.L
         nash = NashProduct(Costs(L, terms), weights, betas)
