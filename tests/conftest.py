@@ -3,12 +3,23 @@ gives the same verdict on every run."""
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
+import tempfile
 
 from hypothesis import HealthCheck, settings
+from hypothesis.configuration import set_hypothesis_home_dir
 
 settings.register_profile(
     "coopcruise", max_examples=40, deadline=None, derandomize=True,
     suppress_health_check=[HealthCheck.too_slow],
 )
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "coopcruise"))
+
+
+# What Hypothesis stores (its constants cache) goes to a temporary folder of the session's
+# own, removed at its end, not into the checkout.
+_HYPOTHESIS_HOME = tempfile.mkdtemp(prefix="coopcruise-hypothesis-")
+set_hypothesis_home_dir(_HYPOTHESIS_HOME)
+atexit.register(shutil.rmtree, _HYPOTHESIS_HOME, True)
