@@ -1,5 +1,5 @@
-"""Shared fixtures. Hypothesis runs a fixed number of examples, derandomised, so the suite
-gives the same verdict on every run."""
+"""Hypothesis's settings for the suite: a fixed number of examples, derandomised, so the
+suite gives the same verdict on every run, and its storage outside the checkout."""
 
 from __future__ import annotations
 
