@@ -19,7 +19,8 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "coopcruise"))
 
 
 # What Hypothesis stores (its constants cache) goes to a temporary folder of the session's
-# own, removed at its end, not into the checkout.
+# own, removed at its end, not into the checkout; so does a test's own Python process's.
 _HYPOTHESIS_HOME = tempfile.mkdtemp(prefix="coopcruise-hypothesis-")
 set_hypothesis_home_dir(_HYPOTHESIS_HOME)
+os.environ["HYPOTHESIS_STORAGE_DIRECTORY"] = _HYPOTHESIS_HOME
 atexit.register(shutil.rmtree, _HYPOTHESIS_HOME, True)

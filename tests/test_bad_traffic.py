@@ -31,27 +31,14 @@ FUZZER = textwrap.dedent('''
     from coopcruise.bus.messages import Command, Header, Plan, PlantState
     from coopcruise.bus.zenoh_bus import ZenohEndpoints, zenoh_config
 
-    endpoints, run_id, n = sys.argv[1].split(","), sys.argv[2], int(sys.argv[3])
-    def client(e):
-        conf = zenoh_config(ZenohEndpoints(mode="client", connect=(e,), gossip=False))
-        conf.insert_json5("connect/timeout_ms", '{"client": 5000}')
-        return zenoh.open(conf)
-
-    sessions = [client(e) for e in endpoints]  # one to every node: the run's peers do not gossip
-    session = sessions[0]
-    seen = []  # real messages, to replay
-    session.declare_subscriber(f"coopcruise/{run_id}/**", lambda s: seen.append((str(s.key_expr), s.payload.to_bytes())))
+    run_id, n = sys.argv[1], int(sys.argv[2])
     targets = [topics.command(run_id, i) for i in range(n)] + [topics.plan(run_id, i) for i in range(n)] + \\
               [topics.state(run_id, i) for i in range(n)] + [topics.go(run_id), topics.bye(run_id, "plant"),
                                                              topics.done(run_id, "agent/1")]
-    sent = {}
+    planned = []  # (kind, topic, payload): drawn before the run, sent during it
 
     def put(kind, topic, payload):
-        if any(t.endswith("/run/end") for t, _ in seen):  # the run is over: nothing left to disturb
-            return
-        for s in sessions:
-            s.put(topic, payload)
-        sent[kind] = sent.get(kind, 0) + 1
+        planned.append((kind, topic, payload))
 
     header = st.builds(Header, run_id=st.just(run_id), sender=st.sampled_from(["plant", "agent/0", "agent/1"]),
                        seq=st.integers(10**6, 10**7), step=st.integers(0, 200), t=st.floats(0, 20))
@@ -64,7 +51,7 @@ FUZZER = textwrap.dedent('''
                                lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=5), c, max_size=4),
                                max_leaves=12)
 
-    @settings(max_examples=int(sys.argv[4]), deadline=None, database=None,
+    @settings(max_examples=int(sys.argv[3]), deadline=None, database=None,
               suppress_health_check=list(HealthCheck))
     @given(st.one_of(st.tuples(st.just("bytes"), st.binary(max_size=64)),
                      st.tuples(st.just("json"), json_values),
@@ -94,13 +81,35 @@ FUZZER = textwrap.dedent('''
             return put(how, topic, text)
         put(how, topic, json.dumps(data))
 
-    deadline = time.monotonic() + float(sys.argv[5])
+    fuzz()  # every example drawn first, so that how fast Hypothesis draws them does not
+    # decide how many reach the run: a fast lockstep run is over in a few seconds
+    endpoints = sys.stdin.readline().split()  # the nodes' endpoints, once they are up
+
+    def client(e):
+        conf = zenoh_config(ZenohEndpoints(mode="client", connect=(e,), gossip=False))
+        conf.insert_json5("connect/timeout_ms", '{"client": 5000}')
+        return zenoh.open(conf)
+
+    sessions = [client(e) for e in endpoints]  # one to every node: the run's peers do not gossip
+    seen = []  # real messages, to replay
+    sessions[0].declare_subscriber(f"coopcruise/{run_id}/**", lambda s: seen.append((str(s.key_expr), s.payload.to_bytes())))
+    sent = {}
+
+    def send(kind, topic, payload):
+        if any(t.endswith("/run/end") for t, _ in seen):  # the run is over: nothing left to disturb
+            return
+        for s in sessions:
+            s.put(topic, payload)
+        sent[kind] = sent.get(kind, 0) + 1
+
+    deadline = time.monotonic() + float(sys.argv[4])
     while time.monotonic() < deadline and len(seen) < 50:
         time.sleep(0.05)
-    fuzz()
+    for kind, topic, payload in planned:
+        send(kind, topic, payload)
     for topic, payload in list(seen):  # replays: every one an old sequence number by now
         if topic.endswith(("/state", "/command", "/plan")):
-            put("replay", topic, payload)
+            send("replay", topic, payload)
     time.sleep(0.5)
     print(json.dumps(sent), flush=True)
     os._exit(0)  # the run's nodes may be gone: do not wait on closing sessions
@@ -120,15 +129,20 @@ def test_fuzz_on_a_running_lockstep_emulation_changes_nothing(tmp_path):
             report["out"] = f"fuzzer thread: {type(exn).__name__}: {exn}"
 
     def _fuzz():
-        names = ["plant", *(f"agent/{i}" for i in range(sc.n_vehicles))]
-        for name in names:  # every node's endpoint, from its command line
-            wait_for_node(run_id, name)
-        time.sleep(1.0)  # the nodes listen soon after they start
-        found = nodes(run_id)
-        eps = [endpoint(found[n][1]) for n in names]
-        r = subprocess.run([sys.executable, "-c", FUZZER, ",".join(eps), run_id, str(sc.n_vehicles), "300", "30"],
-                           capture_output=True, text=True, timeout=300)
-        report["out"] = r.stdout.strip().splitlines()[-1] if r.stdout.strip() else r.stderr[-1500:]
+        # the fuzzer starts with the run, and draws its examples while the nodes start
+        fuzzer = subprocess.Popen([sys.executable, "-c", FUZZER, run_id, str(sc.n_vehicles), "300", "30"],
+                                  stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                  cwd=tmp_path)
+        try:
+            names = ["plant", *(f"agent/{i}" for i in range(sc.n_vehicles))]
+            for name in names:  # every node's endpoint, from its command line
+                wait_for_node(run_id, name)
+            time.sleep(1.0)  # the nodes listen soon after they start
+            found = nodes(run_id)
+            out, err = fuzzer.communicate(" ".join(endpoint(found[n][1]) for n in names) + "\n", timeout=300)
+        finally:
+            fuzzer.kill()
+        report["out"] = out.strip().splitlines()[-1] if out.strip() else err[-1500:]
 
     t = threading.Thread(target=fuzz)
     t.start()
