@@ -859,7 +859,7 @@ def run_sweep(plan: Plan, out: str | Path, *, jobs: int | None = None, scheduler
                 rec = {"key": run.key, "name": run.name, "overrides": plan.grid.assignments(run.values),
                        "seed": run.seed, "status": res["status"], "reason": res["reason"], "wall_s": res["wall_s"],
                        "log": log if res.get("log") else "", "metrics": res["metrics"],
-                       "revision": res.get("revision", 1)}
+                       "revision": _revision(res)}
                 journal.write(json.dumps(rec) + "\n")
                 journal.flush()
                 records[run.key] = rec
@@ -889,7 +889,7 @@ def _done(rec: dict | None, out: Path) -> bool:
 
 
 def _revision(rec: dict) -> int:
-    """The ENGINE_REVISION that made a run's record (1: a record from before revisions)."""
+    """The ENGINE_REVISION that made a run's record or result (1: one from before revisions)."""
     return rec.get("revision", 1)
 
 
