@@ -8,7 +8,8 @@
 #   COOPCRUISE_SET         whitespace-separated PATH=VALUE overrides, as --set
 #   COOPCRUISE_CLOCK       realtime (default) or lockstep
 #   COOPCRUISE_SEED        the network model's seed (default: the scenario's)
-#   COOPCRUISE_RUN_ID      the run's id (./dev compose makes a fresh one per run)
+#   COOPCRUISE_RUN_ID      the run's key space on the bus (default compose; ./dev compose makes a
+#                          fresh one per run): each run logs to a file of its own all the same
 #   COOPCRUISE_LINK        tls (default: every link to the router encrypted, its certificate
 #                          checked) or tcp (plain, e.g. to read the traffic with a sniffer)
 #   COOPCRUISE_BASE_IMAGE  image to build from (default python:3.11-slim; ./dev compose makes a

@@ -1,7 +1,9 @@
 """What a node that rejoins a running run needs to catch up, served over Zenoh queries:
 the run's `run/meta`, every vehicle's latest plan (an agent's own memory: its beta, the
 run's cost scale, its previous plan and its sequence numbers) and every node's latest
-network event (its sequence number). The coordinator keeps them for the whole run.
+network event (its sequence number). The coordinator keeps them for the whole run; in
+lockstep, where no node rejoins, only run/meta (a restarted recorder asks whether the log
+it finds is of the run that is going).
 
 The callbacks only keep the latest payload per topic (a dict assignment); a query gets
 the payload stored under each topic its key expression names.
@@ -17,11 +19,11 @@ from . import topics
 
 
 class CatchUp:
-    def __init__(self, session: zenoh.Session, run_id: str, meta_payload: bytes):
+    def __init__(self, session: zenoh.Session, run_id: str, meta_payload: bytes, rejoin: bool = True):
         self._latest: dict[str, bytes] = {topics.meta(run_id): meta_payload}
         self._lock = threading.Lock()
         root = topics.root(run_id)
-        kept = [f"{root}/vehicle/*/plan", f"{root}/net/**"]
+        kept = [f"{root}/vehicle/*/plan", f"{root}/net/**"] if rejoin else []
         self._subs = [session.declare_subscriber(k, self._keep) for k in kept]
         self._queryables = [session.declare_queryable(k, self._answer) for k in [topics.meta(run_id), *kept]]
 

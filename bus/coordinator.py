@@ -94,8 +94,8 @@ def coordinate(scenario: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc:
         rc.set_origin(t0)  # its header times on the run's clock, like every node's
     meta = run_meta(scenario, run_id, "emulate", clock, names, pids, t0)
     rt.bus.publish(topics.meta(run_id), meta)
-    # real time: what a restarted node needs to rejoin the running run
-    catch_up = CatchUp(rt.bus.session, run_id, meta.model_dump_json().encode()) if clock == "realtime" else None
+    # what a restarted node needs to rejoin the running run (lockstep: only run/meta)
+    catch_up = CatchUp(rt.bus.session, run_id, meta.model_dump_json().encode(), rejoin=clock == "realtime")
     try:
         rt.announce_start(t0, rc.now())
         started = stopwatch()
@@ -139,8 +139,7 @@ def coordinate(scenario: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc:
         rt.bye(rc.now() if clock == "realtime" else scenario.duration_s, reason=f"failed: {exn}")
         raise  # (`rt.gave_up()` says so: the launcher gives the recorder a moment to finish the log on it)
     finally:
-        if catch_up is not None:
-            catch_up.close()
+        catch_up.close()
 
 
 def close(rt: NodeRuntime, rc: RunClock, timeout: float, watch=None, interrupted=lambda: False) -> bool:

@@ -8,7 +8,8 @@ is finished either way, so an interrupted run leaves a readable log). Its own by
 is not in the log: the coordinator waits for it.
 
 A recorder started again in a run that is going (its file already holds the beginning of
-this run) continues into the next segment (`<stem>.seg1.mcap`, ...: bus.recorder.segments)
+this run: the file's run/meta is the one the coordinator serves now, and it has no
+run/end) continues into the next segment (`<stem>.seg1.mcap`, ...: bus.recorder.segments)
 instead of starting over. It reads what the earlier segments hold (a killed recorder's file
 is read up to its torn end), subscribes with history (zenoh.ext: every publisher keeps the
 last HISTORY_SAMPLES of each topic), and writes only what they lack: what the dead
@@ -28,7 +29,8 @@ from pathlib import Path
 import zenoh
 
 from . import topics
-from .clock import RunClock, sleep, stopwatch
+from .catchup import fetch
+from .clock import RunClock, sleep, stopwatch, utc_stamp
 from .messages import Bye, RunEnd, RunMeta
 from .recorder import McapRecorder, log_topics, read_segments, segment, segments
 from .runtime import Incoming, NodeRuntime, RunAborted
@@ -41,9 +43,14 @@ class _Stop(Exception):
     pass
 
 
-def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float = 60.0,
-         hand_over=None) -> int:
-    """`hand_over`: given every message as it is written (`add(topic, log_time_ns, msg,
+GOING_QUERY_S = 2.0  # how long a recorder that finds its run's log asks whether that run is going
+
+
+def main(run_id: str, out: str | Path | None, endpoints: ZenohEndpoints, timeout: float = 60.0,
+         hand_over=None, out_dir: str | Path | None = None) -> int:
+    """The log goes to `out`, or with `out_dir` to a new file there named by the start time
+    and the run id (`<stamp>-<run id>.mcap`), never written over; either way a log of the
+    run that is going is continued in a new segment. `hand_over`: given every message as it is written (`add(topic, log_time_ns, msg,
     publish_time_ns)`), and told once the file is complete and the bye that says so is out
     (`done(out)`), before this process ends, so that whoever waits for the process can have
     the run without reading the log back (the launcher, which waits for every node's exit
@@ -68,8 +75,9 @@ def main(run_id: str, out: str | Path, endpoints: ZenohEndpoints, timeout: float
 
     signal.signal(signal.SIGTERM, on_stop)
     signal.signal(signal.SIGINT, on_stop)
-    earlier = _earlier(run_id, out)
     with zenoh.open(zenoh_config(endpoints, NAME)) as session:
+        out, earlier = _place(session, run_id, out, out_dir)
+        print(f"recorder: run {run_id} -> {out}", flush=True)
         rc = RunClock()
         bus = ZenohBus(session, rc.now)
         rt = NodeRuntime(bus, run_id, NAME, None, os.getpid())
@@ -189,6 +197,42 @@ def _publishers_back(session, run_id: str, wanted: set[str], timeout: float = 10
         if wanted <= found:
             return
         sleep(0.1)
+
+
+def _place(session, run_id: str, out: str | Path | None, out_dir: str | Path | None) -> tuple[Path, list]:
+    """The file to write and what the run's earlier segments hold: the log found (`out`, or
+    the newest of the run id's in `out_dir`) is continued only when it is of the run going
+    now; otherwise `out` is written over, or `out_dir` gets a new file."""
+    if out_dir is not None:
+        found = sorted(Path(out_dir).glob(f"*-{run_id}.mcap"))
+        log = found[-1] if found else None
+    else:
+        log = Path(out)
+    earlier = _earlier(run_id, log) if log is not None else []
+    if earlier and _of_the_going_run(session, run_id, earlier):
+        return log, earlier
+    if out_dir is None:
+        return log, []
+    stamp = utc_stamp()
+    fresh = Path(out_dir) / f"{stamp}-{run_id}.mcap"
+    k = 1
+    while fresh.exists() or fresh.with_name(fresh.stem + ".seg1.mcap").exists():  # two runs in one second
+        fresh = Path(out_dir) / f"{stamp}{k}-{run_id}.mcap"  # (sorts after the first)
+        k += 1
+    return fresh, []
+
+
+def _of_the_going_run(session, run_id: str, earlier: list) -> bool:
+    """Is the log that holds `earlier` of the run going now: no run/end, and its run/meta
+    is the one the coordinator serves (bus.catchup)? A run id used again (compose's
+    default one) is another run."""
+    if any(isinstance(m.msg, RunEnd) or topics.gave_up(m.msg) for m in earlier):
+        return False
+    going = fetch(session, topics.meta(run_id), GOING_QUERY_S)
+    if going is None:
+        return False
+    logged = next(m.msg for m in earlier if isinstance(m.msg, RunMeta))
+    return RunMeta.model_validate_json(going).model_dump(exclude={"header"}) == logged.model_dump(exclude={"header"})
 
 
 def _earlier(run_id: str, out: str | Path) -> list:

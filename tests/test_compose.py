@@ -142,6 +142,23 @@ def test_the_bench_runs_in_containers_and_logs_the_run(stack):
     assert compute_metrics(load_run(log))["synchronized"]
 
 
+def test_plain_up_twice_is_two_runs_each_with_its_own_log(stack):
+    """No run id given: both runs use the compose file's default one (`compose`), and the
+    second is a new run all the same, not taken for a restart of the first."""
+    s = stack(COOPCRUISE_SET="duration_s=4")
+    s.env.pop("COOPCRUISE_RUN_ID")
+    for attempt in (1, 2):
+        r = s.up()
+        assert r.returncode == 0, (attempt, r.stdout[-3000:])
+        subprocess.run(s.cmd("down", "--remove-orphans"), cwd=s.dir, env=s.env, capture_output=True, timeout=120)
+    logs = s.logs()
+    assert len(logs) == 2 and all(f.name.endswith("-compose.mcap") and ".seg" not in f.name for f in logs), logs
+    metas = [next(m.msg for m in read_log(f) if isinstance(m.msg, RunMeta)) for f in logs]
+    assert metas[0].t0_unix < metas[1].t0_unix  # two starts, one per file
+    for f in logs:
+        assert compute_metrics(load_run(f))["end_reason"] == "completed"
+
+
 def test_lockstep_in_containers_equals_simulate(stack):
     """Separate hosts on a real network, v2v delay, jitter and loss from the network
     model: the same trajectories as the in-process engine, bit for bit."""

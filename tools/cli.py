@@ -317,21 +317,15 @@ def _run_node(args) -> int:
     from ..bus.recorder_node import main as recorder_main
     if args.out and args.out_dir:
         raise UsageError("node recorder: --out or --out-dir, not both")
-    if args.out_dir:  # one file per run, named by its start time and run id: never overwritten
-        from ..bus.clock import utc_stamp
-        # a restarted recorder (compose's restart policy) goes on with its run's file
-        earlier = sorted(p for p in Path(args.out_dir).glob(f"*-{run_id}.mcap"))
-        out = earlier[0] if earlier else Path(args.out_dir) / f"{utc_stamp()}-{run_id}.mcap"
-    else:
-        out = Path(args.out or f"runs/{run_id}.mcap")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    print(f"recorder: run {run_id} -> {out}", flush=True)
+    # --out-dir: one file per run, named by its start time and run id (bus.recorder_node)
+    out = None if args.out_dir else Path(args.out or f"runs/{run_id}.mcap")
+    (Path(args.out_dir) if args.out_dir else out.parent).mkdir(parents=True, exist_ok=True)
     hand_over = None
     if args.run_data:
         from .runlog import RunHandOver
 
         hand_over = RunHandOver(args.run_data)
-    return recorder_main(run_id, out, ep, args.timeout, hand_over)
+    return recorder_main(run_id, out, ep, args.timeout, hand_over, args.out_dir)
 
 
 def _run_coordinator(args, run_id: str, ep) -> int:
