@@ -20,9 +20,9 @@ from typing import Callable
 
 import numpy as np
 
-from ..bus import topics
-from ..bus.events import step_instant
-from ..bus.messages import STALE_PLAN, STALE_STATE, Command, Header, MsgRef, Plan, PlantState
+from ..bus.wire import topics
+from ..bus.engine.events import step_instant
+from ..bus.wire.messages import STALE_PLAN, STALE_STATE, Command, Header, MsgRef, Plan, PlantState
 from ..plant.dynamics import VehicleModel
 from ..scenarios.reference import horizon_reference, reference
 from ..scenarios.schema import Scenario
@@ -32,7 +32,7 @@ from .platoon import Platoon, build_platoon
 CENTRAL_KINDS = ("centralized", "centralized-bargaining")
 
 
-agent_name = topics.agent  # the node name of vehicle i's agent (one home: bus.topics)
+agent_name = topics.agent  # the node name of vehicle i's agent (one home: bus.wire.topics)
 
 
 def window(t: float, dt: float) -> int:

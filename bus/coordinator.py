@@ -10,7 +10,7 @@ containers it is a service like the others. It
    what that scenario needs: every other node runs the scenario it receives here, so none
    needs a scenario file and none can run a different one),
 3. waits for `run/end` (the plant's last word), says its bye, and
-   While the run goes, it serves what a restarted node needs to rejoin (bus.catchup).
+   While the run goes, it serves what a restarted node needs to rejoin (bus.zenoh.catchup).
 4. as a node of its own, waits for the recorder's bye (the log is complete) and says its
    last word, a bye saying `closed` (or `failed: ...`), which ends the router and the
    nodes that linger for it in containers.
@@ -27,12 +27,12 @@ from pathlib import Path
 
 import zenoh
 
-from . import topics
-from .catchup import CatchUp
-from .clock import RunClock, stopwatch, unix_now
-from .messages import Bye, Header, Hello, RunEnd, RunMeta, Tick
-from .runtime import CLOSED, NodeRuntime, NodeTimeout
-from .zenoh_bus import ZenohBus, ZenohEndpoints, zenoh_config
+from .wire import topics
+from .zenoh.catchup import CatchUp
+from .engine.clock import RunClock, stopwatch, unix_now
+from .wire.messages import Bye, Header, Hello, RunEnd, RunMeta, Tick
+from .zenoh.runtime import CLOSED, NodeRuntime, NodeTimeout
+from .zenoh.bus import ZenohBus, ZenohEndpoints, zenoh_config
 from ..scenarios.schema import Scenario
 
 NAME = topics.COORDINATOR
@@ -219,7 +219,7 @@ def abort(run_id: str, endpoints: ZenohEndpoints, reason: str, repeat_s: float =
     """Tell the nodes waiting for this run that it will not start (a coordinator whose
     scenario is bad): its bye, `reason` starting with "failed", repeated for `repeat_s`
     so that nodes still connecting hear it too."""
-    from .clock import sleep
+    from .engine.clock import sleep
 
     with zenoh.open(zenoh_config(endpoints, NAME)) as session:
         rc = RunClock()

@@ -15,8 +15,8 @@ log=$(ls -t runs/compose/*-"$COOPCRUISE_RUN_ID".mcap | head -1)
 figures() {
   $PY - "$1" "$2" <<'PY'
 import json, sys
-from coopcruise.bus.messages import PlantState, RunMeta
-from coopcruise.bus.recorder import read_log
+from coopcruise.bus.wire.messages import PlantState, RunMeta
+from coopcruise.bus.log.recorder import read_log
 from coopcruise.tools.metrics import compute_metrics
 from coopcruise.tools.runlog import load_run
 path, t_up = sys.argv[1], float(sys.argv[2])

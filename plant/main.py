@@ -12,13 +12,13 @@
 from __future__ import annotations
 
 
-from ..bus import topics
-from ..bus.clock import RunClock
-from ..bus.events import step_instant
-from ..bus.messages import ClockDone, ClockGo, Command, Header, PlantState, Tick
-from ..bus.runtime import NodeRuntime, zenoh_node
-from ..bus.trace import Trace
-from ..bus.zenoh_bus import ZenohEndpoints
+from ..bus.wire import topics
+from ..bus.engine.clock import RunClock
+from ..bus.engine.events import step_instant
+from ..bus.wire.messages import ClockDone, ClockGo, Command, Header, PlantState, Tick
+from ..bus.zenoh.runtime import NodeRuntime, zenoh_node
+from ..bus.engine.trace import Trace
+from ..bus.zenoh.bus import ZenohEndpoints
 from ..scenarios.schema import Scenario
 from .node import PlantNode
 

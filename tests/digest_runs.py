@@ -21,8 +21,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-from coopcruise.bus.messages import Command, NetEvent, Plan, PlantState, RunEnd, Tick
-from coopcruise.bus.recorder import McapRecorder, read_segments
+from coopcruise.bus.wire.messages import Command, NetEvent, Plan, PlantState, RunEnd, Tick
+from coopcruise.bus.log.recorder import McapRecorder, read_segments
 from coopcruise.scenarios.load import load_scenario
 from coopcruise.tools.simulate import simulate
 

@@ -11,7 +11,7 @@ import numpy as np
 from pathlib import Path
 import tempfile
 
-from coopcruise.bus.recorder import McapRecorder
+from coopcruise.bus.log.recorder import McapRecorder
 from coopcruise.scenarios.load import load_scenario
 from coopcruise.tools.metrics import compute_metrics
 from coopcruise.tools.runlog import load_run

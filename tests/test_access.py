@@ -13,11 +13,13 @@ import time
 import pytest
 import zenoh
 
-from coopcruise.bus import access, topics
-from coopcruise.bus.messages import Bye, Command, Diagnostics, Header, PlantState
-from coopcruise.bus.recorder import read_log
-from coopcruise.bus.runtime import NodeRuntime
-from coopcruise.bus.zenoh_bus import ZenohBus, ZenohEndpoints, free_ports, zenoh_config
+from coopcruise.bus.zenoh import access
+
+from coopcruise.bus.wire import topics
+from coopcruise.bus.wire.messages import Bye, Command, Diagnostics, Header, PlantState
+from coopcruise.bus.log.recorder import read_log
+from coopcruise.bus.zenoh.runtime import NodeRuntime
+from coopcruise.bus.zenoh.bus import ZenohBus, ZenohEndpoints, free_ports, zenoh_config
 from coopcruise.scenarios.load import load_scenario
 from coopcruise.tools.emulate import emulate
 from coopcruise.tools.metrics import compute_metrics
@@ -153,9 +155,9 @@ def test_a_node_drops_and_counts_a_message_whose_sender_does_not_own_its_topic()
 
 INTRUDER = textwrap.dedent("""
     import json, sys, time, zenoh
-    from coopcruise.bus import topics
-    from coopcruise.bus.messages import Command, Header
-    from coopcruise.bus.zenoh_bus import ZenohEndpoints, zenoh_config
+    from coopcruise.bus.wire import topics
+    from coopcruise.bus.wire.messages import Command, Header
+    from coopcruise.bus.zenoh.bus import ZenohEndpoints, zenoh_config
     endpoint, keys, name, run_id, seconds = sys.argv[1:6]
     ep = ZenohEndpoints(mode="client", connect=(endpoint,), gossip=False, keys=keys or None)
     conf = zenoh_config(ep, name)

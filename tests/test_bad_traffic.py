@@ -13,8 +13,8 @@ import time
 
 import pytest
 
-from coopcruise.bus.messages import Bye, Diagnostics
-from coopcruise.bus.recorder import read_log
+from coopcruise.bus.wire.messages import Bye, Diagnostics
+from coopcruise.bus.log.recorder import read_log
 from coopcruise.scenarios.load import load_scenario
 from coopcruise.tools.emulate import emulate
 
@@ -27,9 +27,9 @@ FUZZER = textwrap.dedent('''
     import json, math, os, sys, time
     import zenoh
     from hypothesis import HealthCheck, given, settings, strategies as st
-    from coopcruise.bus import topics
-    from coopcruise.bus.messages import Command, Header, Plan, PlantState
-    from coopcruise.bus.zenoh_bus import ZenohEndpoints, zenoh_config
+    from coopcruise.bus.wire import topics
+    from coopcruise.bus.wire.messages import Command, Header, Plan, PlantState
+    from coopcruise.bus.zenoh.bus import ZenohEndpoints, zenoh_config
 
     run_id, n = sys.argv[1], int(sys.argv[2])
     targets = [topics.command(run_id, i) for i in range(n)] + [topics.plan(run_id, i) for i in range(n)] + \\

@@ -115,8 +115,8 @@ def test_ctrl_c_during_simulate_names_the_partial_log(tmp_path):
     import signal
     import time
 
-    from coopcruise.bus.messages import PlantState
-    from coopcruise.bus.recorder import read_log
+    from coopcruise.bus.wire.messages import PlantState
+    from coopcruise.bus.log.recorder import read_log
 
     p = subprocess.Popen([sys.executable, "-m", "coopcruise.tools.cli", "simulate", "paper-sim-nonsymmetric",
                           "--set", "duration_s=600"], cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,

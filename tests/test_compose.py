@@ -13,10 +13,10 @@ from pathlib import Path
 
 import pytest
 
-from coopcruise.bus.access import roles, write_keys
+from coopcruise.bus.zenoh.access import roles, write_keys
 
-from coopcruise.bus.messages import Command, Plan, PlantState, RunMeta
-from coopcruise.bus.recorder import read_log
+from coopcruise.bus.wire.messages import Command, Plan, PlantState, RunMeta
+from coopcruise.bus.log.recorder import read_log
 from coopcruise.tools.metrics import compute_metrics
 from coopcruise.tools.runlog import load_run
 
@@ -212,7 +212,7 @@ def test_a_crashed_agent_and_recorder_are_restarted_and_nothing_is_lost(stack):
     restarts, about 2 s: its open-loop modes grow 2.7x in that time. Vehicle 2's grow 100x,
     and after about 2 s away it could not be brought back within its input bound: the run
     diverged whenever the restart was slow.)"""
-    from coopcruise.bus.messages import Bye
+    from coopcruise.bus.wire.messages import Bye
     from coopcruise.tools.runlog import read_run
 
     s = stack(COOPCRUISE_SET="duration_s=40 faults.fallback=coast controller.max_plan_age_steps=4")
@@ -249,7 +249,7 @@ def test_a_sweep_runs_on_the_dask_cluster_the_compose_file_starts(image, tmp_pat
 
     import yaml
 
-    from coopcruise.bus.zenoh_bus import free_ports
+    from coopcruise.bus.zenoh.bus import free_ports
     from coopcruise.tools import cli
     from coopcruise.tools.sweep import TIMING_COLUMNS
 

@@ -5,11 +5,11 @@ at its send time plus the network model's draw, in every engine. In virtual time
 import numpy as np
 import pytest
 
-from coopcruise.bus.delivery import Receiver, node_id, topic_kind
-from coopcruise.bus.events import instant
-from coopcruise.bus.messages import Header, NetEvent, PlantState
-from coopcruise.bus.network import NetworkModel
-from coopcruise.bus.recorder import McapRecorder, read_log
+from coopcruise.bus.engine.delivery import Receiver, node_id, topic_kind
+from coopcruise.bus.engine.events import instant
+from coopcruise.bus.wire.messages import Header, NetEvent, PlantState
+from coopcruise.bus.engine.network import NetworkModel
+from coopcruise.bus.log.recorder import McapRecorder, read_log
 from coopcruise.scenarios.load import load_scenario
 from coopcruise.tools.emulate import emulate
 from coopcruise.tools.metrics import compute_metrics
@@ -99,7 +99,7 @@ def test_a_v2v_delay_counts_in_whole_periods():
     ideal link, and with uniform jitter around one period only the sign of each draw
     counts, not the jitter's size (why a delay x jitter grid has equal cells: README,
     Sweeps). A delay of exactly one period reaches the next step in time for it, whatever
-    the round-off of `t + 0.1` (`bus.events.instant`), and so does one that adds up to a
+    the round-off of `t + 0.1` (`bus.engine.events.instant`), and so does one that adds up to a
     period with the sensor's."""
     ideal = _decisions([])
     assert _decisions(["network.v2v.delay_ms=50", "network.v2v.jitter_ms=40"]) == ideal

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coopcruise.bus.messages import Plan, PlantState, RunMeta
-from coopcruise.bus.recorder import read_log
+from coopcruise.bus.wire.messages import Plan, PlantState, RunMeta
+from coopcruise.bus.log.recorder import read_log
 from coopcruise.scenarios.load import load_scenario
 from coopcruise.bus.coordinator import new_run_id
 from coopcruise.tools.emulate import emulate

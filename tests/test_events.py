@@ -1,15 +1,15 @@
-"""The one event order (bus.events) and the in-memory transport that drives simulate:
+"""The one event order (bus.engine.events) and the in-memory transport that drives simulate:
 (time, priority, insertion), deliveries before the timer before the steps."""
 
 import pytest
 from hypothesis import given, strategies as st
 
-from coopcruise.bus.clock import RunClock
-from coopcruise.bus.events import PRIORITY_COMPUTE, PRIORITY_TIMER, EventQueue, delivery_priority, instant, step_instant
-from coopcruise.bus.memory import MemoryBus, VirtualClock
-from coopcruise.bus.messages import Header, PlantState, Tick
-from coopcruise.bus.network import NetworkModel
-from coopcruise.bus.transport import Clock, Transport
+from coopcruise.bus.engine.clock import RunClock
+from coopcruise.bus.engine.events import PRIORITY_COMPUTE, PRIORITY_TIMER, EventQueue, delivery_priority, instant, step_instant
+from coopcruise.bus.engine.memory import MemoryBus, VirtualClock
+from coopcruise.bus.wire.messages import Header, PlantState, Tick
+from coopcruise.bus.engine.network import NetworkModel
+from coopcruise.bus.engine.transport import Clock, Transport
 from coopcruise.scenarios.load import load_scenario
 
 events = st.lists(st.tuples(st.sampled_from([0.0, 0.1, 0.2, 0.30000000000000004]), st.integers(0, 4)), max_size=60)

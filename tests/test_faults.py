@@ -9,8 +9,8 @@ import time
 
 import pytest
 
-from coopcruise.bus.messages import Bye, Command, Plan, PlantState
-from coopcruise.bus.recorder import McapRecorder, read_log
+from coopcruise.bus.wire.messages import Bye, Command, Plan, PlantState
+from coopcruise.bus.log.recorder import McapRecorder, read_log
 from coopcruise.scenarios.load import load_scenario
 from coopcruise.tools.emulate import EmulationError, emulate
 from coopcruise.tools.metrics import compute_metrics
@@ -170,7 +170,7 @@ def test_lockstep_goes_on_without_a_dead_agent(tmp_path):
     s = emulate(sc, clock="lockstep", out=out, run_id=run_id, timeout=30, restart=1)
     t.join()
     assert s.reason == "completed" and s.steps == sc.n_steps
-    from coopcruise.bus.messages import RunEnd, Tick
+    from coopcruise.bus.wire.messages import RunEnd, Tick
 
     msgs = list(read_log(out))
     lost = [lm.msg for lm in msgs if isinstance(lm.msg, Tick) and lm.msg.lost]
@@ -186,7 +186,7 @@ def test_lockstep_goes_on_without_a_dead_agent(tmp_path):
 def test_a_node_refusing_its_input_is_not_launched_again(tmp_path):
     """A keys folder without the plant's credentials: the plant exits with status 2 at
     once, and the launcher says so after one attempt, not three."""
-    from coopcruise.bus.access import roles, write_keys
+    from coopcruise.bus.zenoh.access import roles, write_keys
 
     keys = write_keys(tmp_path / "keys", roles(4))
     (keys / "plant.json").unlink()
@@ -231,8 +231,8 @@ def _every_message_once(out):
     exactly the seqs 0..last, each once; and neither segment alone does. (A node's first
     hellos go out before its links exist, so a hello topic may start later: from its
     first recorded hello on, none is missing.)"""
-    from coopcruise.bus.messages import Bye
-    from coopcruise.bus.recorder import segments
+    from coopcruise.bus.wire.messages import Bye
+    from coopcruise.bus.log.recorder import segments
     from coopcruise.tools.runlog import read_run
 
     files = segments(out)
@@ -291,8 +291,8 @@ def test_plans_and_states_overtaken_by_newer_ones_are_counted_as_the_network_reo
     """With jitter larger than the period, the network reorders messages: every plan that
     arrives after a newer one of its sender is counted as stale, exactly as many as the
     logged deliveries (send time plus the model's draw) put behind a newer one."""
-    from coopcruise.bus.messages import STALE_PLAN
-    from coopcruise.bus.messages import NetEvent
+    from coopcruise.bus.wire.messages import STALE_PLAN
+    from coopcruise.bus.wire.messages import NetEvent
 
     sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=8", "network.v2v.delay_ms=150",
                                                    "network.v2v.jitter_ms=140", "network.v2v.loss=0.1"])

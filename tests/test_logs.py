@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from mcap.writer import Writer
 
-from coopcruise.bus.recorder import McapRecorder
+from coopcruise.bus.log.recorder import McapRecorder
 from coopcruise.scenarios.load import load_scenario
 from coopcruise.tools.simulate import simulate
 
@@ -60,8 +60,8 @@ def test_a_run_the_coordinator_gave_up_reads_failed_and_one_stopped_interrupted(
     """Neither log has run/end. One ends with the coordinator's word that the run failed
     (a node died and the launcher stopped the rest), the other without (Ctrl-C): metrics
     tell them apart."""
-    from coopcruise.bus import topics
-    from coopcruise.bus.messages import Bye, Header, RunEnd
+    from coopcruise.bus.wire import topics
+    from coopcruise.bus.wire.messages import Bye, Header, RunEnd
     from coopcruise.tools.metrics import compute_metrics
     from coopcruise.tools.runlog import load_run
 
@@ -150,7 +150,7 @@ def test_a_recorder_writing_over_another_runs_log_does_not_read_it_first(tmp_pat
     """A recorder whose --out already exists reads it only if it is its own run's (it was
     restarted): another run's complete log is told apart by its summary alone, and a torn
     one (no summary) is read."""
-    from coopcruise.bus import recorder_node
+    from coopcruise.bus.log import node as recorder_node
 
     path, torn = tmp_path / "run.mcap", tmp_path / "torn.mcap"
     with McapRecorder.to_path(path) as rec:
@@ -166,9 +166,9 @@ def test_a_recorder_writing_over_another_runs_log_does_not_read_it_first(tmp_pat
 
 
 def test_a_keeping_recorder_lets_go_of_a_run_too_long_to_keep(tmp_path, monkeypatch, capsys):
-    """What a recorder keeps is bounded (bus.recorder.KEEP_MAX): past it, it keeps nothing,
+    """What a recorder keeps is bounded (bus.log.recorder.KEEP_MAX): past it, it keeps nothing,
     and whoever wanted the run reads it back from the log instead."""
-    from coopcruise.bus import recorder
+    from coopcruise.bus.log import recorder
     from coopcruise.tools.cli import main
     from coopcruise.tools.metrics import compute_metrics
     from coopcruise.tools.runlog import load_run
@@ -225,7 +225,7 @@ def test_the_lean_writer_writes_the_librarys_file_byte_for_byte(ops, chunk_size,
 
     from mcap.writer import CompressionType
 
-    from coopcruise.bus.mcap_writer import ChunkedWriter
+    from coopcruise.bus.log.mcap_writer import ChunkedWriter
 
     ours, theirs = io.BytesIO(), io.BytesIO()
     a, b = ChunkedWriter(ours, chunk_size=chunk_size), Writer(theirs, compression=CompressionType.NONE,

@@ -6,7 +6,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from coopcruise.agents.disagreement import update_beta
-from coopcruise.bus.network import NetworkModel
+from coopcruise.bus.engine.network import NetworkModel
 from coopcruise.scenarios.schema import Link, Network
 
 

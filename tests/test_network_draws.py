@@ -1,12 +1,12 @@
 """The network model's draws are numpy's `default_rng(seed, link, sender, receiver, topic
-kind, seq)`, bit for bit, whichever way they are computed (bus/network.py): the draws are
+kind, seq)`, bit for bit, whichever way they are computed (bus/engine/network.py): the draws are
 part of the determinism contract, so logs of one scenario never change."""
 
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from coopcruise.bus.network import LINKS, Delivery, NetworkModel, Pcg64Stream, entropy_prefix, sample_delay_ms
+from coopcruise.bus.engine.network import LINKS, Delivery, NetworkModel, Pcg64Stream, entropy_prefix, sample_delay_ms
 from coopcruise.scenarios.schema import Link, Network
 
 # values as they come (small ids, crc32 topic kinds, sequence numbers), and large seeds

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from coopcruise.bus.messages import Command, Header
+from coopcruise.bus.wire.messages import Command, Header
 from coopcruise.plant.dynamics import VehicleModel, integrate_period
 from coopcruise.plant.node import PlantNode
 from coopcruise.scenarios.load import load_scenario
@@ -59,7 +59,7 @@ def test_divergence_ends_the_run_instead_of_crashing():
 
 CORE = ["plant/dynamics.py", "agents/prediction.py", "agents/costs.py", "agents/conic.py", "agents/qp.py",
         "agents/exact.py", "agents/controllers.py", "agents/disagreement.py", "agents/platoon.py",
-        "bus/network.py", "scenarios/schema.py", "scenarios/reference.py", "tools/metrics.py",
+        "bus/engine/network.py", "scenarios/schema.py", "scenarios/reference.py", "tools/metrics.py",
         "tools/rundata.py"]
 FORBIDDEN = {"zenoh", "mcap", "time", "os", "socket", "threading"}
 PACKAGE = {"agents", "plant", "bus", "scenarios", "tools"}  # coopcruise.<folder> is <folder>/
@@ -149,10 +149,10 @@ def test_the_figures_of_a_log_need_no_controller():
 
 def test_the_purity_walk_follows_relative_and_transitive_imports():
     """The walk must see through `from .x import y` chains: runlog reaches mcap (through
-    bus/recorder.py), so anything importing runlog is impure."""
+    bus/log/recorder.py), so anything importing runlog is impure."""
     ext, internal = _imports("tools/runlog.py")
-    assert "bus/recorder.py" in internal and "tools/rundata.py" in internal
-    ext, _ = _imports("bus/recorder.py")
+    assert "bus/log/recorder.py" in internal and "tools/rundata.py" in internal
+    ext, _ = _imports("bus/log/recorder.py")
     assert "mcap" in ext
 
 

@@ -14,8 +14,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from coopcruise.bus.messages import Command, NetEvent, Plan, PlantState
-from coopcruise.bus.recorder import McapRecorder, read_log
+from coopcruise.bus.wire.messages import Command, NetEvent, Plan, PlantState
+from coopcruise.bus.log.recorder import McapRecorder, read_log
 from coopcruise.scenarios.load import load_scenario
 from coopcruise.tools.export import SCHEMAS, TABLES, default_out_dir, tables, write_tables
 from coopcruise.tools.metrics import compute_metrics

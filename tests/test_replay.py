@@ -9,8 +9,8 @@ import sys
 
 import pytest
 
-from coopcruise.bus.messages import Plan
-from coopcruise.bus.recorder import McapRecorder, read_log
+from coopcruise.bus.wire.messages import Plan
+from coopcruise.bus.log.recorder import McapRecorder, read_log
 from coopcruise.scenarios.load import load_scenario
 from coopcruise.tools.emulate import emulate
 from coopcruise.tools.simulate import simulate

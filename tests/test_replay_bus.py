@@ -9,9 +9,9 @@ from collections import defaultdict
 
 import pytest
 
-from coopcruise.bus.messages import Bye, RunMeta
-from coopcruise.bus.recorder import McapRecorder, read_log
-from coopcruise.bus.zenoh_bus import free_ports
+from coopcruise.bus.wire.messages import Bye, RunMeta
+from coopcruise.bus.log.recorder import McapRecorder, read_log
+from coopcruise.bus.zenoh.bus import free_ports
 from coopcruise.scenarios.load import load_scenario
 from coopcruise.tools.emulate import emulate
 from coopcruise.tools.simulate import simulate

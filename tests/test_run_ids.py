@@ -8,11 +8,13 @@ import time
 import pytest
 import zenoh
 
-from coopcruise.bus import recorder_node, topics
-from coopcruise.bus.catchup import CatchUp, fetch
-from coopcruise.bus.messages import RunEnd, RunMeta
-from coopcruise.bus.recorder import McapRecorder, read_log
-from coopcruise.bus.zenoh_bus import ZenohEndpoints, free_ports, zenoh_config
+from coopcruise.bus.log import node as recorder_node
+
+from coopcruise.bus.wire import topics
+from coopcruise.bus.zenoh.catchup import CatchUp, fetch
+from coopcruise.bus.wire.messages import RunEnd, RunMeta
+from coopcruise.bus.log.recorder import McapRecorder, read_log
+from coopcruise.bus.zenoh.bus import ZenohEndpoints, free_ports, zenoh_config
 from coopcruise.scenarios.load import load_scenario
 from coopcruise.tools.simulate import simulate
 

@@ -8,11 +8,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 import zenoh
 
-from coopcruise.bus import topics
-from coopcruise.bus.clock import RunClock
-from coopcruise.bus.messages import ClockDone, ClockGo, Command, Header, NetEvent, PlantState
-from coopcruise.bus.runtime import NOT_FINITE, NodeRuntime
-from coopcruise.bus.zenoh_bus import (Received, ZenohBus, ZenohEndpoints, encode_attachment, free_ports,
+from coopcruise.bus.wire import topics
+from coopcruise.bus.engine.clock import RunClock
+from coopcruise.bus.wire.messages import ClockDone, ClockGo, Command, Header, NetEvent, PlantState
+from coopcruise.bus.zenoh.runtime import NOT_FINITE, NodeRuntime
+from coopcruise.bus.zenoh.bus import (Received, ZenohBus, ZenohEndpoints, encode_attachment, free_ports,
                                       zenoh_config)
 from coopcruise.scenarios.load import load_scenario
 from coopcruise.bus.coordinator import run_meta
@@ -191,7 +191,7 @@ def test_a_restarted_recorder_takes_the_riders_its_torn_file_lacks_and_fills_ear
     cache: a repeat, but its missing riders are taken. A segment written after an earlier
     restart can hold events past a gap (they are taken out of order): those are repeats one
     by one, and the gap below them is waited for and filled."""
-    from coopcruise.bus.recorder import LoggedMessage
+    from coopcruise.bus.log.recorder import LoggedMessage
 
     topic = topics.net_events(RUN, "agent/1")
 

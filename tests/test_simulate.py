@@ -9,8 +9,8 @@ from mcap.reader import make_reader
 from coopcruise.agents.costs import central_cost, own_cost, vehicle_bounds, stack_bounds
 from coopcruise.agents.platoon import build_platoon, initial_plan
 from coopcruise.agents.qp import QuadProgram
-from coopcruise.bus.messages import Plan, PlantState
-from coopcruise.bus.recorder import read_log
+from coopcruise.bus.wire.messages import Plan, PlantState
+from coopcruise.bus.log.recorder import read_log
 from coopcruise.scenarios.load import load_scenario
 
 from runs import run_log, run_metrics

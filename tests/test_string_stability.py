@@ -8,9 +8,9 @@ import sys
 import numpy as np
 import pytest
 
-from coopcruise.bus.events import step_instant
-from coopcruise.bus.messages import Header, RunEnd, RunMeta
-from coopcruise.bus.recorder import McapRecorder
+from coopcruise.bus.engine.events import step_instant
+from coopcruise.bus.wire.messages import Header, RunEnd, RunMeta
+from coopcruise.bus.log.recorder import McapRecorder
 from coopcruise.scenarios.load import ScenarioError, load_scenario
 from coopcruise.scenarios.reference import horizon_reference, reference
 from coopcruise.tools.emulate import emulate

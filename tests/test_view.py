@@ -17,12 +17,12 @@ import pytest
 import websockets
 import zenoh
 
-from coopcruise.bus import topics
-from coopcruise.bus.clock import stopwatch
+from coopcruise.bus.wire import topics
+from coopcruise.bus.engine.clock import stopwatch
 from coopcruise.bus.coordinator import run_meta
-from coopcruise.bus.messages import Bye, Command, Header, NetEvent, PlantState, RunEnd
-from coopcruise.bus.recorder import McapRecorder, read_log
-from coopcruise.bus.zenoh_bus import ZenohBus, ZenohEndpoints, free_ports, zenoh_config
+from coopcruise.bus.wire.messages import Bye, Command, Header, NetEvent, PlantState, RunEnd
+from coopcruise.bus.log.recorder import McapRecorder, read_log
+from coopcruise.bus.zenoh.bus import ZenohBus, ZenohEndpoints, free_ports, zenoh_config
 from coopcruise.scenarios.load import load_scenario
 from coopcruise.tools.runlog import read_run
 from coopcruise.tools.simulate import simulate

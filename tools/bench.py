@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import minimize
 
-from ..bus.clock import stopwatch
+from ..bus.engine.clock import stopwatch
 from ..agents.conic import BargainProgram
 from ..agents.costs import Bounds, LsqCost
 from ..agents.exact import Outcome
@@ -210,8 +210,8 @@ def platoon_of(n: int, base: Scenario) -> Scenario:
 
 def bench_emulate(scenario: Scenario, clock: str, progress=None) -> dict:
     """One emulation, reported as the figures of merit of its log; in lockstep also where a
-    window's time goes (`window`: bus.trace.window_split, medians in ms)."""
-    from ..bus import trace
+    window's time goes (`window`: bus.engine.trace.window_split, medians in ms)."""
+    from ..bus.engine import trace
     from .emulate import emulate
     from .metrics import compute_metrics
     import tempfile
@@ -262,10 +262,10 @@ def bench_simulate(scenario: Scenario, repeat: int = 3, progress=None) -> dict:
     import tempfile
     from pathlib import Path
 
-    from ..bus.delivery import node_id, topic_kind
-    from ..bus.messages import NetEvent
-    from ..bus.network import NetworkModel
-    from ..bus.recorder import McapRecorder, read_log
+    from ..bus.engine.delivery import node_id, topic_kind
+    from ..bus.wire.messages import NetEvent
+    from ..bus.engine.network import NetworkModel
+    from ..bus.log.recorder import McapRecorder, read_log
     from .metrics import compute_metrics
     from .runlog import written_run
 

@@ -16,7 +16,7 @@ from pathlib import Path
 # command starts inherits it: sweep workers, emulated nodes, containers' commands.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from ..bus.clock import stalls_count, stopwatch  # noqa: E402
+from ..bus.engine.clock import stalls_count, stopwatch  # noqa: E402
 from .progress import ProgressLine  # noqa: E402
 from ..scenarios.load import ScenarioError, load_scenario, preset_names  # noqa: E402
 from ..scenarios.schema import CONTROLLER_KINDS  # noqa: E402
@@ -74,7 +74,7 @@ def _add_zenoh_args(p: argparse.ArgumentParser, who: str = "", keys: str | None 
 
 def _endpoints(args):
     """The Zenoh endpoints of the options `_add_zenoh_args` gave, over the environment."""
-    from ..bus.zenoh_bus import endpoints_from_env
+    from ..bus.zenoh.bus import endpoints_from_env
 
     return endpoints_from_env(args.mode, args.connect, args.listen, args.zenoh_config, getattr(args, "zenoh_keys", None))
 
@@ -93,7 +93,7 @@ def _left_behind(log: Path, logs: Path | None = None) -> str:
 
 
 def cmd_simulate(args) -> int:
-    from ..bus.recorder import McapRecorder
+    from ..bus.log.recorder import McapRecorder
     from .metrics import compute_metrics
     from .runlog import default_log, written_run
     from .heap import settle_heap
@@ -168,7 +168,7 @@ def cmd_emulate(args) -> int:
     extra = {"clock": args.clock, "startup_s": round(summary.startup_s, 3), "launch_attempts": summary.attempts,
              "restarts": summary.restarts,
              "real_time_factor": round(summary.steps * sc.dt / max(summary.run_s, 1e-9), 2)}
-    from ..bus.recorder import segments
+    from ..bus.log.recorder import segments
 
     files = segments(summary.out)
     if len(files) > 1:  # a restarted recorder continued the log: read them as one
@@ -272,7 +272,7 @@ def _run_node_reporting(args) -> int:
     as one line and exit 1."""
     import zenoh
 
-    from ..bus.runtime import NodeRuntime, NodeTimeout, RunAborted
+    from ..bus.zenoh.runtime import NodeRuntime, NodeTimeout, RunAborted
 
     try:
         return _run_node(args)
@@ -287,7 +287,7 @@ def _run_node_reporting(args) -> int:
 
 
 def _run_node(args) -> int:
-    from ..bus import denials
+    from ..bus.zenoh import denials
     from .heap import settle_heap
 
     settle_heap()  # the node's loop runs from here (a forked node's imports are frozen already)
@@ -314,10 +314,10 @@ def _run_node(args) -> int:
             return agent_main(run_id, args.vehicle, ep, args.timeout, rejoin=args.rejoin)
         except NoSuchVehicle as exn:
             raise UsageError(str(exn)) from None
-    from ..bus.recorder_node import main as recorder_main
+    from ..bus.log.node import main as recorder_main
     if args.out and args.out_dir:
         raise UsageError("node recorder: --out or --out-dir, not both")
-    # --out-dir: one file per run, named by its start time and run id (bus.recorder_node)
+    # --out-dir: one file per run, named by its start time and run id (bus.log.node)
     out = None if args.out_dir else Path(args.out or f"runs/{run_id}.mcap")
     (Path(args.out_dir) if args.out_dir else out.parent).mkdir(parents=True, exist_ok=True)
     hand_over = None
@@ -350,7 +350,7 @@ def _run_coordinator(args, run_id: str, ep) -> int:
 
 
 def cmd_router(args) -> int:
-    from ..bus.router import main as router_main
+    from ..bus.zenoh.router import main as router_main
 
     run_id = args.run_id or (os.environ.get("COOPCRUISE_RUN_ID") if args.exit_after_run else None)
     if args.exit_after_run and not run_id:
@@ -358,20 +358,20 @@ def cmd_router(args) -> int:
     keys = args.zenoh_keys or os.environ.get("COOPCRUISE_ZENOH_KEYS") or None
     listen = args.listen or ["tcp/0.0.0.0:7447"]
     if any(e.startswith("tls/") for e in listen):
-        from ..bus.access import ROUTER_CERT, ROUTER_KEY
+        from ..bus.zenoh.access import ROUTER_CERT, ROUTER_KEY
 
         missing = [f for f in (ROUTER_CERT, ROUTER_KEY) if not keys or not (Path(keys) / f).is_file()]
         if missing:
             raise UsageError(f"router: --listen {listen[0]}: {Path(keys or '.') / missing[0]}: no such file "
                              "(a tls/ endpoint needs the keys folder of coopcruise keys, --zenoh-keys)")
-    from ..bus import denials
+    from ..bus.zenoh import denials
 
     denials.start_log(count=bool(keys))  # with keys the router applies the rules: it counts what they deny
     return router_main(listen, run_id, log=lambda m: print(m, flush=True), keys=keys)
 
 
 def cmd_keys(args) -> int:
-    from ..bus.access import roles, write_keys
+    from ..bus.zenoh.access import roles, write_keys
 
     if args.vehicles is not None and args.scenario:
         raise UsageError("keys: a scenario or --vehicles, not both")
@@ -731,7 +731,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from ..bus.access import KeysError
+    from ..bus.zenoh.access import KeysError
     from .runlog import LogError
 
     args = build_parser().parse_args(argv)

@@ -6,14 +6,14 @@ Every service runs the one node image (`build:` and `image:` on each, from one Y
 anchor: docker-compose 1.29 would otherwise try to pull an image it has not built). The
 nodes are Zenoh clients of the `router` service; only the coordinator knows the
 scenario, and sends it in run/meta. Every node authenticates as itself; the router alone
-holds the dictionary and applies the access rules (bus.access).
+holds the dictionary and applies the access rules (bus.zenoh.access).
 """
 
 from __future__ import annotations
 
 import json
 
-from ..bus.access import CA
+from ..bus.zenoh.access import CA
 from ..scenarios.load import preset_names
 from ..scenarios.schema import Scenario
 

@@ -11,7 +11,7 @@ import sys
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if _launches_nodes(argv):
-        from ..bus.clock import stalls_count
+        from ..bus.engine.clock import stalls_count
         from . import starter
 
         if starter.enabled():

@@ -8,7 +8,7 @@ started. The children get no scenario: they run the one the coordinator sends.
   scouting off.
 * Identities: every node authenticates with credentials made for this run (a private
   folder of the launcher's), checks its peers against them and applies the access rules
-  of `bus.access`; a process without them cannot join.
+  of `bus.zenoh.access`; a process without them cannot join.
 * Supervision: a child that dies is reported by name with its exit status and the others
   are stopped; Ctrl-C or SIGTERM stops them all cleanly (the recorder finishes the MCAP
   file); every child gets SIGTERM from the kernel if the launcher itself dies.
@@ -28,12 +28,12 @@ from pathlib import Path
 
 import zenoh
 
-from ..bus import topics
-from ..bus.access import roles, write_keys
-from ..bus.clock import RunClock, stalls_count, stopwatch
+from ..bus.wire import topics
+from ..bus.zenoh.access import roles, write_keys
+from ..bus.engine.clock import RunClock, stalls_count, stopwatch
 from ..bus.coordinator import NAME, RunFailed, StartFailed, close, coordinate, keys, new_run_id, node_names
-from ..bus.runtime import NodeRuntime
-from ..bus.zenoh_bus import ZenohBus, ZenohEndpoints, free_ports, zenoh_config
+from ..bus.zenoh.runtime import NodeRuntime
+from ..bus.zenoh.bus import ZenohBus, ZenohEndpoints, free_ports, zenoh_config
 from ..scenarios.schema import Scenario
 from . import starter
 from .rundata import RunData
@@ -202,7 +202,7 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
             keys: str | Path | bool = True, restart: int = 0, deadline=None) -> EmulateSummary:
     """Run `scenario` with every node its own process (see the module docstring). With
     `view_port`, a `coopcruise view --run-id` child serves the run live to Foxglove there.
-    `keys`: True, fresh credentials and access rules for this run (bus.access); a folder,
+    `keys`: True, fresh credentials and access rules for this run (bus.zenoh.access); a folder,
     those; False, none (any process on the bus may join and publish). `restart`: how many
     times an agent that dies is started again (real time: it rejoins the running run;
     lockstep: it is not, and the plant goes on without it). `progress(k, n)` is called on

@@ -26,7 +26,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ..bus.messages import Command, Plan, PlantState
+from ..bus.wire.messages import Command, Plan, PlantState
 from .rundata import net_events
 
 FORMATS = ("csv", "parquet")

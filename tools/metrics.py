@@ -257,7 +257,7 @@ def _dropped(run: RunData) -> dict:
     """What the nodes dropped on receipt: bad traffic (the application's checks) and what
     Zenoh's access rules denied. A message kept out of a decision because a newer one of
     its sender came first (the network model's reordering) is not bad traffic."""
-    from ..bus.messages import DENIED_BY_ZENOH as DENIED, STALE_PLAN, STALE_STATE
+    from ..bus.wire.messages import DENIED_BY_ZENOH as DENIED, STALE_PLAN, STALE_STATE
 
     denied = sum(c for r, c in run.rejected.items() if r.startswith(DENIED))
     bad = sum(c for r, c in run.rejected.items() if not r.startswith(DENIED) and r not in (STALE_PLAN, STALE_STATE))

@@ -23,8 +23,8 @@ import numpy as np
 from ..agents.controllers import Memory, make_controller
 from ..agents.node import CENTRAL_KINDS, decision_inputs, memory_from_plan
 from ..agents.platoon import build_platoon
-from ..bus import topics
-from ..bus.messages import Plan, PlantState
+from ..bus.wire import topics
+from ..bus.wire.messages import Plan, PlantState
 from ..plant.dynamics import VehicleModel
 from ..scenarios.schema import Scenario
 

@@ -19,9 +19,9 @@ import math
 from dataclasses import dataclass
 from typing import Callable, Iterable
 
-from ..bus import topics
-from ..bus.messages import Bye, Hello, RunMeta
-from ..bus.recorder import LoggedMessage
+from ..bus.wire import topics
+from ..bus.wire.messages import Bye, Hello, RunMeta
+from ..bus.log.recorder import LoggedMessage
 
 
 @dataclass(frozen=True)
@@ -95,8 +95,8 @@ def main(msgs: list[LoggedMessage], meta: RunMeta, run_id: str, endpoints, speed
     their byes (a recorder says its log is complete)."""
     import zenoh
 
-    from ..bus.clock import RunClock, unix_now
-    from ..bus.zenoh_bus import zenoh_config
+    from ..bus.engine.clock import RunClock, unix_now
+    from ..bus.zenoh.bus import zenoh_config
 
     with zenoh.open(zenoh_config(endpoints)) as session:
         heard: dict[str, str] = {}  # node -> "hello" or "bye"

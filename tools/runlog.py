@@ -8,8 +8,8 @@ import pickle
 import sys
 from pathlib import Path
 
-from ..bus.messages import RunMeta
-from ..bus.recorder import MAGIC, LogSchemaError, read_log, read_segments
+from ..bus.wire.messages import RunMeta
+from ..bus.log.recorder import MAGIC, LogSchemaError, read_log, read_segments
 from ..scenarios.load import validate
 from ..scenarios.schema import Scenario
 from .rundata import RunBuilder, RunData, run_data
@@ -32,7 +32,7 @@ def read_run(path: str | Path, warn=_warn) -> tuple[list, RunMeta, Scenario]:
     """A log's messages in order, its run/meta and the scenario it ran; LogError (one line)
     for anything that is not a readable coopcruise run log. A file whose writer was killed
     gives every complete message, and `warn` one line saying where it ends. A log a
-    restarted recorder continued into segments (bus.recorder.segments) is read as one run:
+    restarted recorder continued into segments (bus.log.recorder.segments) is read as one run:
     the segments merged in log-time order, each message once."""
     path = str(path)
     torn: list[str] = []  # where the newest file ends, if its writer was killed

@@ -8,13 +8,13 @@ from typing import Callable
 
 from ..agents.node import AgentNode
 from ..agents.platoon import build_platoon
-from ..bus import topics
+from ..bus.wire import topics
 from ..bus.coordinator import new_run_id, run_meta
-from ..bus.clock import stopwatch
-from ..bus.events import PRIORITY_COMPUTE, PRIORITY_TIMER, step_instant
-from ..bus.memory import MemoryBus, VirtualClock
-from ..bus.messages import Command, RunEnd
-from ..bus.network import NetworkModel
+from ..bus.engine.clock import stopwatch
+from ..bus.engine.events import PRIORITY_COMPUTE, PRIORITY_TIMER, step_instant
+from ..bus.engine.memory import MemoryBus, VirtualClock
+from ..bus.wire.messages import Command, RunEnd
+from ..bus.engine.network import NetworkModel
 from ..plant.node import PlantNode
 from ..scenarios.schema import Scenario
 

@@ -29,7 +29,7 @@ import subprocess
 import sys
 import threading
 
-from ..bus.clock import stopwatch
+from ..bus.engine.clock import stopwatch
 
 ENV_SWITCH = "COOPCRUISE_WARM_START"
 WAIT_S = 0.5  # the starter's loop looks for exited nodes at least this often (a wake-up missed)
@@ -182,7 +182,7 @@ def _serve() -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is for the launcher and the nodes
     import coopcruise.agents.main  # noqa: F401  (what every node imports, once)
     import coopcruise.bus.coordinator  # noqa: F401
-    import coopcruise.bus.recorder_node  # noqa: F401
+    import coopcruise.bus.log.node  # noqa: F401
     import coopcruise.plant.main  # noqa: F401
     import coopcruise.tools.cli  # noqa: F401
     import setproctitle
@@ -321,7 +321,7 @@ def _child(req: dict) -> None:
 
 def leave(rc: int) -> None:
     """End a forked node as an interpreter ends: its exit handlers (atexit: what it
-    registered, such as bus.denials' last read of Zenoh's log, and logging's), its output
+    registered, such as bus.zenoh.denials' last read of Zenoh's log, and logging's), its output
     flushed, then `os._exit`, which leaves the starter's own state alone."""
     try:
         atexit._run_exitfuncs()  # what a normal exit runs (CPython's own, not a public name)

@@ -49,7 +49,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Iterator
 
-from ..bus.clock import stopwatch
+from ..bus.engine.clock import stopwatch
 from .progress import ProgressLine
 from ..scenarios.load import ScenarioError, load_scenario, parse_value, validate
 
@@ -61,7 +61,7 @@ MANIFEST_VERSION = 1
 # What a run of a given scenario computes, as of this code: raised by every change that
 # alters it, so that a rerun redoes the runs an earlier revision made instead of mixing
 # them with new ones (each record says which revision made it; none: 1). 2: instants in
-# whole nanoseconds (bus.events.instant), so a delay that reaches a step is in time for it.
+# whole nanoseconds (bus.engine.events.instant), so a delay that reaches a step is in time for it.
 # 3: a bargain whose reduced rows are square is finished by one solve instead of Newton's
 # iterations (agents.exact._newton_free): the same optimum, different in its last bits.
 ENGINE_REVISION = 3
@@ -550,7 +550,7 @@ def _run(task: dict, path: Path) -> dict:
         sc = validate(task["scenario"], f"sweep:{task['name']}")
         deadline = _Deadline(task["timeout_s"])
         if task["engine"] == "simulate":
-            from ..bus.recorder import McapRecorder
+            from ..bus.log.recorder import McapRecorder
             from .heap import settle_heap
             from .simulate import simulate
 

@@ -32,11 +32,11 @@ import zenoh
 from foxglove.websocket import ServerListener
 from pydantic import BaseModel
 
-from ..bus.access import OBSERVER
-from ..bus import topics
-from ..bus.clock import RunClock, sleep, stopwatch
-from ..bus.messages import Bye, RunEnd, RunMeta
-from ..bus.zenoh_bus import ZenohBus, ZenohEndpoints, zenoh_config
+from ..bus.zenoh.access import OBSERVER
+from ..bus.wire import topics
+from ..bus.engine.clock import RunClock, sleep, stopwatch
+from ..bus.wire.messages import Bye, RunEnd, RunMeta
+from ..bus.zenoh.bus import ZenohBus, ZenohEndpoints, zenoh_config
 
 DEFAULT_PORT = 8765
 DEFAULT_HOST = "127.0.0.1"

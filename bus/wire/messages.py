@@ -1,7 +1,7 @@
 """Every message that crosses the bus (SPEC §6), as frozen pydantic models.
 
 Each is recorded as JSON with a JSON-schema channel generated from its model, under the
-topic named in `bus.topics`. Who publishes / who reads:
+topic named in `bus.wire.topics`. Who publishes / who reads:
 
 | model       | topic                    | from              | read by                          |
 | ----------- | ------------------------ | ----------------- | -------------------------------- |
@@ -182,7 +182,7 @@ class Bye(_Msg):
                                      "by reason (sender does not own the topic, another run)")
 
 
-DENIED_BY_ZENOH = "denied by Zenoh:"  # how the reasons begin of what Zenoh's access rules denied (bus.denials)
+DENIED_BY_ZENOH = "denied by Zenoh:"  # how the reasons begin of what Zenoh's access rules denied (bus.zenoh.denials)
 # why an agent kept a message out of every decision (the network model reordered it, or it
 # came late): counted with the drops, but not bad traffic (tools.metrics)
 STALE_PLAN = "stale plan (a newer one came first)"

@@ -6,7 +6,7 @@ With a run id it ends with that run, on the coordinator's last word (its bye say
 one it serves until SIGTERM or Ctrl-C.
 
 With keys it is where Zenoh's rules are applied to what clients publish, so it is the one
-that can count what they deny (bus.denials): with a run id it says so on its diagnostics
+that can count what they deny (bus.zenoh.denials): with a run id it says so on its diagnostics
 topic (`node/router/diagnostics`, in the log), within a second of a denial, and prints
 each new kind of denial.
 """
@@ -19,11 +19,11 @@ import signal
 
 import zenoh
 
-from . import topics
+from ..wire import topics
 from .access import ROUTER, zenoh_auth
-from .clock import sleep, stopwatch
+from ..engine.clock import sleep, stopwatch
 from .runtime import ABORT_LINGER_S, LINGER_AFTER_S, NodeRuntime, _closing
-from .zenoh_bus import ZenohBus
+from .bus import ZenohBus
 
 
 class _Stop(Exception):
@@ -31,7 +31,7 @@ class _Stop(Exception):
 
 
 def main(listen: list[str], run_id: str | None = None, log=print, keys: str | None = None) -> int:
-    """With a keys folder (bus.access) the router checks every client's password against
+    """With a keys folder (bus.zenoh.access) the router checks every client's password against
     its dictionary and applies the access rules to what they publish."""
     def on_term(signum, frame):
         raise _Stop()

@@ -9,7 +9,7 @@ is not in the log: the coordinator waits for it.
 
 A recorder started again in a run that is going (its file already holds the beginning of
 this run: the file's run/meta is the one the coordinator serves now, and it has no
-run/end) continues into the next segment (`<stem>.seg1.mcap`, ...: bus.recorder.segments)
+run/end) continues into the next segment (`<stem>.seg1.mcap`, ...: bus.log.recorder.segments)
 instead of starting over. It reads what the earlier segments hold (a killed recorder's file
 is read up to its torn end), subscribes with history (zenoh.ext: every publisher keeps the
 last HISTORY_SAMPLES of each topic), and writes only what they lack: what the dead
@@ -28,13 +28,13 @@ from pathlib import Path
 
 import zenoh
 
-from . import topics
-from .catchup import fetch
-from .clock import RunClock, sleep, stopwatch, utc_stamp
-from .messages import Bye, RunEnd, RunMeta
+from ..wire import topics
+from ..zenoh.catchup import fetch
+from ..engine.clock import RunClock, sleep, stopwatch, utc_stamp
+from ..wire.messages import Bye, RunEnd, RunMeta
 from .recorder import McapRecorder, log_topics, read_segments, segment, segments
-from .runtime import Incoming, NodeRuntime, RunAborted
-from .zenoh_bus import ZenohBus, ZenohEndpoints, zenoh_config
+from ..zenoh.runtime import Incoming, NodeRuntime, RunAborted
+from ..zenoh.bus import ZenohBus, ZenohEndpoints, zenoh_config
 
 NAME = "recorder"
 
@@ -224,7 +224,7 @@ def _place(session, run_id: str, out: str | Path | None, out_dir: str | Path | N
 
 def _of_the_going_run(session, run_id: str, earlier: list) -> bool:
     """Is the log that holds `earlier` of the run going now: no run/end, and its run/meta
-    is the one the coordinator serves (bus.catchup)? A run id used again (compose's
+    is the one the coordinator serves (bus.zenoh.catchup)? A run id used again (compose's
     default one) is another run."""
     if any(isinstance(m.msg, RunEnd) or topics.gave_up(m.msg) for m in earlier):
         return False

@@ -17,13 +17,14 @@ from dataclasses import dataclass
 import zenoh
 from pydantic import BaseModel, ValidationError
 
-from . import denials, topics
-from .clock import RunClock, sleep
-from .delivery import Receiver
-from .messages import Bye, Diagnostics, Header, Hello, NetEvent, RunMeta
-from .network import NetworkModel
-from .zenoh_bus import Received, ZenohBus, ZenohEndpoints, decode_attachment, own_riders, zenoh_config
-from ..scenarios.load import validate
+from . import denials
+from ..wire import topics
+from ..engine.clock import RunClock, sleep
+from ..engine.delivery import Receiver
+from ..wire.messages import Bye, Diagnostics, Header, Hello, NetEvent, RunMeta
+from ..engine.network import NetworkModel
+from .bus import Received, ZenohBus, ZenohEndpoints, decode_attachment, own_riders, zenoh_config
+from ...scenarios.load import validate
 
 
 class NodeTimeout(RuntimeError):
@@ -324,7 +325,7 @@ class NodeRuntime:
 
     def _reject(self, topic: str, msg) -> str | None:
         """Why a decoded message is not taken (None: it is): the application's own check of
-        who may say what (bus.access states the rules; Zenoh enforces them where it has
+        who may say what (bus.zenoh.access states the rules; Zenoh enforces them where it has
         the keys)."""
         h = msg.header
         if h.run_id != self.run_id or not topic.startswith(self._root):

@@ -15,7 +15,7 @@ import threading
 
 import zenoh
 
-from . import topics
+from ..wire import topics
 
 
 class CatchUp:

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..scenarios.schema import Link, Network
+from ...scenarios.schema import Link, Network
 
 LINKS = ("sensor", "actuation", "v2v")
 PLANT_ID = 10_000  # numeric node id of the plant in the seed; agents use their vehicle id

@@ -17,9 +17,9 @@ from __future__ import annotations
 import zlib
 from dataclasses import dataclass
 
-from . import topics
+from ..wire import topics
 from .events import instant
-from .messages import Header, NetEvent
+from ..wire.messages import Header, NetEvent
 from .network import PLANT_ID, NetworkModel
 
 

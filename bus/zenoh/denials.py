@@ -32,8 +32,8 @@ import sys
 import threading
 import time
 
-from . import topics
-from .messages import DENIED_BY_ZENOH
+from ..wire import topics
+from ..wire.messages import DENIED_BY_ZENOH
 
 TARGET = "zenoh::net::routing::interceptor::access_control"
 PIPE_BYTES = 1 << 20  # the interceptor's lines wait here while the reader sleeps or is off the CPU
@@ -45,7 +45,7 @@ _DECISION = re.compile(rb"ThreadId\((\d+)\).*?: (Using cached result: )?(\w+)(?:
                        rb"([\w/ ]+?) \((\w+)\) on (\S+)")
 _CACHING = re.compile(rb"ThreadId\((\d+)\).*caching permissions for `([^`]*)`")
 _USER = re.compile(rb"Username\(([^)]*)\)")
-_DROPPABLE = (b"Put", b"Delete")  # what the rules deny (bus.access)
+_DROPPABLE = (b"Put", b"Delete")  # what the rules deny (bus.zenoh.access)
 _LEVEL = re.compile(rb"\b(TRACE|DEBUG|INFO|WARN|ERROR)\b")
 LEVELS = ("TRACE", "DEBUG", "INFO", "WARN", "ERROR")
 

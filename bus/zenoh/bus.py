@@ -9,7 +9,7 @@ the mode and endpoints come from a Zenoh config file or the environment:
   the authentication),
 * `COOPCRUISE_ZENOH_KEYS`: a keys folder (`coopcruise keys`): the node authenticates as
   itself, and where the folder holds the dictionary it checks its peers and applies the
-  access rules (`bus.access`),
+  access rules (`bus.zenoh.access`),
 * `COOPCRUISE_ZENOH_MODE` (`peer` or `client`), `COOPCRUISE_ZENOH_CONNECT` and
   `COOPCRUISE_ZENOH_LISTEN` (comma-separated endpoints such as `tcp/router:7447`),
   `COOPCRUISE_ZENOH_GOSSIP=0` to turn gossip scouting off (the launcher's explicit mesh).
@@ -31,13 +31,13 @@ from zenoh import ext as zenoh_ext
 from pydantic import BaseModel
 
 from .access import zenoh_auth
-from .messages import ClockDone, ClockGo
-from .topics import model_for, node_of
+from ..wire.messages import ClockDone, ClockGo
+from ..wire.topics import model_for, node_of
 
 CLIENT_CONNECT_MS = 30_000  # how long a client's open() waits for its router
 # what every publisher keeps of each of its topics for a subscriber that joins late or
 # missed some (zenoh.ext's advanced publisher cache): at 10 Hz, two minutes. A recorder
-# that is restarted within that loses nothing (bus.recorder_node)
+# that is restarted within that loses nothing (bus.log.node)
 HISTORY_SAMPLES = 1200
 
 
@@ -48,7 +48,7 @@ class ZenohEndpoints:
     listen: tuple[str, ...] = ()
     config_file: str | None = None
     gossip: bool = True
-    keys: str | None = None  # a keys folder (bus.access): authenticate as the node, check the others
+    keys: str | None = None  # a keys folder (bus.zenoh.access): authenticate as the node, check the others
 
 
 def endpoints_from_env(
@@ -72,7 +72,7 @@ def endpoints_from_env(
 
 def zenoh_config(ep: ZenohEndpoints, name: str | None = None) -> zenoh.Config:
     """The session's config; with a keys folder, node `name` authenticates as itself and
-    (holding the dictionary) checks its peers and applies the access rules (bus.access)."""
+    (holding the dictionary) checks its peers and applies the access rules (bus.zenoh.access)."""
     conf = _config(ep)
     if ep.keys and name:
         for path, value in zenoh_auth(ep.keys, name).items():

@@ -5,7 +5,7 @@ encoding `jsonschema`), so Foxglove opens a log as is. The writer caches topic -
 channel, registers a schema on first use, refuses a second message type on one topic,
 and finishes the file in `__exit__` (also on an exception, so an interrupted run leaves a
 readable file). The file is the one `mcap.writer.Writer` writes, through the leaner
-`bus.mcap_writer.ChunkedWriter`; it is read with the library's reader.
+`bus.log.mcap_writer.ChunkedWriter`; it is read with the library's reader.
 """
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ from mcap.stream_reader import StreamReader
 from pydantic import BaseModel, ValidationError
 
 from .mcap_writer import ChunkedWriter
-from .messages import LOG_SCHEMA
-from .topics import model_for, schema_name
+from ..wire.messages import LOG_SCHEMA
+from ..wire.topics import model_for, schema_name
 
 
 class RecorderError(RuntimeError):

@@ -2,8 +2,8 @@
 here; the core never reads a clock.
 
 * `stopwatch()`: a monotonic reading in seconds, for measuring compute time.
-* `VirtualClock` (in `bus.memory`) drives `simulate`; `RunClock` real time. Both have
-  `now()` (the `Clock` protocol of `bus.transport`).
+* `VirtualClock` (in `bus.engine.memory`) drives `simulate`; `RunClock` real time. Both have
+  `now()` (the `Clock` protocol of `bus.engine.transport`).
 """
 
 from __future__ import annotations

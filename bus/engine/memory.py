@@ -1,9 +1,9 @@
 """In-process transport in virtual time: a discrete-event bus for `coopcruise simulate`.
 
-Events are ordered by the one rule of `bus.events` (time, priority, insertion order), so
+Events are ordered by the one rule of `bus.engine.events` (time, priority, insertion order), so
 a run is deterministic. Publishing records the message, then hands it to
 each subscriber after the network model's delay for that link (or drops it), through the
-same `bus.delivery.Receiver` the Zenoh transport uses, recording every applied delay and
+same `bus.engine.delivery.Receiver` the Zenoh transport uses, recording every applied delay and
 drop on `net/<receiver>/events`.
 """
 
@@ -14,7 +14,7 @@ from typing import Callable
 
 from pydantic import BaseModel
 
-from . import topics
+from ..wire import topics
 from .delivery import Receiver
 from .events import EventQueue, delivery_priority
 from .network import NetworkModel
@@ -24,7 +24,7 @@ Handler = Callable[[str, BaseModel, float], None]
 
 class VirtualClock:
     """Virtual time: `now()` is the time of the event being run; `at` queues a call in
-    the one event order (bus.events)."""
+    the one event order (bus.engine.events)."""
 
     def __init__(self) -> None:
         self._now = 0.0

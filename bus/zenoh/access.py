@@ -28,7 +28,7 @@ import os
 import secrets
 from pathlib import Path
 
-from . import topics
+from ..wire import topics
 
 DICTIONARY = "credentials.txt"
 ACL = "acl.json"
