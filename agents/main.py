@@ -16,11 +16,12 @@ import os
 
 from ..bus.wire import topics
 from ..bus.engine.clock import RunClock, stalls_count, stopwatch
-from ..bus.engine.events import PRIORITY_COMPUTE, EventQueue, delivery_priority, step_instant
+from ..bus.engine.events import PRIORITY_COMPUTE, EventQueue, delivery_priority
+from ..scenarios.instants import step_instant
 from ..bus.wire.messages import ClockDone, ClockGo, Header, Plan, PlantState, RunEnd
 from ..bus.zenoh.runtime import NodeRuntime, NodeTimeout, zenoh_node
 from ..bus.engine.trace import Trace
-from ..bus.zenoh.bus import ZenohEndpoints
+from ..bus.zenoh.bus import ZenohEndpoints, open_session
 from ..scenarios.schema import Scenario
 from .node import AgentNode, agent_name, window
 
@@ -193,12 +194,9 @@ def _realtime(node: AgentNode, rt: NodeRuntime, rc: RunClock) -> None:
 def _going(run_id: str, endpoints: ZenohEndpoints, name: str) -> bool:
     """Does the run's catch-up store (bus.zenoh.catchup: the coordinator's, once the run has
     started) answer? At a first start it cannot: the run waits for this node."""
-    import zenoh
-
     from ..bus.zenoh.catchup import fetch
-    from ..bus.zenoh.bus import zenoh_config
 
-    with zenoh.open(zenoh_config(endpoints, name)) as session:
+    with open_session(endpoints, name) as session:
         return fetch(session, topics.meta(run_id), 1.0) is not None
 
 
@@ -206,16 +204,14 @@ def _rejoin(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float
     """A restarted controller back in its running run (real time): the scenario, its own
     last plan (memory and sequence numbers) and its last network event come from the run's
     catch-up store (bus.zenoh.catchup); its partners' plans come with their next step."""
-    import zenoh
-
     from ..bus.zenoh.catchup import fetch
     from ..bus.wire.messages import NetEvent, RunMeta
-    from ..bus.zenoh.bus import ZenohBus, zenoh_config
+    from ..bus.zenoh.bus import ZenohBus
     from ..scenarios.load import validate
 
     name = agent_name(vehicle)
     import_solvers()  # only a real-time run can be rejoined
-    with zenoh.open(zenoh_config(endpoints, name)) as session:
+    with open_session(endpoints, name) as session:
         rc = RunClock()
         bus = ZenohBus(session, rc.now)
         raw = None

@@ -21,7 +21,7 @@ from typing import Callable
 import numpy as np
 
 from ..bus.wire import topics
-from ..bus.engine.events import step_instant
+from ..scenarios.instants import step_instant
 from ..bus.wire.messages import STALE_PLAN, STALE_STATE, Command, Header, MsgRef, Plan, PlantState
 from ..plant.dynamics import VehicleModel
 from ..scenarios.reference import horizon_reference, reference

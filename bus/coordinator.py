@@ -21,19 +21,18 @@ The plant starts its clock only once every node has acknowledged the start.
 from __future__ import annotations
 
 import os
-import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import zenoh
 
 from .wire import topics
 from .zenoh.catchup import CatchUp
 from .engine.clock import RunClock, stopwatch, unix_now
-from .wire.messages import Bye, Header, Hello, RunEnd, RunMeta, Tick
+from .wire.messages import Bye, Hello, RunEnd, Tick
 from .zenoh.runtime import CLOSED, NodeRuntime, NodeTimeout
-from .zenoh.bus import ZenohBus, ZenohEndpoints, zenoh_config
+from .zenoh.bus import ZenohBus, ZenohEndpoints, open_session
 from ..scenarios.schema import Scenario
+from .run import node_names, run_meta
 
 NAME = topics.COORDINATOR
 START_ACK_S = 3.0  # every node acknowledges the start within this, or the start failed
@@ -57,27 +56,6 @@ class RunOutcome:
     startup_s: float  # until run/meta (every node up, the mesh verified)
     run_s: float  # run/meta until run/end
     pids: dict[str, int] = field(default_factory=dict)
-
-
-def new_run_id() -> str:
-    return uuid.uuid4().hex[:12]
-
-
-def node_names(n: int) -> list[str]:
-    """Every node of an n-vehicle run, in start order (the coordinator first: it listens
-    before any other starts)."""
-    return [NAME, "recorder", "plant", *[f"agent/{i}" for i in range(n)]]
-
-
-def run_meta(scenario: Scenario, run_id: str, engine: str, clock: str, nodes: list[str], pids=None,
-             t0_unix: float = 0.0) -> RunMeta:
-    from .. import __version__
-
-    return RunMeta(
-        header=Header(run_id=run_id, sender=NAME, seq=0, step=0, t=0.0),
-        scenario=scenario.model_dump(mode="json"), seed=scenario.seed, engine=engine, clock=clock,
-        version=__version__, nodes=list(nodes), pids=dict(pids or {}), t0_unix=t0_unix,
-    )
 
 
 def coordinate(scenario: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc: RunClock, names: list[str],
@@ -189,7 +167,7 @@ def main(scenario: Scenario, run_id: str, clock: str, endpoints: ZenohEndpoints,
     """The coordinator as a node: 0 when the run completed and the recorder has the log,
     1 otherwise (with one line saying why)."""
     names = node_names(scenario.n_vehicles)
-    with zenoh.open(zenoh_config(endpoints, NAME)) as session:
+    with open_session(endpoints, NAME) as session:
         rc = RunClock()
         bus = ZenohBus(session, rc.now)
         for key in keys(run_id, False):
@@ -221,7 +199,7 @@ def abort(run_id: str, endpoints: ZenohEndpoints, reason: str, repeat_s: float =
     so that nodes still connecting hear it too."""
     from .engine.clock import sleep
 
-    with zenoh.open(zenoh_config(endpoints, NAME)) as session:
+    with open_session(endpoints, NAME) as session:
         rc = RunClock()
         rt = NodeRuntime(ZenohBus(session, rc.now), run_id, NAME, None, os.getpid())
         t = stopwatch()

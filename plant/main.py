@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from ..bus.wire import topics
 from ..bus.engine.clock import RunClock
-from ..bus.engine.events import step_instant
+from ..scenarios.instants import step_instant
 from ..bus.wire.messages import ClockDone, ClockGo, Command, Header, PlantState, Tick
 from ..bus.zenoh.runtime import NodeRuntime, zenoh_node
 from ..bus.engine.trace import Trace

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..bus.wire import topics
-from ..bus.engine.events import step_instant
+from ..scenarios.instants import step_instant
 from ..bus.wire.messages import Command, Header, PlantState, RunEnd, Tick
 from ..scenarios.schema import Scenario
 from .dynamics import VehicleModel, integrate_period, make_uncertainty

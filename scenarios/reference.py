@@ -19,7 +19,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..bus.engine.events import step_instant
+from .instants import step_instant
 from .schema import Leader, Scenario
 
 

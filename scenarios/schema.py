@@ -12,7 +12,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from ..bus.engine.events import instant
+from .instants import instant
 
 ControllerKind = Literal[
     "bargaining", "centralized-bargaining", "centralized", "decentralized", "linear-consensus"

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from coopcruise.bus.engine.delivery import Receiver, node_id, topic_kind
-from coopcruise.bus.engine.events import instant
+from coopcruise.scenarios.instants import instant
 from coopcruise.bus.wire.messages import Header, NetEvent, PlantState
 from coopcruise.bus.engine.network import NetworkModel
 from coopcruise.bus.log.recorder import McapRecorder, read_log

@@ -16,7 +16,7 @@ import pytest
 from coopcruise.bus.wire.messages import Plan, PlantState, RunMeta
 from coopcruise.bus.log.recorder import read_log
 from coopcruise.scenarios.load import load_scenario
-from coopcruise.bus.coordinator import new_run_id
+from coopcruise.bus.run import new_run_id
 from coopcruise.tools.emulate import emulate
 from coopcruise.tools.metrics import compute_metrics
 from coopcruise.tools.runlog import load_run

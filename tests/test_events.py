@@ -5,7 +5,8 @@ import pytest
 from hypothesis import given, strategies as st
 
 from coopcruise.bus.engine.clock import RunClock
-from coopcruise.bus.engine.events import PRIORITY_COMPUTE, PRIORITY_TIMER, EventQueue, delivery_priority, instant, step_instant
+from coopcruise.bus.engine.events import PRIORITY_COMPUTE, PRIORITY_TIMER, EventQueue, delivery_priority
+from coopcruise.scenarios.instants import instant, step_instant
 from coopcruise.bus.engine.memory import MemoryBus, VirtualClock
 from coopcruise.bus.wire.messages import Header, PlantState, Tick
 from coopcruise.bus.engine.network import NetworkModel

@@ -147,6 +147,22 @@ def test_the_figures_of_a_log_need_no_controller():
         assert not {f for f in _reached(rel) if f.startswith("agents/")}, rel
 
 
+def test_the_layers_import_downwards_only():
+    """The in-memory engine never reaches Zenoh (nor the Zenoh shell, nor MCAP: its caller
+    records), scenarios reach nothing of the engine, and the wire format and the engine
+    nothing of the shells: the layout says what runs where."""
+    sim = _reached("tools/simulate.py")
+    assert not {f for f in sim if f.startswith(("bus/zenoh/", "bus/log/"))}, sorted(sim)
+    for f in sim:
+        assert not _imports(f)[0] & {"zenoh", "mcap"}, f
+    for rel in ROOT.glob("scenarios/*.py"):
+        assert {f for f in _reached(str(rel.relative_to(ROOT))) if not f.startswith("scenarios/")} == set(), rel
+    for rel in [*ROOT.glob("bus/wire/*.py"), *ROOT.glob("bus/engine/*.py")]:
+        reached = _reached(str(rel.relative_to(ROOT)))
+        assert not {f for f in reached if f.startswith(("bus/zenoh/", "bus/log/", "tools/"))}, rel
+        assert not {e for f in reached for e in _imports(f)[0]} & {"zenoh", "mcap"}, rel
+
+
 def test_the_purity_walk_follows_relative_and_transitive_imports():
     """The walk must see through `from .x import y` chains: runlog reaches mcap (through
     bus/log/recorder.py), so anything importing runlog is impure."""
@@ -177,3 +193,15 @@ def test_the_solvers_backends_come_only_when_asked_for():
     assert loaded("coopcruise.agents.main") == []
     assert loaded("coopcruise.tools.starter") == []
     assert loaded("coopcruise.agents.main", "import_solvers") == ["clarabel", "qpsolvers", "scipy.sparse"]
+
+
+def test_one_place_opens_a_zenoh_session():
+    """Every node, the router, the view and replay --bus open their sessions through the
+    one factory (bus.zenoh.bus.open_session), so a session's config is made in one place."""
+    opened = []
+    for path in sorted(p for d in PACKAGE for p in (ROOT / d).rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "open"
+                    and isinstance(node.func.value, ast.Name) and node.func.value.id == "zenoh"):
+                opened.append(str(path.relative_to(ROOT)))
+    assert opened == ["bus/zenoh/bus.py"]

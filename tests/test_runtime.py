@@ -15,7 +15,7 @@ from coopcruise.bus.zenoh.runtime import NOT_FINITE, NodeRuntime
 from coopcruise.bus.zenoh.bus import (Received, ZenohBus, ZenohEndpoints, encode_attachment, free_ports,
                                       zenoh_config)
 from coopcruise.scenarios.load import load_scenario
-from coopcruise.bus.coordinator import run_meta
+from coopcruise.bus.run import run_meta
 
 RUN = "rt0001"
 

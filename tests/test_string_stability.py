@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from coopcruise.bus.engine.events import step_instant
+from coopcruise.scenarios.instants import step_instant
 from coopcruise.bus.wire.messages import Header, RunEnd, RunMeta
 from coopcruise.bus.log.recorder import McapRecorder
 from coopcruise.scenarios.load import ScenarioError, load_scenario

@@ -19,7 +19,7 @@ import zenoh
 
 from coopcruise.bus.wire import topics
 from coopcruise.bus.engine.clock import stopwatch
-from coopcruise.bus.coordinator import run_meta
+from coopcruise.bus.run import run_meta
 from coopcruise.bus.wire.messages import Bye, Command, Header, NetEvent, PlantState, RunEnd
 from coopcruise.bus.log.recorder import McapRecorder, read_log
 from coopcruise.bus.zenoh.bus import ZenohBus, ZenohEndpoints, free_ports, zenoh_config

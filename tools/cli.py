@@ -146,7 +146,7 @@ def cmd_emulate(args) -> int:
 
     if starter.enabled():  # started already by the console command (tools.console), or here
         starter.shared(solvers=stalls_count(args.clock))  # its imports go on beside the launcher's own
-    from ..bus.coordinator import new_run_id
+    from ..bus.run import new_run_id
     from .emulate import EmulationError, emulate
     from .metrics import compute_metrics
     from .runlog import default_log
@@ -428,7 +428,7 @@ def cmd_replay(args) -> int:
 def _replay_bus(args, msgs, meta) -> int:
     import math
 
-    from ..bus.coordinator import new_run_id
+    from ..bus.run import new_run_id
     from .republish import ReplayTimeout, main as republish_main
 
     try:

@@ -26,14 +26,14 @@ import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import zenoh
 
 from ..bus.wire import topics
 from ..bus.zenoh.access import roles, write_keys
 from ..bus.engine.clock import RunClock, stalls_count, stopwatch
-from ..bus.coordinator import NAME, RunFailed, StartFailed, close, coordinate, keys, new_run_id, node_names
+from ..bus.coordinator import NAME, RunFailed, StartFailed, close, coordinate, keys
+from ..bus.run import new_run_id, node_names
 from ..bus.zenoh.runtime import NodeRuntime
-from ..bus.zenoh.bus import ZenohBus, ZenohEndpoints, free_ports, zenoh_config
+from ..bus.zenoh.bus import ZenohBus, ZenohEndpoints, free_ports, open_session
 from ..scenarios.schema import Scenario
 from . import starter
 from .rundata import RunData
@@ -340,7 +340,7 @@ class _Launch:
         sc, clock, timeout = self.scenario, self.clock, self.timeout
         mine = ZenohEndpoints(mode="peer", listen=(ep[NAME],), gossip=False,
                               keys=str(self.key_dir) if self.key_dir else None)
-        with zenoh.open(zenoh_config(mine, NAME)) as session:  # listening before any child starts
+        with open_session(mine, NAME) as session:  # listening before any child starts
             rc = RunClock()
             bus = ZenohBus(session, rc.now)
             for key in keys(self.run_id, self.progress is not None):  # the ticks only to show progress

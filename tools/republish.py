@@ -96,9 +96,9 @@ def main(msgs: list[LoggedMessage], meta: RunMeta, run_id: str, endpoints, speed
     import zenoh
 
     from ..bus.engine.clock import RunClock, unix_now
-    from ..bus.zenoh.bus import zenoh_config
+    from ..bus.zenoh.bus import open_session
 
-    with zenoh.open(zenoh_config(endpoints)) as session:
+    with open_session(endpoints) as session:
         heard: dict[str, str] = {}  # node -> "hello" or "bye"
 
         def on_node(sample) -> None:

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..bus.engine.events import step_instant
+from ..scenarios.instants import step_instant
 from ..bus.wire.messages import Bye, Diagnostics, NetEvent, Plan, PlantState, RunEnd, RunMeta, Tick
 from ..bus.wire.topics import gave_up
 from ..scenarios.schema import Scenario

@@ -9,9 +9,10 @@ from typing import Callable
 from ..agents.node import AgentNode
 from ..agents.platoon import build_platoon
 from ..bus.wire import topics
-from ..bus.coordinator import new_run_id, run_meta
+from ..bus.run import new_run_id, run_meta
 from ..bus.engine.clock import stopwatch
-from ..bus.engine.events import PRIORITY_COMPUTE, PRIORITY_TIMER, step_instant
+from ..bus.engine.events import PRIORITY_COMPUTE, PRIORITY_TIMER
+from ..scenarios.instants import step_instant
 from ..bus.engine.memory import MemoryBus, VirtualClock
 from ..bus.wire.messages import Command, RunEnd
 from ..bus.engine.network import NetworkModel

@@ -28,7 +28,6 @@ import threading
 from typing import Iterable
 
 import foxglove
-import zenoh
 from foxglove.websocket import ServerListener
 from pydantic import BaseModel
 
@@ -36,7 +35,7 @@ from ..bus.zenoh.access import OBSERVER
 from ..bus.wire import topics
 from ..bus.engine.clock import RunClock, sleep, stopwatch
 from ..bus.wire.messages import Bye, RunEnd, RunMeta
-from ..bus.zenoh.bus import ZenohBus, ZenohEndpoints, zenoh_config
+from ..bus.zenoh.bus import ZenohBus, ZenohEndpoints, open_session
 
 DEFAULT_PORT = 8765
 DEFAULT_HOST = "127.0.0.1"
@@ -219,7 +218,7 @@ def serve_live(view: FoxgloveView, run_id: str, endpoints: ZenohEndpoints, stop:
     """Forward every message of run `run_id` from Zenoh to the view until the run is over
     (see the module docstring) or `stop` is set."""
     stop = stop or threading.Event()
-    with zenoh.open(zenoh_config(endpoints, OBSERVER)) as session:
+    with open_session(endpoints, OBSERVER) as session:
         bus = ZenohBus(session, RunClock().now)
         bus.subscribe(topics.everything(run_id))
         deadline = None  # stopwatch reading at which the view ends

@@ -18,7 +18,7 @@ import zlib
 from dataclasses import dataclass
 
 from ..wire import topics
-from .events import instant
+from ...scenarios.instants import instant
 from ..wire.messages import Header, NetEvent
 from .network import PLANT_ID, NetworkModel
 

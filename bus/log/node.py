@@ -26,7 +26,6 @@ import signal
 from dataclasses import replace
 from pathlib import Path
 
-import zenoh
 
 from ..wire import topics
 from ..zenoh.catchup import fetch
@@ -34,7 +33,7 @@ from ..engine.clock import RunClock, sleep, stopwatch, utc_stamp
 from ..wire.messages import Bye, RunEnd, RunMeta
 from .recorder import McapRecorder, log_topics, read_segments, segment, segments
 from ..zenoh.runtime import Incoming, NodeRuntime, RunAborted
-from ..zenoh.bus import ZenohBus, ZenohEndpoints, zenoh_config
+from ..zenoh.bus import ZenohBus, ZenohEndpoints, open_session
 
 NAME = "recorder"
 
@@ -75,7 +74,7 @@ def main(run_id: str, out: str | Path | None, endpoints: ZenohEndpoints, timeout
 
     signal.signal(signal.SIGTERM, on_stop)
     signal.signal(signal.SIGINT, on_stop)
-    with zenoh.open(zenoh_config(endpoints, NAME)) as session:
+    with open_session(endpoints, NAME) as session:
         out, earlier = _place(session, run_id, out, out_dir)
         print(f"recorder: run {run_id} -> {out}", flush=True)
         rc = RunClock()

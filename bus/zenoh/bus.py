@@ -70,6 +70,12 @@ def endpoints_from_env(
     )
 
 
+def open_session(ep: ZenohEndpoints, name: str | None = None) -> zenoh.Session:
+    """A Zenoh session on `ep`, as node `name` (its credentials, with a keys folder): the
+    one place coopcruise opens one."""
+    return zenoh.open(zenoh_config(ep, name))
+
+
 def zenoh_config(ep: ZenohEndpoints, name: str | None = None) -> zenoh.Config:
     """The session's config; with a keys folder, node `name` authenticates as itself and
     (holding the dictionary) checks its peers and applies the access rules (bus.zenoh.access)."""

@@ -13,17 +13,15 @@ each new kind of denial.
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 
-import zenoh
 
 from ..wire import topics
-from .access import ROUTER, zenoh_auth
+from .access import ROUTER
 from ..engine.clock import sleep, stopwatch
 from .runtime import ABORT_LINGER_S, LINGER_AFTER_S, NodeRuntime, _closing
-from .bus import ZenohBus
+from .bus import ZenohBus, ZenohEndpoints, open_session
 
 
 class _Stop(Exception):
@@ -37,15 +35,9 @@ def main(listen: list[str], run_id: str | None = None, log=print, keys: str | No
         raise _Stop()
 
     signal.signal(signal.SIGTERM, on_term)
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"router"')
-    conf.insert_json5("listen/endpoints", json.dumps(listen))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    if keys:
-        for path, value in zenoh_auth(keys, ROUTER).items():
-            conf.insert_json5(path, value)
+    endpoints = ZenohEndpoints(mode="router", listen=tuple(listen), keys=keys or None)
     try:
-        with zenoh.open(conf) as session:
+        with open_session(endpoints, ROUTER) as session:
             log(f"router: listening on {', '.join(listen)}" + (f", until run {run_id} ends" if run_id else "")
                 + (" (authenticated, access rules on)" if keys else ""))
             if not run_id:

@@ -14,7 +14,6 @@ from collections import deque
 from contextlib import contextmanager
 from dataclasses import dataclass
 
-import zenoh
 from pydantic import BaseModel, ValidationError
 
 from . import denials
@@ -23,7 +22,7 @@ from ..engine.clock import RunClock, sleep
 from ..engine.delivery import Receiver
 from ..wire.messages import Bye, Diagnostics, Header, Hello, NetEvent, RunMeta
 from ..engine.network import NetworkModel
-from .bus import Received, ZenohBus, ZenohEndpoints, decode_attachment, own_riders, zenoh_config
+from .bus import Received, ZenohBus, ZenohEndpoints, decode_attachment, open_session, own_riders
 from ...scenarios.load import validate
 
 
@@ -496,7 +495,7 @@ def zenoh_node(endpoints: ZenohEndpoints, run_id: str, name: str, keys_for, time
     handshake) and the scenario it sends in run/meta, subscribe to what `keys_for(meta)`
     asks for, apply the scenario's network model at this end, then acknowledge the start.
     Yields the `NodeRuntime`, the node's `RunClock` and the `RunMeta`."""
-    with zenoh.open(zenoh_config(endpoints, name)) as session:
+    with open_session(endpoints, name) as session:
         rc = RunClock()
         bus = ZenohBus(session, rc.now)
         for key in (topics.run_topics(run_id), topics.nodes(run_id)):
