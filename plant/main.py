@@ -30,10 +30,8 @@ def main(run_id: str, endpoints: ZenohEndpoints, timeout: float = 60.0) -> int:
     def keys(meta, sc):
         return [*(topics.command(run_id, i) for i in range(sc.n_vehicles)), topics.dones(run_id)]
 
+    # the clock starts once every node has what it needs (zenoh_node: they all acknowledged the start)
     with zenoh_node(endpoints, run_id, NAME, keys, timeout) as (rt, rc, meta, scenario):
-        # the clock starts once every node has what it needs (it acknowledged the start)
-        others = set(meta.nodes) - {NAME, topics.COORDINATOR}
-        rt.handshake(others, rc.now, timeout, until=lambda: others <= rt.started_nodes())
         plant = PlantNode(scenario, run_id)
         try:
             if meta.clock == "lockstep":

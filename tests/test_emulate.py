@@ -247,3 +247,27 @@ def test_ctrl_c_at_a_terminal_stops_every_node_without_a_traceback(tmp_path, clo
     assert {f.stem for f in logs} >= {"recorder", "plant", "agent-0"}, logs
     for f in logs:
         assert "Traceback" not in f.read_text(errors="replace"), f"{f.name}:\n{f.read_text(errors='replace')}"
+
+
+@pytest.fixture
+def busy_cores():
+    """Every core kept busy by another process for the test's length."""
+    spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(os.cpu_count() or 2)]
+    yield
+    for p in spinners:
+        p.kill()
+        p.wait()
+
+
+def test_lockstep_equals_simulate_with_the_cores_kept_busy(tmp_path, busy_cores):
+    """Under load the nodes' sessions learn of each other's subscriptions late: a node
+    that sent before its partners' subscriptions had reached it lost that message (a
+    partner's first plan, once in a 25-run sweep). No node sends before every other has
+    acknowledged the start, so every run still equals simulate."""
+    over = ["duration_s=4", "network.v2v.delay_ms=100", "network.v2v.jitter_ms=20"]
+    for k in range(3):
+        sc = load_scenario("paper-emu-nonsymmetric", [*over, f"seed={k}"])
+        out = tmp_path / f"run{k}.mcap"
+        s = emulate(sc, clock="lockstep", out=out)
+        assert s.reason == "completed"
+        _same_run(run_log("paper-emu-nonsymmetric", *over, f"seed={k}"), out)

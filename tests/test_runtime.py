@@ -246,3 +246,21 @@ def test_a_put_carries_its_riders_and_counts_them_sent(one_session):
     assert got.msg.header.seq == seq
     assert [(r.topic, r.msg) for r in inbox.drain()] == events
     assert bus.sent[topics.net_events(RUN, "agent/1")] == 2
+
+
+def test_a_copy_that_comes_first_does_not_take_the_originals_riders_with_it(one_session):
+    """A command replayed without its attachment (bad traffic with a real payload) that
+    reaches the recorder before the command itself takes the command's sequence number:
+    the original, when it comes, is an old number, but the network events riding on it
+    are still taken, so the recorder does not wait for them forever."""
+    topic = topics.net_events(RUN, "agent/1")
+    h = Header(run_id=RUN, sender="agent/1", seq=5, step=5, t=0.5)
+    payload = Command(header=h, vehicle=1, u=0.1).model_dump_json().encode()
+    riders = [(topic, _event("agent/1", e)) for e in (0, 1)]
+    recorder = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", None, 1)
+    recorder.take_riders = True
+    assert recorder._decode(Received(topics.command(RUN, 1), payload, 0.5)) is not None  # the copy
+    original = Received(topics.command(RUN, 1), payload, 0.6, encode_attachment(ClockDone(header=h, sent={}), riders))
+    assert recorder._decode(original) is None and recorder.rejected == {"old sequence number": 1}
+    assert [(r.topic, r.msg) for r in recorder.drain()] == riders
+    assert recorder.has_all({topic: 1})

@@ -672,7 +672,7 @@ def pool_context(engines: set[str]):
     if not _single_threaded():
         return multiprocessing.get_context("spawn")
     from . import metrics, runlog  # noqa: F401 - every run's
-    from ..bus import recorder  # noqa: F401
+    from ..bus.log import recorder  # noqa: F401
     if "simulate" in engines:
         from . import simulate  # noqa: F401
     if "emulate" in engines:

@@ -104,7 +104,7 @@ def main(run_id: str, out: str | Path | None, endpoints: ZenohEndpoints, timeout
                   f"continuing into {out}", flush=True)
             gone = {NAME, "", *(topics.agent(i) for i in lost)}
             _publishers_back(session, run_id, {topics.node_of(t) for t in rt.logged} - gone)
-        bus.subscribe(topics.everything(run_id), history=True, late_publishers=not earlier)
+        bus.subscribe(topics.everything(run_id), history=True)
         keeper = hand_over if not earlier else None
         with McapRecorder.to_path(out) as rec:
             last_t = [0.0]  # the latest send time written

@@ -156,26 +156,27 @@ class ZenohBus:
         self.inbox.put(Received(str(sample.key_expr), sample.payload.to_bytes(), self.now(),
                                 None if att is None else att.to_bytes()))
 
-    def subscribe(self, key_expr: str, history: bool = False, late_publishers: bool = True) -> None:
+    def subscribe(self, key_expr: str, history: bool = False) -> None:
         """Receive a topic, or every topic a wildcard key (`.../**`, `.../*/plan`) names.
         With `history`, also what its publishers sent before this subscriber joined (as much
         as their caches hold), each sample once, in order per publisher (zenoh.ext's
-        advanced subscriber: the recorder's). `late_publishers`:
-        also ask a publisher found after joining for its cache. A subscriber joining a
-        run that is going must not: with eclipse-zenoh 1.10 the publishers already there are
-        then asked twice (the joining query and a late-joiner one), and a live sample that
-        comes between the two answers is delivered first, so the older ones never are."""
+        advanced subscriber: the recorder's). Publishers found after joining are not asked
+        for their caches: with eclipse-zenoh 1.10 a live sample that comes while such a
+        query is answered is delivered first and the older ones never are (a fresh
+        recorder, which found every publisher after it joined, lost 218 plans of one
+        vehicle in a row mid-run while other sessions joined the bus). A fresh recorder
+        needs no cache: no node sends before every other has acknowledged the start
+        (runtime.zenoh_node), so all of it comes live."""
         if not history:
             self._subs.append(self.session.declare_subscriber(key_expr, self._on_sample))
             return
-        # no `recovery` (retransmission of samples missed mid-stream): with eclipse-zenoh
-        # 1.10 a live sample that comes while the joining answers are in makes it ask the
-        # publisher again, and the next live one is then delivered before those answers,
-        # so the older ones never are. Zenoh's links are reliable: a subscriber misses
-        # what was sent while it was not there, which history brings.
+        # no `recovery` (retransmission of samples missed mid-stream), for the same reason:
+        # the next live sample would be delivered before the answers. Zenoh's links are
+        # reliable: a subscriber misses only what was sent while it was not there, which
+        # history brings.
         self._subs.append(zenoh_ext.declare_advanced_subscriber(
             self.session, key_expr, self._on_sample,
-            history=zenoh_ext.HistoryConfig(detect_late_publishers=late_publishers)))
+            history=zenoh_ext.HistoryConfig(detect_late_publishers=False)))
 
     def _publisher(self, topic: str) -> zenoh_ext.AdvancedPublisher:
         pub = self._pubs.get(topic)

@@ -148,6 +148,8 @@ class NodeRuntime:
             if not self._take_event(raw.topic, seq):
                 return self._drop("old sequence number", raw.wall)
         elif seq <= self.seen.get(raw.topic, -1):  # one sender per topic, in order: a repeat or a stale copy
+            if raw.attachment and self.take_riders:  # a copy of it came first (a replay): what rode on
+                self._take_riders(raw, decode_attachment(raw.attachment, barrier=False).riders)  # it may not have
             return self._drop("old sequence number", raw.wall)
         else:
             self.seen[raw.topic] = seq
@@ -493,7 +495,8 @@ class NodeRuntime:
 def zenoh_node(endpoints: ZenohEndpoints, run_id: str, name: str, keys_for, timeout: float):
     """A node shell's Zenoh side: open the session, wait for the coordinator's start (the
     handshake) and the scenario it sends in run/meta, subscribe to what `keys_for(meta)`
-    asks for, apply the scenario's network model at this end, then acknowledge the start.
+    asks for, apply the scenario's network model at this end, acknowledge the start and
+    wait until every other node has acknowledged it too.
     Yields the `NodeRuntime`, the node's `RunClock` and the `RunMeta`."""
     with open_session(endpoints, name) as session:
         rc = RunClock()
@@ -509,6 +512,12 @@ def zenoh_node(endpoints: ZenohEndpoints, run_id: str, name: str, keys_for, time
             bus.subscribe(key)
         rt.apply_network(scenario)
         rt.set_ready(rc.now())
+        # nothing goes out before every other node has acknowledged the start: a node's
+        # subscriptions reach each link before its acknowledgement does, so a message sent
+        # after hearing it reaches it (a plan sent before a partner's subscription had
+        # reached its sender's session was lost, in lockstep under load)
+        others = set(meta.nodes) - {name, topics.COORDINATOR}
+        rt.handshake(others, rc.now, timeout, until=lambda: others <= rt.started_nodes())
         yield rt, rc, meta, scenario
         rt.linger(timeout)
         bus.close()
