@@ -1,0 +1,1 @@
+"""The `coopcruise` commands, a module per group; `tools.cli` parses the arguments."""

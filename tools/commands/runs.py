@@ -1,0 +1,203 @@
+"""The commands that run scenarios: simulate, emulate, sweep and bench."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from ...bus.engine.clock import stalls_count
+from ...scenarios.load import load_scenario
+from .common import Interrupted, Progress, UsageError, add_scenario_args, left_behind, print_summary
+
+
+def cmd_simulate(args) -> int:
+    from ...bus.log.recorder import McapRecorder
+    from ..metrics import compute_metrics
+    from ..runlog import default_log, written_run
+    from ..heap import settle_heap
+    from ..simulate import new_run_id, simulate
+
+    sc = load_scenario(args.scenario, args.overrides, args.seed)
+    settle_heap()
+    run_id = new_run_id()
+    out = Path(args.out) if args.out else default_log(sc, run_id)
+    progress = Progress(sc.duration_s, sc.dt, args.quiet)
+    try:
+        with McapRecorder.to_path(out, keep=True) as rec:  # the run as written: not read back
+            summary = simulate(sc, rec.write, run_id=run_id, progress=progress)
+    except KeyboardInterrupt:
+        raise Interrupted(left_behind(out)) from None
+    m = compute_metrics(written_run(out, rec.kept))
+    print_summary(sc, summary, m, out, args.json, {"messages": summary.messages})
+    return 0
+
+
+def cmd_emulate(args) -> int:
+    from .. import starter
+
+    if starter.enabled():  # started already by the console command (tools.console), or here
+        starter.shared(solvers=stalls_count(args.clock))  # its imports go on beside the launcher's own
+    from ...bus.run import new_run_id
+    from ..emulate import EmulationError, emulate
+    from ..metrics import compute_metrics
+    from ..runlog import default_log
+
+    sc = load_scenario(args.scenario, args.overrides, args.seed)
+    view_port = _view_port(args)
+    progress = None if args.quiet else Progress(sc.duration_s, sc.dt, False)
+    run_id = new_run_id()
+    out = Path(args.out) if args.out else default_log(sc, run_id)
+    try:
+        summary = emulate(sc, clock=args.clock, out=out, run_id=run_id, progress=progress, timeout=args.timeout,
+                          view_port=view_port, keys=args.keys or not args.no_auth, restart=args.restart)
+    except EmulationError as exn:
+        print(f"coopcruise: emulate: {exn}" + (f" (logs in {exn.logs})" if exn.logs else ""), file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        raise Interrupted(left_behind(out, out.with_suffix(".logs"))) from None
+    m = compute_metrics(summary.run_data())
+    extra = {"clock": args.clock, "startup_s": round(summary.startup_s, 3), "launch_attempts": summary.attempts,
+             "restarts": summary.restarts,
+             "real_time_factor": round(summary.steps * sc.dt / max(summary.run_s, 1e-9), 2)}
+    from ...bus.log.recorder import segments
+
+    files = segments(summary.out)
+    if len(files) > 1:  # a restarted recorder continued the log: read them as one
+        extra["log_segments"] = [str(p) for p in files]
+    print_summary(sc, summary, m, summary.out, args.json, extra)
+    return 0
+
+
+def _view_port(args) -> int | None:
+    """emulate --view: the live view's port, checked free before anything starts; its
+    line goes to stderr (stdout may be --json)."""
+    if not (args.view or args.view_port is not None):
+        return None
+    from ..view import DEFAULT_PORT, connect_line, port_free
+
+    port = DEFAULT_PORT if args.view_port is None else args.view_port
+    if not 0 < port < 65536:
+        raise UsageError(f"emulate: --view-port {port}: a port number, 1..65535")
+    if not port_free(port):
+        raise UsageError(f"emulate: --view-port {port}: the port is in use")
+    print(connect_line(port), file=sys.stderr, flush=True)
+    return port
+
+
+def cmd_sweep(args) -> int:
+    """The grid of --set value lists, every point and seed a run; exit 1 when a run failed
+    (it is recorded with its reason: a rerun of the same command redoes it)."""
+    from ..sweep import SweepError, counted, plan_sweep, run_sweep
+
+    try:
+        plan = plan_sweep(args.scenario, args.axes, seeds=args.seeds, engine=args.engine, clock=args.clock,
+                          force=args.force)
+        res = run_sweep(plan, args.out, jobs=args.jobs, scheduler=args.scheduler, timeout=args.timeout,
+                        quiet=args.quiet, force=args.force)
+    except SweepError as exn:
+        raise UsageError(f"sweep: {exn}") from None
+    print(f"sweep: {counted(res.runs, 'run')}: {res.ran} ran ({res.failed} failed), {res.skipped} done before; "
+          f"{res.wall_s:.1f} s; report: {res.report}")
+    return 1 if res.failed else 0
+
+
+def cmd_bench(args) -> int:
+    from ..bench import bench_emulate, bench_simulate, bench_solver, format_bench, platoon_of
+
+    if args.what == "simulate":
+        if args.repeat < 1:
+            raise UsageError(f"bench: --repeat {args.repeat}: at least 1")
+        sc = load_scenario(args.scenario or "paper-emu-nonsymmetric", args.overrides, None)
+        res = bench_simulate(sc, repeat=args.repeat, progress=None if args.quiet else lambda s: print(s, file=sys.stderr))
+        print(json.dumps(res, indent=2) if args.json else format_bench(res))
+        return 0
+    if args.what == "emulate":
+        sc = load_scenario(args.scenario or "paper-emu-nonsymmetric", args.overrides, None)
+        if args.vehicles:
+            sc = platoon_of(args.vehicles, load_scenario("paper-sim-nonsymmetric", args.overrides, None))
+        res = bench_emulate(sc, args.clock, progress=None if args.quiet else Progress(sc.duration_s, sc.dt, False))
+        print(json.dumps(res, indent=2) if args.json else format_bench(res))
+        return 0
+    # the issue's figure is for Np = 20; a --set of its own still wins
+    sc = load_scenario(args.scenario or "paper-sim-nonsymmetric", ["controller.Np=20", *args.overrides], None)
+    res = bench_solver(sc, max_instances=args.instances, slsqp_instances=args.slsqp_instances,
+                       progress=None if args.quiet else lambda s: print(s, file=sys.stderr))
+    print(json.dumps(res, indent=2) if args.json else format_bench(res))
+    return 0
+
+
+def add_simulate(sub) -> None:
+    p = sub.add_parser("simulate", help="run a scenario in one process, in virtual time")
+    add_scenario_args(p)
+    p.add_argument("--out", help="MCAP log to write (default runs/<scenario>-<controller>-<run id>.mcap)")
+    p.add_argument("--quiet", action="store_true", help="no progress")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(fn=cmd_simulate)
+
+
+def add_emulate(sub) -> None:
+    p = sub.add_parser("emulate", help="every node its own process on Zenoh, in real time or lockstep")
+    add_scenario_args(p)
+    p.add_argument("--clock", choices=["realtime", "lockstep"], default="realtime",
+                   help="realtime: the plant ticks every dt of wall time (default); lockstep: a barrier per "
+                        "period in virtual time, deterministic, equal to simulate")
+    p.add_argument("--out", help="MCAP log to write (default runs/<scenario>-<controller>-<run id>.mcap)")
+    p.add_argument("--timeout", type=float, default=60.0, help="seconds any node may wait for a peer")
+    p.add_argument("--quiet", action="store_true", help="no progress")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--view", action="store_true", help="serve the run live to Foxglove (a `view --run-id` beside the nodes)")
+    p.add_argument("--view-port", type=int, help="the live view's WebSocket port (default 8765; implies --view)")
+    p.add_argument("--keys", metavar="DIR", help="the nodes' credentials and access rules (coopcruise keys; "
+                   "default: fresh ones for this run)")
+    p.add_argument("--no-auth", action="store_true", help="no credentials, no access rules: any process on the "
+                   "bus may join and publish")
+    p.add_argument("--restart", type=int, default=0, metavar="N", help="start a node that dies again, at most N "
+                   "times each: an agent rejoins the running run (real time; in lockstep the run goes on without it), "
+                   "the recorder continues the log in a new segment (default 0: a dead node fails the run)")
+    p.set_defaults(fn=cmd_emulate)
+
+
+def add_bench(sub) -> None:
+    p = sub.add_parser("bench", help="benchmarks that print figures")
+    p.add_argument("what", choices=["solver", "emulate", "simulate"])
+    p.add_argument("--scenario", default=None,
+                   help="solver: paper-sim-nonsymmetric; emulate and simulate: paper-emu-nonsymmetric")
+    p.add_argument("--clock", choices=["realtime", "lockstep"], default="realtime", help="emulate: the clock")
+    p.add_argument("--vehicles", type=int, help="emulate: an N-vehicle chain of Table 1's vehicles instead")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE")
+    p.add_argument("--instances", type=int, default=2000, help="bargaining instances to time")
+    p.add_argument("--slsqp-instances", type=int, default=200, help="of which also solved by SLSQP")
+    p.add_argument("--repeat", type=int, default=3, help="simulate: runs to take the median of")
+    p.add_argument("--json", action="store_true", help="print the figures as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress")
+    p.set_defaults(fn=cmd_bench)
+
+
+def add_sweep(sub) -> None:
+    p = sub.add_parser("sweep", help="run a grid of overrides (delay x jitter, loss, ...) and gather metrics, "
+                                     "heatmaps and a report")
+    p.add_argument("scenario", help="preset name or path to a scenario TOML file")
+    p.add_argument("--set", dest="axes", action="append", default=[], metavar="PATH=V1,V2,...",
+                   help="an axis of the grid (repeatable): a value list, or a range START:STOP:STEP with the stop "
+                        "included (network.v2v.delay_ms=0:200:50 is 0,50,100,150,200); one value is a fixed override")
+    p.add_argument("--seeds", type=int, default=1,
+                   help="network seeds per point: the point's scenario seed + 0..N-1 (default 1)")
+    p.add_argument("--engine", choices=["simulate", "emulate"], default="simulate",
+                   help="simulate: one process per run, virtual time (default); emulate: every node its own process")
+    p.add_argument("--clock", choices=["realtime", "lockstep"], default=None,
+                   help="with --engine emulate: realtime (default) or lockstep")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="runs at once on this machine (default: every core for simulate; a quarter of them for "
+                        "emulate, whose runs are each n_vehicles + 3 processes that must keep up with real time)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run on the Dask cluster at ADDRESS (tcp://HOST:8786) instead of the local pool; the logs "
+                        "come back to --out")
+    p.add_argument("--timeout", type=float, default=None,
+                   help="wall-time limit of one run in seconds (default 600 + its duration); past it the run fails")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="folder for the logs, metrics.csv, summary.csv, the figures and report.md")
+    p.add_argument("--force", action="store_true",
+                   help="run a grid of over 10,000 runs; replace another sweep in DIR")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(fn=cmd_sweep)
