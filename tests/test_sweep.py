@@ -19,10 +19,9 @@ import yaml
 from coopcruise.tools import cli
 from coopcruise.tools.metrics import compute_metrics
 from coopcruise.tools.runlog import load_run
-from coopcruise.tools.sweep import (
-    ENGINE_REVISION, TIMING_COLUMNS, FigureHelper, Grid, SweepError, _pyplot, axis_label, figure, figure_context, parse_grid,
-    plan_sweep, plot_sweep, summarize,
-)
+from coopcruise.tools.sweep import ENGINE_REVISION, TIMING_COLUMNS, Grid, SweepError, axis_label, parse_grid, plan_sweep
+from coopcruise.tools.sweep.figures import FigureHelper, _pyplot, figure, figure_context, plot_sweep
+from coopcruise.tools.sweep.tables import summarize
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -301,7 +300,7 @@ def test_the_command_forks_its_workers_and_they_run_what_spawned_ones_do(tmp_pat
     forked = subprocess.run([sys.executable, "-m", "coopcruise.tools.cli", "sweep", "paper-emu-nonsymmetric", *grid, "--out", str(tmp_path / "fork")],
                             capture_output=True, text=True, env=env)
     assert forked.returncode == 0, forked.stderr
-    from coopcruise.tools import sweep as sweep_module
+    from coopcruise.tools.sweep import pool as sweep_module
 
     monkeypatch.setattr(sweep_module, "_single_threaded", lambda: False)
     assert sweep_module.pool_context({"simulate"}).get_start_method() == "spawn"
@@ -478,7 +477,7 @@ def test_lockstep_emulations_on_a_dask_cluster_give_the_same_metrics_as_simulate
 
 
 def test_no_scheduler_at_the_address_is_one_line(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr("coopcruise.tools.sweep.DASK_CONNECT_S", 1.0)
+    monkeypatch.setattr("coopcruise.tools.sweep.cluster.DASK_CONNECT_S", 1.0)
     out = tmp_path / "sweep"
     assert sweep("--set", "duration_s=0.5", "--scheduler", "tcp://127.0.0.1:9", "--out", str(out)) == 2
     err = capsys.readouterr().err
@@ -494,7 +493,7 @@ def test_a_pool_worker_lets_ctrl_c_pass_between_runs_and_takes_it_during_one():
     import signal
     from concurrent.futures import ProcessPoolExecutor
 
-    from coopcruise.tools import sweep as sw
+    from coopcruise.tools.sweep import pool as sw
 
     with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork"), initializer=sw._interrupts_off) as pool:
         pid = pool.submit(os.getpid).result(timeout=30)
@@ -507,7 +506,7 @@ def test_a_pool_worker_lets_ctrl_c_pass_between_runs_and_takes_it_during_one():
 def test_a_run_in_a_pool_worker_takes_ctrl_c_and_lets_it_pass_after(monkeypatch):
     import signal
 
-    from coopcruise.tools import sweep as sw
+    from coopcruise.tools.sweep import pool as sw
 
     monkeypatch.setattr(sw, "run_point", lambda task: signal.getsignal(signal.SIGINT))
     before = signal.getsignal(signal.SIGINT)

@@ -1,0 +1,123 @@
+"""One run of a sweep, in the process that takes it: its scenario, its engine, its time limit."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ...bus.engine.clock import stopwatch
+from ...scenarios.load import validate
+from .plan import ENGINE_REVISION
+
+
+class RunTimeout(Exception):
+    pass
+
+
+class _Deadline:
+    """A progress callback that stops a run past its wall-time limit (works in any thread:
+    no signal)."""
+
+    def __init__(self, seconds: float):
+        self.seconds = seconds
+        self.end = stopwatch() + seconds
+
+    def __call__(self, k: int, n: int) -> None:
+        self.check(f" (step {k} of {n})")
+
+    def check(self, where: str = "") -> None:
+        """The same without the step (an emulation: its ticks are not read for this)."""
+        if stopwatch() > self.end:
+            raise RunTimeout(f"timeout: not finished after {self.seconds:g} s{where}")
+
+
+NODE_TIMEOUT_S = 60.0  # an emulated point's nodes give up after this long without a message
+
+
+def default_timeout(duration_s: float) -> float:
+    """Per-run wall-time limit: 600 s plus the run's own length (real time needs it)."""
+    return 600.0 + duration_s
+
+
+def run_point(task: dict) -> dict:
+    """Run one point and seed; the function every worker (process pool or Dask) runs.
+
+    `task`: `name`, `scenario` (resolved, JSON), `engine`, `clock`, `timeout_s`, `out_dir`
+    (write `<name>.mcap` there; None: in a temporary folder, and return its bytes, for a
+    worker on another host). Returns `status` (`ok` or `failed`), `reason`, `wall_s`,
+    `metrics` (those of `coopcruise metrics`, or None when no log could be read), `log`
+    (whether a log was kept), `mcap` (the bytes, or None) and `revision` (the
+    ENGINE_REVISION of the code that ran it: a worker's own)."""
+    import tempfile
+    import warnings
+
+    with tempfile.TemporaryDirectory(prefix="coopcruise-sweep-") as tmp:
+        folder = Path(task["out_dir"] or tmp)
+        path = folder / f"{task['name']}.mcap"
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # a solver's warning in every run would bury the progress bar
+            res = _run(task, path)
+        res["log"] = path.exists()
+        res["mcap"] = path.read_bytes() if res["log"] and not task["out_dir"] else None
+    res["revision"] = ENGINE_REVISION
+    return res
+
+
+def _run(task: dict, path: Path) -> dict:
+    from ..metrics import compute_metrics
+    from ..runlog import written_run
+
+    t0 = stopwatch()
+    status, reason = "ok", ""
+    run = kept = None  # the run as its log holds it, when it need not be read back
+    try:
+        sc = validate(task["scenario"], f"sweep:{task['name']}")
+        deadline = _Deadline(task["timeout_s"])
+        if task["engine"] == "simulate":
+            from ...bus.log.recorder import McapRecorder
+            from ..heap import settle_heap
+            from ..simulate import simulate
+
+            settle_heap()
+            with McapRecorder.to_path(path, keep=True) as rec:
+                summary = simulate(sc, rec.write, progress=deadline)
+            # the run's messages go with this frame: the run's objects refer to the
+            # recorder in cycles, and the collector would have to walk them all to free them
+            kept, rec.kept = rec.kept, None
+        else:
+            from ..emulate import EmulationError, emulate
+
+            try:
+                # the point's limit is the deadline, checked without the ticks (reading 10 a
+                # second cost the run 6%); the nodes keep their own patience
+                summary = emulate(sc, clock=task["clock"], out=path, deadline=deadline.check, timeout=NODE_TIMEOUT_S)
+                run = summary.run  # the recorder's hand-over, if it wrote the whole log
+            except EmulationError as exn:
+                raise _Failed(f"emulate: {exn}") from exn
+        if summary.reason != "completed":
+            status, reason = "failed", f"{summary.reason}: {summary.detail}".rstrip(": ")
+    except (RunTimeout, _Failed) as exn:
+        status, reason = "failed", str(exn)
+    except Exception as exn:  # noqa: BLE001 - a crash is the point's result, not the sweep's end
+        status, reason = "failed", f"crash: {type(exn).__name__}: {_first_line(exn)}"
+    metrics = None
+    if path.exists():
+        try:
+            if run is None:
+                run = written_run(path, kept, warn=lambda line: None)
+            metrics = compute_metrics(run)
+        except Exception as exn:  # noqa: BLE001 - an unreadable log is the run's failure too
+            if status == "ok":
+                status, reason = "failed", f"metrics: {type(exn).__name__}: {_first_line(exn)}"
+    return {"status": status, "reason": reason, "wall_s": stopwatch() - t0, "metrics": metrics}
+
+
+class _Failed(Exception):
+    pass
+
+
+def _first_line(exn: BaseException) -> str:
+    return (str(exn).strip().splitlines() or [""])[0]
+
+
+def _failed(reason: str) -> dict:
+    return {"status": "failed", "reason": reason, "wall_s": None, "metrics": None, "log": False, "mcap": None}
