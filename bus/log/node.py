@@ -49,31 +49,14 @@ def main(run_id: str, out: str | Path | None, endpoints: ZenohEndpoints, timeout
          hand_over=None, out_dir: str | Path | None = None) -> int:
     """The log goes to `out`, or with `out_dir` to a new file there named by the start time
     and the run id (`<stamp>-<run id>.mcap`), never written over; either way a log of the
-    run that is going is continued in a new segment. `hand_over`: given every message as it is written (`add(topic, log_time_ns, msg,
-    publish_time_ns)`), and told once the file is complete and the bye that says so is out
-    (`done(out)`), before this process ends, so that whoever waits for the process can have
-    the run without reading the log back (the launcher, which waits for every node's exit
-    anyway: tools.runlog's RunHandOver). Not for a log that continues earlier segments (it
-    would be only part of the run), nor an interrupted or failed one."""
-    # One handler for SIGINT and SIGTERM, never swapped (a signal that comes while a handler
-    # is being changed is lost, or is an error): a Ctrl-C at a terminal reaches every node
-    # and the launcher's SIGTERM follows it. The first stop while recording ends the
-    # recording, though never in the middle of writing a message (it is taken once the
-    # message is whole); later ones do nothing while the file is finished; once it is
-    # finished, a stop ends the process at once (nothing is left to lose).
-    phase = ["recording"]  # then "finishing", then "finished"
-    stops: list[int] = []
-    writing = [False]
-
-    def on_stop(signum, frame):
-        if phase[0] == "finished":
-            os._exit(0)
-        stops.append(signum)
-        if phase[0] == "recording" and len(stops) == 1 and not writing[0]:
-            raise _Stop()
-
-    signal.signal(signal.SIGTERM, on_stop)
-    signal.signal(signal.SIGINT, on_stop)
+    run that is going is continued in a new segment. `hand_over`: given every message as
+    it is written (`add(topic, log_time_ns, msg, publish_time_ns)`), and told once the file
+    is complete and the bye that says so is out (`done(out)`), before this process ends, so
+    that whoever waits for the process can have the run without reading the log back (the
+    launcher, which waits for every node's exit anyway: tools.runlog's RunHandOver). Not
+    for a log that continues earlier segments (it would be only part of the run), nor an
+    interrupted or failed one."""
+    stops = _Stops()
     with open_session(endpoints, NAME) as session:
         out, earlier = _place(session, run_id, out, out_dir)
         print(f"recorder: run {run_id} -> {out}", flush=True)
@@ -84,20 +67,9 @@ def main(run_id: str, out: str | Path | None, endpoints: ZenohEndpoints, timeout
         rt.take_barriers = False  # (which it passes by: the log holds the message alone)
         byes: dict[str, Bye] = {}
         lost: set[int] = set()
-        # until run/meta says which clock the run keeps, what comes waits: then run/meta
-        # is written first and the rest after it, on the run's clock
-        pending: list = []
-        realtime: list[bool] = []
-        # receipts are stamped on the recorder's own clock (its origin never moves, so
-        # no stamp taken while run/meta waits in the queue is off); each is put on the
-        # run's clock as it is written
-        shift = [0.0]
-        joined = [float("-inf")]  # run time this recorder joined at (a restart): what was sent before came from a cache
+        write = _Writer(rc, stops, hand_over if not earlier else None)
         if earlier:
-            meta = _resume(rt, earlier, byes, lost)
-            realtime.append(meta.clock == "realtime")
-            shift[0] = rc.origin - meta.t0_unix if realtime[0] else 0.0
-            joined[0] = rc.now() + shift[0] if realtime[0] else float("-inf")
+            write.resume(_resume(rt, earlier, byes, lost))
             n = len(segments(out))
             out = segment(out, n)
             print(f"recorder: run {run_id} already has {len(earlier)} message(s) in {n} segment(s); "
@@ -105,36 +77,8 @@ def main(run_id: str, out: str | Path | None, endpoints: ZenohEndpoints, timeout
             gone = {NAME, "", *(topics.agent(i) for i in lost)}
             _publishers_back(session, run_id, {topics.node_of(t) for t in rt.logged} - gone)
         bus.subscribe(topics.everything(run_id), history=True)
-        keeper = hand_over if not earlier else None
         with McapRecorder.to_path(out) as rec:
-            last_t = [0.0]  # the latest send time written
-
-            def write(inc) -> None:
-                writing[0] = True
-                try:
-                    _take(inc)
-                finally:
-                    writing[0] = False
-                if stops and phase[0] == "recording":  # a stop came while the message was written
-                    raise _Stop()
-
-            def _take(inc) -> None:
-                last_t[0] = max(last_t[0], inc.msg.header.t)
-                if not realtime:
-                    if not isinstance(inc.msg, RunMeta):
-                        pending.append(inc)
-                        return
-                    realtime.append(inc.msg.clock == "realtime")
-                    if realtime[0]:
-                        shift[0] = rc.origin - inc.msg.t0_unix
-                    for p in (inc, *pending):
-                        _write(rec, replace(p, wall=p.wall + shift[0]), realtime[0], keeper)
-                    pending.clear()
-                    return
-                if inc.msg.header.t < joined[0]:  # from a cache: sent before this recorder was up
-                    inc = replace(inc, wall=inc.msg.header.t - shift[0])
-                _write(rec, replace(inc, wall=inc.wall + shift[0]) if shift[0] else inc, realtime[0], keeper)
-
+            write.rec = rec
             if earlier:
                 start = lambda: None  # noqa: E731 - the run started long ago
             else:
@@ -142,42 +86,122 @@ def main(run_id: str, out: str | Path | None, endpoints: ZenohEndpoints, timeout
             try:
                 failed = _record(rt, write, byes, lost, start)
             except _Stop:
-                phase[0] = "finishing"
+                stops.phase = "finishing"
                 for inc in rt.drain():
                     write(inc)
                 interrupted = True
             except RunAborted:  # the coordinator gave up: no log, unless the run had begun
                 rec.close()
-                if not realtime:  # (run/meta not written yet)
+                if write.realtime is None:  # (run/meta not written yet)
                     Path(out).unlink(missing_ok=True)
                 raise
             else:
-                phase[0] = "finishing"
+                stops.phase = "finishing"
                 interrupted = False
                 if rt.dropped():  # its own last report, which it does not hear
-                    msg = rt.report(last_t[0])
+                    msg = rt.report(write.last_t)
                     write(Incoming(topics.diagnostics(run_id, NAME), msg, rc.now(), msg.model_dump_json().encode()))
-        phase[0] = "finished"
-        if stops and not interrupted:  # stopped while it finished a complete log: nothing more is wanted
+        stops.phase = "finished"
+        if stops.signals and not interrupted:  # stopped while it finished a complete log: nothing more is wanted
             os._exit(0)
-        if interrupted and not realtime:  # stopped before run/meta: the file holds no run
+        if interrupted and write.realtime is None:  # stopped before run/meta: the file holds no run
             Path(out).unlink(missing_ok=True)
         if not interrupted:
-            # the log is complete: the coordinator waits for this one, and the nodes end
-            # while the run is handed over (its launcher waits for this process's exit)
-            rt.bye(rc.now() + shift[0], reason="log complete")
-            if keeper is not None and not failed:  # (a failed run's figures are not asked for)
-                try:
-                    keeper.done(out)
-                except Exception as exn:  # noqa: BLE001 - a speed-up only: the log is complete, and is read back
-                    print(f"recorder: the run not handed over ({type(exn).__name__}: {exn}); "
-                          "the log is read back instead", flush=True)
-            if failed:  # the coordinator's failure was its last word: in containers, it exits first
-                rt.linger_aborted()
-            else:
-                rt.linger(timeout, caches=False)
+            _complete(rt, rc.now() + write.shift, write.keeper, out, failed, timeout)
         bus.close()
     return 0
+
+
+def _complete(rt: NodeRuntime, t: float, keeper, out: Path, failed: bool, timeout: float) -> None:
+    """The log is complete: say so (the coordinator waits for this bye, and the nodes end
+    while the run is handed over: its launcher waits for this process's exit), hand the
+    run over, and wait for the coordinator's last word."""
+    rt.bye(t, reason="log complete")
+    if keeper is not None and not failed:  # (a failed run's figures are not asked for)
+        try:
+            keeper.done(out)
+        except Exception as exn:  # noqa: BLE001 - a speed-up only: the log is complete, and is read back
+            print(f"recorder: the run not handed over ({type(exn).__name__}: {exn}); "
+                  "the log is read back instead", flush=True)
+    if failed:  # the coordinator's failure was its last word: in containers, it exits first
+        rt.linger_aborted()
+    else:
+        rt.linger(timeout, caches=False)
+
+
+class _Stops:
+    """One handler for SIGINT and SIGTERM, never swapped (a signal that comes while a
+    handler is being changed is lost, or is an error): a Ctrl-C at a terminal reaches
+    every node and the launcher's SIGTERM follows it. The first stop while recording ends
+    the recording, though never in the middle of writing a message (it is taken once the
+    message is whole); later ones do nothing while the file is finished; once it is
+    finished, a stop ends the process at once (nothing is left to lose)."""
+
+    def __init__(self) -> None:
+        self.phase = "recording"  # then "finishing", then "finished"
+        self.signals: list[int] = []
+        self.writing = False
+        signal.signal(signal.SIGTERM, self._on_signal)
+        signal.signal(signal.SIGINT, self._on_signal)
+
+    def _on_signal(self, signum, frame) -> None:
+        if self.phase == "finished":
+            os._exit(0)
+        self.signals.append(signum)
+        if self.phase == "recording" and len(self.signals) == 1 and not self.writing:
+            raise _Stop()
+
+    def message_whole(self) -> None:
+        """A message is written: a stop that came meanwhile is taken now."""
+        if self.signals and self.phase == "recording":
+            raise _Stop()
+
+
+class _Writer:
+    """Writes each message to the log on the run's clock. Until run/meta says which clock
+    the run keeps, what comes waits; then run/meta is written first and the rest after
+    it. Receipts are stamped on the recorder's own clock (its origin never moves, so no
+    stamp taken while run/meta waits is off) and shifted onto the run's as written."""
+
+    def __init__(self, rc: RunClock, stops: _Stops, keeper) -> None:
+        self.rc, self.stops, self.keeper = rc, stops, keeper
+        self.rec: McapRecorder | None = None
+        self.realtime: bool | None = None  # None: run/meta not yet here
+        self.shift = 0.0  # the recorder's clock to the run's
+        self.joined = float("-inf")  # run time this recorder joined at (a restart): what was sent before came from a cache
+        self.last_t = 0.0  # the latest send time written
+        self._pending: list = []
+
+    def resume(self, meta: RunMeta) -> None:
+        """A restarted recorder: the run's clock is known from its earlier segments."""
+        self.realtime = meta.clock == "realtime"
+        self.shift = self.rc.origin - meta.t0_unix if self.realtime else 0.0
+        self.joined = self.rc.now() + self.shift if self.realtime else float("-inf")
+
+    def __call__(self, inc) -> None:
+        self.stops.writing = True
+        try:
+            self._take(inc)
+        finally:
+            self.stops.writing = False
+        self.stops.message_whole()
+
+    def _take(self, inc) -> None:
+        self.last_t = max(self.last_t, inc.msg.header.t)
+        if self.realtime is None:
+            if not isinstance(inc.msg, RunMeta):
+                self._pending.append(inc)
+                return
+            self.realtime = inc.msg.clock == "realtime"
+            if self.realtime:
+                self.shift = self.rc.origin - inc.msg.t0_unix
+            for p in (inc, *self._pending):
+                _write(self.rec, replace(p, wall=p.wall + self.shift), self.realtime, self.keeper)
+            self._pending.clear()
+            return
+        if inc.msg.header.t < self.joined:  # from a cache: sent before this recorder was up
+            inc = replace(inc, wall=inc.msg.header.t - self.shift)
+        _write(self.rec, replace(inc, wall=inc.wall + self.shift) if self.shift else inc, self.realtime, self.keeper)
 
 
 def _publishers_back(session, run_id: str, wanted: set[str], timeout: float = 10.0) -> None:
