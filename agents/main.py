@@ -15,6 +15,7 @@ from __future__ import annotations
 import os
 
 from ..bus.wire import topics
+from ..settings import settings
 from ..bus.engine.clock import RunClock, stalls_count, stopwatch
 from ..bus.engine.events import PRIORITY_COMPUTE, EventQueue, delivery_priority
 from ..scenarios.instants import step_instant
@@ -35,7 +36,7 @@ def main(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float = 
     first asks the bus whether its run is going, and rejoins it if it is."""
     if rejoin or (endpoints.mode == "client" and _going(run_id, endpoints, agent_name(vehicle))):
         return _rejoin(run_id, vehicle, endpoints, timeout)
-    if not os.environ.get(FORKED):
+    if not settings().forked:
         # started cold (a container, COOPCRUISE_WARM_START=0): the imports go with the
         # process's own, before the run's start handshake, whatever its clock
         import_solvers()

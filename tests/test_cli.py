@@ -136,3 +136,25 @@ def test_ctrl_c_during_simulate_names_the_partial_log(tmp_path):
     logs = list((tmp_path / "runs").glob("paper-sim-nonsymmetric-bargaining-*.mcap"))
     assert len(logs) == 1 and line == f"coopcruise: interrupted; the log so far: {logs[0].relative_to(tmp_path)}"
     assert any(isinstance(m.msg, PlantState) for m in read_log(logs[0]))
+
+
+def test_the_readme_lists_every_environment_variable_as_the_settings_read_it():
+    from pathlib import Path
+
+    from coopcruise.settings import Settings, table
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    assert table() in readme
+    assert len(Settings.model_fields) == table().count("| `COOPCRUISE_")
+
+
+@pytest.mark.parametrize("name, value", [("COOPCRUISE_SEED", "three"), ("COOPCRUISE_CLOCK", "sundial"),
+                                         ("COOPCRUISE_ZENOH_MODE", "router-ish")])
+def test_a_variable_that_does_not_parse_is_one_line_naming_it_and_exit_2(name, value):
+    import os
+
+    r = subprocess.run([sys.executable, "-m", "coopcruise.tools.cli", "node", "coordinator", "--run-id", "x"],
+                       capture_output=True, text=True, env={**os.environ, name: value}, timeout=60)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.count("\n") == 1 and r.stderr.startswith(f"coopcruise: {name}: {value!r}"), r.stderr
+    assert "Traceback" not in r.stderr

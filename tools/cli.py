@@ -17,6 +17,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 from .commands import logs, nodes, runs, scenarios  # noqa: E402
 from .commands.common import EXIT_USAGE, Interrupted, UsageError  # noqa: E402
 from ..scenarios.load import ScenarioError  # noqa: E402
+from ..settings import SettingsError  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -47,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.fn(args)
-    except (ScenarioError, LogError, UsageError, KeysError) as exn:
+    except (ScenarioError, LogError, UsageError, KeysError, SettingsError) as exn:
         print(f"coopcruise: {exn}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt as exn:  # Interrupted says where what was done so far is

@@ -35,6 +35,9 @@ from ..bus.run import new_run_id, node_names
 from ..bus.zenoh.runtime import NodeRuntime
 from ..bus.zenoh.bus import ZenohBus, ZenohEndpoints, free_ports, open_session
 from ..scenarios.schema import Scenario
+from ..settings import settings
+
+PIN_SWITCH = "COOPCRUISE_PIN"  # settings().pin: 0, no agent pinned to a processor in lockstep (agent_cpus)
 from . import starter
 from .rundata import RunData
 from .runlog import default_log, load_run, saved_run
@@ -50,7 +53,6 @@ USAGE_STATUS = 2  # a node's bad input (one line): launching again would not hel
 # lockstep command took 11.6% longer with it at 0 than at 10, and 1.6-4% less at 19 than at 10
 RECORDER_NICE = 19
 RECORDER_FINISH_S = 2.0  # a failed run: how long the recorder may take to finish the log on the coordinator's word
-PIN_SWITCH = "COOPCRUISE_PIN"  # 0: no agent pinned to a processor in lockstep (agent_cpus)
 RUN_DATA = "run.pickle"  # the recorder's hand-over of the run it logged, in the launch's private folder
 # how a node is started (forked warm where it can be); -P: not from a `coopcruise` folder
 # that happens to be in the directory the command was typed in
@@ -285,7 +287,7 @@ def agent_cpus(n: int, cpus: list[int] | None = None) -> list[list[int] | None]:
     are shuffled between processors mid-decision, and a decision that comes back to a cold
     cache costs more. Otherwise (or with COOPCRUISE_PIN=0), none is pinned."""
     cpus = sorted(os.sched_getaffinity(0)) if cpus is None else cpus
-    if os.environ.get(PIN_SWITCH, "1") == "0" or len(cpus) >= n or len(cpus) < 2:
+    if not settings().pin or len(cpus) >= n or len(cpus) < 2:
         return [None] * n
     return [[cpus[i * len(cpus) // n]] for i in range(n)]
 

@@ -37,6 +37,9 @@ _EXITED: tuple[int, int] = ()  # the starter's wake-up pipe (read end, write end
 
 
 def enabled() -> bool:
+    """COOPCRUISE_WARM_START (coopcruise.settings), read from the environment itself: the
+    console asks before any other import, so that the starter's imports begin at once
+    (the settings' own take 0.2-0.3 s)."""
     return os.environ.get(ENV_SWITCH, "1") != "0"
 
 
@@ -205,7 +208,9 @@ def _serve() -> int:
     threads = len(os.listdir("/proc/self/task")) if os.path.isdir("/proc/self/task") else 1
     if threads > 1:
         print(f"coopcruise starter: {threads} threads after the imports (forks may not be clean)", file=sys.stderr)
-    if os.environ.get("COOPCRUISE_DEBUG_STARTER"):
+    from ..settings import settings
+
+    if settings().debug_starter:
         print(f"coopcruise starter: ready in {stopwatch() - t0:.2f} s", file=sys.stderr)
     children: set[int] = set()
     buf = b""

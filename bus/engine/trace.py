@@ -13,17 +13,18 @@ command of k is out).
 from __future__ import annotations
 
 import json
-import os
 import statistics
 import time
 from pathlib import Path
+
+from ...settings import settings
 
 ENV = "COOPCRUISE_TRACE"
 
 
 class Trace:
     def __init__(self, name: str):
-        folder = os.environ.get(ENV)  # read when the node starts (a fork's environment is its own)
+        folder = settings().trace  # read when the node starts (a fork's environment is its own)
         self.path = Path(folder) / (name.replace("/", "-") + ".json") if folder else None
         self.stamps: list[tuple[str, int, float]] = []
 

@@ -20,7 +20,6 @@ Command-line options of `coopcruise node ...` take precedence over the environme
 from __future__ import annotations
 
 import json
-import os
 import queue
 import socket
 from dataclasses import dataclass
@@ -30,6 +29,7 @@ from zenoh import ext as zenoh_ext
 
 from pydantic import BaseModel
 
+from ...settings import settings
 from .access import zenoh_auth
 from ..wire.messages import ClockDone, ClockGo
 from ..wire.topics import model_for, node_of
@@ -55,18 +55,18 @@ def endpoints_from_env(
     mode: str | None = None, connect: list[str] | None = None, listen: list[str] | None = None,
     config_file: str | None = None, keys: str | None = None,
 ) -> ZenohEndpoints:
-    env = os.environ
+    env = settings()
 
-    def split(v: str | None) -> tuple[str, ...]:
-        return tuple(e.strip() for e in v.split(",") if e.strip()) if v else ()
+    def split(v: str) -> tuple[str, ...]:
+        return tuple(e.strip() for e in v.split(",") if e.strip())
 
     return ZenohEndpoints(
-        mode=mode or env.get("COOPCRUISE_ZENOH_MODE", "peer"),
-        connect=tuple(connect) if connect else split(env.get("COOPCRUISE_ZENOH_CONNECT")),
-        listen=tuple(listen) if listen else split(env.get("COOPCRUISE_ZENOH_LISTEN")),
-        config_file=config_file or env.get("COOPCRUISE_ZENOH_CONFIG"),
-        gossip=env.get("COOPCRUISE_ZENOH_GOSSIP", "1") != "0",
-        keys=keys or env.get("COOPCRUISE_ZENOH_KEYS") or None,
+        mode=mode or env.zenoh_mode,
+        connect=tuple(connect) if connect else split(env.zenoh_connect),
+        listen=tuple(listen) if listen else split(env.zenoh_listen),
+        config_file=config_file or env.zenoh_config,
+        gossip=env.zenoh_gossip,
+        keys=keys or env.zenoh_keys,
     )
 
 

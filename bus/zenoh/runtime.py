@@ -22,6 +22,7 @@ from ..engine.clock import RunClock, sleep
 from ..engine.delivery import Receiver
 from ..wire.messages import Bye, Diagnostics, Header, Hello, NetEvent, RunMeta
 from ..engine.network import NetworkModel
+from ...settings import settings
 from .bus import Received, ZenohBus, ZenohEndpoints, decode_attachment, open_session, own_riders
 from ...scenarios.load import validate
 
@@ -454,7 +455,7 @@ class NodeRuntime:
     def linger_aborted() -> None:
         """After a RunAborted, with COOPCRUISE_LINGER=1: let the coordinator, still
         repeating its failure, exit first."""
-        if os.environ.get("COOPCRUISE_LINGER") == "1":
+        if settings().linger:
             sleep(ABORT_LINGER_S)
 
     def linger(self, timeout: float, caches: bool = True) -> None:
@@ -464,13 +465,13 @@ class NodeRuntime:
         messages the log does not need, the recorder, waits only in containers). With
         COOPCRUISE_LINGER=1 (containers), also a moment after it, so that the coordinator
         is the first node to exit (`docker-compose up --exit-code-from coordinator`)."""
-        if not caches and os.environ.get("COOPCRUISE_LINGER") != "1":
+        if not caches and not settings().linger:
             return
         deadline = self.bus.now() + timeout
         while self.bus.now() < deadline:
             inc = self.get(timeout=0.2)
             if inc is not None and _closing(inc.msg):
-                if os.environ.get("COOPCRUISE_LINGER") == "1":
+                if settings().linger:
                     sleep(LINGER_AFTER_S)  # the coordinator exits first
                 return
 

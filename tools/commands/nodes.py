@@ -2,18 +2,18 @@
 
 from __future__ import annotations
 
-import os
 import sys
 from pathlib import Path
 
 from ...scenarios.load import ScenarioError, load_scenario
+from ...settings import SettingsError, settings
 from .common import UsageError, add_scenario_args, add_zenoh_args, endpoints
 
 
 def cmd_node(args) -> int:
     """One node of an emulation. With COOPCRUISE_PROFILE=DIR set, the node writes its
     cProfile statistics to DIR/<role>[-<vehicle>].prof when it ends."""
-    profile_dir = os.environ.get("COOPCRUISE_PROFILE")
+    profile_dir = settings().profile
     if not profile_dir:
         return _run_node_reporting(args)
     import cProfile
@@ -56,7 +56,7 @@ def _run_node(args) -> int:
     # a peer applies the rules to what reaches it (an intruder reaches only the peer it
     # dials), a client may be denied: every node with keys counts what they deny
     denials.start_log(count=bool(ep.keys))
-    run_id = args.run_id or os.environ.get("COOPCRUISE_RUN_ID")
+    run_id = args.run_id or settings().run_id
     if not run_id:
         raise UsageError(f"node {args.role}: --run-id (or COOPCRUISE_RUN_ID) is required")
     if args.role == "coordinator":
@@ -94,16 +94,14 @@ def _run_coordinator(args, run_id: str, ep) -> int:
     A bad scenario is one line, exit 2, after telling the waiting nodes to give up."""
     from ...bus.coordinator import abort, main as coordinator_main
 
-    env = os.environ
-    scenario = args.scenario or env.get("COOPCRUISE_SCENARIO") or "paper-emu-nonsymmetric"
-    overrides = list(args.overrides) or env.get("COOPCRUISE_SET", "").split()
-    seed = args.seed if args.seed is not None else (int(env["COOPCRUISE_SEED"]) if env.get("COOPCRUISE_SEED") else None)
-    clock = args.clock or env.get("COOPCRUISE_CLOCK") or "realtime"
     try:
-        if clock not in ("realtime", "lockstep"):
-            raise UsageError(f"COOPCRUISE_CLOCK: {clock!r}: must be realtime or lockstep")
+        env = settings()
+        scenario = args.scenario or env.scenario
+        overrides = list(args.overrides) or env.set.split()
+        seed = args.seed if args.seed is not None else env.seed
+        clock = args.clock or env.clock
         sc = load_scenario(scenario, overrides, seed)
-    except (ScenarioError, UsageError) as exn:
+    except (ScenarioError, SettingsError) as exn:
         abort(run_id, ep, f"failed: {exn}")
         raise
     return coordinator_main(sc, run_id, clock, ep, args.timeout, log=lambda m: print(m, flush=True))
@@ -112,10 +110,10 @@ def _run_coordinator(args, run_id: str, ep) -> int:
 def cmd_router(args) -> int:
     from ...bus.zenoh.router import main as router_main
 
-    run_id = args.run_id or (os.environ.get("COOPCRUISE_RUN_ID") if args.exit_after_run else None)
+    run_id = args.run_id or (settings().run_id if args.exit_after_run else None)
     if args.exit_after_run and not run_id:
         raise UsageError("router: --exit-after-run needs --run-id or COOPCRUISE_RUN_ID")
-    keys = args.zenoh_keys or os.environ.get("COOPCRUISE_ZENOH_KEYS") or None
+    keys = args.zenoh_keys or settings().zenoh_keys
     listen = args.listen or ["tcp/0.0.0.0:7447"]
     if any(e.startswith("tls/") for e in listen):
         from ...bus.zenoh.access import ROUTER_CERT, ROUTER_KEY
