@@ -270,3 +270,48 @@ def test_a_file_that_is_no_run_log_says_why_in_one_line(tmp_path):
             r = cli(cmd, str(tmp_path / name), *extra)
             assert r.returncode == 2 and r.stderr.count("\n") == 1, (cmd, name, r.stderr)
             assert r.stderr.startswith(f"coopcruise: {tmp_path / name}: {words}"), (cmd, name, r.stderr)
+
+
+def test_merge_joins_a_restarted_recorders_segments_into_one_file_every_message_once(tmp_path):
+    """A killed recorder's torn first file and the segment its successor continued into
+    (the two overlapping, as the successor rewrites what the caches still hold): `merge`
+    writes one complete file that the mcap library's seeking reader opens, holding every
+    message of the whole run once, with its times and bytes."""
+    from mcap.reader import make_reader
+
+    from coopcruise.bus.log.recorder import read_log
+
+    whole = tmp_path / "whole.mcap"
+    with McapRecorder.to_path(whole) as rec:
+        simulate(load_scenario("paper-emu-nonsymmetric", ["duration_s=3"]), rec.write)
+    msgs = list(read_log(whole))
+    first, rest = msgs[: len(msgs) * 6 // 10], msgs[len(msgs) * 4 // 10:]
+    run = tmp_path / "run.mcap"
+    with McapRecorder.to_path(run) as rec:
+        for m in first:
+            rec.write(m.topic, m.msg, m.log_time_ns / 1e9)
+    run.write_bytes(run.read_bytes()[: run.stat().st_size * 9 // 10])  # torn: no summary, no footer
+    with McapRecorder.to_path(tmp_path / "run.seg1.mcap") as rec:
+        for m in rest:
+            rec.write(m.topic, m.msg, m.log_time_ns / 1e9)
+    one = tmp_path / "one.mcap"
+    r = cli("merge", str(run), "--out", str(one))
+    assert r.returncode == 0, r.stderr
+    assert "from 2 file(s)" in r.stdout and not list(tmp_path.glob(".*.part"))
+    with one.open("rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary() is not None  # complete: summary and footer
+        got = [(ch.topic, m.log_time, m.publish_time, m.data) for _s, ch, m in reader.iter_messages(log_time_order=True)]
+    with whole.open("rb") as f:
+        expect = [(ch.topic, m.log_time, m.publish_time, m.data) for _s, ch, m in make_reader(f).iter_messages(log_time_order=True)]
+    assert sorted(got) == sorted(expect) and len(got) == len(expect)
+
+
+def test_merge_refuses_to_write_over_the_log_it_reads(tmp_path):
+    run = tmp_path / "run.mcap"
+    with McapRecorder.to_path(run) as rec:
+        simulate(load_scenario("paper-emu-nonsymmetric", ["duration_s=1"]), rec.write)
+    r = cli("merge", str(run), "--out", str(run))
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "is a segment of the log itself" in r.stderr
+    r = cli("merge", str(tmp_path / "nothing.mcap"))
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, r.stderr

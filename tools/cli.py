@@ -34,6 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
     logs.add_metrics(sub)
     logs.add_plot(sub)
     logs.add_export(sub)
+    logs.add_merge(sub)
     runs.add_bench(sub)
     scenarios.add_presets(sub)
     scenarios.add_scenario(sub)

@@ -11,6 +11,7 @@ readable file). The file is the one `mcap.writer.Writer` writes, through the lea
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Iterator
@@ -279,3 +280,18 @@ def _salvage(stream: IO[bytes], topics, on_truncated) -> list:
             on_truncated(f"truncated after {len(got)} complete messages (no summary: its writer did not finish)")
     got.sort(key=lambda tm: tm[1].log_time)
     return got
+
+
+def merge(msgs: list, out: str | Path) -> int:
+    """Write a run's messages (`read_segments`' LoggedMessage: every segment's, each once)
+    to one complete MCAP file, written aside and moved into place whole, so that a tool
+    that takes one file (the mcap library's seeking reader, Foxglove) has the whole run.
+    Each message keeps its log and publish times; its bytes are its model's JSON, which is
+    what the nodes send. Returns the number of messages written."""
+    out = Path(out)
+    part = out.with_name(f".{out.name}.part")
+    with McapRecorder.to_path(part) as rec:
+        for m in msgs:
+            rec.write_raw(m.topic, m.msg.__pydantic_serializer__.to_json(m.msg), m.log_time_ns, m.publish_time_ns)
+    os.replace(part, out)
+    return len(msgs)

@@ -176,6 +176,21 @@ def cmd_export(args) -> int:
     return 0
 
 
+def cmd_merge(args) -> int:
+    """A run's segments (a restarted recorder's) joined into one complete file."""
+    from ...bus.log.recorder import merge, segments
+    from ..runlog import read_run
+
+    out = Path(args.out) if args.out else Path(args.log).with_name(Path(args.log).stem + "-merged.mcap")
+    files = segments(args.log)
+    if any(out.resolve() == f.resolve() for f in files):
+        raise UsageError(f"merge: --out {out}: is a segment of the log itself")
+    msgs, _meta, _sc = read_run(args.log)
+    n = merge(msgs, out)
+    print(f"{args.log}: {n} messages from {len(files)} file(s) -> {out}")
+    return 0
+
+
 def add_view(sub) -> None:
     p = sub.add_parser("view", help="serve a run to Foxglove over its WebSocket protocol: a log, or live from Zenoh")
     p.add_argument("log", nargs="?", help="MCAP log to play (or --run-id for a live run)")
@@ -236,3 +251,11 @@ def add_export(sub) -> None:
     p.add_argument("--out", metavar="DIR", help="folder for states, commands, plans and network.<format> "
                    "(default: beside the log, RUN-export/ for RUN.mcap)")
     p.set_defaults(fn=cmd_export)
+
+
+def add_merge(sub) -> None:
+    p = sub.add_parser("merge", help="a run's log and the segments a restarted recorder continued it into, "
+                                     "as one complete MCAP file")
+    p.add_argument("log", help="the run's MCAP log (its first file, RUN.mcap)")
+    p.add_argument("--out", metavar="FILE", help="the file to write (default: RUN-merged.mcap beside the log)")
+    p.set_defaults(fn=cmd_merge)
