@@ -56,6 +56,9 @@ class RunOutcome:
     startup_s: float  # until run/meta (every node up, the mesh verified)
     run_s: float  # run/meta until run/end
     pids: dict[str, int] = field(default_factory=dict)
+    # the catch-up store, serving run/meta until the log is closed (`close`): a recorder
+    # restarted after run/end must still find that its run is going
+    serving: CatchUp | None = None
 
 
 def coordinate(scenario: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc: RunClock, names: list[str],
@@ -74,6 +77,7 @@ def coordinate(scenario: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc:
     rt.bus.publish(topics.meta(run_id), meta)
     # what a restarted node needs to rejoin the running run (lockstep: only run/meta)
     catch_up = CatchUp(rt.bus.session, run_id, meta.model_dump_json().encode(), rejoin=clock == "realtime")
+    handed = False
     try:
         rt.announce_start(t0, rc.now())
         started = stopwatch()
@@ -107,7 +111,8 @@ def coordinate(scenario: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc:
                     progress(end.steps, n, final=True)
         ended = stopwatch()
         rt.bye(rc.now() if clock == "realtime" else end.header.t)
-        return RunOutcome(end=end, startup_s=started - t_start, run_s=ended - started, pids=pids)
+        handed = True
+        return RunOutcome(end=end, startup_s=started - t_start, run_s=ended - started, pids=pids, serving=catch_up)
     except StartFailed:
         raise  # the launch is redone: nothing of it is logged
     except Exception as exn:  # a node died, a sweep's wall-time limit passed (not a Ctrl-C)
@@ -117,26 +122,32 @@ def coordinate(scenario: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc:
         rt.bye(rc.now() if clock == "realtime" else scenario.duration_s, reason=f"failed: {exn}")
         raise  # (`rt.gave_up()` says so: the launcher gives the recorder a moment to finish the log on it)
     finally:
-        catch_up.close()
+        if not handed:
+            catch_up.close()
 
 
-def close(rt: NodeRuntime, rc: RunClock, timeout: float, watch=None, interrupted=lambda: False) -> bool:
+def close(rt: NodeRuntime, rc: RunClock, timeout: float, watch=None, interrupted=lambda: False,
+          serving: CatchUp | None = None) -> bool:
     """After run/end: wait for the recorder's bye (the log is complete), then say the run is
     closed (or failed). The nodes wait for that word before they exit (NodeRuntime.linger):
     until then their publishers' caches are what a restarted recorder recovers the run
     from. True when the recorder finished. `watch()` is called while waiting (the launcher
     restarts a recorder that died there); `interrupted()` true raises KeyboardInterrupt, as
     in `coordinate` (a recorder that is slow to finish must not hold a Ctrl-C for
-    `timeout`)."""
+    `timeout`). `serving`: the run's catch-up store, closed with the run."""
     t = stopwatch()
     recorded = False
-    while stopwatch() - t < timeout and not recorded:
-        if interrupted():
-            raise KeyboardInterrupt
-        if watch is not None:
-            watch()
-        inc = rt.get(timeout=0.2)
-        recorded = inc is not None and isinstance(inc.msg, Bye) and inc.msg.header.sender == topics.RECORDER
+    try:
+        while stopwatch() - t < timeout and not recorded:
+            if interrupted():
+                raise KeyboardInterrupt
+            if watch is not None:
+                watch()
+            inc = rt.get(timeout=0.2)
+            recorded = inc is not None and isinstance(inc.msg, Bye) and inc.msg.header.sender == topics.RECORDER
+    finally:
+        if serving is not None:
+            serving.close()
     rt.bye(rc.now(), reason=CLOSED if recorded else "failed: the recorder did not finish the log")
     return recorded
 
@@ -184,7 +195,7 @@ def main(scenario: Scenario, run_id: str, clock: str, endpoints: ZenohEndpoints,
             return 1
         log(f"coordinator: run/end: {out.end.reason} after {out.end.steps} steps "
             f"({out.run_s:.1f} s); waiting for the recorder")
-        recorded = close(rt, rc, timeout)
+        recorded = close(rt, rc, timeout, serving=out.serving)
         bus.close()
     if not recorded:
         log("coordinator: the recorder did not say it has the whole log")

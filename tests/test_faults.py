@@ -223,6 +223,13 @@ def _run_killing_the_recorder(tmp_path, clock, *overrides):
     t.join()
     assert s.reason == "completed" and s.restarts == {"recorder": 1}
     assert s.run is None  # the restarted recorder wrote part of the log: it is read back
+    from mcap.reader import make_reader
+
+    from coopcruise.bus.log.recorder import segments
+
+    for f in segments(out):  # the killed recorder's file too: the restarted one finished it
+        with f.open("rb") as stream:
+            assert make_reader(stream).get_summary() is not None, f
     return out
 
 

@@ -315,3 +315,24 @@ def test_merge_refuses_to_write_over_the_log_it_reads(tmp_path):
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "is a segment of the log itself" in r.stderr
     r = cli("merge", str(tmp_path / "nothing.mcap"))
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, r.stderr
+
+
+def test_a_torn_file_is_finished_with_the_messages_it_held_and_a_whole_one_left_alone(tmp_path):
+    from mcap.reader import make_reader
+
+    from coopcruise.bus.log.recorder import finish_torn, read_log
+
+    whole, cut = _cut(tmp_path, 0.6)
+    held = [(m.topic, m.log_time_ns, m.publish_time_ns, m.msg) for m in
+            read_log(cut, on_truncated=lambda detail: None)]
+    before = whole.read_bytes()
+    assert finish_torn(whole) is None and whole.read_bytes() == before
+    assert finish_torn(cut) == len(held) > 0
+    with cut.open("rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary() is not None
+        got = [(ch.topic, m.log_time, m.publish_time, m.data) for _s, ch, m in reader.iter_messages(log_time_order=True)]
+    assert [(t, lt, pt) for t, lt, pt, _ in got] == [(t, lt, pt) for t, lt, pt, _ in held]
+    with whole.open("rb") as f:  # byte for byte what the whole file holds up to the cut
+        first = [(ch.topic, m.data) for _s, ch, m in make_reader(f).iter_messages(log_time_order=True)][: len(got)]
+    assert [(t, d) for t, _, _, d in got] == first

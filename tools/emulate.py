@@ -377,7 +377,8 @@ class _Launch:
                 if rt.gave_up():  # the coordinator said the run failed: the recorder finishes the log on it
                     kids.wait_all(RECORDER_FINISH_S, names={"recorder"})
                 raise
-            if not close(rt, rc, timeout, watch=lambda: kids.check(EmulationError), interrupted=self.stopped):
+            if not close(rt, rc, timeout, watch=lambda: kids.check(EmulationError), interrupted=self.stopped,
+                         serving=outcome.serving):
                 raise EmulationError(f"the recorder did not finish the log within {timeout:.0f} s")
             kids.wait_all(timeout, interrupted=self.stopped)
             kids.check(EmulationError)

@@ -9,7 +9,8 @@ is not in the log: the coordinator waits for it.
 
 A recorder started again in a run that is going (its file already holds the beginning of
 this run: the file's run/meta is the one the coordinator serves now, and it has no
-run/end) continues into the next segment (`<stem>.seg1.mcap`, ...: bus.log.recorder.segments)
+run/end) first rewrites a torn segment as a complete file (bus.log.recorder.finish_torn),
+then continues into the next segment (`<stem>.seg1.mcap`, ...: bus.log.recorder.segments)
 instead of starting over. It reads what the earlier segments hold (a killed recorder's file
 is read up to its torn end), subscribes with history (zenoh.ext: every publisher keeps the
 last HISTORY_SAMPLES of each topic), and writes only what they lack: what the dead
@@ -31,7 +32,7 @@ from ..wire import topics
 from ..zenoh.catchup import fetch
 from ..engine.clock import RunClock, sleep, stopwatch, utc_stamp
 from ..wire.messages import Bye, RunEnd, RunMeta
-from .recorder import McapRecorder, log_topics, read_segments, segment, segments
+from .recorder import McapRecorder, finish_torn, log_topics, read_segments, segment, segments
 from ..zenoh.runtime import Incoming, NodeRuntime, RunAborted
 from ..zenoh.bus import ZenohBus, ZenohEndpoints, open_session
 
@@ -42,7 +43,9 @@ class _Stop(Exception):
     pass
 
 
-GOING_QUERY_S = 2.0  # how long a recorder that finds its run's log asks whether that run is going
+# how long a recorder that finds an unfinished log of its run id asks whether that run is
+# going (a new run's coordinator serves no run/meta until the recorder is up: it waits this long)
+GOING_WAIT_S = 10.0
 
 
 def main(run_id: str, out: str | Path | None, endpoints: ZenohEndpoints, timeout: float = 60.0,
@@ -70,6 +73,8 @@ def main(run_id: str, out: str | Path | None, endpoints: ZenohEndpoints, timeout
         write = _Writer(rc, stops, hand_over if not earlier else None)
         if earlier:
             write.resume(_resume(rt, earlier, byes, lost))
+            for f in segments(out):  # a killed recorder's file, complete now for every reader
+                finish_torn(f)
             n = len(segments(out))
             out = segment(out, n)
             print(f"recorder: run {run_id} already has {len(earlier)} message(s) in {n} segment(s); "
@@ -251,7 +256,12 @@ def _of_the_going_run(session, run_id: str, earlier: list) -> bool:
     default one) is another run."""
     if any(isinstance(m.msg, RunEnd) or topics.gave_up(m.msg) for m in earlier):
         return False
-    going = fetch(session, topics.meta(run_id), GOING_QUERY_S)
+    going = None
+    deadline = stopwatch() + GOING_WAIT_S  # a restarted recorder's session may not reach the coordinator's yet
+    while going is None and stopwatch() < deadline:
+        going = fetch(session, topics.meta(run_id), 0.5)
+        if going is None:
+            sleep(0.25)
     if going is None:
         return False
     logged = next(m.msg for m in earlier if isinstance(m.msg, RunMeta))

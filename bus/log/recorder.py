@@ -295,3 +295,21 @@ def merge(msgs: list, out: str | Path) -> int:
             rec.write_raw(m.topic, m.msg.__pydantic_serializer__.to_json(m.msg), m.log_time_ns, m.publish_time_ns)
     os.replace(part, out)
     return len(msgs)
+
+
+def finish_torn(path: str | Path) -> int | None:
+    """Rewrite a torn log file (its writer was killed: no summary, no footer) as a complete
+    one holding the messages it held, byte for byte with their times, nothing more:
+    written aside and moved into place whole. None for a file that is complete already;
+    otherwise the number of messages it holds."""
+    path = Path(path)
+    if log_topics(path) is not None:
+        return None
+    with path.open("rb") as f:
+        got = _salvage(f, None, lambda detail: None)
+    part = path.with_name(f".{path.name}.part")
+    with McapRecorder.to_path(part) as rec:
+        for topic, record in got:
+            rec.write_raw(topic, record.data, record.log_time, record.publish_time)
+    os.replace(part, path)
+    return len(got)
