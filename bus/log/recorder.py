@@ -284,32 +284,34 @@ def _salvage(stream: IO[bytes], topics, on_truncated) -> list:
 
 def merge(msgs: list, out: str | Path) -> int:
     """Write a run's messages (`read_segments`' LoggedMessage: every segment's, each once)
-    to one complete MCAP file, written aside and moved into place whole, so that a tool
-    that takes one file (the mcap library's seeking reader, Foxglove) has the whole run.
-    Each message keeps its log and publish times; its bytes are its model's JSON, which is
-    what the nodes send. Returns the number of messages written."""
-    out = Path(out)
-    part = out.with_name(f".{out.name}.part")
-    with McapRecorder.to_path(part) as rec:
-        for m in msgs:
-            rec.write_raw(m.topic, m.msg.__pydantic_serializer__.to_json(m.msg), m.log_time_ns, m.publish_time_ns)
-    os.replace(part, out)
-    return len(msgs)
+    to one complete MCAP file, so that a tool that takes one file (the mcap library's
+    seeking reader, Foxglove) has the whole run. Each message keeps its log and publish
+    times; its bytes are its model's JSON, which is what the nodes send. Returns the number
+    of messages written."""
+    return _write_complete(out, ((m.topic, m.msg.__pydantic_serializer__.to_json(m.msg), m.log_time_ns,
+                                  m.publish_time_ns) for m in msgs))
 
 
 def finish_torn(path: str | Path) -> int | None:
     """Rewrite a torn log file (its writer was killed: no summary, no footer) as a complete
-    one holding the messages it held, byte for byte with their times, nothing more:
-    written aside and moved into place whole. None for a file that is complete already;
-    otherwise the number of messages it holds."""
-    path = Path(path)
+    one holding the messages it held, byte for byte with their times, nothing more. None
+    for a file that is complete already; otherwise the number of messages it holds."""
     if log_topics(path) is not None:
         return None
-    with path.open("rb") as f:
+    with Path(path).open("rb") as f:
         got = _salvage(f, None, lambda detail: None)
-    part = path.with_name(f".{path.name}.part")
+    return _write_complete(path, ((topic, r.data, r.log_time, r.publish_time) for topic, r in got))
+
+
+def _write_complete(out: str | Path, messages) -> int:
+    """Write (topic, bytes, log time, publish time) to a complete MCAP file at `out`:
+    written aside and moved into place whole, so no reader ever sees half of it."""
+    out = Path(out)
+    part = out.with_name(f".{out.name}.part")
+    n = 0
     with McapRecorder.to_path(part) as rec:
-        for topic, record in got:
-            rec.write_raw(topic, record.data, record.log_time, record.publish_time)
-    os.replace(part, path)
-    return len(got)
+        for topic, data, log_time_ns, publish_time_ns in messages:
+            rec.write_raw(topic, data, log_time_ns, publish_time_ns)
+            n += 1
+    os.replace(part, out)
+    return n
