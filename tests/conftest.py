@@ -8,6 +8,7 @@ import os
 import shutil
 import tempfile
 
+import pytest
 from hypothesis import HealthCheck, settings
 from hypothesis.configuration import set_hypothesis_home_dir
 
@@ -24,3 +25,18 @@ _HYPOTHESIS_HOME = tempfile.mkdtemp(prefix="coopcruise-hypothesis-")
 set_hypothesis_home_dir(_HYPOTHESIS_HOME)
 os.environ["HYPOTHESIS_STORAGE_DIRECTORY"] = _HYPOTHESIS_HOME
 atexit.register(shutil.rmtree, _HYPOTHESIS_HOME, True)
+
+
+@pytest.fixture
+def two_sessions():
+    """Two Zenoh sessions in this process, the second connected to the first on loopback."""
+    import zenoh
+
+    from coopcruise.bus.zenoh.bus import ZenohEndpoints, free_ports, zenoh_config
+
+    port = free_ports(1)[0]
+    a = zenoh.open(zenoh_config(ZenohEndpoints(listen=(f"tcp/127.0.0.1:{port}",), gossip=False)))
+    b = zenoh.open(zenoh_config(ZenohEndpoints(connect=(f"tcp/127.0.0.1:{port}",), gossip=False)))
+    yield a, b
+    b.close()
+    a.close()

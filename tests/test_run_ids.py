@@ -5,30 +5,15 @@ process (two sessions on loopback) and the coordinator's own catch-up store."""
 
 import time
 
-import pytest
-import zenoh
-
 from coopcruise.bus.log import node as recorder_node
-
 from coopcruise.bus.wire import topics
 from coopcruise.bus.zenoh.catchup import CatchUp, fetch
 from coopcruise.bus.wire.messages import RunEnd, RunMeta
 from coopcruise.bus.log.recorder import McapRecorder, read_log
-from coopcruise.bus.zenoh.bus import ZenohEndpoints, free_ports, zenoh_config
 from coopcruise.scenarios.load import load_scenario
 from coopcruise.tools.simulate import simulate
 
 RUN = "compose"  # the compose file's default id
-
-
-@pytest.fixture
-def two_sessions():
-    port = free_ports(1)[0]
-    a = zenoh.open(zenoh_config(ZenohEndpoints(listen=(f"tcp/127.0.0.1:{port}",), gossip=False)))
-    b = zenoh.open(zenoh_config(ZenohEndpoints(connect=(f"tcp/127.0.0.1:{port}",), gossip=False)))
-    yield a, b
-    b.close()
-    a.close()
 
 
 def _logs(folder, stamp="20261221T100000Z"):

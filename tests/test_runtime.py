@@ -12,22 +12,11 @@ from coopcruise.bus.wire import topics
 from coopcruise.bus.engine.clock import RunClock
 from coopcruise.bus.wire.messages import ClockDone, ClockGo, Command, Header, NetEvent, PlantState
 from coopcruise.bus.zenoh.runtime import NOT_FINITE, NodeRuntime
-from coopcruise.bus.zenoh.bus import (Received, ZenohBus, ZenohEndpoints, encode_attachment, free_ports,
-                                      zenoh_config)
+from coopcruise.bus.zenoh.bus import (Received, ZenohBus, ZenohEndpoints, encode_attachment, zenoh_config)
 from coopcruise.scenarios.load import load_scenario
 from coopcruise.bus.run import run_meta
 
 RUN = "rt0001"
-
-
-@pytest.fixture
-def two_sessions():
-    port = free_ports(1)[0]
-    a = zenoh.open(zenoh_config(ZenohEndpoints(listen=(f"tcp/127.0.0.1:{port}",), gossip=False)))
-    b = zenoh.open(zenoh_config(ZenohEndpoints(connect=(f"tcp/127.0.0.1:{port}",), gossip=False)))
-    yield a, b
-    b.close()
-    a.close()
 
 
 def test_messages_before_the_start_are_kept_and_the_start_still_seen(two_sessions):
