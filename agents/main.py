@@ -36,7 +36,7 @@ def main(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float = 
     first asks the bus whether its run is going, and rejoins it if it is."""
     if rejoin or (endpoints.mode == "client" and _going(run_id, endpoints, agent_name(vehicle))):
         return _rejoin(run_id, vehicle, endpoints, timeout)
-    if not settings().forked:
+    if not settings("forked").forked:
         # started cold (a container, COOPCRUISE_WARM_START=0): the imports go with the
         # process's own, before the run's start handshake, whatever its clock
         import_solvers()

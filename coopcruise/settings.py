@@ -54,9 +54,17 @@ class Settings(BaseModel):
     forked: bool = Field(False, description="set by the node starter in every node it forked (not for users)")
 
 
-def settings() -> Settings:
-    """The variables as they are now."""
+def settings(*names: str) -> Settings:
+    """The variables as they are now; with `names` (fields), only those are read, the rest
+    left at their defaults, so that a bad variable fails only where it is read (a bad
+    COOPCRUISE_CLOCK stops the coordinator after it has told the waiting nodes, not the
+    Zenoh endpoints it needs to tell them)."""
+    unknown = set(names) - set(Settings.model_fields)
+    if unknown:
+        raise ValueError(f"no such setting: {sorted(unknown)}")
     given = {k[len(PREFIX):].lower(): v for k, v in os.environ.items() if k.startswith(PREFIX) and v != ""}
+    if names:
+        given = {k: v for k, v in given.items() if k in names}
     try:
         return Settings.model_validate(given)
     except ValidationError as exn:

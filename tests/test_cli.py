@@ -158,3 +158,21 @@ def test_a_variable_that_does_not_parse_is_one_line_naming_it_and_exit_2(name, v
     assert r.returncode == 2, r.stderr
     assert r.stderr.count("\n") == 1 and r.stderr.startswith(f"coopcruise: {name}: {value!r}"), r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_a_bad_variable_fails_only_where_it_is_read(monkeypatch):
+    """The Zenoh endpoints are read even with a bad coordinator variable (the coordinator
+    needs them to tell the waiting nodes that the run will not start), and the bad one
+    fails where it is read."""
+    from coopcruise.bus.zenoh.bus import endpoints_from_env
+    from coopcruise.settings import SettingsError, settings
+
+    monkeypatch.setenv("COOPCRUISE_CLOCK", "sundial")
+    monkeypatch.setenv("COOPCRUISE_ZENOH_CONNECT", "tcp/a:1,tcp/b:2")
+    assert endpoints_from_env().connect == ("tcp/a:1", "tcp/b:2")
+    with pytest.raises(SettingsError, match="COOPCRUISE_CLOCK: 'sundial'"):
+        settings("clock")
+    with pytest.raises(SettingsError, match="COOPCRUISE_CLOCK"):
+        settings()
+    with pytest.raises(ValueError, match="no such setting"):
+        settings("clocks")

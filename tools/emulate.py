@@ -26,7 +26,6 @@ import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
-
 from ..bus.wire import topics
 from ..bus.zenoh.access import roles, write_keys
 from ..bus.engine.clock import RunClock, stalls_count, stopwatch
@@ -287,7 +286,7 @@ def agent_cpus(n: int, cpus: list[int] | None = None) -> list[list[int] | None]:
     are shuffled between processors mid-decision, and a decision that comes back to a cold
     cache costs more. Otherwise (or with COOPCRUISE_PIN=0), none is pinned."""
     cpus = sorted(os.sched_getaffinity(0)) if cpus is None else cpus
-    if not settings().pin or len(cpus) >= n or len(cpus) < 2:
+    if not settings("pin").pin or len(cpus) >= n or len(cpus) < 2:
         return [None] * n
     return [[cpus[i * len(cpus) // n]] for i in range(n)]
 

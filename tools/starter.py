@@ -210,7 +210,7 @@ def _serve() -> int:
         print(f"coopcruise starter: {threads} threads after the imports (forks may not be clean)", file=sys.stderr)
     from ..settings import settings
 
-    if settings().debug_starter:
+    if settings("debug_starter").debug_starter:
         print(f"coopcruise starter: ready in {stopwatch() - t0:.2f} s", file=sys.stderr)
     children: set[int] = set()
     buf = b""

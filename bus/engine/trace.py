@@ -24,7 +24,7 @@ ENV = "COOPCRUISE_TRACE"
 
 class Trace:
     def __init__(self, name: str):
-        folder = settings().trace  # read when the node starts (a fork's environment is its own)
+        folder = settings("trace").trace  # read when the node starts (a fork's environment is its own)
         self.path = Path(folder) / (name.replace("/", "-") + ".json") if folder else None
         self.stamps: list[tuple[str, int, float]] = []
 

@@ -55,7 +55,7 @@ def endpoints_from_env(
     mode: str | None = None, connect: list[str] | None = None, listen: list[str] | None = None,
     config_file: str | None = None, keys: str | None = None,
 ) -> ZenohEndpoints:
-    env = settings()
+    env = settings("zenoh_mode", "zenoh_connect", "zenoh_listen", "zenoh_config", "zenoh_gossip", "zenoh_keys")
 
     def split(v: str) -> tuple[str, ...]:
         return tuple(e.strip() for e in v.split(",") if e.strip())

@@ -455,7 +455,7 @@ class NodeRuntime:
     def linger_aborted() -> None:
         """After a RunAborted, with COOPCRUISE_LINGER=1: let the coordinator, still
         repeating its failure, exit first."""
-        if settings().linger:
+        if settings("linger").linger:
             sleep(ABORT_LINGER_S)
 
     def linger(self, timeout: float, caches: bool = True) -> None:
@@ -465,13 +465,14 @@ class NodeRuntime:
         messages the log does not need, the recorder, waits only in containers). With
         COOPCRUISE_LINGER=1 (containers), also a moment after it, so that the coordinator
         is the first node to exit (`docker-compose up --exit-code-from coordinator`)."""
-        if not caches and not settings().linger:
+        lingering = settings("linger").linger
+        if not caches and not lingering:
             return
         deadline = self.bus.now() + timeout
         while self.bus.now() < deadline:
             inc = self.get(timeout=0.2)
             if inc is not None and _closing(inc.msg):
-                if settings().linger:
+                if lingering:
                     sleep(LINGER_AFTER_S)  # the coordinator exits first
                 return
 

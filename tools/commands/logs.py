@@ -28,7 +28,7 @@ def cmd_view(args) -> int:
             raise UsageError(f"view: --layout {args.layout}: a number of vehicles, at least 1")
         sys.stdout.write(layout_json(args.layout))
         return 0
-    run_id = args.run_id or (None if args.log else settings().run_id)
+    run_id = args.run_id or (None if args.log else settings("run_id").run_id)
     if bool(args.log) == bool(run_id):
         raise UsageError("view: give a log (RUN.mcap) or --run-id ID (env COOPCRUISE_RUN_ID), one of them")
     if not args.speed > 0:

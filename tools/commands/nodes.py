@@ -13,7 +13,7 @@ from .common import UsageError, add_scenario_args, add_zenoh_args, endpoints
 def cmd_node(args) -> int:
     """One node of an emulation. With COOPCRUISE_PROFILE=DIR set, the node writes its
     cProfile statistics to DIR/<role>[-<vehicle>].prof when it ends."""
-    profile_dir = settings().profile
+    profile_dir = settings("profile").profile
     if not profile_dir:
         return _run_node_reporting(args)
     import cProfile
@@ -56,7 +56,7 @@ def _run_node(args) -> int:
     # a peer applies the rules to what reaches it (an intruder reaches only the peer it
     # dials), a client may be denied: every node with keys counts what they deny
     denials.start_log(count=bool(ep.keys))
-    run_id = args.run_id or settings().run_id
+    run_id = args.run_id or settings("run_id").run_id
     if not run_id:
         raise UsageError(f"node {args.role}: --run-id (or COOPCRUISE_RUN_ID) is required")
     if args.role == "coordinator":
@@ -95,7 +95,7 @@ def _run_coordinator(args, run_id: str, ep) -> int:
     from ...bus.coordinator import abort, main as coordinator_main
 
     try:
-        env = settings()
+        env = settings("scenario", "set", "seed", "clock")
         scenario = args.scenario or env.scenario
         overrides = list(args.overrides) or env.set.split()
         seed = args.seed if args.seed is not None else env.seed
@@ -110,10 +110,11 @@ def _run_coordinator(args, run_id: str, ep) -> int:
 def cmd_router(args) -> int:
     from ...bus.zenoh.router import main as router_main
 
-    run_id = args.run_id or (settings().run_id if args.exit_after_run else None)
+    env = settings("run_id", "zenoh_keys")
+    run_id = args.run_id or (env.run_id if args.exit_after_run else None)
     if args.exit_after_run and not run_id:
         raise UsageError("router: --exit-after-run needs --run-id or COOPCRUISE_RUN_ID")
-    keys = args.zenoh_keys or settings().zenoh_keys
+    keys = args.zenoh_keys or env.zenoh_keys
     listen = args.listen or ["tcp/0.0.0.0:7447"]
     if any(e.startswith("tls/") for e in listen):
         from ...bus.zenoh.access import ROUTER_CERT, ROUTER_KEY
