@@ -24,7 +24,6 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-
 from .wire import topics
 from .zenoh.catchup import CatchUp
 from .engine.clock import RunClock, stopwatch, unix_now

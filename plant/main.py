@@ -11,7 +11,6 @@
 
 from __future__ import annotations
 
-
 from ..bus.wire import topics
 from ..bus.engine.clock import RunClock
 from ..scenarios.instants import step_instant

@@ -27,7 +27,6 @@ import signal
 from dataclasses import replace
 from pathlib import Path
 
-
 from ..wire import topics
 from ..zenoh.catchup import fetch
 from ..engine.clock import RunClock, sleep, stopwatch, utc_stamp

@@ -16,7 +16,6 @@ from __future__ import annotations
 import os
 import signal
 
-
 from ..wire import topics
 from .access import ROUTER
 from ..engine.clock import sleep, stopwatch
