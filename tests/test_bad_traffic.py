@@ -9,7 +9,6 @@ import subprocess
 import sys
 import textwrap
 import threading
-import time
 
 import pytest
 
@@ -85,10 +84,16 @@ FUZZER = textwrap.dedent('''
     # decide how many reach the run: a fast lockstep run is over in a few seconds
     endpoints = sys.stdin.readline().split()  # the nodes' endpoints, once they are up
 
-    def client(e):
+    def client(e):  # a node under load may listen only seconds after it started: try again until it does
         conf = zenoh_config(ZenohEndpoints(mode="client", connect=(e,), gossip=False))
-        conf.insert_json5("connect/timeout_ms", '{"client": 5000}')
-        return zenoh.open(conf)
+        conf.insert_json5("connect/timeout_ms", '{"client": 2000}')
+        until = time.monotonic() + 60
+        while True:
+            try:
+                return zenoh.open(conf)
+            except zenoh.ZError:
+                if time.monotonic() > until:
+                    raise
 
     sessions = [client(e) for e in endpoints]  # one to every node: the run's peers do not gossip
     seen = []  # real messages, to replay
@@ -137,7 +142,6 @@ def test_fuzz_on_a_running_lockstep_emulation_changes_nothing(tmp_path):
             names = ["plant", *(f"agent/{i}" for i in range(sc.n_vehicles))]
             for name in names:  # every node's endpoint, from its command line
                 wait_for_node(run_id, name)
-            time.sleep(1.0)  # the nodes listen soon after they start
             found = nodes(run_id)
             out, err = fuzzer.communicate(" ".join(endpoint(found[n][1]) for n in names) + "\n", timeout=300)
         finally:

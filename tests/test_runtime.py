@@ -147,6 +147,41 @@ def test_messages_riding_on_a_put_are_read_by_the_recorder_as_if_sent_alone(one_
     assert [(r.topic, r.msg) for r in logger.drain()] == mine
 
 
+@settings(max_examples=60, deadline=None)
+@given(st.data())
+def test_a_replay_ahead_of_the_originals_costs_the_recorder_none_of_them(one_session, data):
+    """A replay of a real message (the same bytes, by another way) can reach a lagging
+    recorder before the originals sent ahead of it. The recorder logs every seq exactly
+    once, the originals before the replay included, and drops only true repeats; a
+    controller keeps the newest only (an older state is of no use to it)."""
+    topic = topics.command(RUN, 1)
+    n = data.draw(st.integers(2, 12))
+    originals = list(range(n))  # in order, on the sender's own link
+    replays = data.draw(st.lists(st.integers(0, n - 1), min_size=1, max_size=6))
+    order = list(originals)
+    for seq in replays:  # each replay comes after its original has been sent, anywhere later
+        at = data.draw(st.integers(0, len(order)))
+        order.insert(at, seq)
+
+    def command(seq):
+        h = Header(run_id=RUN, sender="agent/1", seq=seq, step=seq, t=0.1 * seq)
+        return Received(topic, Command(header=h, vehicle=1, u=0.0).model_dump_json().encode(), 0.1 * seq)
+
+    recorder = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", None, 1)
+    recorder.take_riders = True
+    plant = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "plant", None, 1)
+    logged, handed = [], []
+    for seq in order:
+        if (got := recorder._decode(command(seq))) is not None:
+            logged.append(got.msg.header.seq)
+        if (got := plant._decode(command(seq))) is not None:
+            handed.append(got.msg.header.seq)
+    assert sorted(logged) == originals
+    assert recorder.rejected.get("old sequence number", 0) == len(order) - n
+    assert recorder.has_all({topic: n - 1})
+    assert handed == sorted(set(handed)) and handed[-1] == n - 1  # only ever newer
+
+
 def test_the_recorder_takes_network_events_out_of_order_and_waits_for_the_gap(one_session):
     """After a restart the caches give the run back topic by topic: an agent's last event,
     sent alone at the end, can come before the earlier ones riding on its commands. The

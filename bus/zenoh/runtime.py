@@ -81,7 +81,8 @@ class NodeRuntime:
         self.pid = pid
         self.receiver = Receiver(run_id, name, network) if network is not None else None
         self.seen: dict[str, int] = {}  # topic -> highest seq received (the recorder's network events: without a gap)
-        self._ahead: dict[str, set[int]] = {}  # the recorder's network events taken past a gap
+        self._top: dict[str, int] = {}  # the recorder: topic -> the end of the seqs taken without a gap
+        self._ahead: dict[str, set[int]] = {}  # the recorder: topic -> the seqs taken past that gap
         # topic -> highest seq an earlier incarnation of this node already has (a restarted
         # recorder's earlier segments): a repeat of those is expected, not bad traffic
         # (`already_logged`); network events past a gap in them, seq by seq
@@ -145,12 +146,15 @@ class NodeRuntime:
             if raw.attachment and self.take_riders:  # its riders may not be: a torn file can end among them
                 self._take_riders(raw, decode_attachment(raw.attachment, barrier=False).riders)
             return None
-        if self.take_riders and isinstance(msg, NetEvent):
-            if not self._take_event(raw.topic, seq):
+        if self.take_riders:  # the recorder: every message once, whatever came before it
+            if not self._first_time(raw.topic, seq):
+                if raw.attachment:  # a copy of it came first (a replay): what rode on it may not have
+                    self._take_riders(raw, decode_attachment(raw.attachment, barrier=False).riders)
                 return self._drop("old sequence number", raw.wall)
+            # a network event's seen: the end of those taken without a gap (`_first_time`)
+            self.seen[raw.topic] = self._top[raw.topic] if isinstance(msg, NetEvent) else max(
+                seq, self.seen.get(raw.topic, -1))
         elif seq <= self.seen.get(raw.topic, -1):  # one sender per topic, in order: a repeat or a stale copy
-            if raw.attachment and self.take_riders:  # a copy of it came first (a replay): what rode on
-                self._take_riders(raw, decode_attachment(raw.attachment, barrier=False).riders)  # it may not have
             return self._drop("old sequence number", raw.wall)
         else:
             self.seen[raw.topic] = seq
@@ -166,7 +170,7 @@ class NodeRuntime:
         segments, LoggedMessage): a repeat of it is expected, is not handed on and counts as
         received. A node's network events are logged as they come, so a segment written
         after an earlier restart can hold them past a gap: those above the gap are kept one
-        by one, and the gap is waited for (`_take_event`)."""
+        by one, and the gap is waited for (`_first_time`)."""
         seqs: dict[str, set[int]] = {}
         events = set()
         for m in msgs:
@@ -177,28 +181,33 @@ class NodeRuntime:
             top = max(got)
             if topic in events:
                 for seq in sorted(got):
-                    self._take_event(topic, seq)
-                top = self.seen[topic]
+                    self._first_time(topic, seq)
+                top = self._top[topic]
                 self._logged_past[topic] = {s for s in got if s > top}
+            else:
+                self._top[topic] = max(self._top.get(topic, -1), top)
             self.logged[topic] = max(self.logged.get(topic, -1), top)
         self.seen.update(self.logged)
 
-    def _take_event(self, topic: str, seq: int) -> bool:
-        """A network event reaching the recorder. They ride on their node's puts, and come
-        alone where nothing is left to ride on (what is held when the run ends); after a
-        restart the caches give them back topic by topic, so an event can come before
-        earlier ones riding on the commands. Only a repeat is old here, and `seen` is the
-        end of the seqs taken without a gap, so that the recorder waits for the rest
-        (`has_all`) rather than stop at the last one."""
+    def _first_time(self, topic: str, seq: int) -> bool:
+        """Has `seq` of `topic` not reached the recorder before? A node's messages come in
+        order on its own link, but a copy of one (a replay by another sender) can come
+        first by another way, and the originals before it must still be logged. Network
+        events ride on their node's puts, and come alone where nothing is left to ride on
+        (what is held when the run ends); after a restart the caches give them back topic by
+        topic, so an event can come before earlier ones riding on the commands. `_top` is
+        the end of the seqs taken without a gap, `_ahead` those past it; a network event's
+        `seen` is `_top`, so that the recorder waits for the rest (`has_all`) rather than
+        stop at the last one."""
         ahead = self._ahead.setdefault(topic, set())
-        top = self.seen.get(topic, -1)
+        top = self._top.get(topic, -1)
         if seq <= top or seq in ahead:
             return False
         ahead.add(seq)
         while top + 1 in ahead:
             top += 1
             ahead.discard(top)
-        self.seen[topic] = top
+        self._top[topic] = top
         return True
 
     def _take_riders(self, carrier: Received, riders) -> None:
