@@ -61,7 +61,7 @@ def main(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float = 
                 rc.set_origin(rt.t0_unix)  # the start the coordinator announced
                 _realtime(node, rt, rc)
         finally:
-            rt.rejected.update(node.ignored)  # reported with what was dropped on decoding
+            rt.count(node.ignored)  # reported with what was dropped on decoding
             rt.bye(rc.now() if meta.clock == "realtime" else 0.0)
     return 0
 
@@ -243,7 +243,7 @@ def _rejoin(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float
         try:
             _realtime(node, rt, rc)
         finally:
-            rt.rejected.update(node.ignored)
+            rt.count(node.ignored)
             rt.bye(rc.now())
         rt.linger(timeout)
         bus.close()

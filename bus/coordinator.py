@@ -163,7 +163,7 @@ def _mesh(rt: NodeRuntime, rc: RunClock, names: list[str], timeout: float, watch
                 raise KeyboardInterrupt
             watch(StartFailed)
             if stopwatch() - t0 > min(timeout, MESH_S):
-                heard = set(rt._heard) | {NAME}
+                heard = rt.heard() | {NAME}
                 raise StartFailed(f"the nodes did not all hear each other (missing: {sorted(set(names) - heard)})")
 
 

@@ -11,7 +11,9 @@ import zenoh
 from coopcruise.bus.wire import topics
 from coopcruise.bus.engine.clock import RunClock
 from coopcruise.bus.wire.messages import ClockDone, ClockGo, Command, Header, NetEvent, PlantState
-from coopcruise.bus.zenoh.runtime import NOT_FINITE, NodeRuntime
+from coopcruise.bus.engine.gate import NOT_FINITE
+from coopcruise.bus.log.sequences import EveryOnce
+from coopcruise.bus.zenoh.runtime import NodeRuntime
 from coopcruise.bus.zenoh.bus import (Received, ZenohBus, ZenohEndpoints, encode_attachment, zenoh_config)
 from coopcruise.scenarios.load import load_scenario
 from coopcruise.bus.run import run_meta
@@ -125,26 +127,19 @@ def test_messages_riding_on_a_put_are_read_by_the_recorder_as_if_sent_alone(one_
     raw = Received(topics.command(RUN, 1), cmd.model_dump_json().encode(), 0.3,
                    encode_attachment(done, [mine[0], forged[0], mine[1], forged[1]]))
 
-    recorder = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", None, 1)
-    recorder.take_riders = True
+    recorder = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", None, 1, log=EveryOnce())
     got = recorder._decode(raw)
-    assert got.msg == cmd and got.barrier == done and got.payload == raw.payload
+    assert got.msg == cmd and got.barrier is None and got.payload == raw.payload  # the barrier passed by
     riders = recorder.drain()
     assert [(r.topic, r.msg) for r in riders] == mine
     assert [r.payload for r in riders] == [m.model_dump_json().encode() for _, m in mine]
-    assert recorder.seen[topics.net_events(RUN, "agent/1")] == 1
+    assert recorder.has_all({topics.net_events(RUN, "agent/1"): 1})
     assert recorder.rejected == {"a rider of another node": 2}
 
     plant = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "plant", None, 1)
     got = plant._decode(raw)
     assert got.msg == cmd and got.barrier == done
     assert plant.drain() == [] and plant.rejected == {}
-
-    logger = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", None, 1)
-    logger.take_riders, logger.take_barriers = True, False  # as the recorder node reads: the barrier passed by
-    got = logger._decode(raw)
-    assert got.msg == cmd and got.barrier is None
-    assert [(r.topic, r.msg) for r in logger.drain()] == mine
 
 
 @settings(max_examples=60, deadline=None)
@@ -167,8 +162,7 @@ def test_a_replay_ahead_of_the_originals_costs_the_recorder_none_of_them(one_ses
         h = Header(run_id=RUN, sender="agent/1", seq=seq, step=seq, t=0.1 * seq)
         return Received(topic, Command(header=h, vehicle=1, u=0.0).model_dump_json().encode(), 0.1 * seq)
 
-    recorder = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", None, 1)
-    recorder.take_riders = True
+    recorder = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", None, 1, log=EveryOnce())
     plant = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "plant", None, 1)
     logged, handed = [], []
     for seq in order:
@@ -188,8 +182,7 @@ def test_the_recorder_takes_network_events_out_of_order_and_waits_for_the_gap(on
     recorder takes those too (only a repeat is old), and has all only once the gap is
     filled (it stopped at the last one and lost the rest before)."""
     topic = topics.net_events(RUN, "agent/1")
-    recorder = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", None, 1)
-    recorder.take_riders = True
+    recorder = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", None, 1, log=EveryOnce())
 
     def alone(seq):
         return Received(topic, _event("agent/1", seq).model_dump_json().encode(), 0.3)
@@ -233,9 +226,9 @@ def test_a_restarted_recorder_takes_the_riders_its_torn_file_lacks_and_fills_ear
                LoggedMessage(topics.command(RUN, 1), 0, command(1)),
                LoggedMessage(topic, 0, _event("agent/1", 2)),  # the file ends here: event 3 of command 1 is lost
                LoggedMessage(topic, 0, _event("agent/1", 5))]  # past a gap (4), from a segment before
-    recorder = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", None, 1)
-    recorder.take_riders = True
-    recorder.already_logged(earlier)
+    seqs = EveryOnce()
+    recorder = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", None, 1, log=seqs)
+    seqs.already_logged(earlier)
     assert not recorder.has_all({topic: 2, topics.command(RUN, 1): 2})
 
     assert recorder._decode(riding(0, [0, 1])) is None  # the caches give the run back from the start
@@ -251,14 +244,13 @@ def test_a_put_carries_its_riders_and_counts_them_sent(one_session):
     """What `publish` puts in the attachment is what the recorder reads back; the riders'
     topics count as sent (a bye lists them, so the recorder waits for them)."""
     bus = ZenohBus(one_session, lambda: 0.0, history=0)
-    inbox = NodeRuntime(bus, RUN, "recorder", None, 1)
-    inbox.take_riders = True
+    inbox = NodeRuntime(bus, RUN, "recorder", None, 1, log=EveryOnce())
     bus.subscribe(topics.command(RUN, 1))
     h = Header(run_id=RUN, sender="agent/1", seq=0, step=0, t=0.0)
     events = [(topics.net_events(RUN, "agent/1"), _event("agent/1", n)) for n in range(3)]
     t0 = time.monotonic()
     seq = 0
-    while not inbox.seen:  # (a new subscription may miss the first puts): until one comes
+    while not inbox.has_all({topics.command(RUN, 1): 0}):  # (a new subscription may miss the first puts): until one comes
         assert time.monotonic() - t0 < 5.0
         bus.publish(topics.command(RUN, 1), Command(header=h.model_copy(update={"seq": seq}), vehicle=1, u=0.0))
         seq += 1
@@ -281,8 +273,7 @@ def test_a_copy_that_comes_first_does_not_take_the_originals_riders_with_it(one_
     h = Header(run_id=RUN, sender="agent/1", seq=5, step=5, t=0.5)
     payload = Command(header=h, vehicle=1, u=0.1).model_dump_json().encode()
     riders = [(topic, _event("agent/1", e)) for e in (0, 1)]
-    recorder = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", None, 1)
-    recorder.take_riders = True
+    recorder = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", None, 1, log=EveryOnce())
     assert recorder._decode(Received(topics.command(RUN, 1), payload, 0.5)) is not None  # the copy
     original = Received(topics.command(RUN, 1), payload, 0.6, encode_attachment(ClockDone(header=h, sent={}), riders))
     assert recorder._decode(original) is None and recorder.rejected == {"old sequence number": 1}

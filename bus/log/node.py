@@ -32,6 +32,7 @@ from ..zenoh.catchup import fetch
 from ..engine.clock import RunClock, sleep, stopwatch, utc_stamp
 from ..wire.messages import Bye, RunEnd, RunMeta
 from .recorder import McapRecorder, finish_torn, log_topics, read_segments, segment, segments
+from .sequences import EveryOnce
 from ..zenoh.runtime import Incoming, NodeRuntime, RunAborted
 from ..zenoh.bus import ZenohBus, ZenohEndpoints, open_session
 
@@ -64,14 +65,13 @@ def main(run_id: str, out: str | Path | None, endpoints: ZenohEndpoints, timeout
         print(f"recorder: run {run_id} -> {out}", flush=True)
         rc = RunClock()
         bus = ZenohBus(session, rc.now)
-        rt = NodeRuntime(bus, run_id, NAME, None, os.getpid())
-        rt.take_riders = True  # a lockstep node's network events ride on its puts
-        rt.take_barriers = False  # (which it passes by: the log holds the message alone)
+        seqs = EveryOnce()
+        rt = NodeRuntime(bus, run_id, NAME, None, os.getpid(), log=seqs)  # reads the events riding on puts
         byes: dict[str, Bye] = {}
         lost: set[int] = set()
         write = _Writer(rc, stops, hand_over if not earlier else None)
         if earlier:
-            write.resume(_resume(rt, earlier, byes, lost))
+            write.resume(_resume(rt, seqs, earlier, byes, lost))
             for f in segments(out):  # a killed recorder's file, complete now for every reader
                 finish_torn(f)
             n = len(segments(out))
@@ -79,7 +79,7 @@ def main(run_id: str, out: str | Path | None, endpoints: ZenohEndpoints, timeout
             print(f"recorder: run {run_id} already has {len(earlier)} message(s) in {n} segment(s); "
                   f"continuing into {out}", flush=True)
             gone = {NAME, "", *(topics.agent(i) for i in lost)}
-            _publishers_back(session, run_id, {topics.node_of(t) for t in rt.logged} - gone)
+            _publishers_back(session, run_id, {topics.node_of(t) for t in seqs.logged} - gone)
         bus.subscribe(topics.everything(run_id), history=True)
         with McapRecorder.to_path(out) as rec:
             write.rec = rec
@@ -283,11 +283,11 @@ def _earlier(run_id: str, out: str | Path) -> list:
     return msgs if metas and metas[0].header.run_id == run_id else []
 
 
-def _resume(rt: NodeRuntime, earlier: list, byes: dict, lost: set) -> RunMeta:
+def _resume(rt: NodeRuntime, seqs: EveryOnce, earlier: list, byes: dict, lost: set) -> RunMeta:
     """Take up where the earlier segments end: what they hold is not written again (a
     repeat of it is expected, not counted as bad traffic), the byes and the agents the run
     went on without count, and this node's own topics go on with their sequence numbers."""
-    rt.already_logged(earlier)
+    seqs.already_logged(earlier)
     for m in earlier:
         if isinstance(m.msg, Bye):
             byes[m.msg.header.sender] = m.msg

@@ -7,7 +7,6 @@ A node's main owns a `NodeRuntime`; the node itself (plant, agent) stays a step 
 
 from __future__ import annotations
 
-import math
 import os
 import queue
 from collections import deque
@@ -20,6 +19,7 @@ from . import denials
 from ..wire import topics
 from ..engine.clock import RunClock, sleep
 from ..engine.delivery import Receiver
+from ..engine.gate import OLD, Newest, refused, undecodable
 from ..wire.messages import Bye, Diagnostics, Header, Hello, NetEvent, RunMeta
 from ..engine.network import NetworkModel
 from ...settings import settings
@@ -50,20 +50,6 @@ HELLO_S = 0.05  # a node repeats its hello this often while it waits for the sta
 DIAGNOSTICS_S = 1.0  # a node reports what it dropped at most this often
 
 
-NOT_FINITE = "a number that is not finite"
-
-
-def _finite(value) -> bool:
-    """Every number in a free-form value (a dict or list of JSON values) is finite."""
-    if isinstance(value, float):
-        return math.isfinite(value)
-    if isinstance(value, (list, tuple)):
-        return all(_finite(v) for v in value)
-    if isinstance(value, dict):
-        return all(_finite(v) for v in value.values())
-    return True
-
-
 @dataclass(frozen=True)
 class Incoming:
     topic: str
@@ -74,20 +60,17 @@ class Incoming:
 
 
 class NodeRuntime:
-    def __init__(self, bus: ZenohBus, run_id: str, name: str, network: NetworkModel | None, pid: int):
+    def __init__(self, bus: ZenohBus, run_id: str, name: str, network: NetworkModel | None, pid: int,
+                 log: Newest | None = None):
+        """`log`: the recorder's sequence accounting (bus.log.sequences.EveryOnce); a
+        recorder also reads the messages riding on a put, and passes the lockstep barrier
+        by (the log holds the message alone)."""
         self.bus = bus
         self.run_id = run_id
         self.name = name
         self.pid = pid
         self.receiver = Receiver(run_id, name, network) if network is not None else None
-        self.seen: dict[str, int] = {}  # topic -> highest seq received (the recorder's network events: without a gap)
-        self._top: dict[str, int] = {}  # the recorder: topic -> the end of the seqs taken without a gap
-        self._ahead: dict[str, set[int]] = {}  # the recorder: topic -> the seqs taken past that gap
-        # topic -> highest seq an earlier incarnation of this node already has (a restarted
-        # recorder's earlier segments): a repeat of those is expected, not bad traffic
-        # (`already_logged`); network events past a gap in them, seq by seq
-        self.logged: dict[str, int] = {}
-        self._logged_past: dict[str, set[int]] = {}
+        self.seqs = log if log is not None else Newest()
         self._backlog: deque[Incoming] = deque()  # read before the bus
         self._hello_seq = 0
         self._net_topic = topics.net_events(run_id, name)
@@ -100,7 +83,6 @@ class NodeRuntime:
         self._last_ack = -1.0
         self.start_t0: float | None = None  # launcher: the start it announces in its hellos
         self._started: set[str] = set()
-        self._root = topics.root(run_id) + "/"
         self.rejected: dict[str, int] = {}  # reason -> messages dropped on decoding (reported in the bye)
         self._diag_t = -DIAGNOSTICS_S
         self._diag_seq = 0
@@ -110,8 +92,7 @@ class NodeRuntime:
         # lockstep: this node's network events wait here to ride on its next put (`riders`)
         # instead of being a put each; None (real time): each is published at once
         self.held: list[tuple[str, BaseModel]] | None = None
-        self.take_riders = False  # read the messages riding on a put (the recorder)
-        self.take_barriers = True  # read the lockstep barrier riding on a put (not the recorder: it logs the message alone)
+        self._riders = log is not None  # read the messages riding on a put
 
     # -- receiving -------------------------------------------------------------------
     def _decode(self, raw) -> Incoming | None:
@@ -120,11 +101,8 @@ class NodeRuntime:
         except KeyError:
             return self._drop("unknown topic", raw.wall)
         except ValidationError as exn:
-            kinds = {e["type"] for e in exn.errors()}
-            reason = "not JSON" if "json_invalid" in kinds else NOT_FINITE if "finite_number" in kinds else (
-                "does not match its schema")
-            return self._drop(reason, raw.wall)
-        verdict = self._reject(raw.topic, msg)
+            return self._drop(undecodable(exn), raw.wall)
+        verdict = refused(self.run_id, raw.topic, msg)
         if verdict is not None:
             return self._drop(verdict, raw.wall)
         if isinstance(msg, RunMeta) and self.meta is None and msg.header.sender == topics.COORDINATOR:
@@ -141,74 +119,18 @@ class NodeRuntime:
                 self._send_hello(sorted(self._heard), max(raw.wall, 0.0), started=True)
             if not first and isinstance(msg, RunMeta):
                 return None
-        seq = msg.header.seq
-        if seq <= self.logged.get(raw.topic, -1) or seq in self._logged_past.get(raw.topic, ()):
-            if raw.attachment and self.take_riders:  # its riders may not be: a torn file can end among them
+        taken = self.seqs.take(raw.topic, msg.header.seq, isinstance(msg, NetEvent))
+        if not taken:
+            if raw.attachment and self._riders:  # a copy of it came first (a replay, or an earlier
+                # segment that ends among its riders): what rode on it may not have
                 self._take_riders(raw, decode_attachment(raw.attachment, barrier=False).riders)
-            return None
-        if self.take_riders:  # the recorder: every message once, whatever came before it
-            if not self._first_time(raw.topic, seq):
-                if raw.attachment:  # a copy of it came first (a replay): what rode on it may not have
-                    self._take_riders(raw, decode_attachment(raw.attachment, barrier=False).riders)
-                return self._drop("old sequence number", raw.wall)
-            # a network event's seen: the end of those taken without a gap (`_first_time`)
-            self.seen[raw.topic] = self._top[raw.topic] if isinstance(msg, NetEvent) else max(
-                seq, self.seen.get(raw.topic, -1))
-        elif seq <= self.seen.get(raw.topic, -1):  # one sender per topic, in order: a repeat or a stale copy
-            return self._drop("old sequence number", raw.wall)
-        else:
-            self.seen[raw.topic] = seq
+            return None if taken is None else self._drop(OLD, raw.wall)
         if not raw.attachment:
             return Incoming(raw.topic, msg, raw.wall, raw.payload)
-        att = decode_attachment(raw.attachment, barrier=self.take_barriers)
-        if att.riders and self.take_riders:
+        att = decode_attachment(raw.attachment, barrier=not self._riders)
+        if att.riders and self._riders:
             self._take_riders(raw, att.riders)
         return Incoming(raw.topic, msg, raw.wall, raw.payload, att.barrier)
-
-    def already_logged(self, msgs) -> None:
-        """What an earlier incarnation of this node logged (a restarted recorder's earlier
-        segments, LoggedMessage): a repeat of it is expected, is not handed on and counts as
-        received. A node's network events are logged as they come, so a segment written
-        after an earlier restart can hold them past a gap: those above the gap are kept one
-        by one, and the gap is waited for (`_first_time`)."""
-        seqs: dict[str, set[int]] = {}
-        events = set()
-        for m in msgs:
-            seqs.setdefault(m.topic, set()).add(m.msg.header.seq)
-            if isinstance(m.msg, NetEvent):
-                events.add(m.topic)
-        for topic, got in seqs.items():
-            top = max(got)
-            if topic in events:
-                for seq in sorted(got):
-                    self._first_time(topic, seq)
-                top = self._top[topic]
-                self._logged_past[topic] = {s for s in got if s > top}
-            else:
-                self._top[topic] = max(self._top.get(topic, -1), top)
-            self.logged[topic] = max(self.logged.get(topic, -1), top)
-        self.seen.update(self.logged)
-
-    def _first_time(self, topic: str, seq: int) -> bool:
-        """Has `seq` of `topic` not reached the recorder before? A node's messages come in
-        order on its own link, but a copy of one (a replay by another sender) can come
-        first by another way, and the originals before it must still be logged. Network
-        events ride on their node's puts, and come alone where nothing is left to ride on
-        (what is held when the run ends); after a restart the caches give them back topic by
-        topic, so an event can come before earlier ones riding on the commands. `_top` is
-        the end of the seqs taken without a gap, `_ahead` those past it; a network event's
-        `seen` is `_top`, so that the recorder waits for the rest (`has_all`) rather than
-        stop at the last one."""
-        ahead = self._ahead.setdefault(topic, set())
-        top = self._top.get(topic, -1)
-        if seq <= top or seq in ahead:
-            return False
-        ahead.add(seq)
-        while top + 1 in ahead:
-            top += 1
-            ahead.discard(top)
-        self._top[topic] = top
-        return True
 
     def _take_riders(self, carrier: Received, riders) -> None:
         """The messages that rode on `carrier`, each judged as if it had come alone, set
@@ -259,13 +181,14 @@ class NodeRuntime:
                 out.append(inc)
 
     def has_all(self, expect: dict[str, int]) -> bool:
-        return all(self.seen.get(t, -1) >= s for t, s in expect.items())
+        """Has every topic of `expect` (topic -> seq) come up to its seq?"""
+        return self.seqs.has_all(expect)
 
     def wait_for(self, expect: dict[str, int], timeout: float, sink) -> None:
         """Hand every message to `sink` until all of `expect` (topic -> seq) has arrived.
         Times out after `timeout` seconds without any message other than hellos."""
         def missing() -> str:
-            return str(sorted(t for t, s in expect.items() if self.seen.get(t, -1) < s)[:4])
+            return str(self.seqs.missing(expect)[:4])
 
         self.until(lambda: self.has_all(expect), timeout, sink, missing)
 
@@ -297,6 +220,11 @@ class NodeRuntime:
             sink(inc)
         return True
 
+    def count(self, reasons: dict[str, int]) -> None:
+        """Report these (reason -> messages) with what was dropped on decoding: what the
+        node itself ignored."""
+        self.rejected.update(reasons)
+
     def _drop(self, reason: str, now: float) -> None:
         """Count a message not taken; say so on the diagnostics topic (at most every
         DIAGNOSTICS_S, and in the bye)."""
@@ -307,10 +235,10 @@ class NodeRuntime:
         return None
 
     def resume_seqs(self) -> None:
-        """Go on with the sequence numbers of this node's own topics where `seen` has them
-        (a restarted node that read what it had sent before)."""
+        """Go on with the sequence numbers of this node's own topics where what it has
+        taken has them (a restarted node that read what it had sent before)."""
         def after(topic: str) -> int:
-            return self.seen.get(topic, -1) + 1
+            return self.seqs.seen.get(topic, -1) + 1
 
         self._hello_seq = after(topics.hello(self.run_id, self.name))
         self._diag_seq = after(topics.diagnostics(self.run_id, self.name))
@@ -333,22 +261,6 @@ class NodeRuntime:
         """What this node dropped on decoding, and what Zenoh's rules denied before it."""
         denials.sync()
         return {**self.rejected, **denials.counts()}
-
-    def _reject(self, topic: str, msg) -> str | None:
-        """Why a decoded message is not taken (None: it is): the application's own check of
-        who may say what (bus.zenoh.access states the rules; Zenoh enforces them where it has
-        the keys)."""
-        h = msg.header
-        if h.run_id != self.run_id or not topic.startswith(self._root):
-            return "another run"
-        if h.sender != topics.owner(topic):
-            return "sender does not own the topic"
-        vehicle = msg.__dict__.get("vehicle")  # (a getattr that misses costs a model 2 us: most messages have none)
-        if vehicle is not None and vehicle != topics.vehicle_of(topic):
-            return "vehicle does not match the topic"
-        if isinstance(msg, RunMeta) and not _finite(msg.scenario):  # the one field whose numbers are untyped
-            return NOT_FINITE
-        return None
 
     # -- the network model at this end --------------------------------------------------
     def apply_network(self, scenario, seq: int = 0) -> None:
@@ -428,6 +340,10 @@ class NodeRuntime:
         if hello.started:
             self._started.add(sender)
         return new
+
+    def heard(self) -> set[str]:
+        """The nodes whose hellos have come."""
+        return set(self._heard)
 
     def mesh_complete(self, expected: set[str]) -> bool:
         """Every expected node has said it hears every other one (the launcher's test)."""
