@@ -8,6 +8,7 @@ import re
 import tomllib
 from importlib import resources
 from pathlib import Path
+from collections.abc import Iterable, Mapping
 from typing import Any
 
 from pydantic import ValidationError
@@ -65,7 +66,13 @@ def apply_override(data: dict[str, Any], assignment: str, source: str = "--set")
     if "=" not in assignment:
         raise ScenarioError(f"{source}: expected dotted.path=value, got {assignment!r}")
     path, _, raw = assignment.partition("=")
-    keys = path.strip().split(".")
+    set_path(data, path.strip(), parse_value(raw), source)
+
+
+def set_path(data: dict[str, Any], path: str, value: Any, source: str = "--set") -> None:
+    """Set `dotted.path` to `value` in place (a value as it is, not parsed from text);
+    list items are addressed by index."""
+    keys = path.split(".")
     node: Any = data
     for depth, key in enumerate(keys):
         last = depth == len(keys) - 1
@@ -74,12 +81,12 @@ def apply_override(data: dict[str, Any], assignment: str, source: str = "--set")
             if not key.isdigit() or int(key) >= len(node):
                 raise ScenarioError(f"{source}: {where}: no list item {key!r} (length {len(node)})")
             if last:
-                node[int(key)] = parse_value(raw)
+                node[int(key)] = value
             else:
                 node = node[int(key)]
         elif isinstance(node, dict):
             if last:
-                node[key] = parse_value(raw)
+                node[key] = value
             else:
                 node = node.setdefault(key, {})
         else:
@@ -87,13 +94,18 @@ def apply_override(data: dict[str, Any], assignment: str, source: str = "--set")
 
 
 def load_scenario(
-    ref: str, overrides: list[str] | tuple[str, ...] = (), seed: int | None = None
+    ref: str, overrides: Iterable[str] | Mapping[str, Any] = (), seed: int | None = None
 ) -> Scenario:
-    """Resolve a preset name or TOML path into a validated `Scenario`."""
+    """Resolve a preset name or TOML path into a validated `Scenario`; `overrides`: `--set`
+    assignments (`dotted.path=value`), or a mapping of dotted paths to values."""
     source, data = _read(ref)
     data.setdefault("name", Path(ref).stem)
-    for assignment in overrides:
-        apply_override(data, assignment)
+    if isinstance(overrides, Mapping):
+        for path, value in overrides.items():
+            set_path(data, path, value, "overrides")
+    else:
+        for assignment in overrides:
+            apply_override(data, assignment)
     if seed is not None:
         data["seed"] = seed
     return validate(data, source)

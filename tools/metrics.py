@@ -73,6 +73,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict
 
 from ..scenarios.reference import reference
 from .rundata import RunData
@@ -167,6 +168,66 @@ def string_stability(run: RunData) -> StringStability:
 def _pct(a: np.ndarray, q: float) -> float | None:
     a = a[np.isfinite(a)]
     return float(np.percentile(a, q)) if a.size else None
+
+
+class Metrics(BaseModel):
+    """The figures of `coopcruise metrics`, typed (this module's docstring says what each
+    one means); `model_dump()` is the command's `--json`. None where a figure does not
+    apply to the run."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    scenario: str
+    controller: str
+    n_vehicles: int
+    duration_s: float
+    completed: bool
+    diverged: bool
+    end_reason: str
+    synchronized: bool | None
+    agreement_time_s: float | None
+    sync_error_initial: float
+    sync_error_final: float
+    sync_error_peak: float
+    sync_error_rms: float
+    bargain_reached: bool | None
+    beta_final_ratio: float | None
+    string_stability_gain: float | None
+    string_stable: bool | None
+    string_gain_peak_max: float | None
+    string_gain_l2_max: float | None
+    spacing_error_peak_m: list[float | None]
+    spacing_error_l2: list[float | None]
+    string_gain_peak: list[float | None]
+    string_gain_l2: list[float | None]
+    min_gap_m: float | None
+    speed_max: float
+    deadline_misses: int
+    solve_ms_p50: float | None
+    solve_ms_p99: float | None
+    fallback_steps: int
+    disagreement_steps: int | None
+    agreed_steps: int | None
+    certified_optimal_steps: int
+    certified_infeasible_steps: int
+    max_kkt_residual: float | None
+    engine: str
+    clock: str
+    tick_error_ms_p99: float | None
+    tick_error_ms_max: float | None
+    bus_latency_ms_p50: float | None
+    bus_latency_ms_p99: float | None
+    delay_error_ms_sensor_p50: float | None
+    delay_error_ms_sensor_p99: float | None
+    delay_error_ms_sensor_max: float | None
+    delay_error_ms_actuation_p50: float | None
+    delay_error_ms_actuation_p99: float | None
+    delay_error_ms_actuation_max: float | None
+    delay_error_ms_v2v_p50: float | None
+    delay_error_ms_v2v_p99: float | None
+    delay_error_ms_v2v_max: float | None
+    messages_rejected: int
+    messages_denied: int
 
 
 def compute_metrics(run: RunData) -> dict:
