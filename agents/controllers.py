@@ -29,7 +29,7 @@ from typing import Mapping
 
 import numpy as np
 
-from ..scenarios.schema import Controller as ControllerConfig
+from ..scenarios.schema import CONTROLLER_KINDS, Controller as ControllerConfig
 from .conic import BargainProgram
 from .costs import (
     Bounds,
@@ -431,7 +431,15 @@ class LinearConsensus(BaseController):
         return self._finish(inp, memory, U, X, "baseline")
 
 
-def make_controller(kind: str, platoon: Platoon, i: int, config: ControllerConfig, model=None):
+def make_controller(kind: str, platoon: Platoon, i: int, config: ControllerConfig, model=None, scenario=None):
+    """Vehicle i's controller of `kind`: a built-in one, or a plug-in (scenarios.plugins)
+    behind the checks that make its failures fallbacks (agents.plugin)."""
+    if kind not in CONTROLLER_KINDS:
+        from ..scenarios.plugins import resolve
+        from .plugin import Guarded
+
+        params = config.params if kind == config.kind else {}  # a counterfactual's: its own defaults
+        return Guarded(resolve(kind)(platoon, i, config, params, model, scenario), kind)
     classes = {
         "bargaining": Bargaining,
         "centralized-bargaining": CentralizedBargaining,

@@ -66,7 +66,8 @@ class AgentNode:
         self.platoon = platoon or build_platoon(scenario)
         kind = scenario.controller.kind
         v = scenario.vehicles[i]
-        self.controller = make_controller(kind, self.platoon, i, scenario.controller, VehicleModel(v.a1, v.a2, v.b1))
+        self.controller = make_controller(kind, self.platoon, i, scenario.controller, VehicleModel(v.a1, v.a2, v.b1),
+                                          scenario)
         self.central = kind in CENTRAL_KINDS
         others = range(self.platoon.n) if self.central else self.platoon.reads(i)
         self.reads = tuple(j for j in others if j != i)

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import uuid
 
-from ..scenarios.schema import Scenario
+from ..scenarios.plugins import origin
+from ..scenarios.schema import CONTROLLER_KINDS, Scenario
 from .wire import topics
 from .wire.messages import Header, RunMeta
 
@@ -30,4 +31,5 @@ def run_meta(scenario: Scenario, run_id: str, engine: str, clock: str, nodes: li
         header=Header(run_id=run_id, sender=NAME, seq=0, step=0, t=0.0),
         scenario=scenario.model_dump(mode="json"), seed=scenario.seed, engine=engine, clock=clock,
         version=__version__, nodes=list(nodes), pids=dict(pids or {}), t0_unix=t0_unix,
+        plugin=None if scenario.controller.kind in CONTROLLER_KINDS else origin(scenario.controller.kind),
     )

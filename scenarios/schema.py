@@ -10,7 +10,9 @@ from __future__ import annotations
 import math
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_serializer, model_validator
 
 from .instants import instant
 
@@ -69,7 +71,11 @@ class Graph(_Strict):
 
 
 class Controller(_Strict):
-    kind: ControllerKind = "bargaining"
+    kind: str = Field("bargaining", description="a built-in controller (" + ", ".join(CONTROLLER_KINDS) + "), or a "
+                      "plug-in: package.module:Class, path/to/file.py:Class, or an entry point's name "
+                      "(scenarios.plugins)")
+    params: dict[str, Any] = Field(default_factory=dict, description="a plug-in's parameters, validated by its own "
+                                   "Params model")
     Np: int = Field(20, description="prediction horizon (steps)")
     Nu: int = Field(5, description="control horizon (steps); inputs after Nu are held")
     Q: tuple[float, float] = Field((1.0, 1.0), description="diagonal of the state weight")
@@ -92,6 +98,36 @@ class Controller(_Strict):
     feasibility_tol: float = Field(
         1e-7, description="infeasibility below this, relative to the run's initial cost, counts as agreed"
     )
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler):
+        """A built-in controller's dump has no `params` (the resolved scenario reads as
+        before plug-ins: its digest, and every sweep keyed by it, are unchanged)."""
+        data = handler(self)
+        if not self.params:
+            data.pop("params", None)
+        return data
+
+    @model_validator(mode="after")
+    def _plugin(self) -> "Controller":
+        if self.kind in CONTROLLER_KINDS:
+            if self.params:
+                raise ValueError("params: only a plug-in takes params (the built-in controllers' are fields of "
+                                 "controller)")
+            return self
+        from .plugins import PluginError, resolve
+
+        try:
+            cls = resolve(self.kind)
+        except PluginError as exn:
+            raise ValueError(f"kind: {exn}") from None
+        try:
+            cls.Params.model_validate(self.params)
+        except ValidationError as exn:
+            err = exn.errors()[0]
+            where = ".".join(str(p) for p in err["loc"])
+            raise ValueError(f"params{'.' + where if where else ''}: {err['msg']}") from None
+        return self
 
     @model_validator(mode="after")
     def _check(self) -> "Controller":

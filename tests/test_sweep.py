@@ -85,7 +85,7 @@ def test_over_ten_thousand_runs_needs_force():
     (["--set", "network.v2v.delay_mss=0,100"], "network.v2v.delay_mss: unknown field"),
     (["--set", "network.v2v.delay_ms=0,fast"], "network.v2v.delay_ms: Input should be a valid number"),
     (["--set", "network.v2v.loss=0,1.5"], "network.v2v.loss: must lie in [0, 1)"),
-    (["--set", "controller.kind=bargaining,fancy"], "controller.kind: Input should be"),
+    (["--set", "controller.kind=bargaining,fancy"], "controller.kind: 'fancy': no such controller (built-in: bargaining,"),
     (["--set", "network.v2v.delay_ms="], "empty value list"),
     (["--set", "network.v2v.delay_ms=0,,100"], "an empty item"),
     (["--set", "network.v2v.delay_ms=200:0:50"], "the range '200:0:50' is empty"),

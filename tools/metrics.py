@@ -26,6 +26,8 @@ norm `|x_i - x_j|` of the state difference.
   formation, where beta_i(0) is eps_abs).
 * `agreed_steps`, `disagreement_steps`, `fallback_steps`: counts of vehicle-steps (N
   vehicles x steps) by status; the first two null for controllers without a bargain.
+* `first_fallback`: the earliest fallback step, `step k, vehicle i: why` (a solver that
+  failed, or a plug-in that raised or returned what it must not), else null.
 * `certified_optimal_steps`, `certified_infeasible_steps`, `max_kkt_residual`: what the
   plans say shows each decision right (docs/design.md, "Exact decisions").
 * `tick_error_ms_*` (real time): how late the plant's ticks woke; `bus_latency_ms_*`
@@ -206,6 +208,7 @@ class Metrics(BaseModel):
     solve_ms_p50: float | None
     solve_ms_p99: float | None
     fallback_steps: int
+    first_fallback: str | None
     disagreement_steps: int | None
     agreed_steps: int | None
     certified_optimal_steps: int
@@ -298,6 +301,7 @@ def compute_metrics(run: RunData) -> dict:
         "solve_ms_p50": _pct(run.solve_ms, 50),
         "solve_ms_p99": _pct(run.solve_ms, 99),
         "fallback_steps": int((status == "fallback").sum()),
+        "first_fallback": run.first_fallback or None,
         "disagreement_steps": int((status == "disagreement").sum()) if bargains else None,
         "agreed_steps": int((status == "agreed").sum()) if bargains else None,
         "certified_optimal_steps": int((run.certificate == "optimal").sum()),

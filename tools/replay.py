@@ -114,7 +114,7 @@ def check(scenario: Scenario, run_id: str, messages, vehicle: int | None = None,
         if vehicle is not None and i != vehicle:
             continue
         v = sc.vehicles[i]
-        ctrl = make_controller(kind, platoon, i, sc.controller, VehicleModel(v.a1, v.a2, v.b1))
+        ctrl = make_controller(kind, platoon, i, sc.controller, VehicleModel(v.a1, v.a2, v.b1), sc)
         reads = [j for j in (range(platoon.n) if central else platoon.reads(i)) if j != i]
         rep = VehicleReport(i)
         recorded = sorted(plans_of[i], key=lambda p: p.header.seq)

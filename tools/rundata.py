@@ -89,6 +89,7 @@ class RunData:
     net: NetEvents  # what the network model did to each message (empty on an ideal network)
     rejected: dict[str, int]  # reason -> messages the nodes (and the router) dropped on receipt, their last reports summed
     failed: str = ""  # no run/end: why the coordinator gave the run up (its bye, "failed: ..."), "" if it did not
+    first_fallback: str = ""  # the earliest fallback step: "step k, vehicle i: why" ("" if none)
 
     @property
     def kind(self) -> str:
@@ -134,6 +135,7 @@ class RunBuilder:
         self.reports: dict[str, tuple] = {}  # sender -> (its first report's place, its last one's, what that says it dropped)
         self.end: tuple | None = None
         self.failed: tuple | None = None
+        self.fell_back: tuple | None = None  # (step, vehicle, detail) of the earliest fallback
 
     def add(self, topic: str, log_time_ns: int, m, publish_time_ns: int) -> None:
         at = (log_time_ns, self.added)
@@ -158,6 +160,8 @@ class RunBuilder:
             self.cert[k, i] = m.certificate
             self.kkt[k, i] = np.nan if m.kkt_residual is None else m.kkt_residual
             self.solve[k, i] = m.solve_ms
+            if m.status == "fallback" and (self.fell_back is None or (k, i) < self.fell_back[:2]):
+                self.fell_back = (k, i, m.detail)
         elif kind is Tick:
             self.late += len(m.late)
             self.ticks.append((*at, m.tick_error_ms))
@@ -191,4 +195,5 @@ class RunBuilder:
             late=self.late, end=end, tick_error_ms=np.array(in_order(self.ticks)),
             latency_ms=np.array(in_order(self.latency)), net=_net_columns(in_order(self.events)),
             rejected=rejected, failed=failed,
+            first_fallback="" if self.fell_back is None else "step {}, vehicle {}: {}".format(*self.fell_back),
         )

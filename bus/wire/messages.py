@@ -71,6 +71,8 @@ class RunMeta(_Msg):
     pids: dict[str, int] = Field(default_factory=dict, description="process id of each node")
     t0_unix: float = Field(0.0, description="wall-clock origin of header times (Unix s); 0 in virtual time")
     replay_of: str | None = Field(None, description="a replayed run (replay --bus): the run id of the original")
+    plugin: dict | None = Field(None, description="a controller plug-in: its kind, class, file, the file's sha256 "
+                                "and its distribution's version (scenarios.plugins.origin)")
 
 
 class PlantState(_Msg):
