@@ -1,12 +1,17 @@
 """Hypothesis's settings for the suite: a fixed number of examples, derandomised, so the
-suite gives the same verdict on every run, and its storage outside the checkout."""
+suite gives the same verdict on every run, and its storage outside the checkout; and the
+fixtures more than one module uses (Zenoh sessions on loopback, a Dask cluster)."""
 
 from __future__ import annotations
 
 import atexit
+import json
 import os
 import shutil
+import subprocess
+import sys
 import tempfile
+from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, settings
@@ -40,3 +45,39 @@ def two_sessions():
     yield a, b
     b.close()
     a.close()
+
+
+def _dask_cli(role: str) -> list[str]:
+    exe = Path(sys.executable).parent / "dask"
+    return [str(exe), role] if exe.exists() else [sys.executable, "-m", f"distributed.cli.dask_{role}"]
+
+
+@pytest.fixture
+def dask_cluster(tmp_path):
+    """A Dask scheduler and two workers, each a process of its own on loopback; every one
+    of them is stopped at the end."""
+    from distributed import Client
+
+    info = tmp_path / "scheduler.json"
+    procs = [subprocess.Popen([*_dask_cli("scheduler"), "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                               "--scheduler-file", str(info)], cwd=tmp_path,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        for i in range(2):
+            procs.append(subprocess.Popen([*_dask_cli("worker"), "--scheduler-file", str(info), "--nthreads", "1",
+                                           "--no-nanny", "--no-dashboard", "--name", f"w{i}", "--local-directory",
+                                           str(tmp_path / f"w{i}")], cwd=tmp_path,
+                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        with Client(scheduler_file=str(info), timeout=60, set_as_default=False) as client:
+            client.wait_for_workers(2, timeout=120)
+            assert len(client.scheduler_info()["workers"]) == 2
+        address = json.loads(info.read_text())["address"]
+        yield address, procs
+    finally:  # the workers first: one that loses its scheduler waits to reconnect
+        for p in reversed(procs):
+            p.terminate()
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()

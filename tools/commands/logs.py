@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -79,6 +80,13 @@ def cmd_replay(args) -> int:
     msgs, meta, sc = read_run(args.log)
     if args.bus:
         return _replay_bus(args, msgs, meta)
+    if args.controller is not None and args.controller not in CONTROLLER_KINDS:
+        from ...scenarios.plugins import PluginError, resolve
+
+        try:
+            resolve(args.controller)
+        except PluginError as exn:
+            raise UsageError(f"replay: --controller {exn}") from None
     if args.vehicle is not None and not 0 <= args.vehicle < sc.n_vehicles:
         raise UsageError(f"replay: --vehicle {args.vehicle}: the run has vehicles 0..{sc.n_vehicles - 1}")
     rep = check(sc, meta.header.run_id, msgs, vehicle=args.vehicle, from_step=args.from_step, controller=args.controller)
@@ -87,7 +95,7 @@ def cmd_replay(args) -> int:
     if counterfactual:
         folder = Path(args.out or Path(args.log).with_suffix(""))
         folder.mkdir(parents=True, exist_ok=True)
-        png = folder / f"replay-{rep.controller}.png"
+        png = folder / f"replay-{re.sub(r'[^A-Za-z0-9_.-]+', '_', rep.controller).strip('_')}.png"
         plot_counterfactual(rep, sc.dt, png)
         out["plot"] = str(png)
     if args.json:
@@ -212,8 +220,9 @@ def add_replay(sub) -> None:
     p.add_argument("--check", action="store_true", help="re-execute each decision and compare it with the recorded one")
     p.add_argument("--vehicle", type=int, help="only this vehicle's decisions")
     p.add_argument("--from-step", type=int, default=0, help="from this step on (a decision needs only its own inputs)")
-    p.add_argument("--controller", choices=list(CONTROLLER_KINDS),
-                   help="another controller on the same inputs (a counterfactual)")
+    p.add_argument("--controller", metavar="KIND",
+                   help="another controller on the same inputs (a counterfactual): " + ", ".join(CONTROLLER_KINDS)
+                        + ", or a plug-in (module:Class, file.py:Class, an entry point's name)")
     p.add_argument("--out", help="counterfactual: folder for the comparison plot (default: beside the log)")
     p.add_argument("--bus", action="store_true", help="publish the recorded messages again on Zenoh, in log order, "
                    "under a new run id whose run/meta names the original")
