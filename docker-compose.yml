@@ -6,6 +6,8 @@
 #   COOPCRUISE_SCENARIO    preset name, or a file under ./scenarios as scenarios/<file>.toml
 #                          (mounted in the coordinator; default paper-emu-nonsymmetric)
 #   COOPCRUISE_SET         whitespace-separated PATH=VALUE overrides, as --set
+#                          (controller.kind=examples/FILE.py:CLASS: a controller plug-in under
+#                          ./examples, mounted where the coordinator and the agents run)
 #   COOPCRUISE_CLOCK       realtime (default) or lockstep
 #   COOPCRUISE_SEED        the network model's seed (default: the scenario's)
 #   COOPCRUISE_RUN_ID      the run's key space on the bus (default compose; ./dev compose makes a
@@ -58,7 +60,7 @@ services:
       COOPCRUISE_SET: "${COOPCRUISE_SET:-}"
       COOPCRUISE_CLOCK: ${COOPCRUISE_CLOCK:-realtime}
       COOPCRUISE_SEED: ${COOPCRUISE_SEED:-}
-    volumes: [./scenarios:/work/scenarios:ro, "${COOPCRUISE_KEYS:-./keys}/coordinator.json:/keys/coordinator.json:ro", "${COOPCRUISE_KEYS:-./keys}/ca.pem:/keys/ca.pem:ro"]
+    volumes: [./scenarios:/work/scenarios:ro, ./examples:/work/examples:ro, "${COOPCRUISE_KEYS:-./keys}/coordinator.json:/keys/coordinator.json:ro", "${COOPCRUISE_KEYS:-./keys}/ca.pem:/keys/ca.pem:ro"]
 
   plant:
     <<: *node
@@ -69,25 +71,25 @@ services:
     <<: *node
     command: [node, agent, --vehicle, "0"]
     restart: on-failure:3  # it asks the bus whether its run is going, and rejoins it
-    volumes: ["${COOPCRUISE_KEYS:-./keys}/agent-0.json:/keys/agent-0.json:ro", "${COOPCRUISE_KEYS:-./keys}/ca.pem:/keys/ca.pem:ro"]
+    volumes: [./examples:/work/examples:ro, "${COOPCRUISE_KEYS:-./keys}/agent-0.json:/keys/agent-0.json:ro", "${COOPCRUISE_KEYS:-./keys}/ca.pem:/keys/ca.pem:ro"]
 
   agent-1:
     <<: *node
     command: [node, agent, --vehicle, "1"]
     restart: on-failure:3  # it asks the bus whether its run is going, and rejoins it
-    volumes: ["${COOPCRUISE_KEYS:-./keys}/agent-1.json:/keys/agent-1.json:ro", "${COOPCRUISE_KEYS:-./keys}/ca.pem:/keys/ca.pem:ro"]
+    volumes: [./examples:/work/examples:ro, "${COOPCRUISE_KEYS:-./keys}/agent-1.json:/keys/agent-1.json:ro", "${COOPCRUISE_KEYS:-./keys}/ca.pem:/keys/ca.pem:ro"]
 
   agent-2:
     <<: *node
     command: [node, agent, --vehicle, "2"]
     restart: on-failure:3  # it asks the bus whether its run is going, and rejoins it
-    volumes: ["${COOPCRUISE_KEYS:-./keys}/agent-2.json:/keys/agent-2.json:ro", "${COOPCRUISE_KEYS:-./keys}/ca.pem:/keys/ca.pem:ro"]
+    volumes: [./examples:/work/examples:ro, "${COOPCRUISE_KEYS:-./keys}/agent-2.json:/keys/agent-2.json:ro", "${COOPCRUISE_KEYS:-./keys}/ca.pem:/keys/ca.pem:ro"]
 
   agent-3:
     <<: *node
     command: [node, agent, --vehicle, "3"]
     restart: on-failure:3  # it asks the bus whether its run is going, and rejoins it
-    volumes: ["${COOPCRUISE_KEYS:-./keys}/agent-3.json:/keys/agent-3.json:ro", "${COOPCRUISE_KEYS:-./keys}/ca.pem:/keys/ca.pem:ro"]
+    volumes: [./examples:/work/examples:ro, "${COOPCRUISE_KEYS:-./keys}/agent-3.json:/keys/agent-3.json:ro", "${COOPCRUISE_KEYS:-./keys}/ca.pem:/keys/ca.pem:ro"]
 
   recorder:
     <<: *node

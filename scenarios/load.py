@@ -108,12 +108,16 @@ def load_scenario(
             apply_override(data, assignment)
     if seed is not None:
         data["seed"] = seed
-    return validate(data, source)
+    return validate(data, source, plugins=True)
 
 
-def validate(data: dict[str, Any], source: str) -> Scenario:
+def validate(data: dict[str, Any], source: str, plugins: bool = False) -> Scenario:
+    """`data` as a Scenario, or ScenarioError (one line). `plugins`: a controller plug-in
+    is imported and its params validated (where a scenario comes in, `load_scenario`); a
+    scenario read back from a log or a run/meta is not held to its plug-in being here
+    (the agents, which run it, import it)."""
     try:
-        return Scenario.model_validate(data)
+        return Scenario.model_validate(data, context={"plugins": plugins})
     except ValidationError as exn:
         err = exn.errors()[0]
         loc = [str(p) for p in err["loc"]]

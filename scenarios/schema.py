@@ -12,7 +12,8 @@ from typing import Literal
 
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_serializer, model_validator
+from pydantic import (BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator,
+                      model_serializer, model_validator)
 
 from .instants import instant
 
@@ -109,11 +110,13 @@ class Controller(_Strict):
         return data
 
     @model_validator(mode="after")
-    def _plugin(self) -> "Controller":
+    def _plugin(self, info: ValidationInfo) -> "Controller":
         if self.kind in CONTROLLER_KINDS:
             if self.params:
                 raise ValueError("params: only a plug-in takes params (the built-in controllers' are fields of "
                                  "controller)")
+            return self
+        if not (info.context or {}).get("plugins", True):  # read back from a log (scenarios.load.validate)
             return self
         from .plugins import PluginError, resolve
 

@@ -69,6 +69,7 @@ class Stack:
         self.project = "cc" + uuid.uuid4().hex[:10]
         shutil.copy(ROOT / "docker-compose.yml", tmp_path / "docker-compose.yml")
         (tmp_path / "scenarios").mkdir()
+        shutil.copytree(ROOT / "examples", tmp_path / "examples")  # the plug-ins the nodes mount
         (tmp_path / "runs" / "compose").mkdir(parents=True)
         self.keys = write_keys(tmp_path / "keys", roles(4))  # what `coopcruise keys --out keys` makes
         self.env = {**os.environ, "COOPCRUISE_RUN_ID": self.project, **env}
@@ -167,6 +168,20 @@ def test_lockstep_in_containers_equals_simulate(stack):
     assert r.returncode == 0, r.stdout[-3000:]
     [log] = s.logs()
     same_run(run_log("paper-emu-nonsymmetric", *NET), log)
+
+
+def test_a_controller_plugin_runs_in_containers_as_in_simulate(stack, monkeypatch):
+    """The scenario names examples/cacc.py; the coordinator and the agents find it where
+    the compose file mounts ./examples; in lockstep the run is simulate's, bit for bit."""
+    over = ["duration_s=6", "controller.kind=examples/cacc.py:PloegCacc", "controller.params.h=0.5", *NET]
+    s = stack(COOPCRUISE_CLOCK="lockstep", COOPCRUISE_SET=" ".join(over))
+    r = s.up()
+    assert r.returncode == 0, r.stdout[-3000:]
+    [log] = s.logs()
+    monkeypatch.chdir(s.dir)  # where the scenario's path to the plug-in holds
+    same_run(run_log("paper-emu-nonsymmetric", *over), log)
+    plans = [m.msg for m in read_log(log) if isinstance(m.msg, Plan)]
+    assert {p.controller for p in plans} == {"examples/cacc.py:PloegCacc"} and all(p.status == "baseline" for p in plans)
 
 
 def test_a_bad_scenario_fails_at_once_and_nothing_hangs(stack):

@@ -216,3 +216,17 @@ def test_a_plugin_sweep_on_a_dask_cluster(plugin_dir, dask_cluster):
     assert list(table["status"]) == ["ok", "ok"] and all(p.poll() is None for p in procs)
     assert list(table["fallback_steps"]) == [0, 4]
     assert table["first_fallback"].iloc[1].startswith("step 5, vehicle 1")
+
+
+def test_a_plugins_log_reads_without_the_plugin_and_replay_says_what_is_missing(plugin_dir):
+    cc.simulate(cc.scenario("paper-emu-nonsymmetric", {**SHORT, "controller.kind": "consensus.py:Consensus"}),
+                out=plugin_dir / "run.mcap")
+    (plugin_dir / "consensus.py").rename(plugin_dir / "elsewhere.py")
+    console = [sys.executable, "-m", "coopcruise.tools.console"]
+    metrics = subprocess.run([*console, "metrics", "run.mcap", "--json"], capture_output=True, text=True)
+    assert metrics.returncode == 0, metrics.stderr
+    assert json.loads(metrics.stdout)["controller"] == "consensus.py:Consensus"
+    assert cc.load(plugin_dir / "run.mcap").metrics.completed
+    replay = subprocess.run([*console, "replay", "run.mcap", "--check"], capture_output=True, text=True)
+    assert replay.returncode == 2 and replay.stderr.count("\n") == 1, replay.stderr
+    assert "consensus.py: no such file" in replay.stderr

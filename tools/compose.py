@@ -20,6 +20,7 @@ from ..scenarios.schema import Scenario
 IMAGE = "coopcruise-node:latest"
 DEFAULT_BASE = "python:3.11-slim"
 ROUTER_PORT = 7447
+PLUGINS = "./examples:/work/examples:ro"  # controller plug-ins, at the path the scenario names on the host too
 
 HEADER = """\
 # coopcruise in containers: {what}.
@@ -30,6 +31,8 @@ HEADER = """\
 #   COOPCRUISE_SCENARIO    preset name, or a file under ./scenarios as scenarios/<file>.toml
 #                          (mounted in the coordinator; default {scenario})
 #   COOPCRUISE_SET         whitespace-separated PATH=VALUE overrides, as --set
+#                          (controller.kind=examples/FILE.py:CLASS: a controller plug-in under
+#                          ./examples, mounted where the coordinator and the agents run)
 #   COOPCRUISE_CLOCK       realtime (default) or lockstep
 #   COOPCRUISE_SEED        the network model's seed (default: the scenario's)
 #   COOPCRUISE_RUN_ID      the run's key space on the bus (default compose; ./dev compose makes a
@@ -107,7 +110,7 @@ def compose_file(scenario: Scenario, source: str, overrides: list[str], seed: in
         f"      COOPCRUISE_SET: {q('${COOPCRUISE_SET:-' + ' '.join(overrides) + '}')}",
         "      COOPCRUISE_CLOCK: ${COOPCRUISE_CLOCK:-realtime}",
         f"      COOPCRUISE_SEED: ${{COOPCRUISE_SEED:-{'' if seed is None else seed}}}",
-        f"    volumes: [./scenarios:/work/scenarios:ro, {_own('coordinator')}]",
+        f"    volumes: [./scenarios:/work/scenarios:ro, {PLUGINS}, {_own('coordinator')}]",
         "",
         "  plant:",
         "    <<: *node",
@@ -118,7 +121,7 @@ def compose_file(scenario: Scenario, source: str, overrides: list[str], seed: in
     for i in range(scenario.n_vehicles):
         lines += [f"  agent-{i}:", "    <<: *node", f'    command: [node, agent, --vehicle, "{i}"]',
                   f"    restart: {RESTART}  # it asks the bus whether its run is going, and rejoins it",
-                  f"    volumes: [{_own(f'agent-{i}')}]", ""]
+                  f"    volumes: [{PLUGINS}, {_own(f'agent-{i}')}]", ""]
     lines += [
         "  recorder:",
         "    <<: *node",

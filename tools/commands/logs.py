@@ -89,7 +89,13 @@ def cmd_replay(args) -> int:
             raise UsageError(f"replay: --controller {exn}") from None
     if args.vehicle is not None and not 0 <= args.vehicle < sc.n_vehicles:
         raise UsageError(f"replay: --vehicle {args.vehicle}: the run has vehicles 0..{sc.n_vehicles - 1}")
-    rep = check(sc, meta.header.run_id, msgs, vehicle=args.vehicle, from_step=args.from_step, controller=args.controller)
+    from ...scenarios.plugins import PluginError
+
+    try:
+        rep = check(sc, meta.header.run_id, msgs, vehicle=args.vehicle, from_step=args.from_step,
+                    controller=args.controller)
+    except PluginError as exn:  # the log's own plug-in is not here
+        raise UsageError(f"replay: the run's controller {sc.controller.kind!r}: {exn}") from None
     counterfactual = rep.controller != rep.recorded_controller
     out = {**rep.summary()}
     if counterfactual:
