@@ -169,6 +169,7 @@ def _realtime(node: AgentNode, rt: NodeRuntime, rc: RunClock) -> None:
     periods pass without any state (the plant is gone): then the agent stops commanding."""
     ev = EventQueue()
     sc = node.sc
+    node.keep_to_budget()  # a plug-in's decision that comes too late is a fallback
     silence = sc.faults.plant_silence_periods * sc.dt
     last_state = None  # the silence counts from the first state (the plant may start late)
     while True:

@@ -27,6 +27,7 @@ from ..plant.dynamics import VehicleModel
 from ..scenarios.reference import horizon_reference, reference
 from ..scenarios.schema import Scenario
 from .controllers import Memory, PlanView, StepInputs, initial_plan_view, make_controller, plan_view
+from .plugin import Guarded
 from .platoon import Platoon, build_platoon
 
 CENTRAL_KINDS = ("centralized", "centralized-bargaining")
@@ -82,6 +83,13 @@ class AgentNode:
         # jitter, or late): kept out of every decision, counted by reason (the Zenoh shell
         # reports them with what it dropped on decoding)
         self.ignored: dict[str, int] = {}
+        self.budget_s: float | None = None  # real time: a plug-in's decision past this is its step's fallback
+
+    def keep_to_budget(self) -> None:
+        """Real time: hold a plug-in to `controller.budget_ms` (default half the period)."""
+        if isinstance(self.controller, Guarded):
+            ms = self.sc.controller.budget_ms
+            self.budget_s = (ms if ms is not None else 500.0 * self.sc.dt) / 1e3
 
     def resume(self, plan: Plan) -> None:
         """Go on from this vehicle's last plan of the run (a controller that rejoins after a
@@ -178,6 +186,9 @@ class AgentNode:
         t0 = self.stopwatch() if self.stopwatch else 0.0
         d = self.controller.decide(inputs, mem)
         solve_ms = 1e3 * (self.stopwatch() - t0) if self.stopwatch else d.solve_ms
+        if self.budget_s is not None and solve_ms > 1e3 * self.budget_s:
+            d = self.controller.fallback(inputs, mem, f"took {solve_ms:.1f} ms, past its budget of "
+                                                     f"{1e3 * self.budget_s:.1f} ms")
         self.memory = d.memory
         header = Header(run_id=self.run_id, sender=self.name, seq=self.seq, step=k, t=send_time() if send_time else T)
         self.seq += 1

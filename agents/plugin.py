@@ -25,7 +25,8 @@ plan with the vehicle's own model and fills in the decision. Override `decide` i
 for full control (see `coopcruise.agents.controllers` for the built-in ones).
 
 A plug-in that raises, or returns a decision with a non-finite number, the wrong shape
-or an input beyond `u_max`, does not stop its node: the step is a `fallback` (the
+or an input beyond `u_max`, or (real time) decides later than `controller.budget_ms`
+(default half the period), does not stop its node: the step is a `fallback` (the
 previous plan, shifted), its detail says why, and the run goes on.
 """
 
@@ -92,8 +93,10 @@ class Guarded:
             why = wrong(d, self.inner.pred.Np, self.inner.platoon.u_max)
         except Exception as exn:  # noqa: BLE001 - any failure of the plug-in is its step's fallback
             why = f"raised {type(exn).__name__}: {exn}"
-        if why is None:
-            return d
+        return d if why is None else self.fallback(inp, memory, why)
+
+    def fallback(self, inp: StepInputs, memory: Memory, why: str) -> Decision:
+        """The step's fallback (the previous plan, shifted), its detail saying why."""
         U, X = BaseController._fallback(self.inner, inp, memory)
         d = BaseController._finish(self.inner, inp, memory, U, X, "fallback")
         return replace(d, detail=f"{self.kind}: {why}"[:400])

@@ -77,6 +77,8 @@ class Controller(_Strict):
                       "(scenarios.plugins)")
     params: dict[str, Any] = Field(default_factory=dict, description="a plug-in's parameters, validated by its own "
                                    "Params model")
+    budget_ms: float | None = Field(None, gt=0, description="real time: a plug-in's decision later than this is its "
+                                    "step's fallback (default half the period)")
     Np: int = Field(20, description="prediction horizon (steps)")
     Nu: int = Field(5, description="control horizon (steps); inputs after Nu are held")
     Q: tuple[float, float] = Field((1.0, 1.0), description="diagonal of the state weight")
@@ -102,11 +104,14 @@ class Controller(_Strict):
 
     @model_serializer(mode="wrap")
     def _dump(self, handler):
-        """A built-in controller's dump has no `params` (the resolved scenario reads as
-        before plug-ins: its digest, and every sweep keyed by it, are unchanged)."""
+        """A built-in controller's dump has no `params` nor `budget_ms` unless set (the
+        resolved scenario reads as before plug-ins: its digest, and every sweep keyed by
+        it, are unchanged)."""
         data = handler(self)
         if not self.params:
             data.pop("params", None)
+        if self.budget_ms is None:
+            data.pop("budget_ms", None)
         return data
 
     @model_validator(mode="after")

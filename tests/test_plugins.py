@@ -64,6 +64,16 @@ CONSENSUS = textwrap.dedent('''
             if inp.step == 13:
                 return dataclasses.replace(d, plan_u=d.plan_u[:3])
             return d
+
+
+    class Slow(Consensus):
+        """Vehicle 1 takes 0.3 s over step 20 (real time: past its budget)."""
+
+        def decide(self, inp, memory):
+            import time
+            if self.i == 1 and inp.step == 20:
+                time.sleep(0.3)
+            return super().decide(inp, memory)
 ''')
 
 
@@ -190,6 +200,22 @@ def test_a_plugin_runs_in_lockstep_and_real_time_emulation(plugin_dir):
     real = cc.emulate(sc, clock="realtime", out=plugin_dir / "real.mcap")
     assert real.metrics.completed and set(real.plans["controller"]) == {"consensus.py:Consensus"}
     assert real.replay_check().reproduced
+
+
+@pytest.mark.slow
+def test_a_plugin_past_its_budget_in_real_time_is_that_steps_fallback(plugin_dir):
+    sc = cc.scenario("paper-emu-nonsymmetric", {**SHORT, "controller.kind": "consensus.py:Slow",
+                                                "controller.budget_ms": 80})
+    run = cc.emulate(sc, clock="realtime", out=plugin_dir / "real.mcap")
+    m = run.metrics
+    assert m.completed
+    plans = {(p.msg.header.step, p.msg.vehicle): p.msg for p in run.messages if p.topic.endswith("/plan")}
+    assert plans[(20, 1)].status == "fallback" and "past its budget of 80.0 ms" in plans[(20, 1)].detail
+    # (a step the machine kept off the CPU that long is one too: exactly those)
+    slow = {key for key, p in plans.items() if p.solve_ms > 80}
+    assert slow == {key for key, p in plans.items() if p.status == "fallback"} and m.fallback_steps == len(slow)
+    lock = cc.emulate(sc, clock="lockstep")  # virtual time: no budget, the same decisions as simulate
+    assert lock.metrics.fallback_steps == 0
 
 
 @pytest.mark.slow

@@ -99,6 +99,8 @@ def print_summary(sc, summary, m, out, as_json: bool, extra: dict | None = None)
         what = "bargains" if sc.controller.kind in ("bargaining", "centralized-bargaining") else "QPs"
         print(f"  certified vehicle-steps: {m['certified_optimal_steps']} optimal, {m['certified_infeasible_steps']} "
               f"infeasible {what}; max KKT residual {m['max_kkt_residual']:.1e}")
+    if m["first_fallback"]:
+        print(f"  fallback vehicle-steps {m['fallback_steps']}; the first: {m['first_fallback']}")
     line = f"  solve p50 {m['solve_ms_p50']:.3f} ms, p99 {m['solve_ms_p99']:.3f} ms; deadline misses {m['deadline_misses']}"
     if m["min_gap_m"] is not None:
         line += f"; min gap {m['min_gap_m']:.2f} m; max speed {m['speed_max']:.2f} m/s"
