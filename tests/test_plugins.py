@@ -17,6 +17,7 @@ import coopcruise as cc
 from coopcruise.scenarios.load import ScenarioError
 
 SHORT = {"duration_s": 6.0, "network.v2v.delay_ms": 60, "network.v2v.jitter_ms": 30}
+TIGHT = {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12}
 
 CONSENSUS = textwrap.dedent('''
     """The built-in linear-consensus law (agents.controllers.LinearConsensus), as a plug-in."""
@@ -189,6 +190,22 @@ def test_the_cacc_example_keeps_its_time_gap_and_reaches_formation():
     assert m.completed and m.synchronized and m.fallback_steps == 0
     last = run.states[run.states["step"] == run.states["step"].max()]
     assert np.allclose(last["s"], 0.0, atol=1e-3) and np.allclose(last["v"], 0.0, atol=1e-3)
+
+
+@pytest.mark.filterwarnings("ignore::qpsolvers.warnings.SparseConversionWarning")
+def test_the_qp_example_gives_the_same_decisions_on_two_solvers():
+    """examples/qp_mpc.py on DAQP and on Clarabel (two algorithms, an active-set and an
+    interior-point one, the latter held to tight tolerances): the same inputs, to the
+    solvers' tolerance, over the whole closed loop."""
+    from pathlib import Path
+
+    kind = f"{Path(__file__).resolve().parent.parent / 'examples' / 'qp_mpc.py'}:QpMpc"
+    runs = [cc.simulate(cc.scenario("paper-emu-nonsymmetric", {**SHORT, "controller.kind": kind,
+                                                               "controller.params": params}))
+            for params in ({"solver": "daqp"}, {"solver": "clarabel", "options": TIGHT})]
+    a, b = (_decisions(r) for r in runs)
+    assert runs[0].metrics.fallback_steps == 0 and len(a) == len(b) > 0
+    assert np.allclose(a["u0"], b["u0"], atol=1e-5) and not np.array_equal(a["u0"], b["u0"])
 
 
 @pytest.mark.slow
