@@ -24,6 +24,7 @@ from coopcruise.scenarios.load import load_scenario
 from coopcruise.tools.emulate import emulate
 from coopcruise.tools.metrics import compute_metrics
 from coopcruise.tools.runlog import load_run
+from coopcruise.tools.cli import main
 
 from procs import endpoint, run_id as unique_run_id, wait_for_node
 from runs import run_log, same_run
@@ -315,6 +316,14 @@ def test_the_router_certificate_is_valid_for_its_names_under_the_runs_authority_
     assert not handshake(a / access.CA, "agent-1")  # not a name the certificate is for
     assert not handshake(b / access.CA, "router")  # another run's authority
     assert (a / access.CA).read_text() != (b / access.CA).read_text()
+    assert not handshake(a / access.CA, "bench-3.lab") and not handshake(a / access.CA, "10.1.2.3")
+    # several hosts: `coopcruise keys --router-host NAME`, the names the nodes dial the router by
+    assert main(["keys", "--vehicles", "2", "--out", str(tmp_path / "c"), "--router-host", "bench-3.lab",
+                 "--router-host", "10.1.2.3"]) == 0
+    c = tmp_path / "c"
+    server.load_cert_chain(c / access.ROUTER_CERT, c / access.ROUTER_KEY)
+    assert all(handshake(c / access.CA, n) for n in ("bench-3.lab", "10.1.2.3", "router", "127.0.0.1"))
+    assert not handshake(c / access.CA, "bench-4.lab")
 
 
 def test_links_to_the_compose_router_are_tls_and_check_its_certificate(tmp_path):

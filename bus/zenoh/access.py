@@ -92,10 +92,11 @@ def _matches(expr: str, key: str) -> bool:
     return match(expr.split("/"), key.split("/"))
 
 
-def write_keys(folder: str | Path, names: list[str], tls: bool = True) -> Path:
+def write_keys(folder: str | Path, names: list[str], tls: bool = True, hosts: tuple[str, ...] = ()) -> Path:
     """Fresh random passwords for every role, the dictionary and the rules, into `folder`
     (created private: 0700, files 0600); with `tls`, the router's certificate and its
-    authority too (a bus on loopback, the local launcher's, has no router)."""
+    authority too (a bus on loopback, the local launcher's, has no router), valid also for
+    `hosts` (names or addresses the nodes dial the router by, on several hosts)."""
     d = Path(folder)
     d.mkdir(parents=True, exist_ok=True)
     os.chmod(d, 0o700)
@@ -112,16 +113,17 @@ def write_keys(folder: str | Path, names: list[str], tls: bool = True) -> Path:
     private(d / ACL, json.dumps(acl(names), indent=2) + "\n")
     if not tls:
         return d
-    ca, cert, key = tls_material()
+    ca, cert, key = tls_material(hosts=hosts)
     private(d / CA, ca)
     private(d / ROUTER_CERT, cert)
     private(d / ROUTER_KEY, key)
     return d
 
 
-def tls_material(days: int = 365) -> tuple[str, str, str]:
+def tls_material(days: int = 365, hosts: tuple[str, ...] = ()) -> tuple[str, str, str]:
     """A fresh certificate authority and a router certificate signed by it (ECDSA P-256),
-    as PEM: (the authority's certificate, the router's certificate, the router's key)."""
+    as PEM: (the authority's certificate, the router's certificate, the router's key). The
+    certificate is valid for TLS_NAMES, 127.0.0.1 and `hosts` (DNS names or IP addresses)."""
     import datetime
     import ipaddress
 
@@ -149,7 +151,13 @@ def tls_material(days: int = 365) -> tuple[str, str, str]:
                  (x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True, content_commitment=False,
                                 key_encipherment=False, data_encipherment=False, key_agreement=False,
                                 encipher_only=False, decipher_only=False), True)])
-    sans = [x509.DNSName(n) for n in TLS_NAMES] + [x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]
+    def san(host: str):
+        try:
+            return x509.IPAddress(ipaddress.ip_address(host))
+        except ValueError:
+            return x509.DNSName(host)
+
+    sans = [san(h) for h in dict.fromkeys([*TLS_NAMES, "127.0.0.1", *hosts])]
     cert = signed(name("router"), key.public_key(), ca.subject, ca_key,
                   [(x509.SubjectAlternativeName(sans), False), (x509.BasicConstraints(ca=False, path_length=None), True),
                    (x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]), False)])

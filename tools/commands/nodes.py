@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import sys
 from pathlib import Path
 
@@ -140,7 +141,10 @@ def cmd_keys(args) -> int:
     out = Path(args.out)
     if out.exists() and any(out.iterdir()) and not args.force:
         raise UsageError(f"keys: {out}: not empty (--force replaces its keys)")
-    write_keys(out, roles(n))
+    for host in args.router_host:
+        if not re.fullmatch(r"[A-Za-z0-9.:-]+", host):
+            raise UsageError(f"keys: --router-host {host!r}: a host name or an IP address")
+    write_keys(out, roles(n), hosts=tuple(args.router_host))
     print(f"{out}: credentials, access rules and the router's TLS certificate for {', '.join(roles(n))} "
           "(keep this folder private)")
     return 0
@@ -194,6 +198,9 @@ def add_keys(sub) -> None:
     p.add_argument("--vehicles", type=int, help="the number of vehicles instead of a scenario")
     p.add_argument("--out", required=True, help="folder to write (private; never commit it)")
     p.add_argument("--force", action="store_true", help="replace the keys in a folder that has some")
+    p.add_argument("--router-host", action="append", default=[], metavar="NAME",
+                   help="a host name or address the nodes dial the router by (several hosts: tls/NAME:7447); "
+                        "the router's certificate is valid for it (repeatable)")
     p.set_defaults(fn=cmd_keys)
 
 
