@@ -3,8 +3,8 @@
 `settings()` reads them afresh on each call (a node the starter forked, or a container,
 has an environment of its own), an empty value counting as unset, into a pydantic model:
 a value that does not parse is one line naming the variable (`SettingsError`, exit 2).
-The README's table of variables is this model's, field for field (a test holds them
-equal). Command-line options take precedence over these wherever both exist. One
+The documentation's table of variables is made from this model at build time
+(docs/reference/environment.md). Command-line options take precedence over these wherever both exist. One
 variable is also read before this module is imported: `COOPCRUISE_WARM_START`, by the
 console command (tools.starter.enabled), so that the node starter's imports begin before
 any of its own. (pydantic-settings does what `settings()` does, but costs every process
@@ -74,7 +74,7 @@ def settings(*names: str) -> Settings:
 
 
 def table() -> str:
-    """The variables as a Markdown table (the README's)."""
+    """The variables as a Markdown table (the documentation's)."""
     rows = ["| variable | default | what it does |", "| --- | --- | --- |"]
     for name, field in Settings.model_fields.items():
         default = field.default

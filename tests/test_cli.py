@@ -138,14 +138,21 @@ def test_ctrl_c_during_simulate_names_the_partial_log(tmp_path):
     assert any(isinstance(m.msg, PlantState) for m in read_log(logs[0]))
 
 
-def test_the_readme_lists_every_environment_variable_as_the_settings_read_it():
+def test_the_documentation_lists_every_environment_variable_as_the_settings_read_it():
+    """The reference page's table is made from the settings at build time (docs/hooks.py)."""
+    import importlib.util
     from pathlib import Path
 
-    from coopcruise.settings import Settings, table
+    from coopcruise.settings import Settings
 
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    assert table() in readme
-    assert len(Settings.model_fields) == table().count("| `COOPCRUISE_")
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("docs_hooks", root / "docs" / "hooks.py")
+    hooks = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(hooks)
+    page = hooks.on_page_markdown((root / "docs" / "reference" / "environment.md").read_text(), None, None, None)
+    for name, field in Settings.model_fields.items():
+        assert f"| `COOPCRUISE_{name.upper()}` |" in page and field.description in page, name
+    assert page.count("| `COOPCRUISE_") == len(Settings.model_fields)
 
 
 @pytest.mark.parametrize("name, value", [("COOPCRUISE_SEED", "three"), ("COOPCRUISE_CLOCK", "sundial"),

@@ -253,7 +253,7 @@ def test_a_crashed_agent_and_recorder_are_restarted_and_nothing_is_lost(stack):
     assert compute_metrics(load_run(first[0]))["synchronized"]
 
 
-# the host's Python and the image's may differ in their patch version (README: Sweeps)
+# the host's Python and the image's may differ in their patch version (docs/how-to/sweeps.md)
 @pytest.mark.filterwarnings("ignore:Mismatched versions found")
 def test_a_sweep_runs_on_the_dask_cluster_the_compose_file_starts(image, tmp_path):
     """docker-compose.dask.yml as shipped, but for its host ports (the scheduler's on a free

@@ -97,7 +97,7 @@ def test_a_v2v_delay_counts_in_whole_periods():
     """A plan counts from the first step after it arrives (SPEC §2), so what a delay changes
     is how many periods late a plan is: every delay under one period gives the run of an
     ideal link, and with uniform jitter around one period only the sign of each draw
-    counts, not the jitter's size (why a delay x jitter grid has equal cells: README,
+    counts, not the jitter's size (why a delay x jitter grid has equal cells: docs/how-to/sweeps.md,
     Sweeps). A delay of exactly one period reaches the next step in time for it, whatever
     the round-off of `t + 0.1` (`bus.engine.events.instant`), and so does one that adds up to a
     period with the sensor's."""

@@ -67,7 +67,7 @@ def acl(names: list[str]) -> dict:
 
 def allowed(rules: dict, name: str, key: str) -> bool:
     """Would these rules let `name` put on `key`? (An independent reading of the
-    generated rules for tests and the README's table; key-expression matching of `*`
+    generated rules for tests and the documentation's table; key-expression matching of `*`
     and `**` only.)"""
     me = user(name)
     subjects = {s["id"]: set(s["usernames"]) for s in rules["subjects"]}
