@@ -1,0 +1,35 @@
+"""The examples as a user runs them: the tour notebook executed cell by cell in a real
+kernel, from the repository's folder (where its plug-in paths hold)."""
+
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.mark.slow
+def test_the_tour_notebook_runs_and_shows_what_it_says():
+    import jupytext
+    from nbclient import NotebookClient
+
+    def files() -> set:
+        return {p for p in ROOT.rglob("*") if ".venv" not in p.parts and ".git" not in p.parts
+                and "build" not in p.parts and "site" not in p.parts and "__pycache__" not in p.parts}
+
+    before = files()
+
+    nb = jupytext.read(ROOT / "examples" / "tour.py")
+    NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(ROOT)}}).execute()
+    outputs = {i: c.get("outputs", []) for i, c in enumerate(nb.cells) if c.cell_type == "code"}
+    assert not [o for outs in outputs.values() for o in outs if o.get("output_type") == "error"]
+    text = "\n".join(o.get("text", "") + str(o.get("data", {}).get("text/plain", ""))
+                     for outs in outputs.values() for o in outs)
+    assert "synchronized: True" in text and "paper-emu-nonsymmetric" in text
+    images = [o for outs in outputs.values() for o in outs if "image/png" in o.get("data", {})]
+    assert images  # the figure
+    replayed = next(i for i, c in enumerate(nb.cells) if "replay_check()" in c.source)
+    assert outputs[replayed][0]["data"]["text/plain"] == "True"
+    last = outputs[max(outputs)][0]["data"]["text/plain"]
+    assert "examples/cacc.py:PloegCacc" in last and "bargaining" in last
+    assert files() - before == set()  # the runs' logs went with them: nothing left in the checkout
