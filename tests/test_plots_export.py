@@ -252,6 +252,23 @@ def test_compare_shares_the_y_axis_along_each_row(tmp_path):
         assert np.nanmin(ys) >= LOG_FLOOR and not math.isnan(np.nanmax(ys))
 
 
+def test_compare_titles_each_column_by_what_differs_or_by_its_label(tmp_path):
+    """Four runs, two controllers by two seeds: each column says its controller and seed,
+    not only the controller (which read "bargaining | bargaining | centralized | ...")."""
+    logs = [_simulated(tmp_path / f"{k}-{seed}.mcap", ["duration_s=1", f"controller.kind={k}", f"seed={seed}"])
+            for k in ("bargaining", "centralized") for seed in (1, 2)]
+    fig = compare_figure([load_run(p) for p in logs])
+    titles = [ax.get_title() for ax in fig.axes[:4]]
+    assert titles == [f"controller.kind={k}\nseed={seed}" for k in ("bargaining", "centralized") for seed in (1, 2)]
+    named = compare_figure([load_run(p) for p in logs], ["a", "b", "c", "d"])
+    assert [ax.get_title() for ax in named.axes[:4]] == ["a", "b", "c", "d"]
+    r = cli("plot", *map(str, logs), "--compare", "--out", str(tmp_path / "cmp"),
+            *(a for lab in ("a", "b", "c", "d") for a in ("--label", lab)))
+    assert r.returncode == 0, r.stderr
+    r = cli("plot", *map(str, logs), "--compare", "--out", str(tmp_path / "cmp"), "--label", "a")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "one per log" in r.stderr
+
+
 def test_the_cli_plot_writes_the_new_views(lossy, tmp_path):
     r = cli("plot", str(lossy), "--out", str(tmp_path / "png"))
     assert r.returncode == 0, r.stderr

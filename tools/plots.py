@@ -16,6 +16,7 @@ it, and the axis label says so.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -196,10 +197,32 @@ def plot_run(run: RunData, out_dir: str | Path) -> list[Path]:
     return [_save(fig, out / f"{stem}.png") for stem, fig in run_figures(run).items()]
 
 
-def compare_figure(runs: list[RunData]):
-    """The runs side by side: a column per run, a row per quantity, the y axis shared
-    along each row (a cost at 1e-46 and one stuck at 1e-6 must not look alike)."""
+def _flat(value, prefix: str = "") -> dict:
+    """A scenario's fields by dotted path (list items by index)."""
+    if isinstance(value, dict):
+        return {k: v for key, item in value.items() for k, v in _flat(item, f"{prefix}{key}.").items()}
+    if isinstance(value, (list, tuple)):
+        return {k: v for i, item in enumerate(value) for k, v in _flat(item, f"{prefix}{i}.").items()}
+    return {prefix[:-1]: value}
+
+
+def run_labels(runs: list[RunData]) -> list[str]:
+    """What tells the runs apart: the fields whose values differ between their scenarios
+    (`path=value`, one per line), or the log's name where none does."""
+    flats = [_flat(r.scenario.model_dump(mode="json")) for r in runs]
+    keys = sorted({k for f in flats for k in f})
+    differ = [k for k in keys if len({json.dumps(f.get(k), sort_keys=True) for f in flats}) > 1]
+    if not differ:
+        return [Path(r.path).stem for r in runs]
+    return ["\n".join(f"{k}={f.get(k)}" for k in differ) for f in flats]
+
+
+def compare_figure(runs: list[RunData], labels: list[str] | None = None):
+    """The runs side by side: a column per run, titled by `labels` (default: what differs
+    between them, `run_labels`), a row per quantity, the y axis shared along each row (a
+    cost at 1e-46 and one stuck at 1e-6 must not look alike)."""
     n = len(runs)
+    labels = labels or run_labels(runs)
     rows = [
         ("position deviation s_i (m)", lambda r: (r.t, r.x[:, :, 0], False)),
         ("speed (m/s)", lambda r: (r.t, r.speed, False)),
@@ -212,14 +235,15 @@ def compare_figure(runs: list[RunData]):
         for r, (ylabel, get) in enumerate(rows):
             t, Y, log = get(run)
             _vehicles(axes[r, c], t, Y, ylabel if c == 0 else "", log)
-        axes[0, c].set_title(run.kind)
+        axes[0, c].set_title(labels[c], fontsize=9)
         axes[-1, c].set_xlabel("time (s)")
     axes[0, 0].legend(ncol=2, fontsize=7)
-    fig.suptitle(runs[0].scenario.name)
+    names = sorted({r.scenario.name for r in runs})
+    fig.suptitle(" | ".join(names))
     return fig
 
 
-def plot_compare(runs: list[RunData], out_dir: str | Path) -> list[Path]:
+def plot_compare(runs: list[RunData], out_dir: str | Path, labels: list[str] | None = None) -> list[Path]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    return [_save(compare_figure(runs), out / "compare.png")]
+    return [_save(compare_figure(runs, labels), out / "compare.png")]

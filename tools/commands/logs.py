@@ -168,9 +168,12 @@ def cmd_plot(args) -> int:
     from ..plots import plot_compare, plot_run
     from ..runlog import load_run
 
+    if args.label and (not args.compare or len(args.label) != len(args.logs)):
+        raise UsageError(f"plot: --label: one per log with --compare ({len(args.logs)} logs, "
+                         f"{len(args.label)} labels)")
     runs = [load_run(p) for p in args.logs]
     if args.compare:
-        written = plot_compare(runs, args.out)
+        written = plot_compare(runs, args.out, args.label or None)
     else:
         if len(runs) > 1:
             raise UsageError("plot: several logs need --compare (or plot them one at a time)")
@@ -255,7 +258,10 @@ def add_plot(sub) -> None:
     p = sub.add_parser("plot", help="the paper's figures of one or several runs, as PNG")
     p.add_argument("logs", nargs="+")
     p.add_argument("--out", required=True, help="folder for the PNG files")
-    p.add_argument("--compare", action="store_true", help="several runs side by side")
+    p.add_argument("--compare", action="store_true", help="several runs side by side, each titled by what "
+                   "differs between their scenarios")
+    p.add_argument("--label", action="append", default=[], help="--compare: a column's title instead, one per log "
+                   "in their order (repeatable)")
     p.set_defaults(fn=cmd_plot)
 
 
