@@ -136,6 +136,26 @@ def test_axis_labels_name_the_override_and_its_unit():
     assert axis_label("vehicles.2.a1") == "vehicle 2 a1"
 
 
+def test_a_heatmap_reads_its_cells_apart_and_says_when_it_is_flat():
+    """A minimum-gap map spanning 17.897-17.914 m read "17.9" in every cell from purple to
+    yellow: the cells now carry the digits that tell them apart, and a map whose cells are
+    all equal says so instead of a scale."""
+    plan = plan_sweep("paper-emu-nonsymmetric", ["network.v2v.delay_ms=0,100", "network.v2v.jitter_ms=0,5"])
+    gaps = {(0, 0): 17.897, (0, 5): 17.9025, (100, 0): 17.9083, (100, 5): 17.914}
+
+    def rows(value):
+        return [{"network.v2v.delay_ms": v[0], "network.v2v.jitter_ms": v[1], "runs": 1, "failed": 0,
+                 "synchronized_mean": 1.0, "min_gap_m_mean": value(v)} for v in plan.grid.points()]
+
+    fig = figure(plan.grid, rows(lambda v: gaps[tuple(v)]), "min_gap_m", "minimum gap", "m")
+    texts = sorted(t.get_text() for t in fig.axes[0].texts)
+    assert len(set(texts)) == 4, texts
+    assert all(float(t) == pytest.approx(g, abs=5e-4) for t, g in zip(texts, sorted(gaps.values())))
+    flat = figure(plan.grid, rows(lambda v: 17.9), "min_gap_m", "minimum gap", "m")
+    assert "every cell 17.9" in flat.axes[1].get_ylabel()
+    assert {t.get_text() for t in flat.axes[0].texts} == {"17.9"}
+
+
 def test_summary_is_mean_and_std_over_the_seeds_of_the_runs_that_completed(tmp_path):
     plan = plan_sweep("paper-emu-nonsymmetric", ["network.v2v.delay_ms=0,100", "network.v2v.jitter_ms=0,5"], seeds=2)
     records = {}
@@ -154,7 +174,7 @@ def test_summary_is_mean_and_std_over_the_seeds_of_the_runs_that_completed(tmp_p
     assert by[(0, 0)]["agreement_time_s_mean"] is None
     written = plot_sweep(plan.grid, rows, tmp_path)
     assert sorted(p.name for p in written) == sorted(f"{k}.png" for k in (
-        "sync_error_rms", "agreement_time_s", "string_stability_gain", "disagreement_steps", "min_gap_m"))
+        "sync_error_rms", "agreement_time_s", "disagreement_steps", "min_gap_m"))
     assert all(p.read_bytes()[:8] == PNG for p in written)
     assert plot_sweep(Grid(plan.grid.axes[:0]), rows[:1], tmp_path / "none") == []  # one point: nothing to draw
     # a helper process draws every other figure, the same files, in the same order
@@ -165,7 +185,7 @@ def test_summary_is_mean_and_std_over_the_seeds_of_the_runs_that_completed(tmp_p
         helped = plot_sweep(plan.grid, rows, tmp_path / "helped", helper)
     finally:
         helper.close()
-    assert helper.drawn == 3 and [p.name for p in helped] == [p.name for p in written]
+    assert helper.drawn == (len(written) + 1) // 2 == 2 and [p.name for p in helped] == [p.name for p in written]
     assert all(p.read_bytes() == (tmp_path / p.name).read_bytes() for p in helped)
 
 
@@ -259,8 +279,7 @@ def test_delay_sweep_shows_the_error_grow_and_the_agreement_break(delay_sweep):
     assert float(rows[1]["sync_error_rms"]) == m["sync_error_rms"] and rows[1]["min_gap_m"] == repr(m["min_gap_m"])
     summary = read_csv(out / "summary.csv")
     assert [s["synchronized_mean"] for s in summary] == ["1.0", "1.0", "0.0"] and summary[0]["runs"] == "1"
-    for name in ("sync_error_rms", "agreement_time_s", "string_stability_gain", "disagreement_steps", "min_gap_m",
-                 "string_gain_l2_max"):
+    for name in ("sync_error_rms", "agreement_time_s", "disagreement_steps", "min_gap_m", "string_gain_l2_max"):
         assert (out / f"{name}.png").read_bytes()[:8] == PNG
     assert json.loads(rows[0]["spacing_error_l2"])[0] >= 0  # per-vehicle figures as JSON lists
     report = (out / "report.md").read_text()

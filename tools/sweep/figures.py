@@ -220,6 +220,7 @@ def _heatmaps(plt, np, grid, vary, srows, key, label, context=""):
         cells.append((facet, Z, mark, dead))
     finite = np.concatenate([Z[np.isfinite(Z)] for _, Z, _, _ in cells])
     vmin, vmax = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
+    flat = finite.size > 1 and vmax - vmin <= 1e-12 * max(abs(vmax), abs(vmin), 1e-300)
     cmap = plt.get_cmap("viridis").with_extremes(bad="0.85")
     for n, (facet, Z, mark, dead) in enumerate(cells):
         ax = axs[n // ncol][n % ncol]
@@ -229,7 +230,7 @@ def _heatmaps(plt, np, grid, vary, srows, key, label, context=""):
                 for ix in range(Z.shape[1]):
                     text = "failed" if dead[iy, ix] else ("never" if key == "agreement_time_s" else "")
                     if np.isfinite(Z[iy, ix]):
-                        text = cell_text(float(Z[iy, ix]))
+                        text = cell_text(float(Z[iy, ix]), 0.0 if flat else vmax - vmin)
                     light = np.isfinite(Z[iy, ix]) and (Z[iy, ix] - vmin) <= 0.6 * (vmax - vmin)
                     ax.text(ix, iy + 0.28, text, ha="center", va="center", fontsize=8,
                             color="white" if light else "black")
@@ -243,7 +244,8 @@ def _heatmaps(plt, np, grid, vary, srows, key, label, context=""):
         sub = ", ".join(_setting(grid.axes[k].path, v) for k, v in zip(rest, facet))
         ax.set_title(sub if rest else "\n".join(x for x in (label, _wrap(context, 64)) if x) + _MARKS, fontsize=10)
         if finite.size:  # (no cell has a value, e.g. agreement never reached: a scale would mean nothing)
-            fig.colorbar(im, ax=ax, label=label)
+            # a flat map (two cells or more, all equal) says so, rather than draw a scale of nothing
+            fig.colorbar(im, ax=ax, label=f"{label}: every cell {cell_text(vmin)}" if flat else label)
     for n in range(len(cells), nrow * ncol):
         axs[n // ncol][n % ncol].axis("off")
     if rest:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -10,10 +11,17 @@ from .grid import assignment, axis_label, format_value
 from .plan import Plan
 
 
-def cell_text(v: float) -> str:
+def cell_text(v: float, span: float = 0.0) -> str:
     """A heatmap cell's value: 3 significant digits, without an exponent from 100 up to a
-    million (1008 disagreement steps read 1008, not 1.01e+03)."""
-    return f"{v:.0f}" if 100 <= abs(v) < 1e6 else f"{v:.3g}"
+    million (1008 disagreement steps read 1008, not 1.01e+03), and as many more as it
+    takes for the cells of a map whose values span only `span` to read apart (17.897 and
+    17.914, not 17.9 twice)."""
+    digits = 3
+    if span > 0 and v != 0:
+        digits = max(3, min(12, math.ceil(math.log10(abs(v) / span)) + 1))
+    if digits == 3 and 100 <= abs(v) < 1e6:
+        return f"{v:.0f}"
+    return f"{v:.{digits}g}"
 
 
 def _fmt(v: Any) -> str:

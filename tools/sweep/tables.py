@@ -15,7 +15,6 @@ from .plan import RunSpec
 FIGURES: tuple[tuple[str, str, str], ...] = (
     ("sync_error_rms", "synchronization error (RMS over the run)", "m, m/s"),
     ("agreement_time_s", "agreement time", "s"),
-    ("string_stability_gain", "string-stability gain", ""),
     ("string_gain_peak_max", "worst peak spacing-error ratio", ""),
     ("string_gain_l2_max", "worst L2 spacing-error ratio", ""),
     ("disagreement_steps", "disagreement steps", "vehicle-steps"),
