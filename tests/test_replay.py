@@ -78,6 +78,10 @@ def test_another_controller_on_the_same_inputs(tmp_path):
     assert rep["controller"] == "decentralized" and rep["recorded_controller"] == "bargaining"
     assert rep["max_command_diff"] > 1e-3 and rep["decisions"] == 160
     assert (tmp_path / "cmp" / "replay-decentralized.png").stat().st_size > 10_000
+    text = cli("replay", str(log), "--check", "--controller", "decentralized", "--out", str(tmp_path / "cmp"))
+    assert text.returncode == 0 and "vehicle 0:" in text.stdout and "beta" not in text.stdout  # decentralized has none
+    same = cli("replay", str(log), "--check")
+    assert "beta 0" in same.stdout  # bargaining against bargaining: its disagreement points compared
 
 
 def test_a_bad_log_is_one_line_and_exit_2(tmp_path):

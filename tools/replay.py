@@ -164,15 +164,20 @@ def check(scenario: Scenario, run_id: str, messages, vehicle: int | None = None,
     return report
 
 
+BETA_KINDS = ("bargaining", "centralized-bargaining")  # the controllers that keep a disagreement point
+
+
 def format_report(r: ReplayReport) -> str:
     s = r.summary()
     head = (f"replay: {s['decisions']} decisions of {s['recorded_controller']}"
             + (f", replayed by {s['controller']}" if s["controller"] != s["recorded_controller"] else ""))
     lines = [head]
+    betas = all(k in BETA_KINDS for k in (s["controller"], s["recorded_controller"]))  # both keep one
     for v in s["vehicles"]:
         first = "" if v["first_diff_step"] is None else f", first difference at step {v['first_diff_step']}"
+        beta = f", beta {v['max_beta_diff']:.3g}" if betas else ""
         lines.append(f"  vehicle {v['vehicle']}: {v['steps']} steps; max difference: command {v['max_command_diff']:.3g}, "
-                     f"plan {v['max_plan_diff']:.3g}, beta {v['max_beta_diff']:.3g}{first}")
+                     f"plan {v['max_plan_diff']:.3g}{beta}{first}")
     if s["controller"] == s["recorded_controller"]:
         f = s["first_diff"]
         lines.append("every decision reproduced (to 1e-9)" if f is None else
@@ -193,10 +198,10 @@ def plot_counterfactual(r: ReplayReport, dt: float, path) -> None:
         t = np.asarray(v.step_index) * dt
         ax.plot(t, v.recorded_u, label=f"recorded ({r.recorded_controller})", lw=1.2)
         ax.plot(t, v.replayed_u, "--", label=f"{r.controller}, same inputs", lw=1.2)
-        ax.set_ylabel(f"u{v.vehicle}")
+        ax.set_ylabel(f"u_{v.vehicle} (m/s^2)")
         ax.grid(alpha=0.3)
     axes[0, 0].legend(loc="upper right", fontsize=8)
-    axes[-1, 0].set_xlabel("t (s)")
+    axes[-1, 0].set_xlabel("time (s)")
     fig.suptitle("Counterfactual: the commands another controller gives the recorded inputs", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
