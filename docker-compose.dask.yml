@@ -17,7 +17,7 @@
 version: "2.4"
 
 x-dask: &dask
-  image: coopcruise-node:latest
+  image: coopcruise-node:${COOPCRUISE_IMAGE_TAG:-latest}
   init: true
   working_dir: /work
   entrypoint: [dask]

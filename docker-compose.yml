@@ -14,6 +14,8 @@
 #                          fresh one per run): each run logs to a file of its own all the same
 #   COOPCRUISE_LINK        tls (default: every link to the router encrypted, its certificate
 #                          checked) or tcp (plain, e.g. to read the traffic with a sniffer)
+#   COOPCRUISE_IMAGE_TAG   the node image's tag (default latest: the last one built here; ./dev
+#                          compose uses its checkout's own, `docker/prepare.sh --tag`)
 #   COOPCRUISE_BASE_IMAGE  image to build from (default python:3.11-slim; ./dev compose makes a
 #                          local one from Debian's packages where none can be pulled)
 #   COOPCRUISE_KEYS        the keys folder (default ./keys; `coopcruise keys --out keys`
@@ -29,7 +31,7 @@
 version: "2.4"
 
 x-node: &node
-  image: coopcruise-node:latest
+  image: coopcruise-node:${COOPCRUISE_IMAGE_TAG:-latest}
   build:
     context: .
     args:

@@ -180,13 +180,20 @@ def main(scenario: Scenario, run_id: str, clock: str, endpoints: ZenohEndpoints,
     with open_session(endpoints, NAME) as session:
         rc = RunClock()
         bus = ZenohBus(session, rc.now)
-        for key in keys(run_id, False):
+        for key in keys(run_id, True):
             bus.subscribe(key)
         rt = NodeRuntime(bus, run_id, NAME, None, os.getpid())
         log(f"coordinator: run {run_id}, {scenario.name}, {scenario.n_vehicles} vehicles, {clock}; "
             f"waiting for {', '.join(n for n in names if n != NAME)}")
+        shown = [0]
+
+        def progress(k: int, n: int, final: bool = False) -> None:  # a line every tenth of the run
+            if 10 * k >= (shown[0] + 1) * n and not final:
+                shown[0] = 10 * k // n
+                log(f"coordinator: step {k}/{n} ({100 * k // n}%, t = {k * scenario.dt:.1f} s)")
+
         try:
-            out = coordinate(scenario, run_id, clock, rt, rc, names, timeout)
+            out = coordinate(scenario, run_id, clock, rt, rc, names, timeout, progress=progress)
         except RunFailed as exn:
             log(f"coordinator: {exn}")
             if not rt.gave_up():  # (a run that went: `coordinate` said it)

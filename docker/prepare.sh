@@ -4,8 +4,12 @@
 # coopcruise and its dependencies (built with this host's pip: a container build cannot
 # reach the package index), and the node image. Usage: docker/prepare.sh PYTHON
 # Prints the base image it chose on stdout.
+#        docker/prepare.sh --tag   prints the node image's tag: this checkout's version and
+#        place, so that two checkouts on one host do not rebuild each other's image
 set -euo pipefail
 cd "$(dirname "$0")/.."
+tag="$(sed -n 's/^version = "\(.*\)"/\1/p' pyproject.toml)-$(pwd -P | cksum | cut -d' ' -f1)"
+if [[ ${1:-} == --tag ]]; then echo "$tag"; exit 0; fi
 PY=${1:?usage: docker/prepare.sh PYTHON}
 say() { echo "compose: $*" >&2; }
 base=${COOPCRUISE_BASE_IMAGE:-}
@@ -32,7 +36,12 @@ if [[ ! -f wheelhouse/deps/.stamp || pyproject.toml -nt wheelhouse/deps/.stamp ]
 fi
 rm -f wheelhouse/project/*.whl
 "$PY" -m pip wheel --quiet --no-deps -w wheelhouse/project . 2>/dev/null
-say "building the node image on $base"
-# one build (every service of docker-compose.yml names this image)
-docker build --quiet --build-arg BASE="$base" -t coopcruise-node:latest . >/dev/null
+say "building the node image coopcruise-node:$tag on $base"
+# one build (every service of docker-compose.yml names this image; `latest` is the last one
+# built on this host, for a plain `docker-compose up`); the image it replaces is removed,
+# not left dangling
+old=$(docker image inspect -f '{{.Id}}' "coopcruise-node:$tag" 2>/dev/null || true)
+docker build --quiet --build-arg BASE="$base" -t "coopcruise-node:$tag" -t coopcruise-node:latest . >/dev/null
+new=$(docker image inspect -f '{{.Id}}' "coopcruise-node:$tag")
+if [[ -n $old && $old != "$new" ]]; then docker image rm "$old" >/dev/null 2>&1 || true; fi
 echo "$base"

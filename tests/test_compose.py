@@ -49,6 +49,12 @@ def _no_engine() -> str | None:
     return None
 
 
+# this checkout's node image (docker/prepare.sh builds it): another checkout's tests on the
+# same host build and run their own
+TAG = subprocess.run([str(ROOT / "docker" / "prepare.sh"), "--tag"], capture_output=True, text=True,
+                     check=True).stdout.strip()
+
+
 @pytest.fixture(scope="module")
 def image():
     why = _no_engine()
@@ -72,7 +78,7 @@ class Stack:
         shutil.copytree(ROOT / "examples", tmp_path / "examples")  # the plug-ins the nodes mount
         (tmp_path / "runs" / "compose").mkdir(parents=True)
         self.keys = write_keys(tmp_path / "keys", roles(4))  # what `coopcruise keys --out keys` makes
-        self.env = {**os.environ, "COOPCRUISE_RUN_ID": self.project, **env}
+        self.env = {**os.environ, "COOPCRUISE_RUN_ID": self.project, "COOPCRUISE_IMAGE_TAG": TAG, **env}
         self.env.pop("COOPCRUISE_KEYS", None)
 
     def cmd(self, *args) -> list[str]:
@@ -281,7 +287,8 @@ def test_a_sweep_runs_on_the_dask_cluster_the_compose_file_starts(image, tmp_pat
                     for r in csv.DictReader(f)]
 
     try:
-        subprocess.run([*COMPOSE, *project, "up", "-d"], cwd=tmp_path, check=True, capture_output=True, timeout=120)
+        subprocess.run([*COMPOSE, *project, "up", "-d"], cwd=tmp_path, check=True, capture_output=True, timeout=120,
+                       env={**os.environ, "COOPCRUISE_IMAGE_TAG": TAG})
         assert cli.main([*grid, "--out", str(tmp_path / "local")]) == 0
         for name, engine in (("sim", []), ("lockstep", ["--engine", "emulate", "--clock", "lockstep"])):
             out = tmp_path / name

@@ -17,7 +17,7 @@ from ..bus.zenoh.access import CA
 from ..scenarios.load import preset_names
 from ..scenarios.schema import Scenario
 
-IMAGE = "coopcruise-node:latest"
+IMAGE = "coopcruise-node:${COOPCRUISE_IMAGE_TAG:-latest}"  # ./dev compose: its checkout's own tag
 DEFAULT_BASE = "python:3.11-slim"
 ROUTER_PORT = 7447
 PLUGINS = "./examples:/work/examples:ro"  # controller plug-ins, at the path the scenario names on the host too
@@ -39,6 +39,8 @@ HEADER = """\
 #                          fresh one per run): each run logs to a file of its own all the same
 #   COOPCRUISE_LINK        tls (default: every link to the router encrypted, its certificate
 #                          checked) or tcp (plain, e.g. to read the traffic with a sniffer)
+#   COOPCRUISE_IMAGE_TAG   the node image's tag (default latest: the last one built here; ./dev
+#                          compose uses its checkout's own, `docker/prepare.sh --tag`)
 #   COOPCRUISE_BASE_IMAGE  image to build from (default {base}; ./dev compose makes a
 #                          local one from Debian's packages where none can be pulled)
 #   COOPCRUISE_KEYS        the keys folder (default ./keys; `coopcruise keys --out keys`
