@@ -9,7 +9,8 @@ realised cost psi_i and a status. With the solve time the node measures around i
 decision is what goes on the bus.
 
 Choices the paper leaves open, made here and in docs/design.md:
-* Before a vehicle's first plan arrives, others assume its initial state held
+* Before a vehicle's first plan arrives, others assume its initial state carried on at its
+  speed (`controller.plan_tail`; held under "hold")
   (`platoon.initial_plan`). A vehicle whose beta is not yet known (no message yet) is left
   out of the bargain, so at step 0 each vehicle bargains with itself only.
 * At the first step beta(0) = (1 + rho) psi_i(u_dec) + eps_abs with u_dec the
@@ -43,7 +44,7 @@ from .costs import (
 )
 from .exact import Outcome
 from .disagreement import initial_beta, update_beta
-from .platoon import Platoon, initial_plan
+from .platoon import Platoon, initial_plan, initial_state_now
 from .prediction import shift_plan, state_now
 from .qp import QPResult, QuadProgram
 
@@ -115,21 +116,24 @@ class Certified:
     detail: str = ""
 
 
-def initial_plan_view(platoon: Platoon, j: int, x0: np.ndarray) -> PlanView:
-    X, U = initial_plan(platoon.predictors[j], x0)
-    return PlanView(j, -1, -1, 1, X, U, None, np.asarray(x0, dtype=float))
+def initial_plan_view(platoon: Platoon, j: int, x0: np.ndarray, tail: str = "hold", dt: float = 0.0,
+                      step: int = 0) -> PlanView:
+    X, U = initial_plan(platoon.predictors[j], x0, tail, dt, step)
+    return PlanView(j, -1, -1, 1, X, U, None, initial_state_now(x0, tail, dt, step))
 
 
-def plan_view(sender: int, seq: int, plan_step: int, step: int, plan_x, plan_u, beta) -> PlanView:
-    """A received plan re-indexed to `step` (it predicts from `plan_step + 1`)."""
+def plan_view(sender: int, seq: int, plan_step: int, step: int, plan_x, plan_u, beta, tail: str = "hold",
+              dt: float = 0.0) -> PlanView:
+    """A received plan re-indexed to `step` (it predicts from `plan_step + 1`; its horizon
+    filled by `tail`, SPEC §2)."""
     age = step - plan_step
     if isinstance(plan_x, list):  # a message's (s, v) pairs: flattened without a nested-sequence walk
         px = np.fromiter(itertools.chain.from_iterable(plan_x), float, 2 * len(plan_x)).reshape(-1, 2)
     else:
         px = np.asarray(plan_x, dtype=float).reshape(-1, 2)
     pu = np.asarray(plan_u, dtype=float)
-    X, U = shift_plan(px, pu, age)
-    x_now = state_now(px, age)
+    X, U = shift_plan(px, pu, age, tail, dt)
+    x_now = state_now(px, age, tail, dt)
     return PlanView(sender, seq, plan_step, age, X, U, beta, x_now)
 
 

@@ -225,17 +225,18 @@ def decision_inputs(
     states: dict[int, PlantState | None], memory: Memory,
 ) -> StepInputs:
     """What agent i decides step k from: its measured state x, the latest plan of each
-    vehicle it reads (None before its first: x0 held), its own previous plan (from
+    vehicle it reads (None before its first: x0 carried on, `controller.plan_tail`), its own previous plan (from
     `memory`), the other vehicles' latest states (centralized kinds). Pure: the agent
     node and `coopcruise replay` both call it."""
     views: dict[int, PlanView] = {}
+    tail, dt = sc.controller.plan_tail, sc.dt
     for j, p in plans.items():
-        views[j] = initial_plan_view(platoon, j, sc.vehicles[j].x0) if p is None else plan_view(
-            j, p.header.seq, p.header.step, k, p.plan_x, p.plan_u, p.beta)
+        views[j] = initial_plan_view(platoon, j, sc.vehicles[j].x0, tail, dt, k) if p is None else plan_view(
+            j, p.header.seq, p.header.step, k, p.plan_x, p.plan_u, p.beta, tail, dt)
     if memory.plan_x is None:
-        views[i] = initial_plan_view(platoon, i, sc.vehicles[i].x0)
+        views[i] = initial_plan_view(platoon, i, sc.vehicles[i].x0, tail, dt, k)
     else:
-        views[i] = plan_view(i, -1, memory.plan_step, k, memory.plan_x, memory.plan_u, memory.beta)
+        views[i] = plan_view(i, -1, memory.plan_step, k, memory.plan_x, memory.plan_u, memory.beta, tail, dt)
     est = {j: state_estimate(platoon, sc, j, k, m) for j, m in states.items()}
     Np = sc.controller.Np
     return StepInputs(step=k, x=x, plans=views, Xref=horizon_reference(sc, k, Np),

@@ -68,7 +68,22 @@ def build_platoon(scenario: Scenario) -> Platoon:
     )
 
 
-def initial_plan(p: Predictor, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The plan assumed for a vehicle before its first message arrives: its initial state
-    held over the horizon, no input (every agent knows the scenario's x0)."""
-    return np.tile(np.asarray(x0, dtype=float), (p.Np, 1)), np.zeros(p.Np)
+def initial_plan(p: Predictor, x0: np.ndarray, tail: str = "hold", dt: float = 0.0,
+                 step: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The plan assumed at `step` for a vehicle whose first message has not arrived: its
+    initial state (every agent knows the scenario's x0) held over the horizon (`tail`
+    "hold"), or carried on at its speed from step 0 ("constant_speed": `x(k+1+m) =
+    [s0 + (k+1+m) dt v0, v0]`); no input."""
+    x0 = np.asarray(x0, dtype=float)
+    X = np.tile(x0, (p.Np, 1))
+    if tail == "constant_speed":
+        X[:, 0] += np.arange(step + 1, step + 1 + p.Np, dtype=float) * dt * x0[1]
+    return X, np.zeros(p.Np)
+
+
+def initial_state_now(x0: np.ndarray, tail: str = "hold", dt: float = 0.0, step: int = 0) -> np.ndarray:
+    """A vehicle's initial state as the others carry it to `step` (see `initial_plan`)."""
+    x0 = np.asarray(x0, dtype=float)
+    if tail == "constant_speed" and step:
+        return np.array([x0[0] + step * dt * x0[1], x0[1]])
+    return x0

@@ -11,7 +11,8 @@ returns (the command, the plan, its psi and status) as that vehicle's command an
   `self.platoon.in_edges[i]`, with weights) and for itself (`j == i`): the latest plan
   that reached it, shifted to this step (`X`: the states over the horizon, `U`: the
   inputs, `x_now`: the state it predicts for now, `age` in steps; before a vehicle's
-  first plan, its initial state held).
+  first plan, its initial state carried on at its speed; the horizon past a plan's end is
+  filled the same way, `controller.plan_tail`).
 * `inp.Xref`, `inp.xref_now`: the leader's reference over the horizon and now
   (`self.platoon.pinned[i]` > 0 for the vehicles that see it).
 * `memory`: what the previous `Decision` kept (its plan, its beta). A plug-in keeps its

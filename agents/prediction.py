@@ -66,14 +66,34 @@ def build_predictor(d: Discrete, Np: int, Nu: int) -> Predictor:
     return Predictor(Phi=Phi, G=G, M=M, Gu=G @ M, Ad=d.Ad, Bd=d.Bd)
 
 
-def shift_plan(plan_x: np.ndarray, plan_u: np.ndarray, age: int) -> tuple[np.ndarray, np.ndarray]:
+def shift_plan(plan_x: np.ndarray, plan_u: np.ndarray, age: int, tail: str = "hold",
+               dt: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """A plan made `age` steps ago, re-indexed to predict from now (SPEC §2).
 
     `plan_x[m] = x(k'+1+m)`, `plan_u[m] = u(k'+m)`; the result predicts `x(k+1..k+Np)` and
-    `u(k..k+Np-1)` with `k = k' + age`, the last entry held to fill the horizon.
+    `u(k..k+Np-1)` with `k = k' + age`. The horizon is filled past the plan's last entry:
+    its input repeated, and its state held (`tail` "hold") or carried on at its speed,
+    `[s + q dt v, v]` q periods on ("constant_speed").
     """
     idx = _shifted(plan_x.shape[0], age)
-    return plan_x[idx], plan_u[idx]
+    X, U = plan_x[idx], plan_u[idx]
+    if tail == "constant_speed":
+        past, q = _past(plan_x.shape[0], age)
+        if q is not None:
+            X[past, 0] += q * dt * X[past, 1]  # (the rows added: copies of the last state)
+    return X, U
+
+
+@functools.lru_cache(maxsize=256)
+def _past(Np: int, age: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """The rows of a shifted plan past its last state, and how many periods past it each is."""
+    q = np.arange(Np) + age - (Np - 1)
+    past = q > 0
+    if not past.any():
+        return past, None
+    q = q[past].astype(float)
+    past.flags.writeable = q.flags.writeable = False
+    return past, q
 
 
 @functools.lru_cache(maxsize=256)
@@ -83,6 +103,11 @@ def _shifted(Np: int, age: int) -> np.ndarray:
     return idx
 
 
-def state_now(plan_x: np.ndarray, age: int) -> np.ndarray:
-    """What a plan made `age >= 1` steps ago predicts for the current state."""
-    return plan_x[min(age - 1, plan_x.shape[0] - 1)]
+def state_now(plan_x: np.ndarray, age: int, tail: str = "hold", dt: float = 0.0) -> np.ndarray:
+    """What a plan made `age >= 1` steps ago predicts for the current state (past its
+    horizon: filled as `shift_plan` fills it)."""
+    Np = plan_x.shape[0]
+    x = plan_x[min(age - 1, Np - 1)]
+    if tail == "constant_speed" and age > Np:
+        return np.array([x[0] + (age - Np) * dt * x[1], x[1]])
+    return x

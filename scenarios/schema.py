@@ -101,6 +101,10 @@ class Controller(_Strict):
     feasibility_tol: float = Field(
         1e-7, description="infeasibility below this, relative to the run's initial cost, counts as agreed"
     )
+    plan_tail: Literal["constant_speed", "hold"] = Field(
+        "constant_speed", description="how a shifted plan's horizon is filled (SPEC §2): each added state the one "
+        "before advanced a period at its speed, or (hold, the earlier rule) the last state held; the same for a "
+        "vehicle's initial state before its first plan")
 
     @model_serializer(mode="wrap")
     def _dump(self, handler):

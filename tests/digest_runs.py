@@ -2,6 +2,7 @@
 
     python tests/digest_runs.py --write before.json     # on the code before the change
     python tests/digest_runs.py --check before.json     # after it: every digest equal, or exit 1
+    python tests/digest_runs.py --check before.json --set controller.plan_tail=hold   # an old rule kept
 
 Each run is simulated (and a few emulated in lockstep) into a real MCAP log, read back
 through the log reader, and digested per kind of message: the plant's states, the
@@ -89,9 +90,9 @@ def digest(log: Path) -> dict[str, str]:
     return out
 
 
-def run(name: str, folder: Path) -> Path:
+def run(name: str, folder: Path, extra: list[str] = ()) -> Path:
     engine, preset, overrides = RUNS[name]
-    sc = load_scenario(preset, list(overrides))
+    sc = load_scenario(preset, [*overrides, *extra])
     log = folder / f"{name}.mcap"
     if engine == "simulate":
         with McapRecorder.to_path(log) as rec:
@@ -111,12 +112,14 @@ def main(argv=None) -> int:
     mode.add_argument("--write", type=Path, help="write the digests here")
     mode.add_argument("--check", type=Path, help="compare with the digests written here")
     p.add_argument("--only", nargs="*", default=None, help="these runs only")
+    p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
+                   help="an override for every run (e.g. an option that must reproduce the runs of before)")
     args = p.parse_args(argv)
     names = args.only or list(RUNS)
     got = {}
     with tempfile.TemporaryDirectory(prefix="coopcruise-digests-") as tmp:
         for name in names:
-            got[name] = digest(run(name, Path(tmp)))
+            got[name] = digest(run(name, Path(tmp), args.set))
             print(f"{name:24s} " + " ".join(f"{k}={v}" for k, v in got[name].items()), flush=True)
     if args.write:
         args.write.write_text(json.dumps(got, indent=1, sort_keys=True) + "\n")

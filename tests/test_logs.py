@@ -24,7 +24,7 @@ def cli(*args):
 def _cut(tmp_path, fraction=0.5):
     whole = tmp_path / "whole.mcap"
     with McapRecorder.to_path(whole) as rec:
-        simulate(load_scenario("paper-emu-nonsymmetric", ["duration_s=6"]), rec.write)
+        simulate(load_scenario("paper-emu-nonsymmetric", ["duration_s=10"]), rec.write)
     data = whole.read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: int(len(data) * fraction)])

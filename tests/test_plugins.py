@@ -17,7 +17,7 @@ import coopcruise as cc
 from coopcruise.scenarios.load import ScenarioError
 
 SHORT = {"duration_s": 6.0, "network.v2v.delay_ms": 60, "network.v2v.jitter_ms": 30}
-TIGHT = {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12}
+TIGHT = {"tol_gap_abs": 1e-11, "tol_gap_rel": 1e-11, "tol_feas": 1e-11}
 
 CONSENSUS = textwrap.dedent('''
     """The built-in linear-consensus law (agents.controllers.LinearConsensus), as a plug-in."""

@@ -39,6 +39,38 @@ def test_shift_plan_reindexes_and_holds_the_tail():
     assert np.array_equal(Us, [2, 3, 4, 4, 4])
 
 
+@given(seeds, st.integers(1, 30), st.integers(1, 12))
+def test_a_shifted_plan_is_carried_on_at_constant_speed(seed, age, Np):
+    """SPEC §2: past a plan's last state each added state is the one before advanced by a
+    period at its speed, `[s + T v, v]` (the witness: that recursion, step by step), each
+    added input repeats the last; what the plan holds is only re-indexed; what it predicts
+    for now is the same carried state."""
+    from coopcruise.agents.platoon import initial_plan, initial_state_now
+    from coopcruise.agents.prediction import state_now
+
+    rng = np.random.default_rng(seed)
+    T = 0.1
+    X, U = rng.normal(size=(Np, 2)), rng.normal(size=Np)
+    Xs, Us = shift_plan(X, U, age, "constant_speed", T)
+    full = X  # x(k'+1 ...), then on at constant speed
+    while len(full) < age + Np:
+        full = np.vstack([full, [full[-1][0] + T * full[-1][1], full[-1][1]]])
+    assert np.allclose(Xs, full[age:age + Np], rtol=0, atol=1e-12)
+    assert np.allclose(state_now(X, age, "constant_speed", T), full[age - 1], rtol=0, atol=1e-12)
+    assert np.array_equal(Us, np.concatenate([U, np.full(age, U[-1])])[age:age + Np])
+    held, _ = shift_plan(X, U, age)  # the earlier rule: the last state held
+    assert np.array_equal(held, np.vstack([X, np.tile(X[-1], (age, 1))])[age:age + Np])
+    x0 = rng.normal(size=2)
+    p = build_predictor(zoh(VehicleModel(-1.0, -1.0, 1.0), T), Np, 1)
+    Xi, Ui = initial_plan(p, x0, "constant_speed", T, age)
+    path = [x0]
+    for _ in range(age + Np):
+        path.append(np.array([path[-1][0] + T * path[-1][1], path[-1][1]]))
+    assert np.allclose(Xi, path[age + 1:], rtol=0, atol=1e-12) and not Ui.any()
+    assert np.allclose(initial_state_now(x0, "constant_speed", T, age), path[age], rtol=0, atol=1e-12)
+    assert np.array_equal(initial_plan(p, x0)[0], np.tile(x0, (Np, 1)))
+
+
 @given(seeds, st.booleans(), st.sampled_from([0.0, 0.7]))
 def test_own_cost_is_psi(seed, pinned, lam):
     rng = np.random.default_rng(seed)

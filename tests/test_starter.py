@@ -3,6 +3,7 @@ with its own output, environment, title and exit status, and a run of them is th
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -39,6 +40,19 @@ def test_a_forked_node_has_its_own_output_environment_title_and_status(tmp_path)
     assert title.split()[-len(argv):] == argv
     live.send_signal(signal.SIGKILL)
     assert live.wait(timeout=10) == -signal.SIGKILL and live.poll() == -signal.SIGKILL
+
+
+def test_a_forked_node_runs_in_the_callers_folder_not_the_starters(tmp_path, monkeypatch):
+    """A scenario's relative paths (a plug-in file) hold where the launcher runs, as they
+    would for a process it started: the fork goes to the caller's folder of the moment."""
+    s = starter.shared()  # started where the suite runs
+    (tmp_path / "mine.toml").write_text('name = "mine"\n[[vehicles]]\na1 = -1.0\na2 = -1.0\nb1 = 1.0\n'
+                                        'x0 = [1.0, 0.0]\n[graph]\nedges = []\n')
+    monkeypatch.chdir(tmp_path)
+    log = tmp_path / "scenario.log"
+    ran = s.start(["scenario", "mine.toml"], dict(os.environ), str(log))
+    assert ran.wait(timeout=30) == 0, log.read_text()
+    assert json.loads(log.read_text())["name"] == "mine"
 
 
 def test_the_starter_is_one_per_process_and_comes_back_when_it_dies():

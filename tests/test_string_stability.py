@@ -238,6 +238,23 @@ def test_leader_brake_synchronizes_after_the_brake_and_is_string_stable(brake_lo
 
 
 @pytest.mark.slow
+def test_a_plan_carried_on_at_constant_speed_leaves_no_standing_spacing_error(brake_log, tmp_path):
+    """SPEC §2: holding a shifted plan's last state predicts a vehicle with a speed
+    deviation to stop at the horizon's end, and behind the brake it left a standing spacing
+    error of about 7 mm; carried on at constant speed (the default) it leaves none."""
+    held = tmp_path / "hold.mcap"
+    with McapRecorder.to_path(held) as rec:
+        simulate(load_scenario("leader-brake", ["controller.plan_tail=hold"]), rec.write)
+    standing = {}
+    for name, path in (("constant_speed", brake_log), ("hold", held)):
+        run = load_run(path)
+        assert run.scenario.controller.plan_tail == name
+        standing[name] = np.max(np.abs(spacing_errors(run)[run.t >= 35.0][:, 1:]))  # the last 5 s
+    assert standing["hold"] > 3e-3  # millimetres behind the leader, to the end
+    assert standing["constant_speed"] < 1e-6
+
+
+@pytest.mark.slow
 def test_predecessor_following_without_preview_is_not_string_stable(tmp_path):
     """The linear consensus law feeds back on the predecessor's measured state only: the
     brake's spacing error grows down the string, which the figures must show."""

@@ -116,9 +116,11 @@ class Starter:
 
     def start(self, argv: list[str], env: dict[str, str], log: str, append: bool = False, nice: int = 0,
               timeout: float = 30.0, cpus: list[int] | None = None) -> Started:
-        """Fork `coopcruise <argv>` with this environment, its output (both streams) to
-        `log` (appended to with `append`)."""
-        req = {"argv": argv, "env": env, "log": log, "append": append, "nice": nice, "cpus": cpus}
+        """Fork `coopcruise <argv>` with this environment, in the caller's working folder (as
+        a process the caller started would be: a scenario's relative paths hold there), its
+        output (both streams) to `log` (appended to with `append`)."""
+        req = {"argv": argv, "env": env, "log": log, "append": append, "nice": nice, "cpus": cpus,
+               "cwd": os.getcwd()}
         with self.lock:
             with self.changed:
                 n = len(self._pids)
@@ -297,6 +299,7 @@ def _child(req: dict) -> None:
         os.close(null)
         os.environ.clear()
         os.environ.update(req["env"])
+        os.chdir(req["cwd"])
         from coopcruise.agents.main import FORKED
 
         os.environ[FORKED] = "1"  # it has what the starter imported

@@ -19,7 +19,9 @@ from .grid import Grid, MAX_NAME, SweepError, format_value, parse_grid
 # whole nanoseconds (bus.engine.events.instant), so a delay that reaches a step is in time for it.
 # 3: a bargain whose reduced rows are square is finished by one solve instead of Newton's
 # iterations (agents.exact._newton_free): the same optimum, different in its last bits.
-ENGINE_REVISION = 3
+# 4: a shifted plan's horizon, and a vehicle's initial state before its first plan, are
+# carried on at constant speed (SPEC §2, controller.plan_tail; "hold" gives the runs of 3).
+ENGINE_REVISION = 4
 
 
 def run_key(engine: str, clock: str, run_scenario: dict) -> str:
