@@ -33,3 +33,16 @@ def test_the_tour_notebook_runs_and_shows_what_it_says():
     last = outputs[max(outputs)][0]["data"]["text/plain"]
     assert "examples/cacc.py:PloegCacc" in last and "bargaining" in last
     assert files() - before == set()  # the runs' logs went with them: nothing left in the checkout
+
+
+def test_the_plugin_the_guide_writes_runs_as_written(tmp_path, monkeypatch):
+    """The code of docs/how-to/your-controller.md, as a reader copies it into a file."""
+    import coopcruise as cc
+
+    page = (ROOT / "docs" / "how-to" / "your-controller.md").read_text()
+    code = page.split("## Writing one", 1)[1].split("```python", 1)[1].split("```", 1)[0]
+    (tmp_path / "follow.py").write_text(code)
+    monkeypatch.chdir(tmp_path)
+    m = cc.simulate(cc.scenario("paper-emu-nonsymmetric", {"controller.kind": "follow.py:FollowThePlan",
+                                                           "duration_s": 20})).metrics
+    assert m.completed and m.synchronized and m.fallback_steps == 0

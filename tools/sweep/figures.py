@@ -156,6 +156,12 @@ def _numeric_axis(values) -> bool:
     return all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
 
 
+def _tick(v: Any) -> str:
+    """An axis value as a tick: a plug-in (`path/file.py:Class`) by its class's name."""
+    text = format_value(v)
+    return text.rpartition(":")[2] if isinstance(v, str) and ":" in v else text
+
+
 def _wrap(text: str, width: int) -> str:
     """A figure's context on lines of at most `width` characters, broken after its parts."""
     lines: list[str] = []
@@ -237,8 +243,10 @@ def _heatmaps(plt, np, grid, vary, srows, key, label, context=""):
         ys, xs_ = np.nonzero(mark)
         if ys.size:
             ax.plot(xs_, ys - 0.1, "x", color="C3", ms=12, mew=2.5)
-        ax.set_xticks(range(len(xv)), [format_value(v) for v in xv])
-        ax.set_yticks(range(len(yv)), [format_value(v) for v in yv])
+        xt = [_tick(v) for v in xv]
+        ax.set_xticks(range(len(xv)), xt, rotation=20 if max(map(len, xt)) > 10 else 0,
+                      ha="right" if max(map(len, xt)) > 10 else "center")
+        ax.set_yticks(range(len(yv)), [_tick(v) for v in yv])
         ax.set_xlabel(axis_label(grid.axes[kx].path))
         ax.set_ylabel(axis_label(grid.axes[ky].path))
         sub = ", ".join(_setting(grid.axes[k].path, v) for k, v in zip(rest, facet))
