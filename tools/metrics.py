@@ -248,26 +248,8 @@ def compute_metrics(run: RunData) -> dict:
     spread0 = float(worst[0])
     peak = float(np.nanmax(worst))
     final = float(np.nanmax(worst[-tail:]))
-    below = worst < c.agreement_delta
-    agreement = None
-    if completed and below[-1]:
-        k = T - 1
-        while k > 0 and below[k - 1]:
-            k -= 1
-        agreement = float(run.t[k])
-    betas = run.beta
-    bargain = None
-    beta_ratio = None
-    if np.isfinite(betas).any():
-        b = betas[np.all(np.isfinite(betas), axis=1)]
-        if completed and len(b) > 2:
-            btail = b[-max(2, int(np.ceil(0.1 * len(b)))):]
-            scale = float(np.max(np.abs(b)))
-            bargain = bool(np.max(np.abs(np.diff(btail, axis=0))) <= c.bargain_tol * scale)
-        if len(b):
-            beta_ratio = float(np.max(np.abs(b[-1]) / np.maximum(np.abs(b[0]), 1e-300)))
-        else:
-            bargain = False
+    agreement = _agreement(run, worst < c.agreement_delta) if completed else None
+    bargain, beta_ratio = _bargain(run.beta, c.bargain_tol, completed)
     status = run.status
     bargains = run.kind in ("bargaining", "centralized-bargaining")  # else no bargain to agree on
     gaps = run.gap[np.isfinite(run.gap)]
@@ -317,6 +299,32 @@ def compute_metrics(run: RunData) -> dict:
         **_delay_errors(run),
         **_dropped(run),
     }
+
+
+def _agreement(run: RunData, below: np.ndarray) -> float | None:
+    """The first time from which the largest edge error stays below Delta to the end."""
+    if not below[-1]:
+        return None
+    k = len(below) - 1
+    while k > 0 and below[k - 1]:
+        k -= 1
+    return float(run.t[k])
+
+
+def _bargain(betas: np.ndarray, tol: float, completed: bool) -> tuple[bool | None, float | None]:
+    """Bargain reached (every beta's step-to-step change over the last 10% below `tol`
+    times the run's largest beta), and the largest beta_i(end) / beta_i(0)."""
+    if not np.isfinite(betas).any():
+        return None, None
+    b = betas[np.all(np.isfinite(betas), axis=1)]
+    if not len(b):
+        return False, None
+    bargain = None
+    if completed and len(b) > 2:
+        btail = b[-max(2, int(np.ceil(0.1 * len(b)))):]
+        scale = float(np.max(np.abs(b)))
+        bargain = bool(np.max(np.abs(np.diff(btail, axis=0))) <= tol * scale)
+    return bargain, float(np.max(np.abs(b[-1]) / np.maximum(np.abs(b[0]), 1e-300)))
 
 
 def _dropped(run: RunData) -> dict:
