@@ -105,16 +105,7 @@ def run_sweep(plan: Plan, out: str | Path, *, jobs: int | None = None, scheduler
     the figures and report.md (also when interrupted, for the runs done)."""
     t0 = stopwatch()
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise SweepError(f"--out {out}: not a folder")
-    if jobs is not None and scheduler:
-        raise SweepError("--jobs is for the local pool: with --scheduler the cluster's workers run the points")
-    if jobs is not None and jobs < 1:
-        raise SweepError(f"--jobs {jobs}: need at least one")
-    if timeout is not None and timeout <= 0:
-        raise SweepError(f"--timeout {timeout:g}: must be positive")
-    if scheduler:
-        _check_address(scheduler)
+    _check_options(out, jobs, scheduler, timeout)
     created = not out.exists()
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -163,10 +154,7 @@ def run_sweep(plan: Plan, out: str | Path, *, jobs: int | None = None, scheduler
                 log = f"{run.name}.mcap"
                 if res.get("mcap") is not None:
                     _write_atomic(out / log, res["mcap"])
-                rec = {"key": run.key, "name": run.name, "overrides": plan.grid.assignments(run.values),
-                       "seed": run.seed, "status": res["status"], "reason": res["reason"], "wall_s": res["wall_s"],
-                       "log": log if res.get("log") else "", "metrics": res["metrics"],
-                       "revision": _revision(res)}
+                rec = _record(plan, run, res, log)
                 journal.write(json.dumps(rec) + "\n")
                 journal.flush()
                 records[run.key] = rec
@@ -186,6 +174,27 @@ def run_sweep(plan: Plan, out: str | Path, *, jobs: int | None = None, scheduler
                 helper.close()
     failed = sum(1 for r in plan.runs if r.key in records and records[r.key]["status"] != "ok")
     return SweepResult(out, len(plan.runs), ran, skipped, failed, stopwatch() - t0, report)
+
+
+def _check_options(out: Path, jobs: int | None, scheduler: str | None, timeout: float | None) -> None:
+    """SweepError (one line) for options that cannot run."""
+    if out.exists() and not out.is_dir():
+        raise SweepError(f"--out {out}: not a folder")
+    if jobs is not None and scheduler:
+        raise SweepError("--jobs is for the local pool: with --scheduler the cluster's workers run the points")
+    if jobs is not None and jobs < 1:
+        raise SweepError(f"--jobs {jobs}: need at least one")
+    if timeout is not None and timeout <= 0:
+        raise SweepError(f"--timeout {timeout:g}: must be positive")
+    if scheduler:
+        _check_address(scheduler)
+
+
+def _record(plan: Plan, run: RunSpec, res: dict, log: str) -> dict:
+    """A finished run's line of runs.jsonl."""
+    return {"key": run.key, "name": run.name, "overrides": plan.grid.assignments(run.values), "seed": run.seed,
+            "status": res["status"], "reason": res["reason"], "wall_s": res["wall_s"],
+            "log": log if res.get("log") else "", "metrics": res["metrics"], "revision": _revision(res)}
 
 
 def write_outputs(plan: Plan, out: Path, records: dict[str, dict], manifest: dict, where: str | None,
