@@ -247,6 +247,56 @@ def bench_emulate(scenario: Scenario, clock: str, progress=None) -> dict:
     }
 
 
+def _timed_run(scenario: Scenario, out) -> tuple:
+    """One run recorded to `out` as `coopcruise simulate` records it, its metrics computed:
+    (wall s, seconds in decisions, solves and recording, read-and-metrics s, summary)."""
+    from ..bus.log.recorder import McapRecorder
+    from .metrics import compute_metrics
+    from .runlog import written_run
+
+    acc = {"decide": 0.0, "solve": 0.0, "record": 0.0}
+
+    def timed(fn, key):
+        def run(*args, **kwargs):
+            t0 = stopwatch()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                acc[key] += stopwatch() - t0
+        return run
+
+    def hook(agent) -> None:
+        c = agent.controller
+        c.decide = timed(c.decide, "decide")
+        for name in ("_solve_bargain", "_solve_qp"):  # (a plug-in may solve otherwise)
+            if hasattr(c, name):
+                setattr(c, name, timed(getattr(c, name), "solve"))
+
+    settle_heap()
+    with McapRecorder.to_path(out, keep=True) as rec:  # as a sweep's point and `coopcruise simulate` do
+        summary = simulate(scenario, timed(rec.write, "record"), agent_hook=hook)
+    t0 = stopwatch()
+    compute_metrics(written_run(out, rec.kept))
+    return summary.wall_s, acc, stopwatch() - t0, summary
+
+
+def _network_share(scenario: Scenario, log) -> tuple[float, int]:
+    """Seconds the network model takes to draw every delivery of the run in `log` again,
+    and how many there are."""
+    from ..bus.engine.delivery import node_id, topic_kind
+    from ..bus.engine.network import NetworkModel
+    from ..bus.log.recorder import read_log
+    from ..bus.wire.messages import NetEvent
+
+    events = [m.msg for m in read_log(log) if isinstance(m.msg, NetEvent)]
+    net = NetworkModel.of(scenario)
+    args = [(e.link, node_id(e.msg_sender), node_id(e.receiver), topic_kind(e.topic), e.msg_seq) for e in events]
+    t0 = stopwatch()
+    for a in args:
+        net.deliver(*a)
+    return stopwatch() - t0, len(args)
+
+
 def bench_simulate(scenario: Scenario, repeat: int = 3, progress=None) -> dict:
     """`coopcruise bench simulate`: one scenario simulated `repeat` times, each run recorded
     to an MCAP file as `coopcruise simulate` and a sweep point do (the heap settled
@@ -262,52 +312,14 @@ def bench_simulate(scenario: Scenario, repeat: int = 3, progress=None) -> dict:
     import tempfile
     from pathlib import Path
 
-    from ..bus.engine.delivery import node_id, topic_kind
-    from ..bus.wire.messages import NetEvent
-    from ..bus.engine.network import NetworkModel
-    from ..bus.log.recorder import McapRecorder, read_log
-    from .metrics import compute_metrics
-    from .runlog import written_run
-
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.mcap"
         for k in range(repeat):
-            acc = {"decide": 0.0, "solve": 0.0, "record": 0.0}
-
-            def timed(fn, key):
-                def run(*args, **kwargs):
-                    t0 = stopwatch()
-                    try:
-                        return fn(*args, **kwargs)
-                    finally:
-                        acc[key] += stopwatch() - t0
-                return run
-
-            def hook(agent) -> None:
-                c = agent.controller
-                c.decide = timed(c.decide, "decide")
-                c._solve_bargain = timed(c._solve_bargain, "solve")
-                c._solve_qp = timed(c._solve_qp, "solve")
-
-            settle_heap()
-            with McapRecorder.to_path(out, keep=True) as rec:  # as a sweep's point and `coopcruise simulate` do
-                summary = simulate(scenario, timed(rec.write, "record"), agent_hook=hook)
-            t0 = stopwatch()
-            run = written_run(out, rec.kept)
-            compute_metrics(run)
-            read_s = stopwatch() - t0
-            rows.append((summary.wall_s, acc, read_s, summary))
+            rows.append(_timed_run(scenario, out))
             if progress:
-                progress(f"run {k + 1}/{repeat}: {summary.wall_s:.2f} s")
-        # the network model's share: every delivery of the last run drawn again
-        events = [m.msg for m in read_log(out) if isinstance(m.msg, NetEvent)]
-    net = NetworkModel.of(scenario)
-    args = [(e.link, node_id(e.msg_sender), node_id(e.receiver), topic_kind(e.topic), e.msg_seq) for e in events]
-    t0 = stopwatch()
-    for a in args:
-        net.deliver(*a)
-    network_s = stopwatch() - t0
+                progress(f"run {k + 1}/{repeat}: {rows[-1][0]:.2f} s")
+        network_s, drawn = _network_share(scenario, out)  # the last run's deliveries drawn again
     summary = rows[-1][3]
     n = max(summary.steps, 1)
     walls = [r[0] for r in rows]
@@ -322,7 +334,7 @@ def bench_simulate(scenario: Scenario, repeat: int = 3, progress=None) -> dict:
         "duration_s": scenario.duration_s,
         "steps": summary.steps,
         "messages": summary.messages,
-        "deliveries_drawn": len(args),
+        "deliveries_drawn": drawn,
         "repeat": repeat,
         "run_wall_s": med(walls),
         "run_wall_s_range": [round(min(walls), 3), round(max(walls), 3)],
