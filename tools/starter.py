@@ -21,6 +21,7 @@ own instead.
 from __future__ import annotations
 
 import atexit
+import gc
 import json
 import os
 import select
@@ -182,10 +183,10 @@ def die_with_parent() -> None:
 
 
 # -- the starter process --------------------------------------------------------------
-def _serve() -> int:
-    t0 = stopwatch()
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is for the launcher and the nodes
-    import coopcruise.agents.main  # noqa: F401  (what every node imports, once)
+def _warm_up() -> None:
+    """What every node imports, once; the process's title claimed; what the imports made
+    frozen out of the garbage collector, for every fork."""
+    import coopcruise.agents.main  # noqa: F401
     import coopcruise.bus.coordinator  # noqa: F401
     import coopcruise.bus.log.node  # noqa: F401
     import coopcruise.plant.main  # noqa: F401
@@ -194,9 +195,31 @@ def _serve() -> int:
 
     # the title's room (the first command line and environment) is claimed here, once
     setproctitle.setproctitle(f"{sys.executable} -m coopcruise.tools.starter")
-    import gc
-
     gc.freeze()  # what the imports made is every fork's, for good: no collection walks it (nor copies its pages)
+
+
+def _reap(children: set[int], reply) -> bool:
+    """Collect the children that have exited, telling the launcher (`reply`); False once
+    the launcher no longer reads."""
+    while children:
+        try:
+            pid, status = os.waitpid(-1, os.WNOHANG)
+        except ChildProcessError:
+            break
+        if pid == 0:
+            break
+        children.discard(pid)
+        try:
+            reply({"exit": pid, "rc": os.waitstatus_to_exitcode(status)})
+        except BrokenPipeError:
+            return False
+    return True
+
+
+def _serve() -> int:
+    t0 = stopwatch()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is for the launcher and the nodes
+    _warm_up()
 
     replies = os.fdopen(os.dup(1), "wb", buffering=0)
     null = os.open(os.devnull, os.O_RDWR)
@@ -258,19 +281,8 @@ def _serve() -> int:
                     _child(req)  # never returns
                 children.add(pid)
                 reply({"pid": pid})
-        while children:
-            try:
-                pid, status = os.waitpid(-1, os.WNOHANG)
-            except ChildProcessError:
-                break
-            if pid == 0:
-                break
-            children.discard(pid)
-            if open_:
-                try:
-                    reply({"exit": pid, "rc": os.waitstatus_to_exitcode(status)})
-                except BrokenPipeError:
-                    open_ = False
+        if not _reap(children, reply if open_ else (lambda msg: None)):
+            open_ = False
     return 0
 
 
