@@ -384,23 +384,10 @@ def active_set(obj, lifted: Lifted, b: np.ndarray, x0: np.ndarray, active: list[
             g, H, _ = obj.derivatives(x)
         AW = A[W]
         nW = len(W)
-        K = np.zeros((m + nW, m + nW))
-        K[:m, :m] = H
-        K[:m, m:] = AW.T
-        K[m:, :m] = AW
         tight = b[W] - AW @ x
-        rhs = np.concatenate([-g, tight])
-        if not (np.isfinite(K).all() and np.isfinite(rhs).all()):
-            return _finish(A, x, W, lam, it, False, initial)  # over- or underflow: no finish
-        try:
-            sol = _lin_solve(K, rhs)
-            if not np.isfinite(sol).all():
-                raise np.linalg.LinAlgError
-        except np.linalg.LinAlgError:
-            try:
-                sol = np.linalg.lstsq(K, rhs, rcond=None)[0]
-            except np.linalg.LinAlgError:
-                return _finish(A, x, W, lam, it, False, initial)
+        sol = _kkt_solve(H, AW, g, tight)
+        if sol is None:  # over- or underflow, or a system no solver takes: no finish
+            return _finish(A, x, W, lam, it, False, initial)
         p, lam = sol[:m], sol[m:]
         pmax = float(np.abs(p).max()) if m else 0.0
         on_W = not nW or float((np.abs(tight) / (np.abs(AW) @ np.abs(x) + np.abs(b[W]) + _TINY)).max()) <= 1e-15
@@ -412,35 +399,13 @@ def active_set(obj, lifted: Lifted, b: np.ndarray, x0: np.ndarray, active: list[
                 break
             W.pop(j)
             continue
-        t = 1.0
-        if not obj.quadratic:
-            # A full step inside the region of quadratic convergence (Newton decrement
-            # below 1/4 for the self-concordant -w log(s), w >= 1 after scaling), where
-            # the decrease is below f's round-off; Armijo backtracking outside it.
-            slope = float(g @ p)
-            damped = -slope / obj.sc_weight >= 0.0625
-            for _ in range(60):
-                xt = x + t * p
-                ft = obj.value(xt)
-                if np.isfinite(ft) and (not damped or ft <= f + 1e-4 * t * slope):
-                    break
-                t *= 0.5
-            else:
-                break  # no decrease left to find: round-off
-        slack = b - A @ x
-        Ap = A @ p
-        inW = np.zeros(A.shape[0], dtype=bool)
-        inW[W] = True
-        block = (~inW) & (Ap > 0)
-        blocked = False
-        if block.any():
-            ratios = np.full(A.shape[0], np.inf)
-            ratios[block] = np.maximum(slack[block], 0.0) / Ap[block]
-            j = int(np.argmin(ratios))
-            if ratios[j] < t:
-                t = ratios[j]
-                W.append(j)
-                blocked = True
+        t = 1.0 if obj.quadratic else _newton_length(obj, x, p, g, f)
+        if t is None:
+            break  # no decrease left to find: round-off
+        t, j = _first_blocking(A, b, x, p, W, t)
+        blocked = j is not None
+        if blocked:
+            W.append(j)
         x = x + t * p
         if obj.quadratic:
             if not blocked:  # at the working set's optimum: lam of this solve are the new point's
@@ -453,6 +418,63 @@ def active_set(obj, lifted: Lifted, b: np.ndarray, x0: np.ndarray, active: list[
     else:
         return _finish(A, x, W, lam, max_iter, False, initial)
     return _finish(A, x, W, lam, it, True, initial)
+
+
+def _kkt_solve(H: np.ndarray, AW: np.ndarray, g: np.ndarray, tight: np.ndarray) -> np.ndarray | None:
+    """`[p; lam]` of the working set's KKT system `[H A_W'; A_W 0] [p; lam] = [-g; tight]`
+    (least squares where it is singular), or None where it cannot be had."""
+    m, nW = H.shape[0], AW.shape[0]
+    K = np.zeros((m + nW, m + nW))
+    K[:m, :m] = H
+    K[:m, m:] = AW.T
+    K[m:, :m] = AW
+    rhs = np.concatenate([-g, tight])
+    if not (np.isfinite(K).all() and np.isfinite(rhs).all()):
+        return None
+    try:
+        sol = _lin_solve(K, rhs)
+        if not np.isfinite(sol).all():
+            raise np.linalg.LinAlgError
+    except np.linalg.LinAlgError:
+        try:
+            sol = np.linalg.lstsq(K, rhs, rcond=None)[0]
+        except np.linalg.LinAlgError:
+            return None
+    return sol
+
+
+def _newton_length(obj: "NashProduct", x: np.ndarray, p: np.ndarray, g: np.ndarray, f: float) -> float | None:
+    """The length of a Newton step along `p` from `x`: a full step inside the region of
+    quadratic convergence (Newton decrement below 1/4 for the self-concordant -w log(s),
+    w >= 1 after scaling), where the decrease is below f's round-off; Armijo backtracking
+    inside the domain outside it. None: no decrease left to find (round-off)."""
+    t = 1.0
+    slope = float(g @ p)
+    damped = -slope / obj.sc_weight >= 0.0625
+    for _ in range(60):
+        ft = obj.value(x + t * p)
+        if np.isfinite(ft) and (not damped or ft <= f + 1e-4 * t * slope):
+            return t
+        t *= 0.5
+    return None
+
+
+def _first_blocking(A: np.ndarray, b: np.ndarray, x: np.ndarray, p: np.ndarray, W: list[int],
+                    t: float) -> tuple[float, int | None]:
+    """The step length along `p`, cut short by the first row outside `W` it would cross
+    (that row's index), or `t` and None."""
+    Ap = A @ p
+    inW = np.zeros(A.shape[0], dtype=bool)
+    inW[W] = True
+    block = (~inW) & (Ap > 0)
+    if block.any():
+        slack = b - A @ x
+        ratios = np.full(A.shape[0], np.inf)
+        ratios[block] = np.maximum(slack[block], 0.0) / Ap[block]
+        j = int(np.argmin(ratios))
+        if ratios[j] < t:
+            return float(ratios[j]), j
+    return t, None
 
 
 def _newton_free(obj: "NashProduct", x: np.ndarray, max_iter: int = 60) -> tuple[np.ndarray, int] | None:
