@@ -1,5 +1,6 @@
-# A Dask cluster for `coopcruise sweep`: a scheduler and two workers, from the same image as
-# the bench (coopcruise-node; `./dev compose` builds it once). Then, on the host:
+# A Dask cluster for `coopcruise sweep`: a scheduler and two workers, from the node image
+# and the cluster extra (coopcruise-dask; `./dev compose` builds it with the node image).
+# Then, on the host:
 #
 #   docker-compose -f docker-compose.dask.yml up -d
 #   .venv/bin/coopcruise sweep paper-emu-nonsymmetric --set network.v2v.delay_ms=0:200:50 \
@@ -12,12 +13,12 @@
 # the host; 8787 is its dashboard. A worker runs one point at a time (--nthreads 1: a run is
 # one busy Python thread); another worker is another service like these two.
 # The host's dask and distributed should be the versions in the image (both come from the
-# project's dependencies).
+# project's cluster extra).
 
 version: "2.4"
 
 x-dask: &dask
-  image: coopcruise-node:${COOPCRUISE_IMAGE_TAG:-latest}
+  image: coopcruise-dask:${COOPCRUISE_IMAGE_TAG:-latest}
   init: true
   working_dir: /work
   entrypoint: [dask]

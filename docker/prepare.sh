@@ -2,7 +2,8 @@
 # Everything `docker-compose up` needs, made where missing: a base image (the default
 # one if it can be pulled, else a local one from Debian's packages), the wheels of
 # coopcruise and its dependencies (built with this host's pip: a container build cannot
-# reach the package index), and the node image. Usage: docker/prepare.sh PYTHON
+# reach the package index), the node image (a node's dependencies only) and the Dask
+# workers' image (the node image and the cluster extra). Usage: docker/prepare.sh PYTHON
 # Prints the base image it chose on stdout.
 #        docker/prepare.sh --tag   prints the node image's tag: this checkout's version and
 #        place, so that two checkouts on one host do not rebuild each other's image
@@ -34,6 +35,15 @@ if [[ ! -f wheelhouse/deps/.stamp || pyproject.toml -nt wheelhouse/deps/.stamp ]
   "$PY" -m pip download --quiet --only-binary=:all: -d wheelhouse/deps $deps
   touch wheelhouse/deps/.stamp
 fi
+mkdir -p wheelhouse/cluster
+if [[ ! -f wheelhouse/cluster/.stamp || pyproject.toml -nt wheelhouse/cluster/.stamp ]]; then
+  say "downloading the Dask workers' wheels"
+  rm -f wheelhouse/cluster/*.whl
+  cluster=$("$PY" -c 'import tomllib; print("\n".join(tomllib.load(open("pyproject.toml", "rb"))["project"]["optional-dependencies"]["cluster"]))')
+  # shellcheck disable=SC2086
+  "$PY" -m pip download --quiet --only-binary=:all: -d wheelhouse/cluster $cluster
+  touch wheelhouse/cluster/.stamp
+fi
 rm -f wheelhouse/project/*.whl
 "$PY" -m pip wheel --quiet --no-deps -w wheelhouse/project . 2>/dev/null
 say "building the node image coopcruise-node:$tag on $base"
@@ -43,5 +53,11 @@ say "building the node image coopcruise-node:$tag on $base"
 old=$(docker image inspect -f '{{.Id}}' "coopcruise-node:$tag" 2>/dev/null || true)
 docker build --quiet --build-arg BASE="$base" -t "coopcruise-node:$tag" -t coopcruise-node:latest . >/dev/null
 new=$(docker image inspect -f '{{.Id}}' "coopcruise-node:$tag")
+if [[ -n $old && $old != "$new" ]]; then docker image rm "$old" >/dev/null 2>&1 || true; fi
+# the Dask workers' image: the node image and the cluster extra (docker-compose.dask.yml)
+old=$(docker image inspect -f '{{.Id}}' "coopcruise-dask:$tag" 2>/dev/null || true)
+docker build --quiet --build-arg NODE="coopcruise-node:$tag" -f docker/dask.Dockerfile \
+  -t "coopcruise-dask:$tag" -t coopcruise-dask:latest . >/dev/null
+new=$(docker image inspect -f '{{.Id}}' "coopcruise-dask:$tag")
 if [[ -n $old && $old != "$new" ]]; then docker image rm "$old" >/dev/null 2>&1 || true; fi
 echo "$base"

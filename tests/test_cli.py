@@ -183,3 +183,23 @@ def test_a_bad_variable_fails_only_where_it_is_read(monkeypatch):
         settings()
     with pytest.raises(ValueError, match="no such setting"):
         settings("clocks")
+
+
+def test_a_command_whose_extra_is_not_installed_says_which_in_one_line(tmp_path):
+    """A lean installation (the node image: no analysis extra) asked to plot: one line
+    naming the extra, exit 2; the node commands need none of them."""
+    from coopcruise.bus.log.recorder import McapRecorder
+    from coopcruise.scenarios.load import load_scenario
+    from coopcruise.tools.simulate import simulate
+
+    log = tmp_path / "run.mcap"
+    with McapRecorder.to_path(log) as rec:
+        simulate(load_scenario("paper-emu-nonsymmetric", ["duration_s=1"]), rec.write)
+    lean = ("import sys\nfor m in ('matplotlib', 'pyarrow', 'pandas', 'foxglove', 'dask', 'distributed'):\n"
+            "    sys.modules[m] = None\nfrom coopcruise.tools.cli import main\nsys.exit(main(sys.argv[1:]))\n")
+    r = subprocess.run([sys.executable, "-c", lean, "plot", str(log), "--out", str(tmp_path / "png")],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+    assert "plot: needs matplotlib" in r.stderr and "coopcruise[analysis]" in r.stderr
+    r = subprocess.run([sys.executable, "-c", lean, "metrics", str(log), "--json"], capture_output=True, text=True)
+    assert r.returncode == 0 and json.loads(r.stdout)["n_vehicles"] == 4  # numpy is all metrics needs

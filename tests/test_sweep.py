@@ -241,10 +241,10 @@ def test_a_coopcruise_process_runs_one_blas_thread_unless_the_user_set_it(user, 
     assert seen.stdout.split() == [user or "1", str(threads)]
 
 
-def test_the_dask_compose_file_starts_a_scheduler_and_two_workers_from_the_node_image():
+def test_the_dask_compose_file_starts_a_scheduler_and_two_workers_from_the_dask_image():
     doc = yaml.safe_load((ROOT / "docker-compose.dask.yml").read_text())
     svc = doc["services"]
-    assert {s["image"] for s in svc.values()} == {"coopcruise-node:${COOPCRUISE_IMAGE_TAG:-latest}"}
+    assert {s["image"] for s in svc.values()} == {"coopcruise-dask:${COOPCRUISE_IMAGE_TAG:-latest}"}
     assert svc["scheduler"]["entrypoint"] == ["dask"] and svc["scheduler"]["command"][0] == "scheduler"
     assert "8786:8786" in svc["scheduler"]["ports"]
     workers = [s for s in svc.values() if s["command"][0] == "worker"]

@@ -58,6 +58,23 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # `coopcruise ... | head`: the reader has what it wanted
         sys.stderr.close()
         return 0
+    except ModuleNotFoundError as exn:  # an extra this installation lacks (a node image is lean)
+        top = (exn.name or "").split(".")[0]
+        if top not in EXTRAS:
+            raise
+        print(f"coopcruise: {argv_command(argv)}: needs {top}, which comes with pip install "
+              f"'coopcruise[{EXTRAS[top]}]'", file=sys.stderr)
+        return EXIT_USAGE
+
+
+# the modules of the extras (pyproject.toml), by the extra that brings each
+EXTRAS = {"matplotlib": "analysis", "pyarrow": "analysis", "pandas": "analysis", "foxglove": "analysis",
+          "dask": "cluster", "distributed": "cluster", "daqp": "examples", "jupytext": "notebook"}
+
+
+def argv_command(argv: list[str] | None) -> str:
+    words = [a for a in (sys.argv[1:] if argv is None else argv) if not a.startswith("-")]
+    return words[0] if words else "coopcruise"
 
 
 if __name__ == "__main__":
