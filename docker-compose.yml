@@ -34,6 +34,7 @@ x-node: &node
   image: coopcruise-node:${COOPCRUISE_IMAGE_TAG:-latest}
   build:
     context: .
+    target: node  # (the Dockerfile's other target is the Dask workers' image)
     args:
       BASE: ${COOPCRUISE_BASE_IMAGE:-python:3.11-slim}
   init: true  # SIGTERM reaches the node (Python as PID 1 would ignore it)

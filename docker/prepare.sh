@@ -46,18 +46,16 @@ if [[ ! -f wheelhouse/cluster/.stamp || pyproject.toml -nt wheelhouse/cluster/.s
 fi
 rm -f wheelhouse/project/*.whl
 "$PY" -m pip wheel --quiet --no-deps -w wheelhouse/project . 2>/dev/null
-say "building the node image coopcruise-node:$tag on $base"
-# one build (every service of docker-compose.yml names this image; `latest` is the last one
-# built on this host, for a plain `docker-compose up`); the image it replaces is removed,
-# not left dangling
-old=$(docker image inspect -f '{{.Id}}' "coopcruise-node:$tag" 2>/dev/null || true)
-docker build --quiet --build-arg BASE="$base" -t "coopcruise-node:$tag" -t coopcruise-node:latest . >/dev/null
-new=$(docker image inspect -f '{{.Id}}' "coopcruise-node:$tag")
-if [[ -n $old && $old != "$new" ]]; then docker image rm "$old" >/dev/null 2>&1 || true; fi
-# the Dask workers' image: the node image and the cluster extra (docker-compose.dask.yml)
-old=$(docker image inspect -f '{{.Id}}' "coopcruise-dask:$tag" 2>/dev/null || true)
-docker build --quiet --build-arg NODE="coopcruise-node:$tag" -f docker/dask.Dockerfile \
-  -t "coopcruise-dask:$tag" -t coopcruise-dask:latest . >/dev/null
-new=$(docker image inspect -f '{{.Id}}' "coopcruise-dask:$tag")
-if [[ -n $old && $old != "$new" ]]; then docker image rm "$old" >/dev/null 2>&1 || true; fi
+# each image tagged by this checkout (and `latest`: the last one built on this host, for a
+# plain `docker-compose up`); the image a rebuild replaces is removed, not left dangling
+build() {  # target image
+  local old new
+  old=$(docker image inspect -f '{{.Id}}' "$2:$tag" 2>/dev/null || true)
+  docker build --quiet --target "$1" --build-arg BASE="$base" -t "$2:$tag" -t "$2:latest" . >/dev/null
+  new=$(docker image inspect -f '{{.Id}}' "$2:$tag")
+  if [[ -n $old && $old != "$new" ]]; then docker image rm "$old" >/dev/null 2>&1 || true; fi
+}
+say "building the node image coopcruise-node:$tag and the Dask workers' coopcruise-dask:$tag on $base"
+build node coopcruise-node
+build dask coopcruise-dask
 echo "$base"

@@ -84,6 +84,7 @@ def compose_file(scenario: Scenario, source: str, overrides: list[str], seed: in
         f"  image: {IMAGE}",
         "  build:",
         "    context: .",
+        "    target: node  # (the Dockerfile's other target is the Dask workers' image)",
         "    args:",
         f"      BASE: ${{COOPCRUISE_BASE_IMAGE:-{DEFAULT_BASE}}}",
         "  init: true  # SIGTERM reaches the node (Python as PID 1 would ignore it)",
