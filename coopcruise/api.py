@@ -53,9 +53,11 @@ class Run:
     """One run, read from its log: what `coopcruise metrics`, `export`, `plot` and `replay
     --check` show of it, as Python values. Equal runs hold the same messages."""
 
-    def __init__(self, path: str | Path, messages: list[LoggedMessage] | None = None, _temporary: Path | None = None):
+    def __init__(self, path: str | Path, messages: list[LoggedMessage] | None = None, _temporary: Path | None = None,
+                 summary=None):
         self.path = Path(path)
         self._given = messages
+        self.summary = summary  # what the engine said of a run it made (steps, end, wall time), else None
         if _temporary is not None:  # the folder goes with the last reference to this run
             self._finalizer = weakref.finalize(self, shutil.rmtree, str(_temporary), True)
 
@@ -204,16 +206,18 @@ def _out(sc: Scenario, out: str | Path | None) -> tuple[Path, Path | None]:
     return tmp / f"{sc.name}.mcap", tmp
 
 
-def simulate(sc: Scenario | str, out: str | Path | None = None, progress=None) -> Run:
+def simulate(sc: Scenario | str, out: str | Path | None = None, progress=None, run_id: str | None = None) -> Run:
     """Run a scenario in one process in virtual time (`coopcruise simulate`); the log goes
     to `out` (default: a temporary file). `progress(step, steps)` is called every step."""
+    from .tools.heap import settle_heap
     from .tools.simulate import simulate as run
 
     sc = scenario(sc) if isinstance(sc, str) else sc
     path, tmp = _out(sc, out)
-    with McapRecorder.to_path(path, keep=True) as rec:
-        run(sc, rec.write, progress=progress)
-    return Run(path, rec.kept, _temporary=tmp)
+    settle_heap()
+    with McapRecorder.to_path(path, keep=True) as rec:  # the run as written: not read back
+        summary = run(sc, rec.write, run_id=run_id, progress=progress)
+    return Run(path, rec.kept, _temporary=tmp, summary=summary)
 
 
 def emulate(sc: Scenario | str, clock: str = "realtime", out: str | Path | None = None, timeout: float = 60.0,

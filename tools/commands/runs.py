@@ -12,24 +12,19 @@ from .common import Interrupted, Progress, UsageError, add_scenario_args, left_b
 
 
 def cmd_simulate(args) -> int:
-    from ...bus.log.recorder import McapRecorder
-    from ..metrics import compute_metrics
-    from ..runlog import default_log, written_run
-    from ..heap import settle_heap
-    from ..simulate import new_run_id, simulate
+    from ... import api
+    from ..runlog import default_log
+    from ..simulate import new_run_id
 
     sc = load_scenario(args.scenario, args.overrides, args.seed)
-    settle_heap()
     run_id = new_run_id()
     out = Path(args.out) if args.out else default_log(sc, run_id)
-    progress = Progress(sc.duration_s, sc.dt, args.quiet)
     try:
-        with McapRecorder.to_path(out, keep=True) as rec:  # the run as written: not read back
-            summary = simulate(sc, rec.write, run_id=run_id, progress=progress)
+        run = api.simulate(sc, out=out, progress=Progress(sc.duration_s, sc.dt, args.quiet), run_id=run_id)
     except KeyboardInterrupt:
         raise Interrupted(left_behind(out)) from None
-    m = compute_metrics(written_run(out, rec.kept))
-    print_summary(sc, summary, m, out, args.json, {"messages": summary.messages})
+    summary = run.summary
+    print_summary(sc, summary, run.metrics.model_dump(), out, args.json, {"messages": summary.messages})
     return 0
 
 
