@@ -58,6 +58,8 @@ class Run:
         self.path = Path(path)
         self._given = messages
         self.summary = summary  # what the engine said of a run it made (steps, end, wall time), else None
+        if getattr(summary, "run", None) is not None:  # an emulation's recorder handed the run over, as logged
+            self.__dict__["data"] = summary.run
         if _temporary is not None:  # the folder goes with the last reference to this run
             self._finalizer = weakref.finalize(self, shutil.rmtree, str(_temporary), True)
 
@@ -221,11 +223,13 @@ def simulate(sc: Scenario | str, out: str | Path | None = None, progress=None, r
 
 
 def emulate(sc: Scenario | str, clock: str = "realtime", out: str | Path | None = None, timeout: float = 60.0,
-            keys: bool | str | Path = True, restart: int = 0, progress=None) -> Run:
+            keys: bool | str | Path = True, restart: int = 0, progress=None, run_id: str | None = None,
+            view_port: int | None = None) -> Run:
     """Run a scenario with every node its own process on Zenoh (`coopcruise emulate`):
     `clock` realtime (the plant ticks every dt of wall time) or lockstep (a barrier per
     period in virtual time: equal to `simulate`). `keys`: True (fresh credentials and
-    access rules for the run), a folder of them, or False. Raises
+    access rules for the run), a folder of them, or False; `restart`: how many times an
+    agent that dies is started again; `view_port`: serve the run live to Foxglove. Raises
     `coopcruise.tools.emulate.EmulationError` (one line) when the run cannot be had."""
     from .tools.emulate import emulate as run
 
@@ -233,8 +237,9 @@ def emulate(sc: Scenario | str, clock: str = "realtime", out: str | Path | None 
         raise ValueError(f"clock {clock!r}: realtime or lockstep")
     sc = scenario(sc) if isinstance(sc, str) else sc
     path, tmp = _out(sc, out)
-    summary = run(sc, clock=clock, out=path, progress=progress, timeout=timeout, keys=keys, restart=restart)
-    return Run(summary.out, _temporary=tmp)
+    summary = run(sc, clock=clock, out=path, run_id=run_id, progress=progress, timeout=timeout, keys=keys,
+                  restart=restart, view_port=view_port)
+    return Run(summary.out, _temporary=tmp, summary=summary)
 
 
 def load(path: str | Path) -> Run:

@@ -33,9 +33,9 @@ def cmd_emulate(args) -> int:
 
     if starter.enabled():  # started already by the console command (tools.console), or here
         starter.shared(solvers=stalls_count(args.clock))  # its imports go on beside the launcher's own
+    from ... import api
     from ...bus.run import new_run_id
-    from ..emulate import EmulationError, emulate
-    from ..metrics import compute_metrics
+    from ..emulate import EmulationError
     from ..runlog import default_log
 
     sc = load_scenario(args.scenario, args.overrides, args.seed)
@@ -44,14 +44,14 @@ def cmd_emulate(args) -> int:
     run_id = new_run_id()
     out = Path(args.out) if args.out else default_log(sc, run_id)
     try:
-        summary = emulate(sc, clock=args.clock, out=out, run_id=run_id, progress=progress, timeout=args.timeout,
+        run = api.emulate(sc, clock=args.clock, out=out, run_id=run_id, progress=progress, timeout=args.timeout,
                           view_port=view_port, keys=args.keys or not args.no_auth, restart=args.restart)
     except EmulationError as exn:
         print(f"coopcruise: emulate: {exn}" + (f" (logs in {exn.logs})" if exn.logs else ""), file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         raise Interrupted(left_behind(out, out.with_suffix(".logs"))) from None
-    m = compute_metrics(summary.run_data())
+    summary, m = run.summary, run.metrics.model_dump()
     extra = {"clock": args.clock, "startup_s": round(summary.startup_s, 3), "launch_attempts": summary.attempts,
              "restarts": summary.restarts,
              "real_time_factor": round(summary.steps * sc.dt / max(summary.run_s, 1e-9), 2)}
