@@ -210,7 +210,9 @@ def test_the_qp_example_gives_the_same_decisions_on_two_solvers():
 
 @pytest.mark.slow
 def test_a_plugin_runs_in_lockstep_and_real_time_emulation(plugin_dir):
-    sc = cc.scenario("paper-emu-nonsymmetric", {**SHORT, "controller.kind": "consensus.py:Consensus"})
+    # leader-brake's double integrators: the paper's vehicles are open-loop unstable, and a
+    # real-time run whose commands a loaded machine delays past their deadlines can diverge
+    sc = cc.scenario("leader-brake", {**SHORT, "controller.kind": "consensus.py:Consensus"})
     sim = cc.simulate(sc)
     lock = cc.emulate(sc, clock="lockstep", out=plugin_dir / "lock.mcap")
     pd.testing.assert_frame_equal(_decisions(lock), _decisions(sim))
@@ -221,8 +223,7 @@ def test_a_plugin_runs_in_lockstep_and_real_time_emulation(plugin_dir):
 
 @pytest.mark.slow
 def test_a_plugin_past_its_budget_in_real_time_is_that_steps_fallback(plugin_dir):
-    sc = cc.scenario("paper-emu-nonsymmetric", {**SHORT, "controller.kind": "consensus.py:Slow",
-                                                "controller.budget_ms": 80})
+    sc = cc.scenario("leader-brake", {**SHORT, "controller.kind": "consensus.py:Slow", "controller.budget_ms": 80})
     run = cc.emulate(sc, clock="realtime", out=plugin_dir / "real.mcap")
     m = run.metrics
     assert m.completed
