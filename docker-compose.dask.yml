@@ -1,5 +1,5 @@
 # A Dask cluster for `coopcruise sweep`: a scheduler and two workers, from the node image
-# and the cluster extra (coopcruise-dask; `./dev compose` builds it with the node image).
+# and the cluster extra (coopcruise-dask; `docker/prepare.sh .venv/bin/python --dask` builds it).
 # Then, on the host:
 #
 #   docker-compose -f docker-compose.dask.yml up -d

@@ -2,8 +2,9 @@
 # Everything `docker-compose up` needs, made where missing: a base image (the default
 # one if it can be pulled, else a local one from Debian's packages), the wheels of
 # coopcruise and its dependencies (built with this host's pip: a container build cannot
-# reach the package index), the node image (a node's dependencies only) and the Dask
-# workers' image (the node image and the cluster extra). Usage: docker/prepare.sh PYTHON
+# reach the package index), the node image (a node's dependencies only) and, with --dask,
+# the Dask workers' image (the node image and the cluster extra).
+# Usage: docker/prepare.sh PYTHON [--dask]
 # Prints the base image it chose on stdout.
 #        docker/prepare.sh --tag   prints the node image's tag: this checkout's version and
 #        place, so that two checkouts on one host do not rebuild each other's image
@@ -11,7 +12,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 tag="$(sed -n 's/^version = "\(.*\)"/\1/p' pyproject.toml)-$(pwd -P | cksum | cut -d' ' -f1)"
 if [[ ${1:-} == --tag ]]; then echo "$tag"; exit 0; fi
-PY=${1:?usage: docker/prepare.sh PYTHON}
+PY=${1:?usage: docker/prepare.sh PYTHON [--dask]}
+dask=${2:-}  # --dask: the Dask workers' image too (docker-compose.dask.yml)
 say() { echo "compose: $*" >&2; }
 base=${COOPCRUISE_BASE_IMAGE:-}
 if [[ -z $base ]]; then
@@ -36,7 +38,7 @@ if [[ ! -f wheelhouse/deps/.stamp || pyproject.toml -nt wheelhouse/deps/.stamp ]
   touch wheelhouse/deps/.stamp
 fi
 mkdir -p wheelhouse/cluster
-if [[ ! -f wheelhouse/cluster/.stamp || pyproject.toml -nt wheelhouse/cluster/.stamp ]]; then
+if [[ $dask == --dask ]] && [[ ! -f wheelhouse/cluster/.stamp || pyproject.toml -nt wheelhouse/cluster/.stamp ]]; then
   say "downloading the Dask workers' wheels"
   rm -f wheelhouse/cluster/*.whl
   cluster=$("$PY" -c 'import tomllib; print("\n".join(tomllib.load(open("pyproject.toml", "rb"))["project"]["optional-dependencies"]["cluster"]))')
@@ -55,7 +57,10 @@ build() {  # target image
   new=$(docker image inspect -f '{{.Id}}' "$2:$tag")
   if [[ -n $old && $old != "$new" ]]; then docker image rm "$old" >/dev/null 2>&1 || true; fi
 }
-say "building the node image coopcruise-node:$tag and the Dask workers' coopcruise-dask:$tag on $base"
+say "building the node image coopcruise-node:$tag on $base"
 build node coopcruise-node
-build dask coopcruise-dask
+if [[ $dask == --dask ]]; then
+  say "building the Dask workers' image coopcruise-dask:$tag"
+  build dask coopcruise-dask
+fi
 echo "$base"

@@ -60,8 +60,8 @@ def image():
     why = _no_engine()
     if why:
         pytest.skip(f"compose tests skipped: {why}")
-    r = subprocess.run([str(ROOT / "docker" / "prepare.sh"), sys.executable], capture_output=True, text=True,
-                       timeout=1200)
+    r = subprocess.run([str(ROOT / "docker" / "prepare.sh"), sys.executable, "--dask"], capture_output=True,
+                       text=True, timeout=1200)
     assert r.returncode == 0, r.stderr[-2000:]
     return r.stdout.strip()
 
