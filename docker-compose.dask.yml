@@ -22,6 +22,7 @@ x-dask: &dask
   init: true
   working_dir: /work
   entrypoint: [dask]
+  volumes: ["./examples:/work/examples:ro"]  # controller plug-ins, at the path a scenario names on the host
 
 services:
   scheduler:

@@ -5,9 +5,12 @@ give the same decisions bit for bit."""
 
 import hashlib
 import json
+import shutil
 import subprocess
 import sys
 import textwrap
+
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -16,6 +19,7 @@ import pytest
 import coopcruise as cc
 from coopcruise.scenarios.load import ScenarioError
 
+ROOT = Path(__file__).resolve().parent.parent
 SHORT = {"duration_s": 6.0, "network.v2v.delay_ms": 60, "network.v2v.jitter_ms": 30}
 TIGHT = {"tol_gap_abs": 1e-11, "tol_gap_rel": 1e-11, "tol_feas": 1e-11}
 
@@ -181,10 +185,7 @@ def test_an_installed_package_declares_a_plugin_by_name(tmp_path, monkeypatch):
 def test_the_cacc_example_keeps_its_time_gap_and_reaches_formation():
     """examples/cacc.py from where the examples are: every follower ends in its slot at
     the cruise speed, at least its time gap's worth behind its predecessor all along."""
-    from pathlib import Path
-
-    root = Path(__file__).resolve().parent.parent
-    kind = f"{root / 'examples' / 'cacc.py'}:PloegCacc"
+    kind = f"{ROOT / 'examples' / 'cacc.py'}:PloegCacc"
     run = cc.simulate(cc.scenario("paper-emu-nonsymmetric", {"controller.kind": kind}))
     m = run.metrics
     assert m.completed and m.synchronized and m.fallback_steps == 0
@@ -197,9 +198,7 @@ def test_the_qp_example_gives_the_same_decisions_on_two_solvers():
     """examples/qp_mpc.py on DAQP and on Clarabel (two algorithms, an active-set and an
     interior-point one, the latter held to tight tolerances): the same inputs, to the
     solvers' tolerance, over the whole closed loop."""
-    from pathlib import Path
-
-    kind = f"{Path(__file__).resolve().parent.parent / 'examples' / 'qp_mpc.py'}:QpMpc"
+    kind = f"{ROOT / 'examples' / 'qp_mpc.py'}:QpMpc"
     runs = [cc.simulate(cc.scenario("paper-emu-nonsymmetric", {**SHORT, "controller.kind": kind,
                                                                "controller.params": params}))
             for params in ({"solver": "daqp"}, {"solver": "clarabel", "options": TIGHT})]
@@ -219,6 +218,13 @@ def test_a_plugin_runs_in_lockstep_and_real_time_emulation(plugin_dir):
     real = cc.emulate(sc, clock="realtime", out=plugin_dir / "real.mcap")
     assert real.metrics.completed and set(real.plans["controller"]) == {"consensus.py:Consensus"}
     assert real.replay_check().reproduced
+    # and the CACC example, where the repository keeps it, in lockstep and in real time
+    cacc = f"{ROOT / 'examples' / 'cacc.py'}:PloegCacc"
+    sc = cc.scenario("leader-brake", {**SHORT, "controller.kind": cacc})
+    lock = cc.emulate(sc, clock="lockstep")
+    pd.testing.assert_frame_equal(_decisions(lock), _decisions(cc.simulate(sc)))
+    real = cc.emulate(sc, clock="realtime")
+    assert real.metrics.completed and set(real.plans["controller"]) == {cacc} and real.replay_check().reproduced
 
 
 @pytest.mark.slow
@@ -255,11 +261,13 @@ def test_a_plugin_sweep_on_a_dask_cluster(plugin_dir, dask_cluster):
     workers would where the file is."""
     address, procs = dask_cluster
     sc = cc.scenario("paper-emu-nonsymmetric", {"duration_s": 4.0})
-    table = cc.sweep(sc, {"controller.kind": ["consensus.py:Consensus", "consensus.py:Faulty"]}, scheduler=address,
-                     progress=False)
-    assert list(table["status"]) == ["ok", "ok"] and all(p.poll() is None for p in procs)
-    assert list(table["fallback_steps"]) == [0, 4]
+    shutil.copy(ROOT / "examples" / "cacc.py", plugin_dir / "cacc.py")
+    table = cc.sweep(sc, {"controller.kind": ["consensus.py:Consensus", "consensus.py:Faulty", "cacc.py:PloegCacc"]},
+                     scheduler=address, progress=False)
+    assert list(table["status"]) == ["ok", "ok", "ok"] and all(p.poll() is None for p in procs)
+    assert list(table["fallback_steps"]) == [0, 4, 0]
     assert table["first_fallback"].iloc[1].startswith("step 5, vehicle 1")
+    assert table["controller"].iloc[2] == "cacc.py:PloegCacc"
 
 
 def test_a_plugins_log_reads_without_the_plugin_and_replay_says_what_is_missing(plugin_dir):
