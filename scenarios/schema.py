@@ -21,6 +21,7 @@ ControllerKind = Literal[
     "bargaining", "centralized-bargaining", "centralized", "decentralized", "linear-consensus"
 ]
 CONTROLLER_KINDS: tuple[str, ...] = ControllerKind.__args__  # type: ignore[attr-defined]
+BARGAINING_KINDS = ("bargaining", "centralized-bargaining")  # the controllers that keep a disagreement point
 
 
 class _Strict(BaseModel):

@@ -79,6 +79,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict
 
 from ..scenarios.reference import reference
+from ..scenarios.schema import BARGAINING_KINDS
 from .rundata import RunData
 
 
@@ -251,7 +252,7 @@ def compute_metrics(run: RunData) -> dict:
     agreement = _agreement(run, worst < c.agreement_delta) if completed else None
     bargain, beta_ratio = _bargain(run.beta, c.bargain_tol, completed)
     status = run.status
-    bargains = run.kind in ("bargaining", "centralized-bargaining")  # else no bargain to agree on
+    bargains = run.kind in BARGAINING_KINDS  # else no bargain to agree on
     gaps = run.gap[np.isfinite(run.gap)]
     ss = string_stability(run)
     return {

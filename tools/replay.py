@@ -26,7 +26,7 @@ from ..agents.platoon import build_platoon
 from ..bus.wire import topics
 from ..bus.wire.messages import Plan, PlantState
 from ..plant.dynamics import VehicleModel
-from ..scenarios.schema import Scenario
+from ..scenarios.schema import BARGAINING_KINDS, Scenario
 
 TOLERANCE = 1e-9
 
@@ -164,15 +164,12 @@ def check(scenario: Scenario, run_id: str, messages, vehicle: int | None = None,
     return report
 
 
-BETA_KINDS = ("bargaining", "centralized-bargaining")  # the controllers that keep a disagreement point
-
-
 def format_report(r: ReplayReport) -> str:
     s = r.summary()
     head = (f"replay: {s['decisions']} decisions of {s['recorded_controller']}"
             + (f", replayed by {s['controller']}" if s["controller"] != s["recorded_controller"] else ""))
     lines = [head]
-    betas = all(k in BETA_KINDS for k in (s["controller"], s["recorded_controller"]))  # both keep one
+    betas = all(k in BARGAINING_KINDS for k in (s["controller"], s["recorded_controller"]))  # both keep one
     for v in s["vehicles"]:
         first = "" if v["first_diff_step"] is None else f", first difference at step {v['first_diff_step']}"
         beta = f", beta {v['max_beta_diff']:.3g}" if betas else ""

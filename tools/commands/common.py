@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 
 from ...bus.engine.clock import stopwatch
+from ...scenarios.schema import BARGAINING_KINDS
 from ..progress import ProgressLine
 
 EXIT_USAGE = 2
@@ -96,7 +97,7 @@ def print_summary(sc, summary, m, out, as_json: bool, extra: dict | None = None)
         print(f"  bargain {verdict}; vehicle-steps agreed "
               f"{m['agreed_steps']}, disagreement {m['disagreement_steps']}, fallback {m['fallback_steps']}")
     if m["max_kkt_residual"] is not None:
-        what = "bargains" if sc.controller.kind in ("bargaining", "centralized-bargaining") else "QPs"
+        what = "bargains" if sc.controller.kind in BARGAINING_KINDS else "QPs"
         print(f"  certified vehicle-steps: {m['certified_optimal_steps']} optimal, {m['certified_infeasible_steps']} "
               f"infeasible {what}; max KKT residual {m['max_kkt_residual']:.1e}")
     if m["first_fallback"]:
