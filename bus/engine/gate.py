@@ -28,12 +28,12 @@ def undecodable(exn: ValidationError) -> str:
     return NOT_FINITE if "finite_number" in kinds else "does not match its schema"
 
 
-def refused(run_id: str, topic: str, msg: BaseModel) -> str | None:
+def refused(run_id: str, topic: str, msg: BaseModel, root: str | None = None) -> str | None:
     """Why a decoded message is not taken (None: it is): the application's own check of who
     may say what (bus.zenoh.access states the rules; Zenoh enforces them where it has the
-    keys)."""
+    keys). `root`: the run's key prefix, `topics.root(run_id) + "/"` (a receiver's, made once)."""
     h = msg.header
-    if h.run_id != run_id or not topic.startswith(topics.root(run_id) + "/"):
+    if h.run_id != run_id or not topic.startswith(root or topics.root(run_id) + "/"):
         return "another run"
     if h.sender != topics.owner(topic):
         return "sender does not own the topic"

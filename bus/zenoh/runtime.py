@@ -83,6 +83,7 @@ class NodeRuntime:
         self._last_ack = -1.0
         self.start_t0: float | None = None  # launcher: the start it announces in its hellos
         self._started: set[str] = set()
+        self._root = topics.root(run_id) + "/"
         self.rejected: dict[str, int] = {}  # reason -> messages dropped on decoding (reported in the bye)
         self._diag_t = -DIAGNOSTICS_S
         self._diag_seq = 0
@@ -102,7 +103,7 @@ class NodeRuntime:
             return self._drop("unknown topic", raw.wall)
         except ValidationError as exn:
             return self._drop(undecodable(exn), raw.wall)
-        verdict = refused(self.run_id, raw.topic, msg)
+        verdict = refused(self.run_id, raw.topic, msg, self._root)
         if verdict is not None:
             return self._drop(verdict, raw.wall)
         if isinstance(msg, RunMeta) and self.meta is None and msg.header.sender == topics.COORDINATOR:

@@ -80,13 +80,6 @@ def cmd_replay(args) -> int:
     msgs, meta, sc = read_run(args.log)
     if args.bus:
         return _replay_bus(args, msgs, meta)
-    if args.controller is not None and args.controller not in CONTROLLER_KINDS:
-        from ...scenarios.plugins import PluginError, resolve
-
-        try:
-            resolve(args.controller)
-        except PluginError as exn:
-            raise UsageError(f"replay: --controller {exn}") from None
     if args.vehicle is not None and not 0 <= args.vehicle < sc.n_vehicles:
         raise UsageError(f"replay: --vehicle {args.vehicle}: the run has vehicles 0..{sc.n_vehicles - 1}")
     from ...scenarios.plugins import PluginError
@@ -94,8 +87,9 @@ def cmd_replay(args) -> int:
     try:
         rep = check(sc, meta.header.run_id, msgs, vehicle=args.vehicle, from_step=args.from_step,
                     controller=args.controller)
-    except PluginError as exn:  # the log's own plug-in is not here
-        raise UsageError(f"replay: the run's controller {sc.controller.kind!r}: {exn}") from None
+    except PluginError as exn:  # the plug-in that replays (--controller, or the log's own) is not here
+        which = f"--controller {args.controller!r}" if args.controller else f"the run's controller {sc.controller.kind!r}"
+        raise UsageError(f"replay: {which}: {exn}") from None
     counterfactual = rep.controller != rep.recorded_controller
     out = {**rep.summary()}
     if counterfactual:
