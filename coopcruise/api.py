@@ -73,11 +73,9 @@ class Run:
 
     @cached_property
     def _read(self) -> tuple[list, RunMeta, Scenario]:
-        from .tools.runlog import _run_of, read_run
+        from .tools.runlog import read_kept, read_run
 
-        if self._given is not None:  # as the writer wrote them; the log's reader orders by log time
-            return _run_of(str(self.path), sorted(self._given, key=lambda m: m.log_time_ns))
-        return read_run(self.path)
+        return read_run(self.path) if self._given is None else read_kept(self.path, self._given)
 
     @property
     def messages(self) -> list[LoggedMessage]:

@@ -91,12 +91,16 @@ def load_run(path: str | Path, warn=_warn) -> RunData:
     return run_data(path, msgs, meta, scenario)
 
 
-def kept_run(path: str | Path, kept: list) -> RunData:
-    """What `load_run(path)` gives, from the messages as they were written to it
+def read_kept(path: str | Path, kept: list) -> tuple[list, RunMeta, Scenario]:
+    """What `read_run(path)` gives, from the messages as they were written to it
     (`McapRecorder(keep=True).kept`), without reading the file back: the log's reader
     orders them by log time, ties in file order, as this does."""
-    path = str(path)
-    return run_data(path, *_run_of(path, sorted(kept, key=lambda m: m.log_time_ns)))
+    return _run_of(str(path), sorted(kept, key=lambda m: m.log_time_ns))
+
+
+def kept_run(path: str | Path, kept: list) -> RunData:
+    """What `load_run(path)` gives, from the messages as they were written to it (`read_kept`)."""
+    return run_data(str(path), *read_kept(path, kept))
 
 
 def written_run(path: str | Path, kept: list | None, warn=_warn) -> RunData:
