@@ -42,7 +42,7 @@ norm `|x_i - x_j|` of the state difference.
   reference; null when the graph has no two consecutive edges. Superseded by the figures
   below (it divides the first follower's error by the leader's tracking error, so it is
   above 1 in every run, and contradicts `string_stable`); kept in `metrics.csv` for the sweeps
-  that read it, no longer drawn nor in a sweep's report.
+  that read it; not drawn, nor in a sweep's report.
 
 String stability, as CACC work measures it (Ploeg et al., "Lp string stability of
 cascaded systems", IEEE TCST 2014; Naus et al., IEEE TVT 2010). Vehicle i follows vehicle
