@@ -83,8 +83,7 @@ class NoSuchVehicle(ValueError):
 
 def _ingest(ev: EventQueue, rt: NodeRuntime, inc, now: float) -> None:
     if isinstance(inc.msg, (Plan, PlantState)):
-        at = rt.arrival(inc, now)
-        if at is not None:
+        for at in rt.arrivals(inc, now):
             ev.push(at, delivery_priority(inc.topic), inc)
 
 

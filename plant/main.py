@@ -45,8 +45,7 @@ def main(run_id: str, endpoints: ZenohEndpoints, timeout: float = 60.0) -> int:
 
 def _handle_command(plant: PlantNode, rt: NodeRuntime, inc, now: float) -> None:
     if isinstance(inc.msg, Command):
-        at = rt.arrival(inc, now)
-        if at is not None:
+        for at in rt.arrivals(inc, now):
             plant.on_command(inc.msg, at)
 
 

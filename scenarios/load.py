@@ -28,6 +28,7 @@ def preset_names() -> list[str]:
 
 
 def _read(ref: str) -> tuple[str, dict[str, Any]]:
+    """The scenario's source (its file, or `preset:NAME`) and its data."""
     path = Path(ref)
     if path.suffix in (".toml", ".json") or path.exists():
         source = str(path)
@@ -108,16 +109,18 @@ def load_scenario(
             apply_override(data, assignment)
     if seed is not None:
         data["seed"] = seed
-    return validate(data, source, plugins=True)
+    base = str(Path(ref).parent) if not source.startswith("preset:") else str(resources.files(__package__) / PRESET_DIR)
+    return validate(data, source, plugins=True, base=base)
 
 
-def validate(data: dict[str, Any], source: str, plugins: bool = False) -> Scenario:
+def validate(data: dict[str, Any], source: str, plugins: bool = False, base: str | None = None) -> Scenario:
     """`data` as a Scenario, or ScenarioError (one line). `plugins`: a controller plug-in
     is imported and its params validated (where a scenario comes in, `load_scenario`); a
     scenario read back from a log or a run/meta is not held to its plug-in being here
-    (the agents, which run it, import it)."""
+    (the agents, which run it, import it). `base`: the folder that the files a scenario
+    names (traces) are relative to (the scenario file's; None: the working directory)."""
     try:
-        return Scenario.model_validate(data, context={"plugins": plugins})
+        return Scenario.model_validate(data, context={"plugins": plugins, "base": base})
     except ValidationError as exn:
         err = exn.errors()[0]
         loc = [str(p) for p in err["loc"]]

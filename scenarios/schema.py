@@ -7,25 +7,20 @@ Units: seconds, metres, m/s, milliseconds where the name says `_ms`.
 
 from __future__ import annotations
 
-import math
-from typing import Literal
+from typing import Any, Literal
 
-from typing import Any
-
-from pydantic import (BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator,
-                      model_serializer, model_validator)
+from pydantic import Field, ValidationError, ValidationInfo, field_validator, model_serializer, model_validator
 
 from .instants import instant
+from .leader import Leader
+from .links import LINK_CLASSES, Blackout, DelayTrace, GilbertElliott, Link, LinkOverride, Network  # noqa: F401 - the schema
+from .strict import Strict as _Strict, without_defaults
 
 ControllerKind = Literal[
     "bargaining", "centralized-bargaining", "centralized", "decentralized", "linear-consensus"
 ]
 CONTROLLER_KINDS: tuple[str, ...] = ControllerKind.__args__  # type: ignore[attr-defined]
 BARGAINING_KINDS = ("bargaining", "centralized-bargaining")  # the controllers that keep a disagreement point
-
-
-class _Strict(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)  # NaN or inf: refused at once
 
 
 class Uncertainty(_Strict):
@@ -51,13 +46,37 @@ class Vehicle(_Strict):
         return v
 
 
+TOPOLOGIES = ("pf", "plf", "bd", "all")
+
+
+def topology_edges(topology: str, n: int) -> tuple[tuple[int, int], ...]:
+    """The `[sender, receiver]` edges of a named topology on vehicles 0..n-1 (0 the leader,
+    i following i - 1 on the road): `pf` predecessor-following (i-1 -> i), `plf`
+    predecessor-leader-following (pf and 0 -> i), `bd` bidirectional (i-1 <-> i), `all`
+    all-to-all."""
+    if topology == "pf":
+        return tuple((i - 1, i) for i in range(1, n))
+    if topology == "plf":
+        return tuple((i - 1, i) for i in range(1, n)) + tuple((0, i) for i in range(2, n))
+    if topology == "bd":
+        return tuple(e for i in range(1, n) for e in ((i - 1, i), (i, i - 1)))
+    return tuple((j, i) for i in range(n) for j in range(n) if i != j)
+
+
 class Graph(_Strict):
     """Communication digraph. `edges` are `[sender, receiver]` pairs: the receiver hears
     the sender, so the sender is one of the receiver's in-neighbours `N_i` (SPEC §2).
-    `weights` (default all 1) are `w_ij`, one per edge. Vehicle 0 is the leader."""
+    `topology` (pf, plf, bd, all: `topology_edges`) names the edges instead of listing them;
+    the scenario resolves it into `edges` for its vehicles. `weights` (default all 1) are
+    `w_ij`, one per edge. Vehicle 0 is the leader."""
 
-    edges: tuple[tuple[int, int], ...]
+    topology: Literal["pf", "plf", "bd", "all"] | None = None
+    edges: tuple[tuple[int, int], ...] = ()
     weights: tuple[float, ...] | None = None
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler):
+        return without_defaults(self, handler(self), ("topology",))
 
     @model_validator(mode="after")
     def _weights_match(self) -> "Graph":
@@ -155,59 +174,6 @@ class Controller(_Strict):
         return self
 
 
-class Link(_Strict):
-    """One link class of the network model. `distribution` shapes the jitter around
-    `delay_ms`: `uniform` on `[delay - jitter, delay + jitter]`, `normal` with standard
-    deviation `jitter`, `pareto` (heavy tail, shape 2.5, scale `jitter`, added to
-    `delay`), `constant` ignores jitter. Delays are clipped at zero."""
-
-    delay_ms: float = 0.0
-    jitter_ms: float = 0.0
-    loss: float = Field(0.0, description="drop probability")
-    distribution: Literal["constant", "uniform", "normal", "pareto"] = "uniform"
-
-    @model_validator(mode="after")
-    def _check(self) -> "Link":
-        if self.delay_ms < 0 or self.jitter_ms < 0:
-            raise ValueError("delay_ms and jitter_ms must be non-negative")
-        if not 0.0 <= self.loss < 1.0:
-            raise ValueError("loss: must lie in [0, 1)")
-        return self
-
-
-class Network(_Strict):
-    sensor: Link = Link()
-    actuation: Link = Link()
-    v2v: Link = Link()
-
-
-class Leader(_Strict):
-    """Reference for the pinned leader: its speed deviation `dv(t)` from the cruise speed,
-    given by breakpoints `[[t_s, dv_mps], ...]` at strictly increasing times `t_s >= 0`;
-    `dv = 0` before the first breakpoint and the last value holds after the last one.
-    `interpolation`: `step` holds each breakpoint's value until the next (piecewise
-    constant), `linear` ramps linearly from one breakpoint to the next. The position
-    reference is the integral of `dv` from t = 0 (scenarios/reference.py). Empty: hold the
-    cruise slot (x_ref = 0). Example, a 5 m/s drop over 2 s at 10 s:
-    `profile = [[10, 0], [12, -5]]`, `interpolation = "linear"`."""
-
-    profile: tuple[tuple[float, float], ...] = ()
-    interpolation: Literal["step", "linear"] = "step"
-
-    @model_validator(mode="after")
-    def _check(self) -> "Leader":
-        for k, (t, dv) in enumerate(self.profile):
-            if not (math.isfinite(t) and math.isfinite(dv)):
-                raise ValueError(f"profile: breakpoint {k} is not finite ({t}, {dv})")
-            if t < 0:
-                raise ValueError(f"profile: breakpoint {k} is at a negative time ({t:g} s)")
-            if k > 0 and t <= self.profile[k - 1][0]:
-                raise ValueError(
-                    f"profile: breakpoint times must be strictly increasing ({t:g} s after {self.profile[k - 1][0]:g} s)"
-                )
-        return self
-
-
 class Faults(_Strict):
     """What the nodes do when another node stops answering (a controller that reboots, a
     plant that dies)."""
@@ -241,6 +207,24 @@ class Scenario(_Strict):
     leader: Leader = Leader()
     faults: Faults = Faults()
 
+    @model_validator(mode="before")
+    @classmethod
+    def _resolve_topology(cls, data):
+        """A graph named by its topology gets that topology's edges for these vehicles (a
+        graph that lists edges too must list those)."""
+        if not isinstance(data, dict) or not isinstance(data.get("graph"), dict):
+            return data
+        graph, vehicles = data["graph"], data.get("vehicles")
+        topo = graph.get("topology")
+        if topo in TOPOLOGIES and isinstance(vehicles, (list, tuple)):
+            edges = [list(e) for e in topology_edges(topo, len(vehicles))]
+            given = graph.get("edges")
+            if given and [list(e) for e in given] != edges:
+                raise ValueError(f"graph.edges: not the edges of topology {topo!r} for {len(vehicles)} vehicles "
+                                 "(give one or the other)")
+            data = {**data, "graph": {**graph, "edges": edges}}
+        return data
+
     @model_validator(mode="after")
     def _check(self) -> "Scenario":
         if self.dt <= 0:
@@ -268,18 +252,40 @@ class Scenario(_Strict):
         missing = sorted(set(range(n)) - reached)
         if missing:
             raise ValueError(f"graph.edges: vehicles {missing} are not reached from the leader")
-        for t, dv in self.leader.profile:
-            if not self.speed_min <= self.cruise_speed + dv <= self.speed_max:
-                raise ValueError(
-                    f"leader.profile: reference speed {self.cruise_speed + dv:g} m/s at {t:g} s lies outside "
-                    f"[speed_min, speed_max] = [{self.speed_min:g}, {self.speed_max:g}] m/s"
-                )
+        self._check_leader()
+        for where, v in self.network.nodes_named():
+            if v != "plant" and not 0 <= v < n:
+                raise ValueError(f"{where}: vehicle {v} does not exist ({n} vehicles)")
         c = self.controller
         if c.beta0 is not None and len(c.beta0) != n:
             raise ValueError("controller.beta0: need one value per vehicle")
         if c.bargain_weights is not None and len(c.bargain_weights) != n:
             raise ValueError("controller.bargain_weights: need one value per vehicle")
         return self
+
+    def _check_leader(self) -> None:
+        """The leader's reference speed stays within the speed bounds, and a brake within
+        what the leader's input bound can do."""
+        ld = self.leader
+        for t, dv in ld.profile:
+            if not self.speed_min <= self.cruise_speed + dv <= self.speed_max:
+                raise ValueError(
+                    f"leader.profile: reference speed {self.cruise_speed + dv:g} m/s at {t:g} s lies outside "
+                    f"[speed_min, speed_max] = [{self.speed_min:g}, {self.speed_max:g}] m/s"
+                )
+        if ld.kind == "brake":
+            if ld.target_speed_mps is not None and not self.speed_min <= ld.target_speed_mps < self.cruise_speed:
+                raise ValueError(f"leader.target_speed_mps: {ld.target_speed_mps:g} m/s: a brake ends at a speed in "
+                                 f"[speed_min, cruise_speed) = [{self.speed_min:g}, {self.cruise_speed:g}) m/s")
+            can = abs(self.vehicles[0].b1) * self.u_max
+            if ld.decel_mps2 > can:
+                raise ValueError(f"leader.decel_mps2: {ld.decel_mps2:g} m/s^2 is beyond the leader's input bound "
+                                 f"(|b1| u_max = {can:g} m/s^2)")
+        lo, hi, t = ld.speed_range(self.cruise_speed, self.speed_min)
+        if lo < self.speed_min - 1e-9 or hi > self.speed_max + 1e-9:
+            bad = lo if lo < self.speed_min - 1e-9 else hi
+            raise ValueError(f"leader: reference speed {bad:g} m/s (at {t:g} s) lies outside [speed_min, speed_max] "
+                             f"= [{self.speed_min:g}, {self.speed_max:g}] m/s")
 
     @property
     def n_vehicles(self) -> int:

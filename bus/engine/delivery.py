@@ -49,6 +49,8 @@ NETWORKED = ("state", "command", "plan")
 class Arrival:
     arrival: float | None  # None: dropped
     event: NetEvent | None  # what to log, for a non-ideal link
+    again: float | None = None  # a second copy's arrival (the network model's duplicate)
+    again_event: NetEvent | None = None  # its own event: the same message, its own delay
 
 
 class Receiver:
@@ -69,7 +71,9 @@ class Receiver:
         if key not in self._routes:
             kind = topic.rsplit("/", 1)[-1]
             link = link_class(sender, self.name)
-            ideal = kind not in NETWORKED or sender in (topics.COORDINATOR, "recorder") or self.network.is_ideal(link)
+            ideal = kind not in NETWORKED or sender in (topics.COORDINATOR, "recorder")
+            if not ideal:
+                ideal = self.network.is_ideal(link, node_id(sender), node_id(self.name))
             self._routes[key] = None if ideal else (link, node_id(sender), node_id(self.name), topic_kind(topic))
         return self._routes[key]
 
@@ -79,13 +83,21 @@ class Receiver:
         if route is None:
             return Arrival(received, None)
         link, sender_id, receiver_id, kind = route
-        fate = self.network.deliver(link, sender_id, receiver_id, kind, h.seq)
-        due = instant(h.t + fate.delay_s)
-        late = 0.0 if fate.dropped else max(0.0, received - due)
+        fate = self.network.deliver(link, sender_id, receiver_id, kind, h.seq, h.t)
+        arrival, event = self._arrival(topic, msg, link, fate.dropped, fate.delay_s, received)
+        if fate.again_s is None:
+            return Arrival(arrival, event)
+        again, again_event = self._arrival(topic, msg, link, False, fate.again_s, received)
+        return Arrival(arrival, event, again, again_event)
+
+    def _arrival(self, topic: str, msg, link: str, dropped: bool, delay_s: float, received: float):
+        h = msg.header
+        due = instant(h.t + delay_s)
+        late = 0.0 if dropped else max(0.0, received - due)
         event = NetEvent(
             header=Header(run_id=self.run_id, sender=self._net_sender, seq=self._seq, step=h.step, t=received),
             topic=topic, msg_sender=h.sender, msg_seq=h.seq, receiver=self.name, link=link,
-            delay_ms=None if fate.dropped else fate.delay_s * 1e3, dropped=fate.dropped, late_ms=late * 1e3,
+            delay_ms=None if dropped else delay_s * 1e3, dropped=dropped, late_ms=late * 1e3,
         )
         self._seq += 1
-        return Arrival(None if fate.dropped else max(due, received), event)
+        return (None if dropped else max(due, received)), event

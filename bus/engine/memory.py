@@ -70,7 +70,9 @@ class MemoryBus:
         prio = delivery_priority(topic)
         for sub in self._subs.get(topic, ()):
             got = self._receivers[sub.name].receive(topic, msg, self.clock.now())
-            if got.event is not None:
-                self.record(topics.net_events(self.run_id, sub.name), got.event)
-            if got.arrival is not None:
-                self.clock.at(got.arrival, prio, lambda s=sub, a=got.arrival: s.handler(topic, msg, a))
+            for event in (got.event, got.again_event):
+                if event is not None:
+                    self.record(topics.net_events(self.run_id, sub.name), event)
+            for at in (got.arrival, got.again):
+                if at is not None:
+                    self.clock.at(at, prio, lambda s=sub, a=at: s.handler(topic, msg, a))

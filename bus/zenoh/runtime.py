@@ -270,17 +270,20 @@ class NodeRuntime:
         predecessor's)."""
         self.receiver = Receiver(self.run_id, self.name, NetworkModel.of(scenario), seq=seq)
 
-    def arrival(self, inc: Incoming, now: float) -> float | None:
-        """When the message counts as arrived (None: dropped); logs the network's verdict."""
+    def arrivals(self, inc: Incoming, now: float) -> tuple[float, ...]:
+        """When the message counts as arrived: none (dropped), once, or twice (the network
+        model's duplicate); logs the network's verdicts."""
         if self.receiver is None:
-            return now
+            return (now,)
         got = self.receiver.receive(inc.topic, inc.msg, now)
-        if got.event is not None:
+        for event in (got.event, got.again_event):
+            if event is None:
+                continue
             if self.held is None:
-                self.bus.publish(self._net_topic, got.event)
+                self.bus.publish(self._net_topic, event)
             else:
-                self.held.append((self._net_topic, got.event))
-        return got.arrival
+                self.held.append((self._net_topic, event))
+        return tuple(t for t in (got.arrival, got.again) if t is not None)
 
     def riders(self) -> list[tuple[str, BaseModel]]:
         """The network events held since the last call, to ride on the next put."""
