@@ -39,6 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
     scenarios.add_presets(sub)
     scenarios.add_scenario(sub)
     runs.add_sweep(sub)
+    runs.add_string_stability(sub)
     return ap
 
 

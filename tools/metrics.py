@@ -69,6 +69,18 @@ ratios run from vehicle 2 on.
   string stable); null with fewer than 3 vehicles or when the run did not finish.
 
 Only logged states with every vehicle's state finite enter these norms.
+
+Safety, as that work reads a run (the follower i behind i - 1 on the road):
+
+* `time_headway_min_s`: the smallest `gap_i / speed_i` over the followers and the run,
+  where the follower moves (speed above 0.1 m/s).
+* `ttc_min_s`: the smallest time to collision `gap_i / (speed_i - speed_{i-1})` where the
+  follower closes in (null: nobody ever closed in).
+* `collisions`: each follower whose gap reached zero or less, at its first such state:
+  `[{"vehicle": i, "t": t, "gap_m": gap}]` (empty: none); `collided` whether there was one.
+* `jerk_rms`: the root mean square of the jerk (m/s^3), from the per-period acceleration
+  `(v(k+1) - v(k)) / dt`, over every vehicle.
+* `input_energy`: `dt sum_k sum_i u_i(k)^2`, the inputs the controllers applied.
 """
 
 from __future__ import annotations
@@ -233,6 +245,12 @@ class Metrics(BaseModel):
     delay_error_ms_v2v_max: float | None
     messages_rejected: int
     messages_denied: int
+    time_headway_min_s: float | None
+    ttc_min_s: float | None
+    collided: bool
+    collisions: list[dict]
+    jerk_rms: float | None
+    input_energy: float | None
 
 
 def compute_metrics(run: RunData) -> dict:
@@ -299,6 +317,39 @@ def compute_metrics(run: RunData) -> dict:
         "bus_latency_ms_p99": _pct(run.latency_ms, 99),
         **_delay_errors(run),
         **_dropped(run),
+        **safety(run),
+    }
+
+
+def safety(run: RunData) -> dict:
+    """Time headway, time to collision, collisions, jerk and input energy (the module's
+    docstring)."""
+    gap, speed, dt = run.gap[:, 1:], run.speed, run.scenario.dt
+    follower = speed[:, 1:]
+    moving = np.isfinite(gap) & (follower > 0.1)
+    headway = gap[moving] / follower[moving]
+    closing = follower - speed[:, :-1]
+    closes = np.isfinite(gap) & np.isfinite(closing) & (closing > 0) & (gap > 0)
+    ttc = gap[closes] / closing[closes]
+    collisions = []
+    for i in range(gap.shape[1]):
+        hit = np.flatnonzero(gap[:, i] <= 0)
+        if hit.size:
+            k = int(hit[0])
+            collisions.append({"vehicle": i + 1, "t": float(run.t[k]), "gap_m": float(gap[k, i])})
+    collisions.sort(key=lambda c: (c["t"], c["vehicle"]))
+    v = run.x[:, :, 1]
+    acc = np.diff(v, axis=0) / dt
+    jerk = np.diff(acc, axis=0) / dt
+    jerk = jerk[np.all(np.isfinite(jerk), axis=1)]
+    u = run.u[np.all(np.isfinite(run.u), axis=1)]
+    return {
+        "time_headway_min_s": float(headway.min()) if headway.size else None,
+        "ttc_min_s": float(ttc.min()) if ttc.size else None,
+        "collided": bool(collisions),
+        "collisions": collisions,
+        "jerk_rms": float(np.sqrt(np.mean(jerk**2))) if jerk.size else None,
+        "input_energy": float(dt * np.sum(u**2)) if u.size else None,
     }
 
 
@@ -364,6 +415,8 @@ def format_metrics(m: dict) -> str:
 def _fmt(v) -> str:
     if isinstance(v, float):
         return f"{v:.6g}"
+    if isinstance(v, list) and v and isinstance(v[0], dict):  # collisions
+        return "; ".join(f"vehicle {c['vehicle']} at t={c['t']:g} s (gap {c['gap_m']:.3g} m)" for c in v)
     if isinstance(v, list):  # per-vehicle figures
         return "[" + ", ".join("null" if x is None else _fmt(x) for x in v) + "]"
     return str(v)

@@ -196,3 +196,44 @@ def add_sweep(sub) -> None:
                    help="run a grid of over 10,000 runs; replace another sweep in DIR")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(fn=cmd_sweep)
+
+
+def cmd_string_stability(args) -> int:
+    """The sine manoeuvre over a band of frequencies; exit 1 when a run failed, 0 otherwise
+    (string stable or not: the verdict is the result, in report.md)."""
+    from ..string_stability import run_string_stability, verdict_text
+    from ..sweep import SweepError
+
+    try:
+        res = run_string_stability(args.scenario, args.freqs, args.out, amplitude=args.amplitude, sets=args.overrides,
+                                   engine=args.engine, clock=args.clock, jobs=args.jobs, scheduler=args.scheduler,
+                                   transient_s=args.transient, cycles=args.cycles, ramp_cycles=args.ramp_cycles,
+                                   timeout=args.timeout, quiet=args.quiet)
+    except SweepError as exn:
+        raise UsageError(f"string-stability: {exn}") from None
+    print(f"string-stability: {verdict_text(res.stable, res.peaks)}; report: {res.report}")
+    return 1 if res.failed else 0
+
+
+def add_string_stability(sub) -> None:
+    p = sub.add_parser("string-stability", help="the leader's sine over a band of frequencies: |Gamma(jw)| vehicle "
+                                                "to vehicle, the peaks and the verdict")
+    p.add_argument("scenario", help="preset name or path to a scenario TOML file")
+    p.add_argument("--freqs", required=True, metavar="START:STOP:STEP",
+                   help="the frequencies (Hz): a range with the stop included, or f1,f2,...")
+    p.add_argument("--amplitude", type=float, default=1.0, help="the leader's speed amplitude (m/s, default 1)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE",
+                   help="an override of the scenario (repeatable)")
+    p.add_argument("--engine", choices=["simulate", "emulate"], default="simulate")
+    p.add_argument("--clock", choices=["realtime", "lockstep"], default=None, help="with --engine emulate")
+    p.add_argument("--jobs", type=int, default=None, help="runs at once on this machine (as sweep)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="run on the Dask cluster at ADDRESS")
+    p.add_argument("--transient", type=float, default=20.0, help="seconds left out of the fit (default 20)")
+    p.add_argument("--cycles", type=float, default=4.0,
+                   help="periods of the lowest frequency after the transient (default 4): the run's length")
+    p.add_argument("--ramp-cycles", type=float, default=0.0, help="periods over which the sine ramps in")
+    p.add_argument("--timeout", type=float, default=None, help="wall-time limit of one run (s)")
+    p.add_argument("--out", required=True, metavar="DIR", help="folder for the runs, gains.csv, peaks.csv, "
+                   "magnitude.png and report.md")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(fn=cmd_string_stability)

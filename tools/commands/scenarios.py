@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import sys
 
 from ...scenarios.load import load_scenario, preset_names
+from ...scenarios.schema import Scenario
 from .common import add_scenario_args
 
 
@@ -17,7 +19,19 @@ def cmd_presets(args) -> int:
 def cmd_scenario(args) -> int:
     sc = load_scenario(args.scenario, args.overrides, args.seed)
     print(json.dumps(sc.model_dump(mode="json"), indent=2))
+    for line in network_notes(sc):
+        print(line, file=sys.stderr)
     return 0
+
+
+def network_notes(sc: Scenario) -> list[str]:
+    """What the bursty-loss chains of a scenario amount to: each one's stationary loss and
+    mean burst length."""
+    net = sc.network
+    chains = [(f"network.{name}", getattr(net, name)) for name in ("sensor", "actuation", "v2v")]
+    chains += [(f"network.links.{k} ({o.sender} -> {o.receiver})", o) for k, o in enumerate(net.links)]
+    return [f"{where}.burst: stationary loss {lk.burst.stationary_loss:.2%}, mean burst "
+            f"{lk.burst.mean_burst:.3g} messages" for where, lk in chains if lk.burst is not None]
 
 
 def add_presets(sub) -> None:

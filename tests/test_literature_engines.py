@@ -1,0 +1,94 @@
+"""The literature's manoeuvres, networks and topologies in every engine: lockstep equals
+`simulate`, and real time applies the same draws (a message is never early, a late one
+counts from its receipt, a blackout drops by send time)."""
+
+import pytest
+
+from coopcruise.bus.log.recorder import McapRecorder, read_log
+from coopcruise.bus.wire.messages import NetEvent
+from coopcruise.scenarios.load import load_scenario
+from coopcruise.tools.emulate import emulate
+from coopcruise.tools.simulate import simulate
+
+from runs import same_run
+
+pytestmark = pytest.mark.slow
+
+EVERYTHING = [
+    "duration_s=6", "seed=4", "graph.topology=bd", "graph.edges=[]",
+    "leader.kind=sine", "leader.profile=[]", "leader.amplitude_mps=1.5", "leader.frequency_hz=0.4",
+    'network.v2v={"delay_ms": 60, "jitter_ms": 30, "burst": {"p_good_bad": 0.1, "p_bad_good": 0.4}, '
+    '"duplicate": 0.2, "duplicate_delay_ms": 70, "reorder": 0.1, "reorder_delay_ms": 150}',
+    'network.sensor={"trace": {"delays_ms": [10, 35, 80, 20], "order": "random"}}',
+    'network.actuation={"delay_ms": 20, "jitter_ms": 10, "loss": 0.05}',
+    'network.links=[{"sender": 2, "receiver": "plant", "delay_ms": 95, "distribution": "constant"}]',
+    'network.blackouts=[{"start_s": 2.0, "end_s": 3.0, "vehicle": 1}]',
+]
+
+
+def _events(log) -> tuple[dict, dict]:
+    """The network's verdicts by (receiver, topic, message seq, copy), and every logged
+    message's send time by (topic, seq)."""
+    fates, sent, copies = {}, {}, {}
+    for lm in read_log(log):
+        if isinstance(lm.msg, NetEvent):
+            e = lm.msg
+            key = (e.receiver, _unrooted(e.topic), e.msg_seq)
+            copies[key] = copies.get(key, -1) + 1
+            fates[(*key, copies[key])] = e
+        elif hasattr(lm.msg, "header"):
+            sent[(_unrooted(lm.topic), lm.msg.header.seq)] = lm.msg.header.t
+    return fates, sent
+
+
+def _unrooted(topic: str) -> str:
+    """A topic without its run's prefix (two runs of one scenario have two run ids)."""
+    return topic.split("/", 2)[2]
+
+
+def _simulated(tmp_path, sc):
+    log = tmp_path / "sim.mcap"
+    with McapRecorder.to_path(log) as rec:
+        simulate(sc, rec.write)
+    return log
+
+
+def test_lockstep_equals_simulate_with_every_model_of_the_literature(tmp_path):
+    sc = load_scenario("leader-brake", EVERYTHING)
+    sim = _simulated(tmp_path, sc)
+    res = emulate(sc, clock="lockstep", out=tmp_path / "ls.mcap", timeout=60)
+    assert res.reason == "completed"
+    same_run(sim, res.out)
+    a, _ = _events(sim)
+    b, _ = _events(res.out)
+    assert a.keys() == b.keys()
+    assert all((a[k].dropped, a[k].delay_ms, a[k].late_ms) == (b[k].dropped, b[k].delay_ms, b[k].late_ms) for k in a)
+    copies = [k for k in a if k[3] == 1]
+    assert copies and any(e.dropped for e in a.values())  # duplicates and drops were there to meet
+
+
+def test_real_time_applies_the_same_draws_never_early_and_drops_by_send_time(tmp_path):
+    sc = load_scenario("leader-brake", EVERYTHING)
+    sim_fates, _ = _events(_simulated(tmp_path, sc))
+    res = emulate(sc, clock="realtime", out=tmp_path / "rt.mcap", timeout=60)
+    assert res.reason == "completed"
+    fates, sent = _events(res.out)
+    common = fates.keys() & sim_fates.keys()
+    assert len(common) > 0.5 * len(sim_fates)
+    blackout = 0
+    for k, e in fates.items():
+        t_sent = sent.get((_unrooted(e.topic), e.msg_seq))
+        if t_sent is None:
+            continue
+        mine = "agent/1" in (e.receiver, e.msg_sender)  # vehicle 1's links: to or from its controller
+        down = mine and 2.0 <= t_sent < 3.0
+        if down and k[3] == 0:
+            assert e.dropped, e
+            blackout += 1
+        if not e.dropped and e.late_ms > 0:  # a late one counts from its receipt
+            assert e.header.t == pytest.approx(t_sent + e.delay_ms / 1e3 + e.late_ms / 1e3, abs=1e-6)
+        near_edge = mine and min(abs(t_sent - 2.0), abs(t_sent - 3.0)) < 0.2
+        if k in sim_fates and not down and not near_edge:
+            # the fate is the message's own: the same draw as in virtual time
+            assert (e.dropped, e.delay_ms) == (sim_fates[k].dropped, sim_fates[k].delay_ms), k
+    assert blackout > 10
