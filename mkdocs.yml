@@ -47,6 +47,7 @@ nav:
   - How-to:
       - From Python: how-to/python.md
       - Sweeps: how-to/sweeps.md
+      - Manoeuvres, networks, string stability: how-to/literature.md
       - Your own controller: how-to/your-controller.md
       - Containers: how-to/compose.md
       - Replay and counterfactuals: how-to/replay.md
@@ -62,4 +63,5 @@ nav:
       - The log: reference/log.md
       - Python API: reference/api.md
       - Environment variables: reference/environment.md
+  - The five controllers compared: comparison.md
   - Benchmarks: benchmarks.md

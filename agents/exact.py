@@ -16,7 +16,11 @@ constrained problem (exact in one step for a quadratic; damped, inside the log's
 for the Nash product). `kkt_residual` then certifies the answer: the largest of the
 stationarity, primal, complementarity and dual-sign residuals, each relative to the
 floating-point size of the numbers it is made of (`|A||x| + |b|` for a constraint, the sum
-of the magnitudes of the gradient's terms for stationarity). `CERTIFIED = 1e-9`.
+of the magnitudes of the gradient's terms for stationarity). `CERTIFIED = 1e-9`. A
+constraint whose size is below `ROW_FLOOR` of the program's largest is measured against
+that floor instead: a row tight at `b = 0` with the moves it reads at zero (a vehicle at
+its speed bound, standing still) has no size of its own, and its round-off (1e-17) would
+otherwise read as a relative gap of 1.
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ import numpy as np
 from .costs import Bounds, LsqCost
 
 CERTIFIED = 1e-9  # a KKT residual at most this (relative) certifies an optimum
+ROW_FLOOR = 1e-7  # a constraint's size, relative to the program's largest, below which the largest's share counts
 _TINY = 1e-300
 
 
@@ -341,8 +346,30 @@ def guess_active(lifted: Lifted, b: np.ndarray, x: np.ndarray, rel: float = 1e-6
 
 
 def finish(obj, lifted: Lifted, b: np.ndarray, x0: np.ndarray) -> Finish:
-    """`active_set` from x0, on the working set read off x0."""
-    return active_set(obj, lifted, b, x0, guess_active(lifted, b, x0))
+    """`active_set` from x0, on the working set read off x0 (its independent rows)."""
+    return active_set(obj, lifted, b, x0, independent_rows(lifted.A, guess_active(lifted, b, x0)))
+
+
+def independent_rows(A: np.ndarray, rows: list[int], rel: float = 1e-9) -> list[int]:
+    """`rows` without those that are combinations of the ones before them (to within `rel`
+    of their norm), in their order: a degenerate vertex (a vehicle standing at its speed
+    bound, whose rows over the horizon share a few moves) has far more rows tight than
+    independent, and a singular working set has no KKT solution to step by. Rows that
+    are independent already come back as they are."""
+    if len(rows) < 2 or (len(rows) <= A.shape[1] and np.linalg.matrix_rank(A[rows]) == len(rows)):
+        return rows
+    basis: list[np.ndarray] = []
+    kept = []
+    for i in rows:
+        r = A[i].astype(float).copy()
+        norm = float(np.linalg.norm(r))
+        for q in basis:
+            r -= (q @ r) * q
+        left = float(np.linalg.norm(r))
+        if left > rel * norm:
+            basis.append(r / left)
+            kept.append(i)
+    return kept
 
 
 def _to_drop(lam: np.ndarray, row_norm: np.ndarray, W: list[int], tol: float) -> int | None:
@@ -378,6 +405,7 @@ def active_set(obj, lifted: Lifted, b: np.ndarray, x0: np.ndarray, active: list[
     f = obj.value(x)
     g, H, size = obj.derivatives(x, sizes=True)
     scale0 = max(float(size.max()), _TINY) if m else 1.0
+    bscale = max(float(np.abs(b).max(initial=0.0)), float(np.abs(x).max(initial=0.0)), _TINY)  # the moves' scale
     it = 0
     for it in range(1, max_iter + 1):
         if it > 1:
@@ -391,7 +419,10 @@ def active_set(obj, lifted: Lifted, b: np.ndarray, x0: np.ndarray, active: list[
         p, lam = sol[:m], sol[m:]
         pmax = float(np.abs(p).max()) if m else 0.0
         on_W = not nW or float((np.abs(tight) / (np.abs(AW) @ np.abs(x) + np.abs(b[W]) + _TINY)).max()) <= 1e-15
-        stationary = pmax <= 1e-15 * max(float(np.abs(x).max()), _TINY) or (
+        # a working set of as many rows as moves is a vertex: once on it, no move is left
+        # (a vehicle standing at its speed bound, whose rows read zero: the tests of size
+        # after it have nothing to measure against there)
+        stationary = (nW >= m and pmax <= 1e-15 * bscale) or pmax <= 1e-15 * max(float(np.abs(x).max()), _TINY) or (
             on_W and float(np.abs(H @ p).max()) <= 1e-14 * scale0)
         if stationary:
             j = _to_drop(lam, row_norm, W, 1e-13 * scale0) if nW else None
@@ -402,7 +433,7 @@ def active_set(obj, lifted: Lifted, b: np.ndarray, x0: np.ndarray, active: list[
         t = 1.0 if obj.quadratic else _newton_length(obj, x, p, g, f)
         if t is None:
             break  # no decrease left to find: round-off
-        t, j = _first_blocking(A, b, x, p, W, t)
+        t, j = _first_blocking(A, b, x, p, W, t, lifted.abs_A)
         blocked = j is not None
         if blocked:
             W.append(j)
@@ -460,13 +491,16 @@ def _newton_length(obj: "NashProduct", x: np.ndarray, p: np.ndarray, g: np.ndarr
 
 
 def _first_blocking(A: np.ndarray, b: np.ndarray, x: np.ndarray, p: np.ndarray, W: list[int],
-                    t: float) -> tuple[float, int | None]:
+                    t: float, abs_A: np.ndarray) -> tuple[float, int | None]:
     """The step length along `p`, cut short by the first row outside `W` it would cross
-    (that row's index), or `t` and None."""
+    (that row's index), or `t` and None. A row that `p` moves along to within round-off
+    (`A_j p` at most 1e-12 of `|A_j||p|`) does not block: at a degenerate vertex (more rows
+    tight than moves: a vehicle standing at its speed bound) such a row is a combination
+    of the working set's, and taking it in would make the set singular."""
     Ap = A @ p
     inW = np.zeros(A.shape[0], dtype=bool)
     inW[W] = True
-    block = (~inW) & (Ap > 0)
+    block = (~inW) & (Ap > 1e-12 * (abs_A @ np.abs(p)))
     if block.any():
         slack = b - A @ x
         ratios = np.full(A.shape[0], np.inf)
@@ -551,7 +585,8 @@ def kkt_residual(obj, lifted: Lifted, b: np.ndarray, fin: Finish) -> float:
     g, _, size = obj.derivatives(x, full=True)
     if g is None:
         return np.inf  # outside the log's domain
-    rows = np.maximum(aA @ np.abs(x) + np.abs(b), _TINY)
+    rows = aA @ np.abs(x) + np.abs(b)
+    rows = np.maximum(rows, max(ROW_FLOOR * float(rows.max(initial=0.0)), _TINY))
     gap = (A @ x - b) / rows
     primal = max(float(gap.max(initial=0.0)), 0.0)
     if not lam.any():  # no multiplier: stationarity is the gradient alone

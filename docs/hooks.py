@@ -29,7 +29,7 @@ def _cli() -> str:
 def _type(annotation) -> str:
     text = getattr(annotation, "__name__", None) if not typing.get_args(annotation) else None
     text = text or str(annotation).replace("typing.", "")
-    return text.replace("coopcruise.scenarios.schema.", "").replace("|", "\\|")
+    return re.sub(r"coopcruise\.scenarios\.\w+\.", "", text).replace("|", "\\|")
 
 
 def _fields(model, prefix: str, rows: list) -> None:

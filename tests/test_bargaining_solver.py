@@ -443,3 +443,21 @@ def test_an_infeasible_qp_says_why_in_its_result_and_warns_nobody():
         res = QuadProgram(terms, bad).solve(terms, bad)
     assert not res.found and "Infeasible" in res.detail, res.detail
     assert [str(w.message) for w in said] == []
+
+
+def test_a_vehicle_standing_at_its_speed_bound_gets_a_certified_decision():
+    """The degenerate vertex of a vehicle at standstill that wants to go back: its speed
+    over a 30-step horizon, `v(t) = 0.1 (u_1 + ... + u_min(t,4)) + 0.1 (t - 4)^+ u_5` (inputs
+    held after Nu = 5), must stay >= 0, so 30 rows are tight at the optimum u = 0 with only
+    5 moves to share them. The optimum is u = 0 (the first row makes u_1 >= 0, the cost pulls
+    it down to 0; then u_2, ... in turn): the decision is that, certified (it fell back,
+    uncertified, before). The independent KKT check has nothing to measure a row of zero
+    size against, so feasibility is checked here absolutely."""
+    rows = [[0.1] * min(t, 4) + [0.0] * (4 - min(t, 4)) + [0.1 * max(t - 4, 0)] for t in range(1, 31)]
+    G = np.vstack([-np.array(rows), np.eye(5), -np.eye(5)])
+    bounds = Bounds(G, np.concatenate([np.zeros(30), np.full(10, 30.0)]))
+    terms = [LsqCost(np.eye(5), np.ones(5), 0.0, np.zeros((0, 5)), np.zeros(0), 0.0)]  # min |u + 1|^2
+    res = QuadProgram(terms, bounds).solve(terms, bounds)
+    assert res.found and res.residual <= CERTIFIED
+    assert np.allclose(res.z, 0.0, atol=1e-12) and res.objective == pytest.approx(5.0, rel=1e-12)
+    assert (bounds.G @ res.z <= bounds.h + 1e-12).all()

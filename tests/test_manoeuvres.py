@@ -146,3 +146,18 @@ def test_plexes_manoeuvres_are_presets_of_eight_double_integrators(preset):
         assert sc.leader.amplitude_mps == pytest.approx(10 / 3.6, abs=0.01)
     else:
         assert sc.leader.kind == "brake" and reference(sc, np.array([29.0]))[0, 1] == pytest.approx(-sc.cruise_speed)
+
+
+def test_an_emergency_brake_to_a_standstill_needs_no_fallback(tmp_path):
+    """Plexe's brake under the decentralized MPC: every vehicle comes to rest at its speed
+    bound (a degenerate vertex of its QP), and every decision is certified optimal, none a
+    fallback; nobody collides."""
+    sc = load_scenario("plexe-brake", ["controller.kind=decentralized", "duration_s=20"])
+    log = tmp_path / "brake.mcap"
+    with McapRecorder.to_path(log) as rec:
+        simulate(sc, rec.write)
+    run = load_run(log)
+    m = compute_metrics(run)
+    assert np.nanmin(run.speed[-20:]) == 0.0  # at rest, at its bound
+    assert m["fallback_steps"] == 0 and m["certified_optimal_steps"] == sc.n_vehicles * sc.n_steps
+    assert not m["collided"] and m["min_gap_m"] > 0

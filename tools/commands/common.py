@@ -106,6 +106,10 @@ def print_summary(sc, summary, m, out, as_json: bool, extra: dict | None = None)
     if m["min_gap_m"] is not None:
         line += f"; min gap {m['min_gap_m']:.2f} m; max speed {m['speed_max']:.2f} m/s"
     print(line)
+    if m.get("collided"):
+        first = m["collisions"][0]
+        print(f"  COLLISION: {len(m['collisions'])} vehicle(s) reached a gap of zero or less; the first, vehicle "
+              f"{first['vehicle']} at t={first['t']:g} s (gap {first['gap_m']:.3g} m)")
     for k, v in (extra or {}).items():
         print(f"  {k}: {v}")
     print(f"  log: {out}")

@@ -21,7 +21,10 @@ from .grid import Grid, MAX_NAME, SweepError, format_value, parse_grid
 # iterations (agents.exact._newton_free): the same optimum, different in its last bits.
 # 4: a shifted plan's horizon, and a vehicle's initial state before its first plan, are
 # carried on at constant speed (SPEC §2, controller.plan_tail; "hold" gives the runs of 3).
-ENGINE_REVISION = 4
+# 5: the exact finish stops at a vertex (as many working rows as moves) and measures a row of
+# no size against the program's largest (agents.exact.ROW_FLOOR): a vehicle standing at its
+# speed bound gets a certified decision instead of a fallback (the runs without one are as in 4).
+ENGINE_REVISION = 5
 
 
 def run_key(engine: str, clock: str, run_scenario: dict) -> str:
