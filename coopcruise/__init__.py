@@ -7,6 +7,7 @@ The Python API (what is not named here is private):
     run = cc.simulate(sc)            # or cc.emulate(sc, clock="lockstep"), cc.load("x.mcap")
     run.metrics, run.states, run.plot("sync"), run.replay_check()
     table = cc.sweep(sc, {"network.v2v.delay_ms": [0, 100, 200]}, seeds=3, jobs=2)
+    gains = cc.string_stability("plexe-sinusoidal", [0.1, 0.2, 0.5], jobs=2)
 
 `coopcruise.api` documents each call. The package is laid out by what runs where:
 `coopcruise.plant` (dynamics and the plant node), `coopcruise.agents` (controllers and the
@@ -17,7 +18,7 @@ line, metrics, plots, benchmarks).
 
 __version__ = "0.1.0"
 
-__all__ = ["Run", "ScenarioError", "emulate", "load", "presets", "scenario", "simulate", "sweep"]
+__all__ = ["Run", "ScenarioError", "emulate", "load", "presets", "scenario", "simulate", "string_stability", "sweep"]
 
 
 def __getattr__(name: str):

@@ -284,3 +284,37 @@ def sweep(sc: Scenario | str, axes: Mapping[str, Sequence[Any]], seeds: int = 1,
         table = pd.read_csv(folder / "metrics.csv")
     table.attrs["folder"] = str(folder) if out is not None else None
     return table
+
+
+def string_stability(sc: Scenario | str, freqs: Sequence[float] | str, amplitude: float = 1.0, jobs: int | None = None,
+                     out: str | Path | None = None, engine: str = "simulate", clock: str | None = None,
+                     scheduler: str | None = None, transient_s: float = 20.0, cycles: float = 4.0,
+                     progress: bool = True):
+    """The leader's sine of `amplitude` m/s at each frequency of `freqs` (Hz: a list, or
+    `START:STOP:STEP`) as a sweep (`coopcruise string-stability`); `|Gamma_i(jw)|` vehicle to
+    vehicle as a pandas DataFrame (gains.csv: freq_hz, signal, pair, gain, phase_deg), with
+    `attrs["peaks"]` (per signal and pair: the peak and where), `attrs["stable"]` (every peak
+    at most 1; None when a run failed) and `attrs["folder"]`. `out`: the folder (report.md,
+    magnitude.png, the runs); default a temporary one, gone afterwards."""
+    import pandas as pd
+
+    from .tools.string_stability import run_string_stability
+    from .tools.sweep import SweepError
+
+    text = freqs if isinstance(freqs, str) else ",".join(repr(float(f)) for f in freqs)
+    with tempfile.TemporaryDirectory(prefix="coopcruise-ss-") as tmp:
+        if isinstance(sc, Scenario):
+            ref = Path(tmp) / f"{sc.name}.json"
+            ref.write_text(sc.model_dump_json())
+        else:
+            ref = sc
+        folder = Path(out) if out is not None else Path(tmp) / "ss"
+        try:
+            res = run_string_stability(str(ref), text, folder, amplitude=amplitude, engine=engine, clock=clock,
+                                       jobs=jobs, scheduler=scheduler, transient_s=transient_s, cycles=cycles,
+                                       quiet=not progress)
+        except SweepError as exn:
+            raise ValueError(f"string_stability: {exn}") from None
+        table = pd.read_csv(folder / "gains.csv")
+    table.attrs.update(peaks=res.peaks, stable=res.stable, folder=str(folder) if out is not None else None)
+    return table

@@ -46,3 +46,23 @@ def test_the_plugin_the_guide_writes_runs_as_written(tmp_path, monkeypatch):
     m = cc.simulate(cc.scenario("paper-emu-nonsymmetric", {"controller.kind": "follow.py:FollowThePlan",
                                                            "duration_s": 20})).metrics
     assert m.completed and m.synchronized and m.fallback_steps == 0
+
+
+def test_the_comparison_script_tables_every_controller_as_its_runs_measure_it(tmp_path):
+    """`examples/compare_controllers.py` on one short preset: a row per controller, whose
+    smallest gap is the one its own run's metrics give."""
+    import subprocess
+    import sys
+
+    import coopcruise as cc
+
+    out = subprocess.run([sys.executable, str(ROOT / "examples" / "compare_controllers.py"), "leader-brake",
+                          "--set", "duration_s=12", "--jobs", "2"], cwd=tmp_path, capture_output=True, text=True,
+                         check=True).stdout
+    rows = [line for line in out.splitlines() if line.startswith("| leader-brake |")]
+    kinds = [r.split("|")[2].strip() for r in rows]
+    assert kinds == ["bargaining", "centralized-bargaining", "centralized", "decentralized", "linear-consensus"]
+    m = cc.simulate(cc.scenario("leader-brake", {"duration_s": 12, "controller.kind": "decentralized"})).metrics
+    cells = [c.strip() for c in rows[3].split("|")]
+    assert cells[-3] == f"{m.min_gap_m:.3g}" and cells[-2] == str(m.fallback_steps)
+    assert list(tmp_path.iterdir()) == []  # nothing left behind

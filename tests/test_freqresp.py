@@ -91,3 +91,15 @@ def test_the_fit_recovers_a_sine_of_known_frequency_from_its_samples():
         y = amp * np.cos(2 * np.pi * f * t + phase) + offset
         p = phasor(t, y, f)
         assert abs(p) == pytest.approx(amp, rel=1e-9) and np.angle(p) == pytest.approx(phase, abs=1e-9)
+
+
+def test_the_python_api_gives_the_gains_as_a_table_with_the_peaks_and_verdict(tmp_path):
+    import coopcruise as cc
+
+    sc = cc.scenario(str(_scenario(tmp_path, (1.0, 2.0, 1.0))))
+    table = cc.string_stability(sc, [0.3, 0.6], transient_s=15, jobs=1, progress=False)
+    assert set(table["pair"]) == {"1->2", "0->1"} and len(table) == 2 * 3
+    for _, r in table.iterrows():
+        assert r["gain"] == pytest.approx(abs(gamma(r["freq_hz"])), rel=0.01)
+    assert table.attrs["stable"] is bool(max(abs(gamma(0.3)), abs(gamma(0.6))) <= 1)
+    assert table.attrs["folder"] is None  # a temporary folder, gone

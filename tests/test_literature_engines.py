@@ -92,3 +92,17 @@ def test_real_time_applies_the_same_draws_never_early_and_drops_by_send_time(tmp
             # the fate is the message's own: the same draw as in virtual time
             assert (e.dropped, e.delay_ms) == (sim_fates[k].dropped, sim_fates[k].delay_ms), k
     assert blackout > 10
+
+
+@pytest.mark.parametrize("manoeuvre", ["brake", "trace"])
+def test_lockstep_equals_simulate_for_the_other_manoeuvres_and_topologies(tmp_path, manoeuvre):
+    (tmp_path / "leader.csv").write_text("0,25\n1,23\n2.5,26\n4,24\n")
+    sets = {"brake": ["leader.kind=brake", "leader.decel_mps2=6", "leader.start_s=0.5", "leader.target_speed_mps=15",
+                      "graph.topology=plf"],
+            "trace": ["leader.kind=trace", f"leader.file={tmp_path / 'leader.csv'}", "graph.topology=all",
+                      'network.v2v={"delay_ms": 40, "trace": {"delays_ms": [20, 130, 60], "order": "sequential"}}']}
+    sc = load_scenario("leader-brake", ["duration_s=4", "leader.profile=[]", "graph.edges=[]", *sets[manoeuvre]])
+    sim = _simulated(tmp_path, sc)
+    res = emulate(sc, clock="lockstep", out=tmp_path / "ls.mcap", timeout=60)
+    assert res.reason == "completed"
+    same_run(sim, res.out)
