@@ -45,6 +45,8 @@ class PlantNode:
         self.pending: list[list[_Pending]] = [[] for _ in range(n)]
         self.fallback: list[str | None] = [None] * n  # the fallback in force over the last period
         self.lost: list[int] = []  # vehicles whose controller the run went on without
+        self.collided: set[int] = set()  # followers that have collided (each is logged once)
+        self._first_hit: list[int] = []  # collided at the start, logged on the first tick
         self.k = 0
         self.done = False
         self._tick_seq = 0
@@ -66,7 +68,32 @@ class PlantNode:
         return out
 
     def start(self) -> list[tuple[str, object]]:
-        return self._states(0.0)
+        """The states of step 0; a platoon that starts in a collision (a gap at or below
+        faults.collision_gap_m) ends there when the scenario stops at one (no tick: no
+        period ran), and has it logged on the first tick otherwise."""
+        out: list[tuple[str, object]] = self._states(0.0)
+        self._first_hit = self._collisions()
+        if self._first_hit and self.sc.faults.on_collision == "stop":
+            self.done = True
+            end = RunEnd(header=self._header(0, 0, 0.0), reason="collided", steps=0,
+                         detail=self._collision_text(self._first_hit, 0.0))
+            out.append((topics.end(self.run_id), end))
+        return out
+
+    def gaps(self) -> np.ndarray:
+        """Every follower's gap to the vehicle ahead (m), vehicle 1 first."""
+        return self.x[:-1, 0] - self.x[1:, 0] + self.sc.spacing_m
+
+    def _collisions(self) -> list[int]:
+        """The followers whose gap is at or below faults.collision_gap_m now, for the first time."""
+        hit = [int(i) + 1 for i in np.nonzero(self.gaps() <= self.sc.faults.collision_gap_m)[0]
+               if int(i) + 1 not in self.collided]
+        self.collided.update(hit)
+        return hit
+
+    def _collision_text(self, hit: list[int], t: float) -> str:
+        gaps = self.gaps()
+        return "; ".join(f"vehicle {i} into vehicle {i - 1} at t={t:g} s (gap {gaps[i - 1]:.3g} m)" for i in hit)
 
     def on_command(self, cmd: Command, arrival: float) -> None:
         self.pending[cmd.vehicle].append(_Pending(arrival, cmd.header.step, cmd.u))
@@ -132,6 +159,14 @@ class PlantNode:
             return out + [(topics.end(self.run_id), end)]
         self.x = new_x
         out += self._states(t1)
+        hit, self._first_hit = self._first_hit + self._collisions(), []
+        if hit:
+            out[0] = (out[0][0], out[0][1].model_copy(update={"collided": hit}))
+            if self.sc.faults.on_collision == "stop":
+                self.done = True
+                end = RunEnd(header=self._header(0, self.k, t1), reason="collided", steps=self.k,
+                             detail=self._collision_text(hit, t1), lost=list(self.lost))
+                return out + [(topics.end(self.run_id), end)]
         if self.k >= self.sc.n_steps:
             self.done = True
             end = RunEnd(header=self._header(0, self.k, t1), reason="completed", steps=self.k, lost=list(self.lost))

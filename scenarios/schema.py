@@ -187,6 +187,15 @@ class Faults(_Strict):
                                        "without a state (real time): the plant is gone")
     lockstep_dead_s: float = Field(10.0, gt=0, description="lockstep: an agent whose window is not done after "
                                    "this many seconds of wall time is dead; the barrier goes on without it")
+    collision_gap_m: float = Field(0.0, description="a follower's gap to the vehicle ahead at or below this (m) is "
+                                   "a collision (a safety distance, or 0: the bumpers touch)")
+    on_collision: Literal["stop", "continue"] = Field(
+        "stop", description="stop: a collision ends the run as collided; continue: the run goes on (each one is "
+        "still logged on its tick and counted)")
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler):
+        return without_defaults(self, handler(self), ("collision_gap_m", "on_collision"))
 
 
 class Scenario(_Strict):

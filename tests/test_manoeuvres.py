@@ -120,7 +120,8 @@ def test_a_collision_says_who_and_when_and_the_time_to_collision_is_from_the_sta
     """Vehicle 2 starts 22 m ahead of its slot, 20 m behind vehicle 1's: its gap is 20 - 22 =
     -2 m at t = 0, a collision; the smallest time to collision is read from the logged states
     here (gap over closing speed)."""
-    sc = load_scenario("leader-brake", ["vehicles.2.x0=[22, 0]", "vehicles.3.x0=[0, 3]", "duration_s=6"])
+    sc = load_scenario("leader-brake", ["vehicles.2.x0=[22, 0]", "vehicles.3.x0=[0, 3]", "duration_s=6",
+                                        "faults.on_collision=continue"])
     log = tmp_path / "c.mcap"
     with McapRecorder.to_path(log) as rec:
         simulate(sc, rec.write)
@@ -161,3 +162,54 @@ def test_an_emergency_brake_to_a_standstill_needs_no_fallback(tmp_path):
     assert np.nanmin(run.speed[-20:]) == 0.0  # at rest, at its bound
     assert m["fallback_steps"] == 0 and m["certified_optimal_steps"] == sc.n_vehicles * sc.n_steps
     assert not m["collided"] and m["min_gap_m"] > 0
+
+
+def _ticks_and_end(log):
+    from coopcruise.bus.wire.messages import RunEnd, Tick
+
+    msgs = [lm.msg for lm in read_log(log)]
+    return [m for m in msgs if isinstance(m, Tick)], next(m for m in msgs if isinstance(m, RunEnd))
+
+
+def test_a_collision_ends_the_run_when_it_happens_saying_who_and_when(tmp_path, capsys):
+    """Vehicle 3 starts 8 m/s faster than its slot, 20 m behind vehicle 2: it closes in
+    before its controller can stop it, and the run ends at the first state whose gap is
+    at most the scenario's safety distance (5 m), with the exit status 1."""
+    from coopcruise.tools.cli import main
+
+    log = tmp_path / "hit.mcap"
+    sets = ["vehicles.3.x0=[0, 8]", "controller.kind=linear-consensus", "controller.kp=0.01", "controller.kd=0.01",
+            "faults.collision_gap_m=5", "duration_s=10"]
+    assert main(["simulate", "leader-brake", *(a for s in sets for a in ("--set", s)), "--out", str(log),
+                 "--quiet"]) == 1
+    said = capsys.readouterr().out
+    ticks, end = _ticks_and_end(log)
+    states = load_run(log)
+    assert end.reason == "collided" and end.steps == len(ticks)
+    assert ticks[-1].collided == [3] and all(not t.collided for t in ticks[:-1])
+    assert states.gap[-1, 3] <= 5.0 < states.gap[-2, 3]  # the first state within the safety distance
+    assert f"vehicle 3 into vehicle 2 at t={end.steps * 0.1:g} s" in end.detail
+    m = compute_metrics(states)
+    assert m["end_reason"] == "collided" and m["completed"] is False and m["synchronized"] is False
+    assert m["collisions"][0]["vehicle"] == 3 and "COLLISION" in said
+
+
+def test_a_run_told_to_go_on_logs_each_collision_once_and_completes(tmp_path):
+    sc = load_scenario("leader-brake", ["vehicles.2.x0=[22, 0]", "duration_s=3", "faults.on_collision=continue"])
+    log = tmp_path / "on.mcap"
+    with McapRecorder.to_path(log) as rec:
+        simulate(sc, rec.write)
+    ticks, end = _ticks_and_end(log)
+    assert end.reason == "completed" and [t.collided for t in ticks if t.collided] == [[2]]
+    assert ticks[0].collided == [2]  # in collision from the start: logged on the first tick
+
+
+def test_a_platoon_that_starts_in_a_collision_ends_at_once():
+    from coopcruise.bus.wire.messages import RunEnd
+
+    got = []
+    sc = load_scenario("leader-brake", ["vehicles.2.x0=[22, 0]"])
+    summary = simulate(sc, lambda topic, msg: got.append(msg))
+    assert summary.reason == "collided" and summary.steps == 0
+    end = next(m for m in got if isinstance(m, RunEnd))
+    assert "vehicle 2 into vehicle 1 at t=0 s (gap -2 m)" == end.detail

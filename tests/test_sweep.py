@@ -515,3 +515,20 @@ def test_a_heatmap_cell_reads_as_a_number_a_person_writes():
 
     assert [cell_text(v) for v in (1008.0, 250.4, 99.94, 0.01234, 2.5e-7, 3.2e6, -1500.0)] == [
         "1008", "250", "99.9", "0.0123", "2.5e-07", "3.2e+06", "-1500"]
+
+
+def test_a_collided_run_is_a_result_marked_in_the_table_the_report_and_the_figures(tmp_path, capsys):
+    """One point starts with vehicle 2 into vehicle 1 (gap -2 m): its run ends `collided`,
+    which the sweep records as a result (status ok, collided), lists in the report and marks
+    on the figure; the other point is a plain run."""
+    out = tmp_path / "sw"
+    assert cli.main(["sweep", "leader-brake", "--set", "duration_s=2", "--set", "vehicles.2.x0=[0,0],[22,0]",
+                     "--jobs", "1", "--out", str(out), "--quiet"]) == 0
+    with (out / "metrics.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["status"], r["collided"], r["end_reason"]) for r in rows] == [
+        ("ok", "False", "completed"), ("ok", "True", "collided")]
+    report = (out / "report.md").read_text()
+    assert "Runs with a collision" in report and f"`{Path(rows[1]['log']).stem}`: vehicle 2 at t=0 s" in report
+    summary = list(csv.DictReader((out / "summary.csv").open()))
+    assert [float(r["collided_mean"]) for r in summary] == [0.0, 1.0]

@@ -4,7 +4,7 @@ Edges are the graph's edges plus the leader's pinning to its reference, so the p
 synchronized only if it also holds the reference. The error on an edge is the Euclidean
 norm `|x_i - x_j|` of the state difference.
 
-* `end_reason`: the plant's run/end (`completed`, `diverged`, `failed`); where the log has
+* `end_reason`: the plant's run/end (`completed`, `diverged`, `collided`, `failed`); where the log has
   none, `failed` when the coordinator gave the run up (a node died: its bye says why) and
   `interrupted` otherwise (the run was stopped, or its writer killed). Such a run gets no
   verdict: `synchronized` and `bargain_reached` are null.
@@ -76,8 +76,11 @@ Safety, as that work reads a run (the follower i behind i - 1 on the road):
   where the follower moves (speed above 0.1 m/s).
 * `ttc_min_s`: the smallest time to collision `gap_i / (speed_i - speed_{i-1})` where the
   follower closes in (null: nobody ever closed in).
-* `collisions`: each follower whose gap reached zero or less, at its first such state:
-  `[{"vehicle": i, "t": t, "gap_m": gap}]` (empty: none); `collided` whether there was one.
+* `collisions`: each follower whose gap reached `faults.collision_gap_m` (default 0: the
+  bumpers touch) or less, at its first such state: `[{"vehicle": i, "t": t, "gap_m": gap}]`
+  (empty: none); `collided` whether there was one. A run that stops at its first collision
+  (`faults.on_collision = "stop"`, the default) ends `collided`: it gets a verdict (not
+  synchronized), like a diverged one.
 * `jerk_rms`: the root mean square of the jerk (m/s^3), from the per-period acceleration
   `(v(k+1) - v(k)) / dt`, over every vehicle.
 * `input_energy`: `dt sum_k sum_i u_i(k)^2`, the inputs the controllers applied.
@@ -260,7 +263,8 @@ def compute_metrics(run: RunData) -> dict:
     completed = run.end is not None and run.end.reason == "completed"
     # a run that stopped short (no run/end: its log was cut, or it was interrupted) gets no
     # verdict on agreement; a diverged one does (it did not agree)
-    finished = completed or diverged
+    collided = run.end is not None and run.end.reason == "collided"
+    finished = completed or diverged or collided
     err = edge_errors(run)
     worst = np.nanmax(err, axis=1)
     tail = max(1, int(np.ceil(0.1 * T)))
@@ -333,7 +337,7 @@ def safety(run: RunData) -> dict:
     ttc = gap[closes] / closing[closes]
     collisions = []
     for i in range(gap.shape[1]):
-        hit = np.flatnonzero(gap[:, i] <= 0)
+        hit = np.flatnonzero(gap[:, i] <= run.scenario.faults.collision_gap_m)
         if hit.size:
             k = int(hit[0])
             collisions.append({"vehicle": i + 1, "t": float(run.t[k]), "gap_m": float(gap[k, i])})

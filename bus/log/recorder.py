@@ -21,7 +21,7 @@ from mcap.stream_reader import StreamReader
 from pydantic import BaseModel, ValidationError
 
 from .mcap_writer import ChunkedWriter
-from ..wire.messages import LOG_SCHEMA
+from ..wire.messages import LOG_SCHEMA, READ_SCHEMAS
 from ..wire.topics import model_for, schema_name
 
 
@@ -237,9 +237,10 @@ def _parse(topic: str, data: bytes) -> BaseModel:
             version = json.loads(data).get("schema_version", 1)
         except (ValueError, AttributeError):
             version = None
-        if version != LOG_SCHEMA:
+        if version not in READ_SCHEMAS:
             raise LogSchemaError(f"run/meta.schema_version: {version!r}: this coopcruise reads logs of "
-                                 f"schema version {LOG_SCHEMA} (written by coopcruise {_written_by(data)})")
+                                 f"schema version {', '.join(map(str, READ_SCHEMAS))} (written by coopcruise "
+                                 f"{_written_by(data)})")
     try:
         return model.model_validate_json(data)
     except ValidationError as exn:

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_serializer
 
 
 class _Msg(BaseModel):
@@ -54,9 +54,12 @@ class MsgRef(_Msg):
     seq: int
 
 
-LOG_SCHEMA = 1
-"""Version of these message schemas, in every run/meta. A reader refuses a log of another
-version (one line) rather than misread it; raise it when a change breaks old readers."""
+LOG_SCHEMA = 2
+"""Version of these message schemas, in every run/meta. A reader refuses a log of a version
+it does not know (one line) rather than misread it; raise it when a change breaks old
+readers. 2: a run can end `collided` (RunEnd), a tick names the vehicles that collided in it
+(`Tick.collided`), and run/meta says which revision of the engines made the run."""
+READ_SCHEMAS = (1, 2)  # the versions this code reads: a log of 1 is one of 2 without what 2 added
 
 
 class RunMeta(_Msg):
@@ -73,6 +76,8 @@ class RunMeta(_Msg):
     replay_of: str | None = Field(None, description="a replayed run (replay --bus): the run id of the original")
     plugin: dict | None = Field(None, description="a controller plug-in: its kind, class, file, the file's sha256 "
                                 "and its distribution's version (scenarios.plugins.origin)")
+    engine_revision: int | None = Field(None, description="the revision of the engines that made the run "
+                                        "(bus.run.ENGINE_REVISION); null in a log of schema 1")
 
 
 class PlantState(_Msg):
@@ -123,6 +128,15 @@ class Tick(_Msg):
     tick_error_ms: float = Field(0.0, description="wall-clock lateness of the tick (realtime)")
     lost: list[int] = Field(default_factory=list, description="lockstep: vehicles whose controller was declared "
                             "dead in this window (its window not done within faults.lockstep_dead_s)")
+    collided: list[int] = Field(default_factory=list, description="followers whose gap to the vehicle ahead "
+                                "reached faults.collision_gap_m or less in this period, for the first time")
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler):
+        data = handler(self)
+        if not self.collided:  # a tick without a collision reads as it did in schema 1
+            data.pop("collided", None)
+        return data
 
 
 class NetEvent(_Msg):
@@ -141,7 +155,7 @@ class NetEvent(_Msg):
 
 class RunEnd(_Msg):
     header: Header
-    reason: Literal["completed", "diverged", "interrupted", "failed"]
+    reason: Literal["completed", "diverged", "collided", "interrupted", "failed"]
     steps: int
     detail: str = ""
     lost: list[int] = Field(default_factory=list, description="vehicles whose controller the run went on without")

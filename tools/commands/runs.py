@@ -25,7 +25,13 @@ def cmd_simulate(args) -> int:
         raise Interrupted(left_behind(out)) from None
     summary = run.summary
     print_summary(sc, summary, run.metrics.model_dump(), out, args.json, {"messages": summary.messages})
-    return 0
+    return run_status(summary.reason)
+
+
+def run_status(reason: str) -> int:
+    """The exit status of a run that ran to its end: 0 when it completed, 1 when it
+    collided or diverged (a result, but not one a script should take for success)."""
+    return 0 if reason == "completed" else 1
 
 
 def cmd_emulate(args) -> int:
@@ -61,7 +67,7 @@ def cmd_emulate(args) -> int:
     if len(files) > 1:  # a restarted recorder continued the log: read them as one
         extra["log_segments"] = [str(p) for p in files]
     print_summary(sc, summary, m, summary.out, args.json, extra)
-    return 0
+    return run_status(summary.reason)
 
 
 def _view_port(args) -> int | None:

@@ -25,7 +25,9 @@ The folder (DIR) holds:
   axis) and `report.md`.
 
 A run fails (status `failed`, with its reason) when it crashes, exceeds its time limit,
-or does not complete (diverged); a failed run does not stop the sweep.
+or does not complete (diverged); a failed run does not stop the sweep. A run that ends in a
+collision is a result, not a failure: status `ok`, `collided` true in metrics.csv, its
+cell marked in the heatmaps and its run listed in the report.
 
 The package: `grid` (axes, ranges, names: pure), `plan` (the runs of a grid), `tables`
 (metrics.csv and summary.csv: pure), `runner` (one run, where it is taken), `pool` (this

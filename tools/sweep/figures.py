@@ -12,13 +12,13 @@ from typing import Any
 from .grid import Grid, axis_label, format_value
 from .plan import Plan
 from .report import cell_text, counted
-from .tables import FIGURES, not_synchronized
+from .tables import FIGURES, collided, not_synchronized
 
 
 MAX_FACETS = 16
 
 
-_MARKS = "\nx: not synchronized (a seed or more); grey: no value"
+_MARKS = "\nx: not synchronized (a seed or more); !: a collision; grey: no value"
 
 
 def figure_context(plan: Plan) -> str:
@@ -185,6 +185,11 @@ def _line_plot(plt, np, grid, k, srows, key, label, context=""):
         floor = float(np.nanmin(y)) if np.isfinite(y).any() else 0.0
         ax.plot([xs[i] for i in bad], [y[i] if np.isfinite(y[i]) else floor for i in bad], "x", color="C3",
                 ms=11, mew=2.5, label="not synchronized (a seed or more)")
+    hits = [i for i, r in enumerate(srows) if collided(r)]
+    if hits:
+        floor = float(np.nanmin(y)) if np.isfinite(y).any() else 0.0
+        ax.plot([xs[i] for i in hits], [y[i] if np.isfinite(y[i]) else floor for i in hits], "^", color="C1",
+                ms=10, mfc="none", mew=2, label="a collision (a seed or more)")
     ax.legend(fontsize=8)
     failed = [i for i, r in enumerate(srows) if r["runs"] and r["runs"] == r["failed"]]
     for i in failed:
@@ -215,6 +220,7 @@ def _heatmaps(plt, np, grid, vary, srows, key, label, context=""):
         Z = np.full((len(yv), len(xv)), np.nan)
         mark = np.zeros_like(Z, bool)
         dead = np.zeros_like(Z, bool)
+        hit = np.zeros_like(Z, bool)
         for values, row in zip(points, srows):
             if tuple(values[k] for k in rest) != facet:
                 continue
@@ -223,12 +229,13 @@ def _heatmaps(plt, np, grid, vary, srows, key, label, context=""):
             Z[iy, ix] = np.nan if v is None else v
             mark[iy, ix] = not_synchronized(row)
             dead[iy, ix] = row["runs"] > 0 and row["runs"] == row["failed"]
-        cells.append((facet, Z, mark, dead))
-    finite = np.concatenate([Z[np.isfinite(Z)] for _, Z, _, _ in cells])
+            hit[iy, ix] = collided(row)
+        cells.append((facet, Z, mark, dead, hit))
+    finite = np.concatenate([Z[np.isfinite(Z)] for _, Z, _, _, _ in cells])
     vmin, vmax = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
     flat = finite.size > 1 and vmax - vmin <= 1e-12 * max(abs(vmax), abs(vmin), 1e-300)
     cmap = plt.get_cmap("viridis").with_extremes(bad="0.85")
-    for n, (facet, Z, mark, dead) in enumerate(cells):
+    for n, (facet, Z, mark, dead, hit) in enumerate(cells):
         ax = axs[n // ncol][n % ncol]
         im = ax.imshow(Z, origin="lower", aspect="auto", cmap=cmap, vmin=vmin, vmax=vmax if vmax > vmin else vmin + 1)
         if Z.size <= 144:
@@ -243,6 +250,8 @@ def _heatmaps(plt, np, grid, vary, srows, key, label, context=""):
         ys, xs_ = np.nonzero(mark)
         if ys.size:
             ax.plot(xs_, ys - 0.1, "x", color="C3", ms=12, mew=2.5)
+        for iy, ix in zip(*np.nonzero(hit)):
+            ax.text(ix + 0.32, iy - 0.3, "!", ha="center", va="center", fontsize=14, fontweight="bold", color="C1")
         xt = [_tick(v) for v in xv]
         ax.set_xticks(range(len(xv)), xt, rotation=20 if max(map(len, xt)) > 10 else 0,
                       ha="right" if max(map(len, xt)) > 10 else "center")

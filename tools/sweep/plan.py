@@ -9,22 +9,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ...bus.run import ENGINE_REVISION  # noqa: F401 - a run's record names it (runner, journal)
 from ...scenarios.load import ScenarioError, load_scenario
 from .grid import Grid, MAX_NAME, SweepError, format_value, parse_grid
 
 
-# What a run of a given scenario computes, as of this code: raised by every change that
-# alters it, so that a rerun redoes the runs an earlier revision made instead of mixing
-# them with new ones (each record says which revision made it; none: 1). 2: instants in
-# whole nanoseconds (bus.engine.events.instant), so a delay that reaches a step is in time for it.
-# 3: a bargain whose reduced rows are square is finished by one solve instead of Newton's
-# iterations (agents.exact._newton_free): the same optimum, different in its last bits.
-# 4: a shifted plan's horizon, and a vehicle's initial state before its first plan, are
-# carried on at constant speed (SPEC §2, controller.plan_tail; "hold" gives the runs of 3).
-# 5: the exact finish stops at a vertex (as many working rows as moves) and measures a row of
-# no size against the program's largest (agents.exact.ROW_FLOOR): a vehicle standing at its
-# speed bound gets a certified decision instead of a fallback (the runs without one are as in 4).
-ENGINE_REVISION = 5
 
 
 def run_key(engine: str, clock: str, run_scenario: dict) -> str:

@@ -70,13 +70,26 @@ def report_text(plan: Plan, command: str, records: dict[str, dict], srows: list[
         if len(failed) > 30:
             lines.append(f"* ... and {len(failed) - 30} more (metrics.csv has them all)")
         lines.append("")
+    hits = [(r, records[r.key]) for r in plan.runs if r.key in records
+            and (records[r.key].get("metrics") or {}).get("collided")]
+    if hits:
+        lines += ["Runs with a collision (a result, not a failure):", ""]
+        for r, rec in hits[:30]:
+            first = rec["metrics"]["collisions"][0]
+            lines.append(f"* `{r.name}`: vehicle {first['vehicle']} at t={first['t']:g} s (gap {first['gap_m']:.3g} m)"
+                         + (f", and {len(rec['metrics']['collisions']) - 1} more" if len(rec["metrics"]["collisions"]) > 1
+                            else ""))
+        if len(hits) > 30:
+            lines.append(f"* ... and {len(hits) - 30} more (metrics.csv has them all)")
+        lines.append("")
     if figures:
         if len(g.varying) >= 2:
-            key = ("Heatmaps over the two leading axes; x: not synchronized (in at least one seed); grey: no value "
-                   "(no run completed, or a figure the point has none of, such as an agreement never reached).")
+            key = ("Heatmaps over the two leading axes; x: not synchronized (in at least one seed); !: a collision (in "
+                   "at least one seed); grey: no value (no run completed, or a figure the point has none of, such as "
+                   "an agreement never reached).")
         else:
-            key = ("Against the one axis; x: not synchronized (in at least one seed); a dotted line: every run of "
-                   "the point failed.")
+            key = ("Against the one axis; x: not synchronized (in at least one seed); a triangle: a collision (in at "
+                   "least one seed); a dotted line: every run of the point failed.")
         lines += ["## Figures", "", key, ""]
         lines += [f"![{p.stem}]({p.name})" for p in figures]
         lines.append("")

@@ -107,6 +107,12 @@ def csv_text(header: list[str], rows: list[dict]) -> str:
     return buf.getvalue()
 
 
+def collided(row: dict) -> bool:
+    """A point of which a run collided (`collided_mean`: the share of its runs)."""
+    c = row.get("collided_mean")
+    return c is not None and c > 0
+
+
 def not_synchronized(row: dict) -> bool:
     """A point of which a run that completed did not synchronize."""
     s = row.get("synchronized_mean")
