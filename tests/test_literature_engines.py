@@ -106,3 +106,21 @@ def test_lockstep_equals_simulate_for_the_other_manoeuvres_and_topologies(tmp_pa
     res = emulate(sc, clock="lockstep", out=tmp_path / "ls.mcap", timeout=60)
     assert res.reason == "completed"
     same_run(sim, res.out)
+
+
+@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+def test_a_collision_ends_an_emulated_run_as_it_ends_a_simulated_one(tmp_path, clock):
+    from coopcruise.bus.wire.messages import RunEnd
+
+    sc = load_scenario("leader-brake", ["vehicles.3.x0=[0, 8]", "controller.kind=linear-consensus",
+                                        "controller.kp=0.01", "controller.kd=0.01", "faults.collision_gap_m=5",
+                                        "duration_s=10"])
+    sim = _simulated(tmp_path, sc)
+    res = emulate(sc, clock=clock, out=tmp_path / f"{clock}.mcap", timeout=60)
+    ends = [next(m.msg for m in read_log(log) if isinstance(m.msg, RunEnd)) for log in (sim, res.out)]
+    assert res.reason == "collided" and [e.reason for e in ends] == ["collided", "collided"]
+    if clock == "lockstep":
+        same_run(sim, res.out)
+        assert ends[0].detail == ends[1].detail and ends[0].steps == ends[1].steps
+    else:  # real time: the same collision, within a few periods of the virtual one
+        assert "vehicle 3 into vehicle 2" in ends[1].detail and abs(ends[0].steps - ends[1].steps) <= 3
