@@ -34,7 +34,9 @@ def row(rec) -> list[str]:
     peaks = json.loads(rec["spacing_error_peak_m"]) if isinstance(rec["spacing_error_peak_m"], str) else []
     peak = max((p for p in peaks[1:] if p is not None), default=None)  # the followers'
     gap = _num(rec["min_gap_m"]) + (" (collided)" if rec.get("collided") in (True, "True") else "")
-    return [_num(rec["agreement_time_s"]), _num(rec["sync_error_final"], 2), _num(rec["input_energy"]),
+    agree = rec["agreement_time_s"]
+    agree = "never" if agree is None or (isinstance(agree, float) and math.isnan(agree)) else f"{agree:.1f}"
+    return [agree, _num(rec["sync_error_final"], 2), f"{rec['input_energy']:.0f}",
             _num(rec["jerk_rms"]), _num(peak), _num(rec["string_gain_peak_max"]), gap, str(int(rec["fallback_steps"]))]
 
 

@@ -24,8 +24,9 @@ SILENT_FROM = 30
 
 def _silenced(tmp_path, fallback):
     """A run in which vehicle 2's controller stops at step SILENT_FROM (it sends nothing more)."""
+    # coasting, vehicle 2 (open-loop unstable) runs into vehicle 1: the run goes on past it
     sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=6", f"faults.fallback={fallback}",
-                                                   "faults.brake_decel=2.5"])
+                                                   "faults.brake_decel=2.5", "faults.on_collision=continue"])
 
     def hook(agent):
         if agent.i == 2:

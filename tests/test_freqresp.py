@@ -54,6 +54,7 @@ def test_string_stability_of_the_linear_law_is_its_closed_form_within_1_percent(
     assert sorted({float(r["freq_hz"]) for r in rows}) == pytest.approx([0.1, 0.4, 0.7])
     for r in rows:
         assert float(r["gain"]) == pytest.approx(abs(gamma(float(r["freq_hz"]))), rel=0.01), r
+        assert float(r["fit_r2"]) > 0.999  # a linear law: every response a sine
     # the closed form peaks above 1 at 0.1 Hz (1.16): not string stable, and the report says so
     assert abs(gamma(0.1)) > 1
     said = capsys.readouterr().out
@@ -103,3 +104,13 @@ def test_the_python_api_gives_the_gains_as_a_table_with_the_peaks_and_verdict(tm
         assert r["gain"] == pytest.approx(abs(gamma(r["freq_hz"])), rel=0.01)
     assert table.attrs["stable"] is bool(max(abs(gamma(0.3)), abs(gamma(0.6))) <= 1)
     assert table.attrs["folder"] is None  # a temporary folder, gone
+
+
+def test_the_fit_says_how_much_of_a_signal_a_sine_explains():
+    from coopcruise.tools.freqresp import fit
+
+    t = np.arange(0, 40, 0.1)
+    w = 2 * np.pi * 0.25
+    assert fit(t, 3 * np.sin(w * t) + 1, 0.25)[1] == pytest.approx(1.0, abs=1e-12)
+    square = np.sign(np.sin(w * t))  # its first harmonic holds 8 / pi^2 of its power
+    assert fit(t, square, 0.25)[1] == pytest.approx(8 / np.pi**2, abs=0.02)

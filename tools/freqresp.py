@@ -13,7 +13,9 @@ constant over the window after the transient (the last whole periods of the run)
   integrator, `b1 u`: the input), vehicles 0..N-1; the pairs i-1 -> i for i >= 1.
 
 The platoon is string stable at a frequency when every pair's gain is at most 1; over a
-band, when every pair's peak is.
+band, when every pair's peak is. How well a sine explains a signal (R^2 of the fit) tells a
+linear response (1 to round-off) from a nonlinear one, such as a controller that switches
+between solutions: there the gain is the first harmonic's.
 """
 
 from __future__ import annotations
@@ -27,10 +29,18 @@ SIGNALS = ("spacing", "acceleration")
 
 def phasor(t: np.ndarray, y: np.ndarray, freq_hz: float) -> complex:
     """The complex amplitude `P` of `y(t) ~ Re(P exp(j w t)) + c` by least squares."""
+    return fit(t, y, freq_hz)[0]
+
+
+def fit(t: np.ndarray, y: np.ndarray, freq_hz: float) -> tuple[complex, float]:
+    """`phasor`, and the share of y's variance the sine explains (R^2: 1 for a response
+    that is a sine of that frequency, less for a nonlinear one; 1 for a y that is constant)."""
     w = 2 * np.pi * freq_hz
     design = np.stack([np.cos(w * t), np.sin(w * t), np.ones_like(t)], axis=1)
-    (a, b, _), *_ = np.linalg.lstsq(design, y, rcond=None)
-    return complex(a, -b)
+    coef, *_ = np.linalg.lstsq(design, y, rcond=None)
+    total = float(np.sum((y - y.mean()) ** 2))
+    left = float(np.sum((y - design @ coef) ** 2))
+    return complex(coef[0], -coef[1]), 1.0 if total == 0 else max(0.0, 1.0 - left / total)
 
 
 def fit_window(t: np.ndarray, freq_hz: float, transient_s: float) -> np.ndarray:
@@ -48,6 +58,12 @@ class Response:
 
     freq_hz: float
     amplitudes: dict[str, list[complex | None]]
+    fits: dict[str, list[float | None]]  # per signal and vehicle: R^2 of the sine (`fit`)
+
+    def pair_fit(self, signal: str, i: int) -> float | None:
+        """How sine-like the pair i-1 -> i is: the lower R^2 of the two vehicles."""
+        both = [f for f in self.fits[signal][i - 1:i + 1] if f is not None]
+        return min(both) if both else None
 
     def gains(self, signal: str) -> list[tuple[int, float | None]]:
         """`(i, |Gamma_i|)` for each pair i-1 -> i of the signal; None where the
@@ -69,9 +85,10 @@ def response(t: np.ndarray, x: np.ndarray, freq_hz: float, transient_s: float) -
     win = fit_window(t, freq_hz, transient_s)
     s, v = x[:, :, 0], x[:, :, 1]
     n = x.shape[1]
-    spacing: list[complex | None] = [None] + [phasor(t[win], (s[:, i - 1] - s[:, i])[win], freq_hz)
-                                              for i in range(1, n)]
+    spacing = [None] + [fit(t[win], (s[:, i - 1] - s[:, i])[win], freq_hz) for i in range(1, n)]
     acc = np.diff(v, axis=0) / dt
     ta, wa = t[:-1], win[:-1]
-    acceleration: list[complex | None] = [phasor(ta[wa], acc[wa, i], freq_hz) for i in range(n)]
-    return Response(freq_hz, {"spacing": spacing, "acceleration": acceleration})
+    acceleration = [fit(ta[wa], acc[wa, i], freq_hz) for i in range(n)]
+    fitted = {"spacing": spacing, "acceleration": acceleration}
+    return Response(freq_hz, {k: [None if f is None else f[0] for f in v] for k, v in fitted.items()},
+                    {k: [None if f is None else f[1] for f in v] for k, v in fitted.items()})

@@ -121,8 +121,23 @@ def gains_csv(responses: list[Response]) -> str:
             for i, g in r.gains(signal):
                 phase = None if g is None else math.degrees(np.angle(amp[i] / amp[i - 1]))
                 rows.append({"freq_hz": r.freq_hz, "signal": signal, "pair": pair_name(i), "gain": g,
-                             "phase_deg": phase})
-    return _csv(["freq_hz", "signal", "pair", "gain", "phase_deg"], rows)
+                             "phase_deg": phase, "fit_r2": r.pair_fit(signal, i)})
+    return _csv(["freq_hz", "signal", "pair", "gain", "phase_deg", "fit_r2"], rows)
+
+
+NOT_A_SINE = 0.95  # a fit's R^2 below this: the response is not a sine (report.md says where)
+
+
+def poor_fits(responses: list[Response]) -> list[str]:
+    """Where a pair's response is not a sine of the leader's frequency."""
+    out = []
+    for r in responses:
+        for signal in SIGNALS:
+            for i, _ in r.gains(signal):
+                f = r.pair_fit(signal, i)
+                if f is not None and f < NOT_A_SINE:
+                    out.append(f"{r.freq_hz:g} Hz, {signal} {pair_name(i)} (R² {f:.2f})")
+    return out
 
 
 def _csv(columns: list[str], rows: list[dict]) -> str:
@@ -160,7 +175,7 @@ def magnitude_figure(responses: list[Response], path: Path, title: str) -> Path 
         ax.set_ylabel("|Γ|")
         ax.grid(alpha=0.3)
         if k == len(pairs) - 1:
-            ax.legend(fontsize=8)
+            ax.legend(fontsize=8, loc="best", framealpha=0.8)
     for k in range(len(pairs), rows * cols):
         axes[k // cols][k % cols].set_visible(False)
     for ax in axes[-1]:
@@ -210,6 +225,12 @@ def report_text(base, command, responses, failed, peaks, stable, figure, wall_s,
     lines += [f"| {p['signal']} | {p['pair']} | {p['peak']:.4g} | {p['at_hz']:g} |" for p in peaks]
     if figure is not None:
         lines += ["", f"![magnitude]({figure.name})"]
+    poor = poor_fits(responses)
+    if poor:
+        lines += ["", f"**Not a sine** (the fit explains less than {NOT_A_SINE:.0%} of the signal): the response is "
+                  "nonlinear there (a controller that switches between solutions, a bound that binds), and its gain "
+                  f"is the first harmonic's: {'; '.join(poor[:40])}" + (f"; and {len(poor) - 40} more" if len(poor) > 40
+                                                                         else "") + "."]
     if responses:
         cols = [(sig, i) for sig in SIGNALS for i, _ in responses[0].gains(sig)]
         lines += ["", "## Gains per frequency", "", "| Hz | " + " | ".join(f"{sig} {pair_name(i)}" for sig, i in cols)
