@@ -405,7 +405,8 @@ def active_set(obj, lifted: Lifted, b: np.ndarray, x0: np.ndarray, active: list[
     f = obj.value(x)
     g, H, size = obj.derivatives(x, sizes=True)
     scale0 = max(float(size.max()), _TINY) if m else 1.0
-    bscale = max(float(np.abs(b).max(initial=0.0)), float(np.abs(x).max(initial=0.0)), _TINY)  # the moves' scale
+    def bscale(x):  # the moves' scale, where a vertex is tested (seldom)
+        return max(float(np.abs(b).max(initial=0.0)), float(np.abs(x).max(initial=0.0)), _TINY)
     it = 0
     for it in range(1, max_iter + 1):
         if it > 1:
@@ -422,8 +423,8 @@ def active_set(obj, lifted: Lifted, b: np.ndarray, x0: np.ndarray, active: list[
         # a working set of as many rows as moves is a vertex: once on it, no move is left
         # (a vehicle standing at its speed bound, whose rows read zero: the tests of size
         # after it have nothing to measure against there)
-        stationary = (nW >= m and pmax <= 1e-15 * bscale) or pmax <= 1e-15 * max(float(np.abs(x).max()), _TINY) or (
-            on_W and float(np.abs(H @ p).max()) <= 1e-14 * scale0)
+        stationary = (nW >= m and pmax <= 1e-15 * bscale(x)) or pmax <= 1e-15 * max(float(np.abs(x).max()), _TINY) \
+            or (on_W and float(np.abs(H @ p).max()) <= 1e-14 * scale0)
         if stationary:
             j = _to_drop(lam, row_norm, W, 1e-13 * scale0) if nW else None
             if j is None:
@@ -500,7 +501,10 @@ def _first_blocking(A: np.ndarray, b: np.ndarray, x: np.ndarray, p: np.ndarray, 
     Ap = A @ p
     inW = np.zeros(A.shape[0], dtype=bool)
     inW[W] = True
-    block = (~inW) & (Ap > 1e-12 * (abs_A @ np.abs(p)))
+    block = (~inW) & (Ap > 0)
+    if block.any():
+        rows = np.flatnonzero(block)
+        block[rows[Ap[rows] <= 1e-12 * (abs_A[rows] @ np.abs(p))]] = False
     if block.any():
         slack = b - A @ x
         ratios = np.full(A.shape[0], np.inf)
