@@ -154,9 +154,10 @@ def test_lockstep_goes_on_without_a_dead_agent(tmp_path):
     has waited faults.lockstep_dead_s, logs it on the tick and in run/end, applies its
     fallback, and the run completes (the recorder does not wait for its bye). The paper's
     vehicles are open-loop unstable, so without its controller vehicle 2 drifts off: the
-    divergence bound is lifted to let the run reach its end."""
+    divergence bound is lifted, and the run goes on past the collisions, to let it reach
+    its end."""
     sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=60", "divergence_bound=1e300", "faults.lockstep_dead_s=2",
-                                                   "faults.fallback=coast"])
+                                                   "faults.fallback=coast", "faults.on_collision=continue"])
     run_id = unique_run_id("lockstepdeath")
     out = tmp_path / "run.mcap"
 

@@ -114,3 +114,15 @@ def test_the_fit_says_how_much_of_a_signal_a_sine_explains():
     assert fit(t, 3 * np.sin(w * t) + 1, 0.25)[1] == pytest.approx(1.0, abs=1e-12)
     square = np.sign(np.sin(w * t))  # its first harmonic holds 8 / pi^2 of its power
     assert fit(t, square, 0.25)[1] == pytest.approx(8 / np.pi**2, abs=0.02)
+
+
+@pytest.mark.slow
+def test_string_stability_in_lockstep_emulation_is_the_closed_form_too(tmp_path):
+    """`--engine emulate --clock lockstep`: every node its own process, the same gains."""
+    out = tmp_path / "ss"
+    assert main(["string-stability", str(_scenario(tmp_path, (1.0, 1.0, 2.0))), "--freqs", "0.5,1",
+                 "--transient", "12", "--cycles", "2", "--engine", "emulate", "--clock", "lockstep", "--jobs", "1",
+                 "--out", str(out), "--quiet"]) == 0
+    rows = _gains(out)
+    assert len(rows) == 2 * 3
+    assert all(float(r["gain"]) == pytest.approx(abs(gamma(float(r["freq_hz"]))), rel=0.01) for r in rows)

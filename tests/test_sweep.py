@@ -271,7 +271,10 @@ def test_delay_sweep_shows_the_error_grow_and_the_agreement_break(delay_sweep):
     err = [float(r["sync_error_rms"]) for r in rows]
     assert err[0] < err[1] < err[2]
     assert [r["synchronized"] for r in rows] == ["True", "True", "False"]
-    assert [r["bargain_reached"] for r in rows] == ["True", "True", "False"]
+    # at 4 s of v2v delay vehicle 3 runs into vehicle 2: the run ends there, a result (status
+    # ok) with no verdict on the bargain, which it did not finish
+    assert [r["collided"] for r in rows] == ["False", "False", "True"] and rows[2]["end_reason"] == "collided"
+    assert [r["bargain_reached"] for r in rows] == ["True", "True", ""]
     assert rows[2]["agreement_time_s"] == "" and float(rows[0]["agreement_time_s"]) < float(rows[1]["agreement_time_s"])
     # every row is `coopcruise metrics` of its log
     m = compute_metrics(load_run(out / rows[1]["log"]))
@@ -290,6 +293,7 @@ def test_delay_sweep_shows_the_error_grow_and_the_agreement_break(delay_sweep):
     assert "| agreement time (s) |" in report and "| minimum gap (m) |" in report  # the table's units
     assert "3 points x 1 seed (the scenario's) = 3 runs" in report and "a local pool of 2 worker processes" in report
     assert "a dotted line: every run of the point failed" in report and "grey" not in report  # one axis: line plots
+    assert "Runs with a collision (a result, not a failure):" in report and "`network.v2v.delay_ms=4000_seed=0`: vehicle 3" in report
     manifest = json.loads((out / "sweep.json").read_text())
     assert manifest["axes"] == [["duration_s", [15]], ["network.v2v.delay_ms", [0, 2000, 4000]]]
 
