@@ -82,6 +82,7 @@ FUZZER = textwrap.dedent('''
 
     fuzz()  # every example drawn first, so that how fast Hypothesis draws them does not
     # decide how many reach the run: a fast lockstep run is over in a few seconds
+    print("drawn", flush=True)  # the run starts only now (the test waits for this line)
     endpoints = sys.stdin.readline().split()  # the nodes' endpoints, once they are up
 
     def client(e):  # a node under load may listen only seconds after it started: try again until it does
@@ -133,11 +134,15 @@ def test_fuzz_on_a_running_lockstep_emulation_changes_nothing(tmp_path):
         except Exception as exn:  # noqa: BLE001 - reported by the assertion below
             report["out"] = f"fuzzer thread: {type(exn).__name__}: {exn}"
 
+    # the fuzzer draws its examples before the run starts: on a fast machine the lockstep run
+    # is over in seconds, sooner than Hypothesis draws 300 examples
+    fuzzer = subprocess.Popen([sys.executable, "-c", FUZZER, run_id, str(sc.n_vehicles), "300", "30"],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                              cwd=tmp_path)
+    drawn = fuzzer.stdout.readline().strip()
+    assert drawn == "drawn", fuzzer.communicate()[1][-1500:]
+
     def _fuzz():
-        # the fuzzer starts with the run, and draws its examples while the nodes start
-        fuzzer = subprocess.Popen([sys.executable, "-c", FUZZER, run_id, str(sc.n_vehicles), "300", "30"],
-                                  stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                  cwd=tmp_path)
         try:
             names = ["plant", *(f"agent/{i}" for i in range(sc.n_vehicles))]
             for name in names:  # every node's endpoint, from its command line
