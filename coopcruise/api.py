@@ -248,6 +248,16 @@ def load(path: str | Path) -> Run:
     return run
 
 
+def _scenario_ref(sc: Scenario | str, tmp: str) -> str:
+    """What a sweep's plan loads: a preset name or file as given, or a Scenario written
+    resolved into `tmp` (as the launcher hands it to its nodes)."""
+    if not isinstance(sc, Scenario):
+        return sc
+    ref = Path(tmp) / f"{sc.name}.json"
+    ref.write_text(sc.model_dump_json())
+    return str(ref)
+
+
 def sweep(sc: Scenario | str, axes: Mapping[str, Sequence[Any]], seeds: int = 1, jobs: int | None = None,
           out: str | Path | None = None, engine: str = "simulate", clock: str | None = None,
           scheduler: str | None = None, timeout: float | None = None, progress: bool = True):
@@ -270,14 +280,10 @@ def sweep(sc: Scenario | str, axes: Mapping[str, Sequence[Any]], seeds: int = 1,
             raise ValueError(f"sweep: {path}: a list of values")
         sets.append(f"{path}=" + ",".join(json.dumps(v) for v in values))
     with tempfile.TemporaryDirectory(prefix="coopcruise-sweep-") as tmp:
-        if isinstance(sc, Scenario):  # the resolved scenario, as the launcher hands it to its nodes
-            ref = Path(tmp) / f"{sc.name}.json"
-            ref.write_text(sc.model_dump_json())
-        else:
-            ref = sc
+        ref = _scenario_ref(sc, tmp)
         folder = Path(out) if out is not None else Path(tmp) / "sweep"
         try:
-            plan = plan_sweep(str(ref), sets, seeds=seeds, engine=engine, clock=clock)
+            plan = plan_sweep(ref, sets, seeds=seeds, engine=engine, clock=clock)
             run_sweep(plan, str(folder), jobs=jobs, scheduler=scheduler, timeout=timeout, quiet=not progress)
         except SweepError as exn:
             raise ValueError(f"sweep: {exn}") from None
@@ -303,14 +309,10 @@ def string_stability(sc: Scenario | str, freqs: Sequence[float] | str, amplitude
 
     text = freqs if isinstance(freqs, str) else ",".join(repr(float(f)) for f in freqs)
     with tempfile.TemporaryDirectory(prefix="coopcruise-ss-") as tmp:
-        if isinstance(sc, Scenario):
-            ref = Path(tmp) / f"{sc.name}.json"
-            ref.write_text(sc.model_dump_json())
-        else:
-            ref = sc
+        ref = _scenario_ref(sc, tmp)
         folder = Path(out) if out is not None else Path(tmp) / "ss"
         try:
-            res = run_string_stability(str(ref), text, folder, amplitude=amplitude, engine=engine, clock=clock,
+            res = run_string_stability(ref, text, folder, amplitude=amplitude, engine=engine, clock=clock,
                                        jobs=jobs, scheduler=scheduler, transient_s=transient_s, cycles=cycles,
                                        quiet=not progress)
         except SweepError as exn:

@@ -19,7 +19,7 @@ from typing import Literal, Union
 
 from pydantic import Field, ValidationInfo, model_serializer, model_validator
 
-from .strict import Strict, without_defaults
+from .strict import Strict, without_defaults, without_none
 from .traces import read_columns
 
 LINK_CLASSES = ("sensor", "actuation", "v2v")
@@ -151,7 +151,7 @@ class LinkOverride(Strict):
 
     @model_serializer(mode="wrap")
     def _dump(self, handler):
-        return {k: v for k, v in handler(self).items() if v is not None}
+        return without_none(handler(self))
 
     @model_validator(mode="after")
     def _check(self) -> "LinkOverride":
@@ -185,7 +185,7 @@ class Blackout(Strict):
 
     @model_serializer(mode="wrap")
     def _dump(self, handler):
-        return {k: v for k, v in handler(self).items() if v is not None}
+        return without_none(handler(self))
 
     @model_validator(mode="after")
     def _check(self) -> "Blackout":

@@ -20,3 +20,8 @@ def without_defaults(model: BaseModel, data: dict, fields: tuple[str, ...]) -> d
         if getattr(model, name) == default:
             data.pop(name, None)
     return data
+
+
+def without_none(data: dict) -> dict:
+    """A dump without its unset optional fields (an override or a filter says only what it sets)."""
+    return {k: v for k, v in data.items() if v is not None}
