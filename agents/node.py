@@ -14,14 +14,13 @@ earlier sampling window than T (so a lockstep barrier per window has delivered i
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 
 from ..bus.wire import topics
-from ..scenarios.instants import step_instant
+from ..scenarios.instants import step_instant, window
 from ..bus.wire.messages import STALE_PLAN, STALE_STATE, Command, Header, MsgRef, Plan, PlantState
 from ..plant.dynamics import VehicleModel
 from ..scenarios.reference import horizon_reference, reference
@@ -34,12 +33,6 @@ CENTRAL_KINDS = ("centralized", "centralized-bargaining")
 
 
 agent_name = topics.agent  # the node name of vehicle i's agent (one home: bus.wire.topics)
-
-
-def window(t: float, dt: float) -> int:
-    """Index of the sampling window `[k dt, (k+1) dt)` holding t (robust to round-off: an
-    instant, a whole number of nanoseconds, is a quarter of one from `t / dt`'s error)."""
-    return int(math.floor((t + 2.5e-10) / dt))
 
 
 @dataclass(frozen=True)

@@ -182,7 +182,7 @@ def main(scenario: Scenario, run_id: str, clock: str, endpoints: ZenohEndpoints,
         bus = ZenohBus(session, rc.now)
         for key in keys(run_id, True):
             bus.subscribe(key)
-        rt = NodeRuntime(bus, run_id, NAME, None, os.getpid())
+        rt = NodeRuntime(bus, run_id, NAME, os.getpid())
         log(f"coordinator: run {run_id}, {scenario.name}, {scenario.n_vehicles} vehicles, {clock}; "
             f"waiting for {', '.join(n for n in names if n != NAME)}")
         shown = [0]
@@ -218,7 +218,7 @@ def abort(run_id: str, endpoints: ZenohEndpoints, reason: str, repeat_s: float =
 
     with open_session(endpoints, NAME) as session:
         rc = RunClock()
-        rt = NodeRuntime(ZenohBus(session, rc.now), run_id, NAME, None, os.getpid())
+        rt = NodeRuntime(ZenohBus(session, rc.now), run_id, NAME, os.getpid())
         t = stopwatch()
         while stopwatch() - t < repeat_s:
             rt.bye(rc.now(), reason=reason)

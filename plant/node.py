@@ -1,8 +1,8 @@
 """The plant node: every vehicle's true dynamics, the clock master (SPEC §5).
 
-A step function over explicit inputs. The shell calls `start()` once, `on_command` for
-every command as it arrives (with its arrival time), and `end_period(k)` at `t_{k+1}`;
-each returns the messages to publish. Inside a period the plant integrates piecewise: the
+A step function over explicit inputs. Its clock policy calls `start()` once and
+`end_period()` at `t_{k+1}`, each returning the messages to publish; its driver
+(bus.engine.driver) calls `on_message` for every command at its arrival. Inside a period the plant integrates piecewise: the
 input in force until a command's arrival instant, the new one after it (SPEC §1). A
 vehicle whose command for period k has not arrived by `t_{k+1}` is late (a deadline
 miss); it keeps the last input. One whose commands have stopped for
@@ -95,8 +95,11 @@ class PlantNode:
         gaps = self.gaps()
         return "; ".join(f"vehicle {i} into vehicle {i - 1} at t={t:g} s (gap {gaps[i - 1]:.3g} m)" for i in hit)
 
-    def on_command(self, cmd: Command, arrival: float) -> None:
-        self.pending[cmd.vehicle].append(_Pending(arrival, cmd.header.step, cmd.u))
+    def on_message(self, topic: str, msg, arrival: float) -> None:
+        """A command, in force from its `arrival` (bus.engine.driver's node; the plant asks
+        for no step: its period ends on the clock, `end_period`)."""
+        if isinstance(msg, Command):
+            self.pending[msg.vehicle].append(_Pending(arrival, msg.header.step, msg.u))
 
     def _fallback_input(self, i: int) -> float:
         f = self.sc.faults

@@ -3,6 +3,8 @@ clock and the scenario's schema (its period must be one)."""
 
 from __future__ import annotations
 
+import math
+
 
 def instant(t: float) -> float:
     """`t` (seconds) as an instant of a run: to the nearest nanosecond, so that the ways of
@@ -20,3 +22,9 @@ def instant(t: float) -> float:
 def step_instant(k: int, dt: float) -> float:
     """The instant of step k: what every clock, the plant and the agents take for it."""
     return instant(k * dt)
+
+
+def window(t: float, dt: float) -> int:
+    """Index of the sampling window `[k dt, (k+1) dt)` holding t (robust to round-off: an
+    instant, a whole number of nanoseconds, is a quarter of one from `t / dt`'s error)."""
+    return int(math.floor((t + 2.5e-10) / dt))

@@ -121,7 +121,7 @@ def test_a_node_drops_and_counts_a_message_whose_sender_does_not_own_its_topic()
         bus = ZenohBus(a, time.monotonic)
         bus.subscribe(f"coopcruise/{RUN}/**")
         bus.subscribe("coopcruise/r2/**")
-        rt = NodeRuntime(bus, RUN, "plant", None, os.getpid())
+        rt = NodeRuntime(bus, RUN, "plant", os.getpid())
         time.sleep(0.5)
         state = PlantState(header=Header(run_id=RUN, sender="plant", seq=0, step=0, t=0.0), vehicle=1, x=(0.0, 0.0),
                            u_applied=0.0, speed=25.0, gap=20.0)

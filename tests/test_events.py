@@ -7,6 +7,8 @@ from hypothesis import given, strategies as st
 from coopcruise.bus.engine.clock import RunClock
 from coopcruise.bus.engine.events import PRIORITY_COMPUTE, PRIORITY_TIMER, EventQueue, delivery_priority
 from coopcruise.scenarios.instants import instant, step_instant
+from coopcruise.bus.engine.delivery import Receiver
+from coopcruise.bus.engine.driver import NodeDriver
 from coopcruise.bus.engine.memory import MemoryBus, VirtualClock
 from coopcruise.bus.wire.messages import Header, PlantState, Tick
 from coopcruise.bus.engine.network import NetworkModel
@@ -48,17 +50,33 @@ def test_an_event_pushed_while_popping_takes_its_place():
     assert out == ["plan", "timer", "step"]
 
 
+class _Heard:
+    """A node that keeps what it is handed, and when, and asks for no step."""
+
+    def __init__(self, clock, got):
+        self.clock, self.got = clock, got
+
+    def on_message(self, topic, msg, arrival):
+        self.got.append((topic.rsplit("/", 1)[1], arrival, self.clock.now()))
+
+
 def test_the_memory_bus_delivers_at_arrival_in_the_event_order():
     """A state behind a 40 ms sensor link and a tick (never networked) sent after it: each
-    reaches its subscriber at its arrival in virtual time, the tick first; the recorder
-    sees both messages and the state's network event."""
+    reaches its subscriber's driver at its arrival in virtual time, the tick first; the
+    recorder sees both messages and the state's network event."""
     sc = load_scenario("paper-emu-nonsymmetric", ["network.sensor.delay_ms=40"])
     clock = VirtualClock()
-    logged, got = [], []
-    bus = MemoryBus("r", clock, NetworkModel(sc.network, sc.seed), lambda t, m: logged.append(t.split("/", 2)[2]))
+    logged = []
+    record = lambda t, m: logged.append(t.split("/", 2)[2])  # noqa: E731
+    bus = MemoryBus(clock, record)
     assert isinstance(bus, Transport) and isinstance(clock, Clock) and isinstance(RunClock(), Clock)
-    bus.subscribe("coopcruise/r/plant/1/state", "agent/1", lambda t, m, at: got.append(("state", at, clock.now())))
-    bus.subscribe("coopcruise/r/plant/tick", "agent/2", lambda t, m, at: got.append(("tick", at, clock.now())))
+    network = NetworkModel(sc.network, sc.seed)
+    got = []
+    one, two = _Heard(clock, got), _Heard(clock, got)
+    bus.subscribe("coopcruise/r/plant/1/state", NodeDriver(one, clock.queue, bus.publish, record,
+                                                          Receiver("r", "agent/1", network)))
+    bus.subscribe("coopcruise/r/plant/tick", NodeDriver(two, clock.queue, bus.publish, record,
+                                                       Receiver("r", "agent/2", network)))
     h = Header(run_id="r", sender="plant", seq=0, step=0, t=0.0)
     bus.publish("coopcruise/r/plant/1/state", PlantState(header=h, vehicle=1, x=(0.0, 0.0), u_applied=0.0,
                                                         speed=25.0, gap=20.0))

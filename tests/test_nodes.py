@@ -21,9 +21,9 @@ def test_plant_switches_input_at_the_arrival_instant_and_counts_late_commands():
     sc = load_scenario("paper-emu-nonsymmetric")
     plant = PlantNode(sc, "r")
     x0 = plant.x.copy()
-    plant.on_command(_cmd(0, 0, 4.0, 0.0), arrival=0.03)   # inside period 0
-    plant.on_command(_cmd(1, 0, -2.0, 0.0), arrival=0.0)   # at its start
-    plant.on_command(_cmd(2, 0, 1.0, 0.0), arrival=0.12)   # after the tick: late
+    plant.on_message("command", _cmd(0, 0, 4.0, 0.0), arrival=0.03)   # inside period 0
+    plant.on_message("command", _cmd(1, 0, -2.0, 0.0), arrival=0.0)   # at its start
+    plant.on_message("command", _cmd(2, 0, 1.0, 0.0), arrival=0.12)   # after the tick: late
     out = plant.end_period()
     tick = out[0][1]
     assert tick.late == [2, 3]
@@ -40,8 +40,8 @@ def test_an_overtaken_command_is_ignored():
     sc = load_scenario("paper-emu-nonsymmetric")
     plant = PlantNode(sc, "r")
     x0 = plant.x.copy()
-    plant.on_command(_cmd(0, 1, 3.0, 0.0), arrival=0.01)
-    plant.on_command(_cmd(0, 0, -9.0, 0.0), arrival=0.05)  # older, arrives later
+    plant.on_message("command", _cmd(0, 1, 3.0, 0.0), arrival=0.01)
+    plant.on_message("command", _cmd(0, 0, -9.0, 0.0), arrival=0.05)  # older, arrives later
     plant.end_period()
     m = VehicleModel(sc.vehicles[0].a1, sc.vehicles[0].a2, sc.vehicles[0].b1)
     assert np.allclose(plant.x[0], integrate_period(m, x0[0], [(0.01, 0.0), (0.09, 3.0)]), atol=1e-14)

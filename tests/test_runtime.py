@@ -29,7 +29,7 @@ def test_messages_before_the_start_are_kept_and_the_start_still_seen(two_session
     bus = ZenohBus(a, rc.now)
     for key in (topics.state(RUN, 0), topics.state(RUN, 1), topics.meta(RUN), f"{topics.root(RUN)}/node/**"):
         bus.subscribe(key)
-    rt = NodeRuntime(bus, RUN, "agent/0", None, 1)
+    rt = NodeRuntime(bus, RUN, "agent/0", 1)
     other = ZenohBus(b, rc.now)
 
     def state(i, seq):
@@ -66,7 +66,7 @@ def test_a_barrier_rides_on_a_message_and_is_not_part_of_its_payload(two_session
     rc = RunClock()
     bus = ZenohBus(a, rc.now)
     bus.subscribe(topics.state(RUN, 2))
-    rt = NodeRuntime(bus, RUN, "agent/2", None, 1)
+    rt = NodeRuntime(bus, RUN, "agent/2", 1)
     other = ZenohBus(b, rc.now)
     go = ClockGo(header=Header(run_id=RUN, sender="plant", seq=7, step=7, t=0.7), expect={topics.state(RUN, 2): 7})
     st = PlantState(header=Header(run_id=RUN, sender="plant", seq=7, step=7, t=0.7), vehicle=2, x=(0.5, -0.25),
@@ -96,7 +96,7 @@ def test_a_number_that_is_not_finite_is_dropped_and_every_finite_one_taken(one_s
     a finite float (Python's own reading is the witness), and otherwise drops the state
     as 'a number that is not finite'."""
     bus = ZenohBus(one_session, lambda: 0.0)
-    rt = NodeRuntime(bus, RUN, "agent/1", None, 1)
+    rt = NodeRuntime(bus, RUN, "agent/1", 1)
     payload = ('{"header": {"run_id": "%s", "sender": "plant", "seq": 0, "step": 0, "t": 0.0}, "vehicle": 1, '
                '"x": [%s, 0.0], "u_applied": 0.0, "speed": 25.0, "gap": null}' % (RUN, literal)).encode()
     got = rt._decode(Received(topics.state(RUN, 1), payload, 0.0))
@@ -127,7 +127,7 @@ def test_messages_riding_on_a_put_are_read_by_the_recorder_as_if_sent_alone(one_
     raw = Received(topics.command(RUN, 1), cmd.model_dump_json().encode(), 0.3,
                    encode_attachment(done, [mine[0], forged[0], mine[1], forged[1]]))
 
-    recorder = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", None, 1, log=EveryOnce())
+    recorder = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", 1, log=EveryOnce())
     got = recorder._decode(raw)
     assert got.msg == cmd and got.barrier is None and got.payload == raw.payload  # the barrier passed by
     riders = recorder.drain()
@@ -136,7 +136,7 @@ def test_messages_riding_on_a_put_are_read_by_the_recorder_as_if_sent_alone(one_
     assert recorder.has_all({topics.net_events(RUN, "agent/1"): 1})
     assert recorder.rejected == {"a rider of another node": 2}
 
-    plant = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "plant", None, 1)
+    plant = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "plant", 1)
     got = plant._decode(raw)
     assert got.msg == cmd and got.barrier == done
     assert plant.drain() == [] and plant.rejected == {}
@@ -162,8 +162,8 @@ def test_a_replay_ahead_of_the_originals_costs_the_recorder_none_of_them(one_ses
         h = Header(run_id=RUN, sender="agent/1", seq=seq, step=seq, t=0.1 * seq)
         return Received(topic, Command(header=h, vehicle=1, u=0.0).model_dump_json().encode(), 0.1 * seq)
 
-    recorder = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", None, 1, log=EveryOnce())
-    plant = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "plant", None, 1)
+    recorder = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", 1, log=EveryOnce())
+    plant = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "plant", 1)
     logged, handed = [], []
     for seq in order:
         if (got := recorder._decode(command(seq))) is not None:
@@ -182,7 +182,7 @@ def test_the_recorder_takes_network_events_out_of_order_and_waits_for_the_gap(on
     recorder takes those too (only a repeat is old), and has all only once the gap is
     filled (it stopped at the last one and lost the rest before)."""
     topic = topics.net_events(RUN, "agent/1")
-    recorder = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", None, 1, log=EveryOnce())
+    recorder = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", 1, log=EveryOnce())
 
     def alone(seq):
         return Received(topic, _event("agent/1", seq).model_dump_json().encode(), 0.3)
@@ -227,7 +227,7 @@ def test_a_restarted_recorder_takes_the_riders_its_torn_file_lacks_and_fills_ear
                LoggedMessage(topic, 0, _event("agent/1", 2)),  # the file ends here: event 3 of command 1 is lost
                LoggedMessage(topic, 0, _event("agent/1", 5))]  # past a gap (4), from a segment before
     seqs = EveryOnce()
-    recorder = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", None, 1, log=seqs)
+    recorder = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", 1, log=seqs)
     seqs.already_logged(earlier)
     assert not recorder.has_all({topic: 2, topics.command(RUN, 1): 2})
 
@@ -244,7 +244,7 @@ def test_a_put_carries_its_riders_and_counts_them_sent(one_session):
     """What `publish` puts in the attachment is what the recorder reads back; the riders'
     topics count as sent (a bye lists them, so the recorder waits for them)."""
     bus = ZenohBus(one_session, lambda: 0.0, history=0)
-    inbox = NodeRuntime(bus, RUN, "recorder", None, 1, log=EveryOnce())
+    inbox = NodeRuntime(bus, RUN, "recorder", 1, log=EveryOnce())
     bus.subscribe(topics.command(RUN, 1))
     h = Header(run_id=RUN, sender="agent/1", seq=0, step=0, t=0.0)
     events = [(topics.net_events(RUN, "agent/1"), _event("agent/1", n)) for n in range(3)]
@@ -273,7 +273,7 @@ def test_a_copy_that_comes_first_does_not_take_the_originals_riders_with_it(one_
     h = Header(run_id=RUN, sender="agent/1", seq=5, step=5, t=0.5)
     payload = Command(header=h, vehicle=1, u=0.1).model_dump_json().encode()
     riders = [(topic, _event("agent/1", e)) for e in (0, 1)]
-    recorder = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", None, 1, log=EveryOnce())
+    recorder = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", 1, log=EveryOnce())
     assert recorder._decode(Received(topics.command(RUN, 1), payload, 0.5)) is not None  # the copy
     original = Received(topics.command(RUN, 1), payload, 0.6, encode_attachment(ClockDone(header=h, sent={}), riders))
     assert recorder._decode(original) is None and recorder.rejected == {"old sequence number": 1}

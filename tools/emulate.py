@@ -346,7 +346,7 @@ class _Launch:
             bus = ZenohBus(session, rc.now)
             for key in keys(self.run_id, self.progress is not None):  # the ticks only to show progress
                 bus.subscribe(key)
-            rt = NodeRuntime(bus, self.run_id, NAME, None, os.getpid())
+            rt = NodeRuntime(bus, self.run_id, NAME, os.getpid())
             # in lockstep the recorder is off the critical path (the run ends when it has caught
             # up): it yields the CPU to the plant and agents. In real time its receipt times are
             # the latency figures, so it runs at normal priority. The others start at once, not

@@ -1,5 +1,6 @@
-"""`coopcruise simulate`: plant, agents and recorder as nodes in one process over the
-in-memory bus, in virtual time (SPEC §5). Fast and deterministic."""
+"""`coopcruise simulate`: the plant and the agents, each in its `NodeDriver`, in one
+process over the in-memory bus, on one virtual clock (SPEC §5): the `virtual` clock
+policy. Fast and deterministic; every message goes to the recorder's `record`."""
 
 from __future__ import annotations
 
@@ -11,10 +12,12 @@ from ..agents.platoon import build_platoon
 from ..bus.wire import topics
 from ..bus.run import new_run_id, run_meta
 from ..bus.engine.clock import stopwatch
-from ..bus.engine.events import PRIORITY_COMPUTE, PRIORITY_TIMER
+from ..bus.engine.delivery import Receiver
+from ..bus.engine.driver import NodeDriver
+from ..bus.engine.events import PRIORITY_TIMER
 from ..scenarios.instants import step_instant
 from ..bus.engine.memory import MemoryBus, VirtualClock
-from ..bus.wire.messages import Command, RunEnd
+from ..bus.wire.messages import RunEnd
 from ..bus.engine.network import NetworkModel
 from ..plant.node import PlantNode
 from ..scenarios.schema import Scenario
@@ -47,7 +50,8 @@ def simulate(
         count[0] += 1
         record(topic, msg)
 
-    bus = MemoryBus(run_id, clock, NetworkModel.of(scenario), rec)
+    bus = MemoryBus(clock, rec)
+    network = NetworkModel.of(scenario)
     platoon = build_platoon(scenario)
     plant = PlantNode(scenario, run_id)
     agents = [AgentNode(scenario, i, run_id, platoon, stopwatch) for i in range(scenario.n_vehicles)]
@@ -55,39 +59,36 @@ def simulate(
     rec(topics.meta(run_id), run_meta(scenario, run_id, "simulate", "virtual", names))
     ended: list[RunEnd] = []
 
-    def publish_all(outs) -> None:
-        for topic, msg in outs:
-            bus.publish(topic, msg)
-            if isinstance(msg, RunEnd):
-                ended.append(msg)
+    def publish(topic: str, msg) -> None:
+        bus.publish(topic, msg)
+        if isinstance(msg, RunEnd):
+            ended.append(msg)
+
+    def driver(node, name: str) -> NodeDriver:  # the virtual clock policy: one queue for all
+        return NodeDriver(node, clock.queue, publish, rec, Receiver(run_id, name, network))
 
     for a in agents:
         if agent_hook:
             agent_hook(a)
-        def deliver(tp, m, t, a=a) -> None:
-            due = a.on_message(tp, m, t)
-            if due is not None:
-                clock.at(due, PRIORITY_COMPUTE, lambda: publish_all(a.step()))
-
+        d = driver(a, a.name)
         for topic in a.subscriptions():
-            bus.subscribe(topic, a.name, deliver)
-
-    def on_command(topic: str, msg: Command, arrival: float) -> None:
-        plant.on_command(msg, arrival)
-
+            bus.subscribe(topic, d)
+    d = driver(plant, "plant")
     for i in range(scenario.n_vehicles):
-        bus.subscribe(topics.command(run_id, i), "plant", on_command)
+        bus.subscribe(topics.command(run_id, i), d)
 
     n = scenario.n_steps
 
-    def period_end() -> None:
-        publish_all(plant.end_period())
+    def period_end(t: float) -> None:
+        for topic, msg in plant.end_period():
+            publish(topic, msg)
         if progress:
             progress(plant.k, n)
         if not plant.done:
             clock.at(step_instant(plant.k + 1, scenario.dt), PRIORITY_TIMER, period_end)
 
-    publish_all(plant.start())
+    for topic, msg in plant.start():
+        publish(topic, msg)
     clock.at(step_instant(1, scenario.dt), PRIORITY_TIMER, period_end)
     clock.run(until=lambda: plant.done)
     end = ended[-1] if ended else None

@@ -66,7 +66,7 @@ def main(run_id: str, out: str | Path | None, endpoints: ZenohEndpoints, timeout
         rc = RunClock()
         bus = ZenohBus(session, rc.now)
         seqs = EveryOnce()
-        rt = NodeRuntime(bus, run_id, NAME, None, os.getpid(), log=seqs)  # reads the events riding on puts
+        rt = NodeRuntime(bus, run_id, NAME, os.getpid(), log=seqs)  # reads the events riding on puts
         byes: dict[str, Bye] = {}
         lost: set[int] = set()
         write = _Writer(rc, stops, hand_over if not earlier else None)

@@ -58,7 +58,7 @@ class _Reporter:
     a node publishes what it drops (NodeRuntime.report), and each new reason printed."""
 
     def __init__(self, bus: ZenohBus, run_id: str, log):
-        self.rt = NodeRuntime(bus, run_id, ROUTER, None, os.getpid())
+        self.rt = NodeRuntime(bus, run_id, ROUTER, os.getpid())
         self.log, self.said = log, set()
 
     def __call__(self) -> None:

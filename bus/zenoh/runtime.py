@@ -19,9 +19,11 @@ from . import denials
 from ..wire import topics
 from ..engine.clock import RunClock, sleep
 from ..engine.delivery import Receiver
+from ..engine.driver import NodeDriver
+from ..engine.events import EventQueue
+from ..engine.network import NetworkModel
 from ..engine.gate import OLD, Newest, refused, undecodable
 from ..wire.messages import Bye, Diagnostics, Header, Hello, NetEvent, RunMeta
-from ..engine.network import NetworkModel
 from ...settings import settings
 from .bus import Received, ZenohBus, ZenohEndpoints, decode_attachment, open_session, own_riders
 from ...scenarios.load import validate
@@ -60,8 +62,7 @@ class Incoming:
 
 
 class NodeRuntime:
-    def __init__(self, bus: ZenohBus, run_id: str, name: str, network: NetworkModel | None, pid: int,
-                 log: Newest | None = None):
+    def __init__(self, bus: ZenohBus, run_id: str, name: str, pid: int, log: Newest | None = None):
         """`log`: the recorder's sequence accounting (bus.log.sequences.EveryOnce); a
         recorder also reads the messages riding on a put, and passes the lockstep barrier
         by (the log holds the message alone)."""
@@ -69,7 +70,6 @@ class NodeRuntime:
         self.run_id = run_id
         self.name = name
         self.pid = pid
-        self.receiver = Receiver(run_id, name, network) if network is not None else None
         self.seqs = log if log is not None else Newest()
         self._backlog: deque[Incoming] = deque()  # read before the bus
         self._hello_seq = 0
@@ -263,27 +263,19 @@ class NodeRuntime:
         denials.sync()
         return {**self.rejected, **denials.counts()}
 
-    # -- the network model at this end --------------------------------------------------
-    def apply_network(self, scenario, seq: int = 0) -> None:
-        """Receive through the scenario's network model from now on; `seq`: the first
-        sequence number of this node's network events (a rejoining node goes on from its
-        predecessor's)."""
-        self.receiver = Receiver(self.run_id, self.name, NetworkModel.of(scenario), seq=seq)
+    # -- the network events of this end ------------------------------------------------
+    def hold_network_events(self) -> None:
+        """Lockstep: from now on this node's network events wait to ride on its next put
+        (`riders`) instead of being a put each."""
+        self.held = []
 
-    def arrivals(self, inc: Incoming, now: float) -> tuple[float, ...]:
-        """When the message counts as arrived: none (dropped), once, or twice (the network
-        model's duplicate); logs the network's verdicts."""
-        if self.receiver is None:
-            return (now,)
-        got = self.receiver.receive(inc.topic, inc.msg, now)
-        for event in (got.event, got.again_event):
-            if event is None:
-                continue
-            if self.held is None:
-                self.bus.publish(self._net_topic, event)
-            else:
-                self.held.append((self._net_topic, event))
-        return tuple(t for t in (got.arrival, got.again) if t is not None)
+    def log_net(self, topic: str, event: BaseModel) -> None:
+        """A network event of this node's receiver (bus.engine.driver): published, or held
+        to ride on the next put."""
+        if self.held is None:
+            self.bus.publish(topic, event)
+        else:
+            self.held.append((topic, event))
 
     def riders(self) -> list[tuple[str, BaseModel]]:
         """The network events held since the last call, to ride on the next put."""
@@ -426,7 +418,7 @@ class NodeRuntime:
 def zenoh_node(endpoints: ZenohEndpoints, run_id: str, name: str, keys_for, timeout: float):
     """A node shell's Zenoh side: open the session, wait for the coordinator's start (the
     handshake) and the scenario it sends in run/meta, subscribe to what `keys_for(meta)`
-    asks for, apply the scenario's network model at this end, acknowledge the start and
+    asks for, acknowledge the start and
     wait until every other node has acknowledged it too.
     Yields the `NodeRuntime`, the node's `RunClock` and the `RunMeta`."""
     with open_session(endpoints, name) as session:
@@ -434,14 +426,13 @@ def zenoh_node(endpoints: ZenohEndpoints, run_id: str, name: str, keys_for, time
         bus = ZenohBus(session, rc.now)
         for key in (topics.run_topics(run_id), topics.nodes(run_id)):
             bus.subscribe(key)
-        rt = NodeRuntime(bus, run_id, name, None, os.getpid())
+        rt = NodeRuntime(bus, run_id, name, os.getpid())
         rt.ready = False
         rt.handshake({topics.COORDINATOR}, rc.now, timeout, until=lambda: rt.meta is not None and rt.meta_seen)
         meta = rt.meta
         scenario = validate(meta.scenario, "run/meta.scenario")
         for key in keys_for(meta, scenario):
             bus.subscribe(key)
-        rt.apply_network(scenario)
         rt.set_ready(rc.now())
         # nothing goes out before every other node has acknowledged the start: a node's
         # subscriptions reach each link before its acknowledgement does, so a message sent
@@ -452,3 +443,11 @@ def zenoh_node(endpoints: ZenohEndpoints, run_id: str, name: str, keys_for, time
         yield rt, rc, meta, scenario
         rt.linger(timeout)
         bus.close()
+
+
+def node_driver(rt: NodeRuntime, node, scenario, seq: int = 0) -> NodeDriver:
+    """A node's driver on Zenoh: its own event queue, the scenario's network model at this
+    end (`seq`: the first sequence number of its network events; a rejoining node goes on
+    from its predecessor's), what it sends published and its network events logged by `rt`."""
+    receiver = Receiver(rt.run_id, rt.name, NetworkModel.of(scenario), seq=seq)
+    return NodeDriver(node, EventQueue(), rt.bus.publish, rt.log_net, receiver)

@@ -1,0 +1,137 @@
+"""The lockstep clock policy on Zenoh: one barrier per period, in virtual time (SPEC §5).
+
+The plant leads. Window k starts with its states of step k, `clock/go` for k riding on
+each of them, listing every state and plan sent so far. A follower (an agent) that has
+its go and every message it lists runs the window's events in its driver, in the one
+order, then sends what they sent: its plans and the rest, then its last command with
+`clock/done` riding on it (alone when it sent none), listing all it has sent. Once every
+follower's done is in (or `faults.lockstep_dead_s` has passed: the dead are left out)
+and the commands they list, the plant's driver hands it the period's commands and the
+plant integrates the period. Each node's network events ride on its next put. The last
+go, marked final, goes out alone.
+"""
+
+from __future__ import annotations
+
+from ..engine.driver import NodeDriver
+from ..engine.trace import Trace
+from ..wire import topics
+from ..wire.messages import ClockDone, ClockGo, Header, PlantState, Tick
+from ...scenarios.instants import step_instant, window
+from ...scenarios.schema import Scenario
+from .runtime import NodeRuntime
+
+
+def _take(driver: NodeDriver, takes: set[str]):
+    """A sink that hands the node's own topics to its driver at their send time (virtual)."""
+    def sink(inc) -> None:
+        if inc.topic in takes:
+            driver.deliver(inc.topic, inc.msg, inc.msg.header.t)
+    return sink
+
+
+def follow(driver: NodeDriver, rt: NodeRuntime, sc: Scenario, takes: set[str], timeout: float) -> None:
+    """Run windows until the final go; `takes`: the topics the node subscribed to."""
+    rt.hold_network_events()
+    with Trace(driver.node.name) as trace:
+        _follow(driver, rt, sc, takes, timeout, trace)
+
+
+def _follow(driver: NodeDriver, rt: NodeRuntime, sc: Scenario, takes: set[str], timeout: float, trace) -> None:
+    out: list = []
+    driver.send = lambda topic, msg: out.append((topic, msg))  # sent at the end of the window
+    name, run_id, dt = driver.node.name, rt.run_id, sc.dt
+    sink = _take(driver, takes)
+    k_next = 0
+    while True:
+        got: list[ClockGo] = []
+
+        def take(inc) -> None:
+            if isinstance(inc.msg, ClockGo):
+                got.append(inc.msg)
+                return
+            sink(inc)
+            if isinstance(inc.barrier, ClockGo) and inc.barrier.header.step >= k_next:
+                got.append(inc.barrier)
+
+        rt.until(lambda: bool(got), timeout, take, lambda: f"for clock/go {k_next}")
+        go = got[0]
+        rt.wait_for({t: s for t, s in go.expect.items() if t in takes}, timeout, sink)
+        if go.final:
+            rt.flush_held()
+            return
+        k = go.header.step
+        k_next = k + 1
+        trace.mark("go", k)
+        out.clear()
+        driver.run(lambda t: window(t, dt) <= k)
+        trace.mark("stepped", k)
+        sent = dict(rt.bus.sent)
+        for topic, msg in out:
+            sent[topic] = max(sent.get(topic, -1), msg.header.seq)
+        done = ClockDone(header=Header(run_id=run_id, sender=name, seq=k, step=k, t=step_instant(k, dt)), sent=sent)
+        last = max((n for n, (topic, _) in enumerate(out) if topic.endswith("/command")), default=None)
+        # the done goes last: it lists this window's plans, and a node killed between the
+        # done and a plan would leave the agents that wait for that plan stuck (the plant
+        # would declare them dead with it). The bus keeps a node's puts in order.
+        for n, (topic, msg) in enumerate(out):
+            if n != last:
+                rt.bus.publish(topic, msg)
+        if last is None:
+            rt.bus.publish(topics.done(run_id, name), done, riders=rt.riders())
+        else:
+            rt.bus.publish(*out[last], barrier=done, riders=rt.riders())
+        trace.mark("sent", k)
+
+
+def lead(driver: NodeDriver, rt: NodeRuntime, sc: Scenario, takes: set[str], timeout: float) -> None:
+    """The plant's side: run the periods until the plant is done."""
+    rt.hold_network_events()
+    with Trace(topics.PLANT) as trace:
+        _lead(driver, rt, sc, takes, timeout, trace)
+
+
+def _lead(driver: NodeDriver, rt: NodeRuntime, sc: Scenario, takes: set[str], timeout: float, trace) -> None:
+    plant, run_id, name = driver.node, rt.run_id, topics.PLANT
+    agents = [topics.agent(i) for i in range(sc.n_vehicles)]
+    dead: set[str] = set()  # agents declared dead: the barrier goes on without them
+    plan_topics = {topics.plan(run_id, i) for i in range(sc.n_vehicles)}
+    sink = _take(driver, takes)
+    expect: dict[str, int] = {}
+    out = plant.start()
+    k = 0
+    while True:
+        expect.update({t: m.header.seq for t, m in out if isinstance(m, PlantState)})
+        go = ClockGo(header=Header(run_id=run_id, sender=name, seq=k, step=k, t=step_instant(k, sc.dt)),
+                     expect=dict(expect), final=plant.done)
+        trace.mark("publish", k)
+        for topic, msg in out:
+            rt.bus.publish(topic, msg, barrier=go if isinstance(msg, PlantState) and not plant.done else None,
+                           riders=rt.riders() if isinstance(msg, Tick) else ())
+        if plant.done:
+            rt.flush_held()
+            rt.bus.publish(topics.go(run_id), go)
+            return
+        reported: dict[str, int] = {}
+        waiting = set(agents) - dead
+
+        def take(inc, k=k) -> None:
+            sink(inc)
+            done = inc.msg if isinstance(inc.msg, ClockDone) else inc.barrier
+            if isinstance(done, ClockDone) and done.header.step == k:
+                waiting.discard(done.header.sender)
+                reported.update(done.sent)
+
+        lost: tuple[int, ...] = ()
+        if not rt.within(lambda: not waiting, sc.faults.lockstep_dead_s, take):
+            # an agent that has not finished its window by now is dead: go on without it
+            lost = tuple(sorted(int(a.rsplit("/", 1)[1]) for a in waiting))
+            dead.update(waiting)
+            print(f"plant: window {k}: no clock/done from {sorted(waiting)} within "
+                  f"{sc.faults.lockstep_dead_s:g} s: going on without them", flush=True)
+        trace.mark("dones", k)
+        rt.wait_for({t: s for t, s in reported.items() if t.endswith("/command")}, timeout, sink)
+        expect.update({t: s for t, s in reported.items() if t in plan_topics})
+        driver.run_before(step_instant(k + 1, sc.dt))  # the period's commands
+        out = plant.end_period(lost)
+        k += 1

@@ -1,0 +1,71 @@
+"""The real-time clock policy on Zenoh: wall time on the run's clock (SPEC §5).
+
+The plant ticks every period of run time on a monotonic clock: its driver hands it the
+commands that arrived within the period (each in force from its arrival, the network
+model's delay included), it integrates, and its tick says how late it woke. A follower
+(an agent) runs its driver's events when their time comes; one that has heard no state
+for `faults.plant_silence_periods` periods takes the plant for gone and stops.
+"""
+
+from __future__ import annotations
+
+from ..engine.clock import RunClock
+from ..engine.driver import NodeDriver
+from ..wire.messages import PlantState, RunEnd, Tick
+from ...scenarios.instants import step_instant
+from ...scenarios.schema import Scenario
+from .runtime import NodeRuntime
+
+
+def follow(driver: NodeDriver, rt: NodeRuntime, rc: RunClock, sc: Scenario, takes: set[str]) -> None:
+    """Events when their time comes, until run/end or the plant's silence."""
+    driver.send_time = rc.now
+    silence = sc.faults.plant_silence_periods * sc.dt
+    last_state = None  # the silence counts from the first state (the plant may start late)
+    while True:
+        now = rc.now()
+        driver.run(lambda t: t <= now)
+        # judged only with nothing waiting to be read: a node that was off the CPU for a
+        # while has states queued, and the plant is not gone
+        if last_state is not None and now - last_state > silence and not rt.waiting():
+            print(f"{driver.node.name}: no state for {sc.faults.plant_silence_periods} periods "
+                  f"({silence:.1f} s) at t={now:.1f} s: the plant is gone; stopping", flush=True)
+            return
+        nxt = driver.next_time()
+        wait = (nxt - rc.now()) if nxt is not None else 0.2
+        inc = rt.get(timeout=max(0.0, min(wait, 0.2, silence)))
+        if inc is None:
+            continue
+        if isinstance(inc.msg, RunEnd):
+            return
+        if isinstance(inc.msg, PlantState):
+            last_state = inc.wall if last_state is None else max(last_state, inc.wall)
+        if inc.topic in takes:
+            driver.deliver(inc.topic, inc.msg, inc.wall)
+
+
+def lead(driver: NodeDriver, rt: NodeRuntime, rc: RunClock, sc: Scenario, takes: set[str]) -> None:
+    """The plant's ticks, until it is done."""
+    plant = driver.node
+
+    def take(inc) -> None:
+        if inc is not None and inc.topic in takes:
+            driver.deliver(inc.topic, inc.msg, inc.wall)
+
+    rc.sleep_until(0.0)
+    for topic, msg in plant.start():
+        rt.bus.publish(topic, msg)
+    k = 0
+    while not plant.done:
+        target = step_instant(k + 1, sc.dt)
+        while (left := target - rc.now()) > 0:
+            take(rt.get(timeout=left))
+        for inc in rt.drain():  # whatever came in the last instant
+            take(inc)
+        late_s = max(0.0, rc.now() - target)
+        driver.run_before(target)  # the period's commands
+        for topic, msg in plant.end_period():
+            if isinstance(msg, Tick):
+                msg = msg.model_copy(update={"tick_error_ms": late_s * 1e3})
+            rt.bus.publish(topic, msg)
+        k += 1
