@@ -24,7 +24,9 @@ NAME = topics.COORDINATOR
 # no size against the program's largest (agents.exact.ROW_FLOOR): a vehicle standing at its
 # speed bound gets a certified decision instead of a fallback (the runs without one are as in 4);
 # a collision ends the run as `collided` (faults.on_collision = "stop", the default).
-ENGINE_REVISION = 5
+# 6: a vehicle on the plant's fallback for longer than faults.uncontrolled_s ends the run as
+# `uncontrolled` (faults.on_uncontrolled = "stop", the default); the runs without one are as in 5.
+ENGINE_REVISION = 6
 
 
 def new_run_id() -> str:

@@ -47,6 +47,8 @@ class PlantNode:
         self.lost: list[int] = []  # vehicles whose controller the run went on without
         self.collided: set[int] = set()  # followers that have collided (each is logged once)
         self._first_hit: list[int] = []  # collided at the start, logged on the first tick
+        self.fallback_periods = [0] * n  # periods in a row on the fallback, up to the last
+        self.uncontrolled: set[int] = set()  # on it longer than faults.uncontrolled_s (logged once)
         self.k = 0
         self.done = False
         self._tick_seq = 0
@@ -90,6 +92,22 @@ class PlantNode:
                if int(i) + 1 not in self.collided]
         self.collided.update(hit)
         return hit
+
+    def _uncontrolled(self) -> list[int]:
+        """The vehicles whose fallback has now lasted longer than faults.uncontrolled_s, for
+        the first time since their controller was last heard."""
+        limit = self.sc.faults.uncontrolled_s / self.sc.dt
+        for i, n in enumerate(self.fallback_periods):
+            if n == 0:
+                self.uncontrolled.discard(i)  # its controller is back
+        new = [i for i, n in enumerate(self.fallback_periods) if n > limit + 1e-9 and i not in self.uncontrolled]
+        self.uncontrolled.update(new)
+        return new
+
+    def _uncontrolled_text(self, astray: list[int], t: float) -> str:
+        f = self.sc.faults
+        return "; ".join(f"vehicle {i} on the {self.fallback[i]} fallback for {self.fallback_periods[i] * self.sc.dt:g} s"
+                         f" at t={t:g} s (faults.uncontrolled_s = {f.uncontrolled_s:g} s)" for i in astray)
 
     def _collision_text(self, hit: list[int], t: float) -> str:
         gaps = self.gaps()
@@ -141,6 +159,7 @@ class PlantNode:
                 pieces.append((t1 - cursor, self.u[i]))
             else:
                 pieces.append((t1 - cursor, self.u[i]))
+            self.fallback_periods[i] = self.fallback_periods[i] + 1 if self.fallback[i] else 0
             try:
                 new_x[i] = integrate_period(self.models[i], self.x[i], pieces, self.f[i])
             except (ArithmeticError, np.linalg.LinAlgError) as exn:
@@ -163,13 +182,18 @@ class PlantNode:
         self.x = new_x
         out += self._states(t1)
         hit, self._first_hit = self._first_hit + self._collisions(), []
-        if hit:
-            out[0] = (out[0][0], out[0][1].model_copy(update={"collided": hit}))
-            if self.sc.faults.on_collision == "stop":
-                self.done = True
-                end = RunEnd(header=self._header(0, self.k, t1), reason="collided", steps=self.k,
-                             detail=self._collision_text(hit, t1), lost=list(self.lost))
-                return out + [(topics.end(self.run_id), end)]
+        astray = self._uncontrolled()
+        if hit or astray:
+            out[0] = (out[0][0], out[0][1].model_copy(update={"collided": hit, "uncontrolled": astray}))
+        faults = self.sc.faults
+        why = (("collided", self._collision_text(hit, t1)) if hit and faults.on_collision == "stop" else
+               ("uncontrolled", self._uncontrolled_text(astray, t1)) if astray and faults.on_uncontrolled == "stop"
+               else None)
+        if why:
+            self.done = True
+            end = RunEnd(header=self._header(0, self.k, t1), reason=why[0], steps=self.k, detail=why[1],
+                         lost=list(self.lost))
+            return out + [(topics.end(self.run_id), end)]
         if self.k >= self.sc.n_steps:
             self.done = True
             end = RunEnd(header=self._header(0, self.k, t1), reason="completed", steps=self.k, lost=list(self.lost))

@@ -192,10 +192,17 @@ class Faults(_Strict):
     on_collision: Literal["stop", "continue"] = Field(
         "stop", description="stop: a collision ends the run as collided; continue: the run goes on (each one is "
         "still logged on its tick and counted)")
+    uncontrolled_s: float = Field(10.0, gt=0, description="a vehicle on the fallback for longer than this (s) has "
+                                  "lost its controller: logged on its tick, and the end of the run with "
+                                  "on_uncontrolled = stop")
+    on_uncontrolled: Literal["stop", "continue"] = Field(
+        "stop", description="stop: a vehicle without its controller for longer than uncontrolled_s ends the run as "
+        "uncontrolled; continue: the run goes on (it is still logged on its tick)")
 
     @model_serializer(mode="wrap")
     def _dump(self, handler):
-        return without_defaults(self, handler(self), ("collision_gap_m", "on_collision"))
+        return without_defaults(self, handler(self),
+                                ("collision_gap_m", "on_collision", "uncontrolled_s", "on_uncontrolled"))
 
 
 class Scenario(_Strict):

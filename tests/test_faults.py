@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from coopcruise.bus.wire.messages import Bye, Command, Plan, PlantState
+from coopcruise.bus.wire.messages import Bye, Command, Plan, PlantState, Tick
 from coopcruise.bus.log.recorder import McapRecorder, read_log
 from coopcruise.scenarios.load import load_scenario
 from coopcruise.tools.emulate import EmulationError, emulate
@@ -40,6 +40,54 @@ def _silenced(tmp_path, fallback):
     states = [lm.msg for lm in read_log(log) if isinstance(lm.msg, PlantState) and lm.msg.vehicle == 2]
     last_u = [lm.msg.u for lm in read_log(log) if isinstance(lm.msg, Command) and lm.msg.vehicle == 2][-1]
     return sc, states, last_u
+
+
+CUT_OFF = [  # vehicle 2's commands lost from 2.0 s to 5.5 s (by send time), on ideal links; the
+    # open-loop unstable vehicle drifts meanwhile: the run goes on past collisions and divergence
+    "duration_s=8", "network.v2v.delay_ms=0", "network.v2v.jitter_ms=0", "faults.on_collision=continue",
+    "divergence_bound=1e300", 'network.blackouts=[{"start_s": 2.0, "end_s": 5.5, "sender": 2, "receiver": "plant"}]',
+    "faults.uncontrolled_s=3"]
+
+
+def test_a_vehicle_without_its_controller_for_longer_than_the_scenario_allows_ends_the_run(tmp_path, capsys):
+    """By the definitions: the last command of vehicle 2 that reaches the plant is step 19's
+    (sent at 1.9 s); the plant keeps it through periods 19 to 21 and applies the fallback
+    from period 19 + faults.fallback_after_periods = 22. With faults.uncontrolled_s = 3 s,
+    30 periods, the 31st on the fallback, period 52, ends the run at its tick: t = 5.3 s,
+    53 steps, `uncontrolled`, its tick naming vehicle 2; the command says so and exits 1."""
+    from coopcruise.bus.wire.messages import RunEnd
+    from coopcruise.tools.cli import main
+
+    log = tmp_path / "cut.mcap"
+    assert main(["simulate", "paper-emu-nonsymmetric", *(a for s in CUT_OFF for a in ("--set", s)),
+                 "--out", str(log)]) == 1
+    said = capsys.readouterr().out
+    assert "UNCONTROLLED: vehicle 2" in said
+    msgs = [lm.msg for lm in read_log(log)]
+    end = next(m for m in msgs if isinstance(m, RunEnd))
+    assert (end.reason, end.steps) == ("uncontrolled", 53)
+    assert "vehicle 2 on the hold fallback for 3.1 s at t=5.3 s" in end.detail
+    ticks = [m for m in msgs if isinstance(m, Tick) and m.uncontrolled]
+    assert [(t.header.step, t.uncontrolled) for t in ticks] == [(52, [2])]
+    on = [m.header.step for m in msgs if isinstance(m, PlantState) and m.vehicle == 2 and m.fallback]
+    assert on == list(range(23, 54))  # the states after periods 22 to 52
+    m = compute_metrics(load_run(log))  # from the states' fallback flags, not the ticks
+    assert m["end_reason"] == "uncontrolled" and m["uncontrolled"] == [{"vehicle": 2, "t": 5.3}]
+    assert m["completed"] is False and m["synchronized"] is False
+
+
+def test_with_on_uncontrolled_continue_the_run_goes_on_and_logs_it_once_per_loss(tmp_path):
+    """The same cut-off, the run let go on: it completes; vehicle 2 is named once, at
+    period 52, and not again once its commands reach the plant after the blackout."""
+    sc = load_scenario("paper-emu-nonsymmetric", [*CUT_OFF, "faults.on_uncontrolled=continue"])
+    log = tmp_path / "on.mcap"
+    with McapRecorder.to_path(log) as rec:
+        summary = simulate(sc, rec.write)
+    msgs = [lm.msg for lm in read_log(log)]
+    assert summary.reason == "completed"
+    assert [(t.header.step, t.uncontrolled) for t in msgs if isinstance(t, Tick) and t.uncontrolled] == [(52, [2])]
+    back = [m.header.step for m in msgs if isinstance(m, PlantState) and m.vehicle == 2 and m.fallback]
+    assert back == list(range(23, 56))  # periods 22 to 54: the command of step 55 (5.5 s) reaches it
 
 
 @pytest.mark.parametrize("fallback", ["hold", "coast", "brake"])
@@ -149,13 +197,14 @@ def test_a_killed_agent_is_restarted_rejoins_and_the_platoon_still_synchronizes(
 
 
 @pytest.mark.slow
-def test_lockstep_goes_on_without_a_dead_agent(tmp_path):
+def test_lockstep_goes_on_without_a_dead_agent_until_its_vehicle_is_uncontrolled(tmp_path):
     """Agent 2 SIGKILLed during a lockstep run: the plant declares it dead once its window
     has waited faults.lockstep_dead_s, logs it on the tick and in run/end, applies its
-    fallback, and the run completes (the recorder does not wait for its bye). The paper's
-    vehicles are open-loop unstable, so without its controller vehicle 2 drifts off: the
-    divergence bound is lifted, and the run goes on past the collisions, to let it reach
-    its end."""
+    fallback, and the run goes on without it; once the fallback has lasted longer than
+    faults.uncontrolled_s (10 s, the default: 101 periods), the run ends `uncontrolled`,
+    never `completed` in silence. The paper's vehicles are open-loop unstable, so without
+    its controller vehicle 2 drifts off: the divergence bound is lifted, and the run goes
+    on past the collisions."""
     sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=60", "divergence_bound=1e300", "faults.lockstep_dead_s=2",
                                                    "faults.fallback=coast", "faults.on_collision=continue"])
     run_id = unique_run_id("lockstepdeath")
@@ -171,17 +220,19 @@ def test_lockstep_goes_on_without_a_dead_agent(tmp_path):
     t.start()
     s = emulate(sc, clock="lockstep", out=out, run_id=run_id, timeout=30, restart=1)
     t.join()
-    assert s.reason == "completed" and s.steps == sc.n_steps
-    from coopcruise.bus.wire.messages import RunEnd, Tick
+    from coopcruise.bus.wire.messages import RunEnd
 
     msgs = list(read_log(out))
     lost = [lm.msg for lm in msgs if isinstance(lm.msg, Tick) and lm.msg.lost]
     assert [t.lost for t in lost] == [[2]]
-    assert next(lm.msg for lm in msgs if isinstance(lm.msg, RunEnd)).lost == [2]
+    end = next(lm.msg for lm in msgs if isinstance(lm.msg, RunEnd))
+    assert s.reason == end.reason == "uncontrolled" and end.lost == [2]
     k = lost[0].header.step
-    coasting = [lm.msg for lm in msgs if isinstance(lm.msg, PlantState) and lm.msg.vehicle == 2
-                and lm.msg.header.step > k + sc.faults.fallback_after_periods]
+    coasting = [lm.msg for lm in msgs if isinstance(lm.msg, PlantState) and lm.msg.vehicle == 2 and lm.msg.fallback]
     assert coasting and all(m.fallback == "coast" for m in coasting)
+    first = min(m.header.step for m in coasting)  # the state after its first period on the fallback
+    assert first > k and end.steps == s.steps == first + 100
+    assert [lm.msg.uncontrolled for lm in msgs if isinstance(lm.msg, Tick) and lm.msg.uncontrolled] == [[2]]
 
 
 @pytest.mark.slow

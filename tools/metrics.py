@@ -4,7 +4,7 @@ Edges are the graph's edges plus the leader's pinning to its reference, so the p
 synchronized only if it also holds the reference. The error on an edge is the Euclidean
 norm `|x_i - x_j|` of the state difference.
 
-* `end_reason`: the plant's run/end (`completed`, `diverged`, `collided`, `failed`); where the log has
+* `end_reason`: the plant's run/end (`completed`, `diverged`, `collided`, `uncontrolled`, `failed`); where the log has
   none, `failed` when the coordinator gave the run up (a node died: its bye says why) and
   `interrupted` otherwise (the run was stopped, or its writer killed). Such a run gets no
   verdict: `synchronized` and `bargain_reached` are null.
@@ -81,6 +81,10 @@ Safety, as that work reads a run (the follower i behind i - 1 on the road):
   (empty: none); `collided` whether there was one. A run that stops at its first collision
   (`faults.on_collision = "stop"`, the default) ends `collided`: it gets a verdict (not
   synchronized), like a diverged one.
+* `uncontrolled`: each time a vehicle's states said it was on the plant's fallback for
+  longer than `faults.uncontrolled_s`: `[{"vehicle": i, "t": t}]`, t the state that
+  crossed it. A run that stops there (`faults.on_uncontrolled = "stop"`, the default) ends
+  `uncontrolled`, with a verdict.
 * `jerk_rms`: the root mean square of the jerk (m/s^3), from the per-period acceleration
   `(v(k+1) - v(k)) / dt`, over every vehicle.
 * `input_energy`: `dt sum_k sum_i u_i(k)^2`, the inputs the controllers applied.
@@ -252,6 +256,7 @@ class Metrics(BaseModel):
     ttc_min_s: float | None
     collided: bool
     collisions: list[dict]
+    uncontrolled: list[dict]
     jerk_rms: float | None
     input_energy: float | None
 
@@ -263,8 +268,8 @@ def compute_metrics(run: RunData) -> dict:
     completed = run.end is not None and run.end.reason == "completed"
     # a run that stopped short (no run/end: its log was cut, or it was interrupted) gets no
     # verdict on agreement; a diverged one does (it did not agree)
-    collided = run.end is not None and run.end.reason == "collided"
-    finished = completed or diverged or collided
+    stopped = run.end is not None and run.end.reason in ("collided", "uncontrolled")  # by a fault, with a verdict
+    finished = completed or diverged or stopped
     err = edge_errors(run)
     worst = np.nanmax(err, axis=1)
     tail = max(1, int(np.ceil(0.1 * T)))
@@ -342,6 +347,7 @@ def safety(run: RunData) -> dict:
             k = int(hit[0])
             collisions.append({"vehicle": i + 1, "t": float(run.t[k]), "gap_m": float(gap[k, i])})
     collisions.sort(key=lambda c: (c["t"], c["vehicle"]))
+    uncontrolled = _uncontrolled(run)
     v = run.x[:, :, 1]
     acc = np.diff(v, axis=0) / dt
     jerk = np.diff(acc, axis=0) / dt
@@ -352,9 +358,24 @@ def safety(run: RunData) -> dict:
         "ttc_min_s": float(ttc.min()) if ttc.size else None,
         "collided": bool(collisions),
         "collisions": collisions,
+        "uncontrolled": uncontrolled,
         "jerk_rms": float(np.sqrt(np.mean(jerk**2))) if jerk.size else None,
         "input_energy": float(dt * np.sum(u**2)) if u.size else None,
     }
+
+
+def _uncontrolled(run: RunData) -> list[dict]:
+    """Each time a vehicle's fallback (its states' `fallback`) lasted longer than
+    faults.uncontrolled_s: the vehicle and the time of the state that crossed it."""
+    limit = run.scenario.faults.uncontrolled_s / run.scenario.dt
+    out = []
+    for i in range(run.on_fallback.shape[1]):
+        n = 0
+        for k, on in enumerate(run.on_fallback[:, i]):
+            n = n + 1 if on else 0
+            if n == int(np.floor(limit + 1e-9)) + 1:
+                out.append({"vehicle": i, "t": float(run.t[k])})
+    return sorted(out, key=lambda c: (c["t"], c["vehicle"]))
 
 
 def _agreement(run: RunData, below: np.ndarray) -> float | None:
@@ -419,8 +440,9 @@ def format_metrics(m: dict) -> str:
 def _fmt(v) -> str:
     if isinstance(v, float):
         return f"{v:.6g}"
-    if isinstance(v, list) and v and isinstance(v[0], dict):  # collisions
-        return "; ".join(f"vehicle {c['vehicle']} at t={c['t']:g} s (gap {c['gap_m']:.3g} m)" for c in v)
+    if isinstance(v, list) and v and isinstance(v[0], dict):  # collisions, uncontrolled
+        return "; ".join(f"vehicle {c['vehicle']} at t={c['t']:g} s" + (f" (gap {c['gap_m']:.3g} m)" if "gap_m" in c else "")
+                         for c in v)
     if isinstance(v, list):  # per-vehicle figures
         return "[" + ", ".join("null" if x is None else _fmt(x) for x in v) + "]"
     return str(v)

@@ -74,6 +74,7 @@ class RunData:
     x: np.ndarray  # (T, N, 2) plant states
     speed: np.ndarray  # (T, N)
     gap: np.ndarray  # (T, N), nan for vehicle 0
+    on_fallback: np.ndarray  # (T, N) bool: the plant applied its fallback over the period before this state
     plan_t: np.ndarray  # (K,) step times of the plans
     u: np.ndarray  # (K, N) commanded inputs (nan where no plan)
     psi: np.ndarray  # (K, N)
@@ -121,6 +122,7 @@ class RunBuilder:
         self.x = np.full((steps + 1, n, 2), np.nan)
         self.speed = np.full((steps + 1, n), np.nan)
         self.gap = np.full((steps + 1, n), np.nan)
+        self.on_fallback = np.zeros((steps + 1, n), dtype=bool)
         self.u = np.full((steps, n), np.nan)
         self.psi, self.beta, self.solve = (np.full((steps, n), np.nan) for _ in range(3))
         self.status = np.full((steps, n), "", dtype=object)
@@ -150,6 +152,7 @@ class RunBuilder:
             self.x[k, m.vehicle] = m.x
             self.speed[k, m.vehicle] = m.speed
             self.gap[k, m.vehicle] = np.nan if m.gap is None else m.gap
+            self.on_fallback[k, m.vehicle] = m.fallback is not None
             self.last = max(self.last, k)
         elif kind is Plan:
             k, i = m.header.step, m.vehicle
@@ -189,7 +192,7 @@ class RunBuilder:
         t = np.array([step_instant(k, sc.dt) for k in range(T)])  # the states' own times
         return RunData(
             path=path, meta=self.meta, scenario=sc, t=t, x=self.x[:T],
-            speed=self.speed[:T], gap=self.gap[:T], plan_t=t[: min(T, steps)],
+            speed=self.speed[:T], gap=self.gap[:T], on_fallback=self.on_fallback[:T], plan_t=t[: min(T, steps)],
             u=self.u[:T], psi=self.psi[:T], beta=self.beta[:T], status=self.status[:T], solve_ms=self.solve[:T],
             certificate=self.cert[:T], kkt_residual=self.kkt[:T],
             late=self.late, end=end, tick_error_ms=np.array(in_order(self.ticks)),

@@ -54,12 +54,14 @@ class MsgRef(_Msg):
     seq: int
 
 
-LOG_SCHEMA = 2
+LOG_SCHEMA = 3
 """Version of these message schemas, in every run/meta. A reader refuses a log of a version
 it does not know (one line) rather than misread it; raise it when a change breaks old
 readers. 2: a run can end `collided` (RunEnd), a tick names the vehicles that collided in it
-(`Tick.collided`), and run/meta says which revision of the engines made the run."""
-READ_SCHEMAS = (1, 2)  # the versions this code reads: a log of 1 is one of 2 without what 2 added
+(`Tick.collided`), and run/meta says which revision of the engines made the run. 3: a run
+can end `uncontrolled` (a vehicle on the plant's fallback for longer than
+faults.uncontrolled_s), and a tick names those vehicles (`Tick.uncontrolled`)."""
+READ_SCHEMAS = (1, 2, 3)  # the versions this code reads: a log of one is one of the next without what it added
 
 
 class RunMeta(_Msg):
@@ -130,12 +132,15 @@ class Tick(_Msg):
                             "dead in this window (its window not done within faults.lockstep_dead_s)")
     collided: list[int] = Field(default_factory=list, description="followers whose gap to the vehicle ahead "
                                 "reached faults.collision_gap_m or less in this period, for the first time")
+    uncontrolled: list[int] = Field(default_factory=list, description="vehicles whose fallback has now lasted "
+                                    "longer than faults.uncontrolled_s (each once, until its controller is back)")
 
     @model_serializer(mode="wrap")
     def _dump(self, handler):
         data = handler(self)
-        if not self.collided:  # a tick without a collision reads as it did in schema 1
-            data.pop("collided", None)
+        for name in ("collided", "uncontrolled"):  # a tick without them reads as it did in schema 1
+            if not data.get(name):
+                data.pop(name, None)
         return data
 
 
@@ -155,7 +160,7 @@ class NetEvent(_Msg):
 
 class RunEnd(_Msg):
     header: Header
-    reason: Literal["completed", "diverged", "collided", "interrupted", "failed"]
+    reason: Literal["completed", "diverged", "collided", "uncontrolled", "interrupted", "failed"]
     steps: int
     detail: str = ""
     lost: list[int] = Field(default_factory=list, description="vehicles whose controller the run went on without")

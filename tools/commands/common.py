@@ -110,6 +110,9 @@ def print_summary(sc, summary, m, out, as_json: bool, extra: dict | None = None)
         first = m["collisions"][0]
         print(f"  COLLISION: {len(m['collisions'])} vehicle(s) reached a gap of zero or less; the first, vehicle "
               f"{first['vehicle']} at t={first['t']:g} s (gap {first['gap_m']:.3g} m)")
+    for u in m.get("uncontrolled") or []:
+        print(f"  UNCONTROLLED: vehicle {u['vehicle']} on the plant's fallback for longer than "
+              f"faults.uncontrolled_s = {sc.faults.uncontrolled_s:g} s, at t={u['t']:g} s")
     for k, v in (extra or {}).items():
         print(f"  {k}: {v}")
     print(f"  log: {out}")

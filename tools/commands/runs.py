@@ -30,7 +30,8 @@ def cmd_simulate(args) -> int:
 
 def run_status(reason: str) -> int:
     """The exit status of a run that ran to its end: 0 when it completed, 1 when it
-    collided or diverged (a result, but not one a script should take for success)."""
+    collided, lost a vehicle's controller (uncontrolled) or diverged (a result, but not one
+    a script should take for success)."""
     return 0 if reason == "completed" else 1
 
 

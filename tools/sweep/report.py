@@ -82,6 +82,15 @@ def report_text(plan: Plan, command: str, records: dict[str, dict], srows: list[
         if len(hits) > 30:
             lines.append(f"* ... and {len(hits) - 30} more (metrics.csv has them all)")
         lines.append("")
+    astray = [(r, records[r.key]["metrics"]["uncontrolled"]) for r in plan.runs if r.key in records
+              and (records[r.key].get("metrics") or {}).get("uncontrolled")]
+    if astray:
+        lines += ["Runs in which a vehicle lost its controller for longer than faults.uncontrolled_s:", ""]
+        lines += [f"* `{r.name}`: " + ", ".join(f"vehicle {u['vehicle']} at t={u['t']:g} s" for u in us)
+                  for r, us in astray[:30]]
+        if len(astray) > 30:
+            lines.append(f"* ... and {len(astray) - 30} more (metrics.csv has them all)")
+        lines.append("")
     if figures:
         if len(g.varying) >= 2:
             key = ("Heatmaps over the two leading axes; x: not synchronized (in at least one seed); !: a collision (in "

@@ -93,7 +93,7 @@ def _run(task: dict, path: Path) -> dict:
                 run = summary.run  # the recorder's hand-over, if it wrote the whole log
             except EmulationError as exn:
                 raise _Failed(f"emulate: {exn}") from exn
-        if summary.reason not in ("completed", "collided"):  # a collision is the point's result
+        if summary.reason not in ("completed", "collided", "uncontrolled"):  # the point's result
             status, reason = "failed", f"{summary.reason}: {summary.detail}".rstrip(": ")
     except (RunTimeout, _Failed) as exn:
         status, reason = "failed", str(exn)
