@@ -32,7 +32,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .costs import Bounds, LsqCost
-from .exact import CERTIFIED, Costs, Lifted, NashProduct, Outcome, finish, kkt_residual, without_raising
+from .certificate import CERTIFIED, kkt_residual
+from .exact import Costs, Lifted, NashProduct, Outcome, finish, without_raising
 from .qp import QPResult, QuadProgram
 
 

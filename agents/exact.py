@@ -13,14 +13,7 @@ and every constraint is linear, `A x <= b` (the bounds `G z <= h`, then the L1 r
 An interior-point solver (Clarabel) gets close; `active_set` finishes from there: a primal
 active-set method whose inner steps are Newton steps on the working set's equality-
 constrained problem (exact in one step for a quadratic; damped, inside the log's domain,
-for the Nash product). `kkt_residual` then certifies the answer: the largest of the
-stationarity, primal, complementarity and dual-sign residuals, each relative to the
-floating-point size of the numbers it is made of (`|A||x| + |b|` for a constraint, the sum
-of the magnitudes of the gradient's terms for stationarity). `CERTIFIED = 1e-9`. A
-constraint whose size is below `ROW_FLOOR` of the program's largest is measured against
-that floor instead: a row tight at `b = 0` with the moves it reads at zero (a vehicle at
-its speed bound, standing still) has no size of its own, and its round-off (1e-17) would
-otherwise read as a relative gap of 1.
+for the Nash product). `agents.certificate.kkt_residual` then certifies the answer.
 """
 
 from __future__ import annotations
@@ -34,8 +27,6 @@ import numpy as np
 
 from .costs import Bounds, LsqCost
 
-CERTIFIED = 1e-9  # a KKT residual at most this (relative) certifies an optimum
-ROW_FLOOR = 1e-7  # a constraint's size, relative to the program's largest, below which the largest's share counts
 _TINY = 1e-300
 
 
@@ -579,28 +570,3 @@ def _finish(A, x, W, lam, iterations, converged, initial) -> Finish:
     if len(W) and lam.size == len(W):
         full[W] = lam
     return Finish(x, tuple(W), full, iterations, converged, initial)
-
-
-def kkt_residual(obj, lifted: Lifted, b: np.ndarray, fin: Finish) -> float:
-    """The certificate's residual at `fin.x` with `fin.multipliers` (see the module doc);
-    infinite outside the objective's domain."""
-    x, lam = fin.x, fin.multipliers
-    A, aA = lifted.A, lifted.abs_A
-    g, _, size = obj.derivatives(x, full=True)
-    if g is None:
-        return np.inf  # outside the log's domain
-    rows = aA @ np.abs(x) + np.abs(b)
-    rows = np.maximum(rows, max(ROW_FLOOR * float(rows.max(initial=0.0)), _TINY))
-    gap = (A @ x - b) / rows
-    primal = max(float(gap.max(initial=0.0)), 0.0)
-    if not lam.any():  # no multiplier: stationarity is the gradient alone
-        smax = max(float(size.max()), _TINY)
-        stat = np.abs(g) / np.maximum(size, 1e-14 * smax)
-        return max(float(stat.max(initial=0.0)), primal)
-    scale = size + aA.T @ np.abs(lam)
-    smax = max(float(scale.max()), _TINY)
-    stat = np.abs(g + A.T @ lam) / np.maximum(scale, 1e-14 * smax)
-    on = lam != 0
-    compl = float(np.abs(gap[on]).max(initial=0.0))
-    dual = max(float((-lam * lifted.row_norm).max(initial=0.0)) / smax, 0.0)
-    return max(float(stat.max(initial=0.0)), primal, compl, dual)

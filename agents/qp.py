@@ -24,14 +24,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from .costs import Bounds, LsqCost
-from .exact import CERTIFIED, Costs, Finish, Lifted, Outcome, WeightedSum, finish, kkt_residual, without_raising
+from .certificate import CERTIFIED, kkt_residual
+from .exact import Costs, Finish, Lifted, Outcome, WeightedSum, finish, without_raising
 
 QP_SOLVER = "clarabel"
 
 
 @dataclass(frozen=True)
 class QPResult:
-    """`outcome` is OPTIMAL (certified: `residual <= exact.CERTIFIED`) or FAILED. `x` is
+    """`outcome` is OPTIMAL (certified: `residual <= certificate.CERTIFIED`) or FAILED. `x` is
     the lifted point (for warm starts), `finished`: the solver's own point was not
     certified and the active-set finish was needed."""
 

@@ -21,7 +21,7 @@ NAME = topics.COORDINATOR
 # 4: a shifted plan's horizon, and a vehicle's initial state before its first plan, are
 # carried on at constant speed (SPEC §2, controller.plan_tail; "hold" gives the runs of 3).
 # 5: the exact finish stops at a vertex (as many working rows as moves) and measures a row of
-# no size against the program's largest (agents.exact.ROW_FLOOR): a vehicle standing at its
+# no size against the program's largest (agents.certificate.ROW_FLOOR): a vehicle standing at its
 # speed bound gets a certified decision instead of a fallback (the runs without one are as in 4);
 # a collision ends the run as `collided` (faults.on_collision = "stop", the default).
 # 6: a vehicle on the plant's fallback for longer than faults.uncontrolled_s ends the run as

@@ -12,7 +12,8 @@ from scipy.optimize import minimize
 
 from coopcruise.agents.conic import BargainProgram
 from coopcruise.agents.costs import Bounds, LsqCost
-from coopcruise.agents.exact import CERTIFIED, Costs, NashProduct, Outcome, finish
+from coopcruise.agents.certificate import CERTIFIED
+from coopcruise.agents.exact import Costs, NashProduct, Outcome, finish
 from coopcruise.agents.qp import QuadProgram
 
 from kkt import kkt_violation

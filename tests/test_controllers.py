@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from coopcruise.agents.controllers import Memory, StepInputs, initial_plan_view, make_controller
-from coopcruise.agents.exact import CERTIFIED
+from coopcruise.agents.certificate import CERTIFIED
 from coopcruise.agents.platoon import build_platoon
 from coopcruise.agents.qp import QuadProgram
 from coopcruise.scenarios.load import load_scenario

@@ -58,7 +58,7 @@ def test_divergence_ends_the_run_instead_of_crashing():
 
 
 CORE = ["plant/dynamics.py", "agents/prediction.py", "agents/costs.py", "agents/conic.py", "agents/qp.py",
-        "agents/exact.py", "agents/controllers.py", "agents/disagreement.py", "agents/platoon.py",
+        "agents/exact.py", "agents/certificate.py", "agents/controllers.py", "agents/disagreement.py", "agents/platoon.py",
         "bus/engine/network.py", "scenarios/schema.py", "scenarios/reference.py", "tools/metrics.py",
         "tools/rundata.py"]
 FORBIDDEN = {"zenoh", "mcap", "time", "os", "socket", "threading"}
@@ -205,3 +205,17 @@ def test_one_place_opens_a_zenoh_session():
                     and isinstance(node.func.value, ast.Name) and node.func.value.id == "zenoh"):
                 opened.append(str(path.relative_to(ROOT)))
     assert opened == ["bus/zenoh/bus.py"]
+
+
+def test_no_source_file_is_over_600_lines_and_no_function_over_80():
+    """The layout's size rule (a reader takes a module in one sitting, a function in one screen)."""
+    long_files, long_functions = [], []
+    for path in sorted(p for d in [*PACKAGE, "coopcruise"] for p in (ROOT / d).rglob("*.py")):
+        text = path.read_text()
+        rel = str(path.relative_to(ROOT))
+        if text.count("\n") > 600:
+            long_files.append(rel)
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.end_lineno - node.lineno >= 80:
+                long_functions.append(f"{rel}:{node.name}")
+    assert (long_files, long_functions) == ([], [])
