@@ -16,6 +16,8 @@ from coopcruise.tools.metrics import compute_metrics
 from coopcruise.tools.runlog import load_run
 from coopcruise.tools.simulate import simulate
 
+from netref import reference_deliver
+
 NET = ["network.v2v.delay_ms=130", "network.v2v.jitter_ms=60", "network.v2v.loss=0.1",
        "network.sensor.delay_ms=40", "network.sensor.jitter_ms=30", "network.sensor.distribution=normal",
        "network.actuation.delay_ms=50", "network.actuation.jitter_ms=20", "network.actuation.distribution=pareto",
@@ -23,9 +25,10 @@ NET = ["network.v2v.delay_ms=130", "network.v2v.jitter_ms=60", "network.v2v.loss
 
 
 def _draw(sc, ev: NetEvent) -> tuple[bool, float]:
-    """The model's fate of one delivery, drawn afresh from the scenario (not from the run)."""
-    fate = NetworkModel(sc.network, sc.seed).deliver(ev.link, node_id(ev.msg_sender), node_id(ev.receiver),
-                                                     topic_kind(ev.topic), ev.msg_seq)
+    """The fate of one delivery by the model's definition (tests/netref.py, written apart
+    from the model), drawn afresh from the scenario, not from the run."""
+    fate = reference_deliver(NetworkModel(sc.network, sc.seed), ev.link, node_id(ev.msg_sender), node_id(ev.receiver),
+                             topic_kind(ev.topic), ev.msg_seq)
     return fate.dropped, fate.delay_s * 1e3
 
 
@@ -72,7 +75,8 @@ def test_a_message_the_bus_brings_early_is_held_and_a_late_one_counts_from_recei
     sc = load_scenario("paper-emu-nonsymmetric", ["network.sensor.delay_ms=40", "network.sensor.jitter_ms=10"])
     rx = Receiver("r", "agent/1", NetworkModel(sc.network, sc.seed))
     msg = _state(t=1.0)
-    delay = NetworkModel(sc.network, sc.seed).deliver("sensor", node_id("plant"), 1, topic_kind("coopcruise/r/plant/1/state"), 3).delay_s
+    delay = reference_deliver(NetworkModel(sc.network, sc.seed), "sensor", node_id("plant"), 1,
+                              topic_kind("coopcruise/r/plant/1/state"), 3).delay_s
     early = rx.receive("coopcruise/r/plant/1/state", msg, received=1.002)  # the bus took 2 ms
     assert early.arrival == instant(1.0 + delay) and early.event.late_ms == 0.0  # (to the nanosecond)
     late = rx.receive("coopcruise/r/plant/1/state", msg, received=1.0 + delay + 0.007)  # 7 ms past the model

@@ -6,8 +6,11 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from coopcruise.bus.engine.network import LINKS, Delivery, NetworkModel, Pcg64Stream, entropy_prefix, sample_delay_ms
+from coopcruise.bus.engine.network import NetworkModel, Pcg64Stream, entropy_prefix
+
 from coopcruise.scenarios.schema import Link, Network
+
+from netref import reference_deliver
 
 # values as they come (small ids, crc32 topic kinds, sequence numbers), and large seeds
 values = st.one_of(st.integers(0, 20), st.integers(0, 2**32 - 1), st.integers(0, 2**96))
@@ -20,17 +23,6 @@ def test_the_integer_stream_is_numpys_default_rng(prefix, last, j):
     assert ours.random() == numpys.random()
     assert ours.uniform(-j, j) == numpys.uniform(-j, j)
     assert [ours.random() for _ in range(3)] == [numpys.random() for _ in range(3)]
-
-
-def reference_deliver(net: NetworkModel, link: str, sender: int, receiver: int, kind: int, seq: int) -> Delivery:
-    """The model's definition: a fresh numpy generator per delivery."""
-    lk = net.link(link)
-    if lk.delay_ms == 0.0 and lk.jitter_ms == 0.0 and lk.loss == 0.0:
-        return Delivery(False, 0.0)
-    rng = np.random.default_rng([net.seed, LINKS.index(link), sender, receiver, kind, seq])
-    if lk.loss > 0.0 and rng.random() < lk.loss:
-        return Delivery(True, 0.0)
-    return Delivery(False, sample_delay_ms(lk, rng) / 1e3)
 
 
 def test_every_delivery_is_the_reference_draw():
