@@ -183,8 +183,11 @@ class Faults(_Strict):
         "or brake at brake_decel")
     fallback_after_periods: int = Field(3, ge=1, description="periods without a fresh command before the fallback")
     brake_decel: float = Field(3.0, gt=0, description="deceleration of the brake fallback (m/s^2)")
-    plant_silence_periods: int = Field(10, ge=1, description="an agent stops once this many periods pass "
-                                       "without a state (real time): the plant is gone")
+    plant_silence_periods: int = Field(10, ge=1, description="real time: an agent that has heard no state for this "
+                                       "many periods is cut off (the bus or the plant is gone): it waits for the "
+                                       "states to come back")
+    bus_lost_s: float = Field(30.0, gt=0, description="real time: an agent cut off for this long (s) gives up and "
+                              "exits with status 1 (a restart policy brings it back into the run)")
     lockstep_dead_s: float = Field(10.0, gt=0, description="lockstep: an agent whose window is not done after "
                                    "this many seconds of wall time is dead; the barrier goes on without it")
     collision_gap_m: float = Field(0.0, description="a follower's gap to the vehicle ahead at or below this (m) is "
@@ -202,7 +205,7 @@ class Faults(_Strict):
     @model_serializer(mode="wrap")
     def _dump(self, handler):
         return without_defaults(self, handler(self),
-                                ("collision_gap_m", "on_collision", "uncontrolled_s", "on_uncontrolled"))
+                                ("collision_gap_m", "on_collision", "uncontrolled_s", "on_uncontrolled", "bus_lost_s"))
 
 
 class Scenario(_Strict):

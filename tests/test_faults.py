@@ -144,10 +144,70 @@ def test_a_dead_plant_is_noticed_named_and_the_log_kept(tmp_path, clock):
     said = [lm.msg.reason for lm in msgs if isinstance(lm.msg, Bye) and lm.msg.header.sender == "coordinator"]
     assert said and "plant exited with status -9" in said[-1], said
     assert compute_metrics(load_run(out))["end_reason"] == "failed"
-    if clock == "realtime":
+    if clock == "realtime":  # the agents stopped on the coordinator's word
         logs = out.with_suffix(".logs")
         for i in range(sc.n_vehicles):
-            assert "the plant is gone; stopping" in (logs / f"agent-{i}.log").read_text()
+            said = (logs / f"agent-{i}.log").read_text()
+            assert "the coordinator gave up" in said, said
+
+
+def _stop_plant_some_steps_in(run_id: str, out, seconds: float | None) -> threading.Thread:
+    """SIGSTOP the run's plant once its log has some steps, and SIGCONT it `seconds` later
+    (None: never; the launcher ends it). To its agents, the bus has gone quiet."""
+    def stop():
+        pid = wait_for_node(run_id, "plant")[0]
+        while not out.exists() or out.stat().st_size < 200_000:
+            time.sleep(0.02)
+        os.kill(pid, signal.SIGSTOP)
+        if seconds is not None:
+            time.sleep(seconds)
+            os.kill(pid, signal.SIGCONT)
+
+    t = threading.Thread(target=stop)
+    t.start()
+    return t
+
+
+@pytest.mark.slow
+def test_an_agent_cut_off_from_the_states_waits_and_goes_on_when_they_come_back(tmp_path):
+    """The plant stopped for 1.8 s in a real-time run: every agent hears no state for more
+    than faults.plant_silence_periods (1 s), is cut off, and waits; when the states come
+    back it goes on in the run (an agent that took the silence for the plant's death used
+    to stop, and its vehicle drifted on the fallback). The run completes, every agent
+    deciding again after the gap. (The plant, woken, runs the periods it missed at once,
+    with the inputs it held: the open-loop unstable vehicles may touch meanwhile, so the
+    run goes on past a collision.)"""
+    sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=20", "faults.on_collision=continue",
+                                                   "divergence_bound=1e300"])
+    run_id = unique_run_id("cutoff")
+    out = tmp_path / "run.mcap"
+    t = _stop_plant_some_steps_in(run_id, out, 1.8)
+    s = emulate(sc, clock="realtime", out=out, run_id=run_id, timeout=30)
+    t.join()
+    assert s.reason == "completed" and s.restarts == {}
+    msgs = [lm.msg for lm in read_log(out)]
+    steps = sorted({m.header.step for m in msgs if isinstance(m, PlantState)})
+    for i in range(sc.n_vehicles):
+        planned = sorted(m.header.step for m in msgs if isinstance(m, Plan) and m.vehicle == i)
+        assert planned[-1] >= steps[-1] - 3, (i, planned[-5:])  # deciding to the end
+    assert not any(m.fallback for m in msgs if isinstance(m, PlantState) and m.header.step > steps[-1] - 10)
+    assert not any(m.uncontrolled for m in msgs if isinstance(m, Tick))
+
+
+@pytest.mark.slow
+def test_an_agent_cut_off_for_longer_than_faults_allow_gives_up_with_status_1(tmp_path):
+    """The plant stopped for good: after faults.bus_lost_s (2 s here) of silence an agent
+    gives up and exits with status 1, so a restart policy applies; the launcher names it."""
+    sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=60", "faults.bus_lost_s=2"])
+    run_id = unique_run_id("givesup")
+    out = tmp_path / "run.mcap"
+    t = _stop_plant_some_steps_in(run_id, out, None)
+    with pytest.raises(EmulationError, match=r"agent/\d exited with status 1"):
+        emulate(sc, clock="realtime", out=out, run_id=run_id, timeout=20)
+    t.join()
+    logs = out.with_suffix(".logs")
+    said = "".join((logs / f"agent-{i}.log").read_text() for i in range(sc.n_vehicles))
+    assert "no state for 2 s (faults.bus_lost_s)" in said and "giving up" in said
 
 
 @pytest.mark.slow

@@ -259,7 +259,7 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                 except BaseException as exn:
                     bad = kids.failed()
                     if bad is not None and bad[0] == "plant" and clock == "realtime":
-                        # the agents notice the silence and stop by themselves (faults.plant_silence_periods)
+                        # the agents, cut off, stop on the coordinator's word (it gave the run up)
                         kids.wait_all(scenario.faults.plant_silence_periods * scenario.dt + 2.0)
                     kids.stop_all()
                     kept = _keep_logs(tmpd, out.with_suffix(".logs"))

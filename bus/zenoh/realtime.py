@@ -3,8 +3,11 @@
 The plant ticks every period of run time on a monotonic clock: its driver hands it the
 commands that arrived within the period (each in force from its arrival, the network
 model's delay included), it integrates, and its tick says how late it woke. A follower
-(an agent) runs its driver's events when their time comes; one that has heard no state
-for `faults.plant_silence_periods` periods takes the plant for gone and stops.
+(an agent) runs its driver's events when their time comes. One that has heard no state
+for `faults.plant_silence_periods` periods is cut off (the bus or the plant is gone): it
+waits for the states to come back (a Zenoh client reconnects by itself) and goes on with
+them, until the run ends, the coordinator gives the run up, or `faults.bus_lost_s` passes
+(then it gives up: NodeTimeout, exit status 1).
 """
 
 from __future__ import annotations
@@ -14,31 +17,41 @@ from ..engine.driver import NodeDriver
 from ..wire.messages import PlantState, RunEnd, Tick
 from ...scenarios.instants import step_instant
 from ...scenarios.schema import Scenario
-from .runtime import NodeRuntime
+from .runtime import NodeRuntime, NodeTimeout
 
 
 def follow(driver: NodeDriver, rt: NodeRuntime, rc: RunClock, sc: Scenario, takes: set[str]) -> None:
-    """Events when their time comes, until run/end or the plant's silence."""
+    """Events when their time comes, until run/end (or the coordinator's last word)."""
     driver.send_time = rc.now
-    silence = sc.faults.plant_silence_periods * sc.dt
+    name, f = driver.node.name, sc.faults
+    silence = f.plant_silence_periods * sc.dt
     last_state = None  # the silence counts from the first state (the plant may start late)
+    cut_off = False
     while True:
         now = rc.now()
         driver.run(lambda t: t <= now)
         # judged only with nothing waiting to be read: a node that was off the CPU for a
-        # while has states queued, and the plant is not gone
+        # while has states queued, and it is not cut off
         if last_state is not None and now - last_state > silence and not rt.waiting():
-            print(f"{driver.node.name}: no state for {sc.faults.plant_silence_periods} periods "
-                  f"({silence:.1f} s) at t={now:.1f} s: the plant is gone; stopping", flush=True)
-            return
+            if not cut_off:
+                cut_off = True
+                print(f"{name}: no state for {f.plant_silence_periods} periods ({silence:.1f} s) at t={now:.1f} s: "
+                      f"cut off; waiting for the bus (faults.bus_lost_s = {f.bus_lost_s:g} s)", flush=True)
+            if now - last_state > f.bus_lost_s:
+                raise NodeTimeout(f"{name}: no state for {f.bus_lost_s:g} s (faults.bus_lost_s) at t={now:.1f} s: "
+                                  "the bus or the plant is gone; giving up")
         nxt = driver.next_time()
         wait = (nxt - rc.now()) if nxt is not None else 0.2
         inc = rt.get(timeout=max(0.0, min(wait, 0.2, silence)))
         if inc is None:
             continue
-        if isinstance(inc.msg, RunEnd):
+        if isinstance(inc.msg, RunEnd) or rt.heed(inc.msg):
             return
         if isinstance(inc.msg, PlantState):
+            if cut_off:
+                cut_off = False
+                print(f"{name}: states again at t={rc.now():.1f} s, after {rc.now() - last_state:.1f} s: "
+                      "back in the run", flush=True)
             last_state = inc.wall if last_state is None else max(last_state, inc.wall)
         if inc.topic in takes:
             driver.deliver(inc.topic, inc.msg, inc.wall)

@@ -369,6 +369,13 @@ class NodeRuntime:
         """Nodes whose latest hello says they have run/meta."""
         return set(self._started)
 
+    def heed(self, msg: BaseModel) -> bool:
+        """The coordinator's last word: RunAborted if it gave the run up, True if it closed
+        the run (the recorder has the whole log), False for any other message."""
+        if topics.gave_up(msg):
+            self._abort(msg)
+        return _closing(msg)
+
     def _abort(self, bye: Bye) -> None:
         raise RunAborted(f"{self.name}: the coordinator gave up: {bye.reason}")
 
