@@ -4,10 +4,8 @@ with that as its title)."""
 
 from __future__ import annotations
 
-import os
 import time
 import uuid
-from pathlib import Path
 
 
 def run_id(stem: str) -> str:
@@ -18,20 +16,9 @@ def run_id(stem: str) -> str:
 
 def nodes(run_id: str) -> dict[str, tuple[int, list[str]]]:
     """name (plant, agent/<i>, recorder) -> (pid, argv) of the run's node processes now."""
-    out = {}
-    for pid in os.listdir("/proc"):
-        try:
-            argv = [a.decode() for a in Path(f"/proc/{pid}/cmdline").read_bytes().rstrip(b"\0").split(b"\0")]
-        except (OSError, ValueError):
-            continue
-        if len(argv) == 1:  # a node forked warm (tools.starter): its title is its command line
-            argv = argv[0].split()
-        if "node" not in argv or run_id not in argv or argv.index("node") + 1 >= len(argv):
-            continue
-        role = argv[argv.index("node") + 1]
-        name = f"agent/{argv[argv.index('--vehicle') + 1]}" if role == "agent" and "--vehicle" in argv else role
-        out[name] = (int(pid), argv)
-    return out
+    from coopcruise.tools.soak import node_processes
+
+    return node_processes(run_id)
 
 
 def wait_for_node(run_id: str, name: str, timeout: float = 30.0) -> tuple[int, list[str]]:

@@ -259,6 +259,53 @@ def test_a_crashed_agent_and_recorder_are_restarted_and_nothing_is_lost(stack):
     assert compute_metrics(load_run(first[0]))["synchronized"]
 
 
+def _cut_off(s: Stack, service: str, seconds: float) -> float:
+    """`docker network disconnect` a service's container from the project's network for
+    `seconds`, then `connect` it again (its name kept); returns the wall time of the connect."""
+    [cid] = subprocess.run(s.cmd("ps", "-q", service), cwd=s.dir, env=s.env, capture_output=True, text=True,
+                           check=True).stdout.split()
+    net = f"{s.project}_default"
+    subprocess.run(["docker", "network", "disconnect", net, cid], check=True, capture_output=True, timeout=60)
+    time.sleep(seconds)
+    subprocess.run(["docker", "network", "connect", "--alias", service, net, cid], check=True, capture_output=True,
+                   timeout=60)
+    return time.time()
+
+
+def test_an_agent_cut_off_by_a_partition_comes_back_agrees_again_and_nothing_is_lost(stack):
+    """agent-1's container taken off the network for 3 s, mid-run, then put back: its vehicle
+    gets the plant's fallback meanwhile, its partners bargain without it, it reconnects by
+    itself (a Zenoh client) and decides again, the run completes with the platoon
+    synchronized, and the log holds every message the byes say was sent. (The agent used
+    to take the silence for the plant's death, stop with status 0, and leave its vehicle
+    on the fallback for the rest of the run.)"""
+    from coopcruise.bus.wire.messages import Bye
+    from coopcruise.tools.runlog import read_run
+
+    s = stack(COOPCRUISE_SET="duration_s=40 faults.fallback=coast controller.max_plan_age_steps=4")
+    p = subprocess.Popen(s.cmd("up", "--no-color", "--exit-code-from", "coordinator"), cwd=s.dir, env=s.env,
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    s.wait_for_log(300_000, 180)  # until states are being recorded
+    connected = _cut_off(s, "agent-1", 3.0)
+    out, _ = p.communicate(timeout=300)
+    assert p.returncode == 0, out[-3000:]
+    [first] = [f for f in s.logs() if ".seg" not in f.name]
+    msgs, meta, _sc = read_run(first)
+    plans = [m for m in msgs if isinstance(m.msg, Plan)]
+    assert any(m.msg.left_out == [1] for m in plans)  # bargained without it while it was away
+    mine = sorted(m.msg.header.step for m in plans if m.msg.vehicle == 1)
+    gaps = [(b - a, a) for a, b in zip(mine, mine[1:]) if b - a > 1]
+    assert len(gaps) == 1 and mine[-1] >= 395, (gaps, mine[-3:])  # one gap, then deciding to the end
+    back = next(m for m in plans if m.msg.vehicle == 1 and m.msg.header.step > gaps[0][1])
+    print(f"agent-1 decided again {back.log_time_ns / 1e9 - connected:+.2f} s after the connect")
+    byes = [m.msg for m in msgs if isinstance(m.msg, Bye)]
+    for topic, last in {t: q for b in byes for t, q in b.sent.items()}.items():
+        if "/hello" not in topic and "/clock/" not in topic:
+            assert sorted(m.msg.header.seq for m in msgs if m.topic == topic) == list(range(last + 1)), topic
+    m = compute_metrics(load_run(first))
+    assert m["end_reason"] == "completed" and m["synchronized"]
+
+
 # the host's Python and the image's may differ in their patch version (docs/how-to/sweeps.md)
 @pytest.mark.filterwarnings("ignore:Mismatched versions found")
 def test_a_sweep_runs_on_the_dask_cluster_the_compose_file_starts(image, tmp_path):

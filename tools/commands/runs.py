@@ -114,6 +114,17 @@ def cmd_bench(args) -> int:
         res = bench_simulate(sc, repeat=args.repeat, progress=None if args.quiet else lambda s: print(s, file=sys.stderr))
         print(json.dumps(res, indent=2) if args.json else format_bench(res))
         return 0
+    if args.what == "soak":
+        from ..soak import NETWORK, bench_soak
+
+        if args.duration <= 0:
+            raise UsageError(f"bench soak: --duration {args.duration:g}: more than 0 s")
+        sc = load_scenario(args.scenario or "paper-emu-nonsymmetric",
+                           [*NETWORK, f"duration_s={args.duration:g}", *args.overrides], None)
+        res = bench_soak(sc, keep=Path(args.log) if args.log else None,
+                         progress=None if args.quiet else Progress(sc.duration_s, sc.dt, False))
+        print(json.dumps(res, indent=2) if args.json else format_bench(res))
+        return 0 if res["lost_in_log"] == 0 and res["lost_at_receivers"] == 0 else 1
     if args.what == "emulate":
         sc = load_scenario(args.scenario or "paper-emu-nonsymmetric", args.overrides, None)
         if args.vehicles:
@@ -162,15 +173,17 @@ def add_emulate(sub) -> None:
 
 def add_bench(sub) -> None:
     p = sub.add_parser("bench", help="benchmarks that print figures")
-    p.add_argument("what", choices=["solver", "emulate", "simulate"])
+    p.add_argument("what", choices=["solver", "emulate", "simulate", "soak"])
     p.add_argument("--scenario", default=None,
-                   help="solver: paper-sim-nonsymmetric; emulate and simulate: paper-emu-nonsymmetric")
+                   help="solver: paper-sim-nonsymmetric; emulate, simulate and soak: paper-emu-nonsymmetric")
     p.add_argument("--clock", choices=["realtime", "lockstep"], default="realtime", help="emulate: the clock")
     p.add_argument("--vehicles", type=int, help="emulate: an N-vehicle chain of Table 1's vehicles instead")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE")
     p.add_argument("--instances", type=int, default=2000, help="bargaining instances to time")
     p.add_argument("--slsqp-instances", type=int, default=200, help="of which also solved by SLSQP")
     p.add_argument("--repeat", type=int, default=3, help="simulate: runs to take the median of")
+    p.add_argument("--duration", type=float, default=3600.0, help="soak: seconds of real time (default 3600)")
+    p.add_argument("--log", metavar="PATH", help="soak: keep the run's log here (default: removed)")
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress")
     p.set_defaults(fn=cmd_bench)
