@@ -52,6 +52,7 @@ services:
     <<: *node
     command: [router, --listen, "${COOPCRUISE_LINK:-tls}/0.0.0.0:7447", --exit-after-run]
     depends_on: []
+    restart: on-failure:3  # the clients reconnect by themselves
     volumes: ["${COOPCRUISE_KEYS:-./keys}:/keys:ro"]
 
   coordinator:

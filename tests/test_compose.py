@@ -293,17 +293,75 @@ def test_an_agent_cut_off_by_a_partition_comes_back_agrees_again_and_nothing_is_
     msgs, meta, _sc = read_run(first)
     plans = [m for m in msgs if isinstance(m.msg, Plan)]
     assert any(m.msg.left_out == [1] for m in plans)  # bargained without it while it was away
-    mine = sorted(m.msg.header.step for m in plans if m.msg.vehicle == 1)
-    gaps = [(b - a, a) for a, b in zip(mine, mine[1:]) if b - a > 1]
-    assert len(gaps) == 1 and mine[-1] >= 395, (gaps, mine[-3:])  # one gap, then deciding to the end
-    back = next(m for m in plans if m.msg.vehicle == 1 and m.msg.header.step > gaps[0][1])
-    print(f"agent-1 decided again {back.log_time_ns / 1e9 - connected:+.2f} s after the connect")
+    mine = sorted((m.log_time_ns / 1e9, m.msg.header.step) for m in plans if m.msg.vehicle == 1)
+    assert max(m.msg.header.step for m in plans if m.msg.vehicle == 1) == 399  # deciding to the end
+    gap, (cut, _) = max((b[0] - a[0], a) for a, b in zip(mine, mine[1:]))
+    assert gap > 2.0, gap  # the recorder heard nothing of it while it was off the network
+    back = meta.t0_unix + next(t for t, _ in mine if t > cut)  # (log times are on the run's clock)
+    print(f"agent-1 off the network {gap:.1f} s; its first plan after the cut {back - connected:+.2f} s from the connect")
     byes = [m.msg for m in msgs if isinstance(m.msg, Bye)]
     for topic, last in {t: q for b in byes for t, q in b.sent.items()}.items():
         if "/hello" not in topic and "/clock/" not in topic:
             assert sorted(m.msg.header.seq for m in msgs if m.topic == topic) == list(range(last + 1)), topic
     m = compute_metrics(load_run(first))
     assert m["end_reason"] == "completed" and m["synchronized"]
+
+
+def test_a_recorder_cut_off_by_a_partition_misses_nothing(stack):
+    """The recorder's container off the network for 3 s, mid-run: once it is back, the log
+    holds every message the byes say was sent, and the run completes."""
+    from coopcruise.bus.wire.messages import Bye
+    from coopcruise.tools.runlog import read_run
+
+    s = stack(COOPCRUISE_SET="duration_s=30")
+    p = subprocess.Popen(s.cmd("up", "--no-color", "--exit-code-from", "coordinator"), cwd=s.dir, env=s.env,
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    s.wait_for_log(300_000, 180)
+    _cut_off(s, "recorder", 3.0)
+    out, _ = p.communicate(timeout=300)
+    assert p.returncode == 0, out[-3000:]
+    msgs = [m for f in s.logs() if ".seg" not in f.name for m in read_run(f)[0]]
+    byes = [m.msg for m in msgs if isinstance(m.msg, Bye)]
+    missing = {}
+    for topic, last in {t: q for b in byes for t, q in b.sent.items()}.items():
+        if "/hello" not in topic and "/clock/" not in topic:
+            got = {m.msg.header.seq for m in msgs if m.topic == topic}
+            if len(got) != last + 1:
+                missing[topic] = last + 1 - len(got)
+    assert missing == {}
+    assert compute_metrics(load_run(s.logs()[0]))["end_reason"] == "completed"
+
+
+def test_a_router_restarted_mid_run_never_leaves_the_run_hanging(stack):
+    """The router crashes mid-run and its restart policy starts it again: the clients
+    reconnect by themselves, and the run either completes or ends (`failed`, or by a fault
+    of the run: what the vehicles did without commands) with a readable log saying why,
+    within a bounded time (the `up` below has 300 s); it never hangs. (A
+    router stopped by hand, `docker restart`, ends every container: `up --exit-code-from`
+    aborts on a container that exits for good.)"""
+    from coopcruise.tools.runlog import read_run
+
+    s = stack(COOPCRUISE_SET="duration_s=30")
+    p = subprocess.Popen(s.cmd("up", "--no-color", "--exit-code-from", "coordinator"), cwd=s.dir, env=s.env,
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    s.wait_for_log(300_000, 180)
+    _crash(s, "router")  # its restart policy starts it again
+    out, _ = p.communicate(timeout=300)
+    [first] = [f for f in s.logs() if ".seg" not in f.name]
+    msgs, _meta, _sc = read_run(first)  # readable
+    assert any(isinstance(lm.msg, PlantState) for lm in msgs)
+    m = compute_metrics(load_run(first))
+    states = sorted(lm.log_time_ns / 1e9 for lm in msgs if isinstance(lm.msg, PlantState) and lm.msg.vehicle == 0)
+    away = max(b - a for a, b in zip(states, states[1:]))
+    print(f"after a router crash: up exited {p.returncode}, the run {m['end_reason']}; no state logged for {away:.1f} s")
+    assert m["end_reason"] != "interrupted", out[-3000:]  # it ended, and the log says how
+    assert (p.returncode == 0) == (m["end_reason"] == "completed"), out[-3000:]
+    if m["end_reason"] != "completed":  # the plant's run/end (collided, uncontrolled) or the coordinator's failed
+        from coopcruise.bus.wire.messages import Bye, RunEnd
+
+        why = [lm.msg.detail for lm in msgs if isinstance(lm.msg, RunEnd)] or \
+              [lm.msg.reason for lm in msgs if isinstance(lm.msg, Bye) and lm.msg.reason.startswith("failed")]
+        assert why and why[-1], out[-3000:]
 
 
 # the host's Python and the image's may differ in their patch version (docs/how-to/sweeps.md)

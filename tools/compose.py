@@ -102,6 +102,7 @@ def compose_file(scenario: Scenario, source: str, overrides: list[str], seed: in
         "    <<: *node",
         f'    command: [router, --listen, "${{COOPCRUISE_LINK:-tls}}/0.0.0.0:{ROUTER_PORT}", --exit-after-run]',
         "    depends_on: []",
+        f"    restart: {RESTART}  # the clients reconnect by themselves",
         '    volumes: ["${COOPCRUISE_KEYS:-./keys}:/keys:ro"]',
         "",
         "  coordinator:",
