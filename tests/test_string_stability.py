@@ -86,7 +86,7 @@ def _run(sc, s, end="completed"):
     meta = RunMeta(header=head, scenario=sc.model_dump(), seed=0, engine="simulate", clock="virtual", version="0")
     return RunData(
         path="hand", meta=meta, scenario=sc, t=np.arange(T) * sc.dt, x=x, speed=sc.cruise_speed + x[:, :, 1],
-        gap=gap, plan_t=np.arange(T - 1) * sc.dt, u=nan, psi=nan, beta=nan, status=blank, solve_ms=nan,
+        gap=gap, on_fallback=np.zeros((T, n), dtype=bool), plan_t=np.arange(T - 1) * sc.dt, u=nan, psi=nan, beta=nan, status=blank, solve_ms=nan,
         certificate=blank, kkt_residual=nan, late=0,
         end=None if end is None else RunEnd(header=head, reason=end, steps=T - 1),
         tick_error_ms=np.zeros(0), latency_ms=np.zeros(0), net=net_events([]), rejected={},
