@@ -6,12 +6,13 @@ runs it.
 | `Clock`     | `memory.VirtualClock`         | `clock.RunClock` (real time); lockstep runs on message times |
 | `Transport` | `memory.MemoryBus`            | `zenoh_bus.ZenohBus`                      |
 
-Both transports publish with `publish(topic, msg)` and keep the same two rules on the
-receiving side: the network model is applied by `delivery.Receiver` at the receiver, and
-what arrives is taken in the one order of `events.EventQueue`. They differ, on purpose, in
-how a message reaches its node: the in-memory bus calls the subscriber's handler at the
-message's arrival in virtual time; Zenoh's callback only enqueues (STYLE 9) and the node's
-shell (`runtime.NodeRuntime`) drains the inbox into the node's event queue.
+Both transports publish with `publish(topic, msg)`, and on the receiving side both hand
+what comes to the receiving node's `driver.NodeDriver`, which applies the network model
+(`delivery.Receiver`) and takes what arrives in the one order of `events.EventQueue`.
+They differ, on purpose, in how a message reaches the driver: the in-memory bus hands it
+over when it is published (virtual time: received as sent); Zenoh's callback only
+enqueues (STYLE 9) and the clock policy (bus.zenoh.lockstep, bus.zenoh.realtime) drains
+the inbox through the gate (`runtime.NodeRuntime`) into the driver.
 """
 
 from __future__ import annotations

@@ -1,8 +1,10 @@
-"""What every Zenoh node shell shares: the start handshake, decoding, the network model at
-the receiving end, and the accounting that lets a node wait until a known set of
-messages is in (the lockstep barrier and the recorder's last flush).
+"""What every Zenoh node shell shares: the start handshake, the gate's decoding and drops
+(bus.engine.gate), diagnostics and byes, and the accounting that lets a node wait until a
+known set of messages is in (the lockstep barrier and the recorder's last flush).
 
-A node's main owns a `NodeRuntime`; the node itself (plant, agent) stays a step function.
+A node's main owns a `NodeRuntime`; the node itself (plant, agent) stays a step function
+in its `NodeDriver` (bus.engine.driver, made by `node_driver`), which the clock policy
+(bus.zenoh.lockstep, bus.zenoh.realtime) feeds with what the runtime reads.
 """
 
 from __future__ import annotations
