@@ -2,12 +2,15 @@
 
 A step function over explicit inputs. Its clock policy calls `start()` once and
 `end_period()` at `t_{k+1}`, each returning the messages to publish; its driver
-(bus.engine.driver) calls `on_message` for every command at its arrival. Inside a period the plant integrates piecewise: the
-input in force until a command's arrival instant, the new one after it (SPEC §1). A
-vehicle whose command for period k has not arrived by `t_{k+1}` is late (a deadline
-miss); it keeps the last input. One whose commands have stopped for
-`faults.fallback_after_periods` periods (its controller died) gets the fallback input:
-hold the last, coast (zero input), or brake at `faults.brake_decel`; its state says which.
+(bus.engine.driver) calls `on_message` for every command at its arrival. Inside a period
+the plant integrates piecewise: the input in force until a command's arrival instant, the
+new one after it (SPEC §1). A vehicle whose command for period k has not arrived by
+`t_{k+1}` is late (a deadline miss); it keeps the last input. One whose commands have
+stopped for `faults.fallback_after_periods` periods (its controller died) gets the
+fallback input: hold the last, coast (zero input), or brake at `faults.brake_decel`; its
+state says which. One on the fallback for longer than `faults.uncontrolled_s` has lost its
+controller (its tick says so; by default the run ends `uncontrolled`), as a follower whose
+gap reaches `faults.collision_gap_m` has collided.
 """
 
 from __future__ import annotations
