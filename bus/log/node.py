@@ -293,9 +293,8 @@ def _resume(rt: NodeRuntime, seqs: EveryOnce, earlier: list, byes: dict, lost: s
             byes[m.msg.header.sender] = m.msg
         if isinstance(m.msg, RunEnd):
             lost.update(m.msg.lost)
-    rt.meta = meta = next(m.msg for m in earlier if isinstance(m.msg, RunMeta))
-    rt.meta_seen = True
-    rt.resume_seqs()
+    meta = next(m.msg for m in earlier if isinstance(m.msg, RunMeta))
+    rt.resume(meta)
     return meta
 
 

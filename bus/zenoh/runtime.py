@@ -237,9 +237,11 @@ class NodeRuntime:
             self.report(now)
         return None
 
-    def resume_seqs(self) -> None:
-        """Go on with the sequence numbers of this node's own topics where what it has
-        taken has them (a restarted node that read what it had sent before)."""
+    def resume(self, meta: RunMeta) -> None:
+        """A restarted node that has read what it sent before: the run is `meta`'s, its start
+        has come, and its own topics go on with the sequence numbers of what it has taken."""
+        self.meta, self.meta_seen = meta, True
+
         def after(topic: str) -> int:
             return self.seqs.seen.get(topic, -1) + 1
 
