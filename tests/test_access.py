@@ -363,6 +363,72 @@ def test_links_to_the_compose_router_are_tls_and_check_its_certificate(tmp_path)
     assert got == ["vehicle/1/command"]
 
 
+def _own_certificate(keys, name, into):
+    """A folder holding only what node `name` needs under mutual TLS: its certificate, its
+    key and the authority's certificate (no password anywhere)."""
+    into.mkdir()
+    u = access.user(name)
+    for f in (f"{u}.pem", f"{u}-key.pem", access.CA):
+        (into / f).write_text((keys / f).read_text())
+    return into
+
+
+def test_with_mutual_tls_a_node_is_its_certificate(tmp_path):
+    """`coopcruise keys --mtls`: no dictionary, no password; a router on tls/ applying the
+    rules by certificate common name. Agent 1's certificate publishes on vehicle 1 and is
+    heard; agent 2's cannot publish on vehicle 1 (Zenoh denies it, the router counts it); a
+    certificate of another authority, agent 1's name and all, cannot connect."""
+    keys, other = tmp_path / "keys", tmp_path / "other"
+    assert main(["keys", "--vehicles", "3", "--mtls", "--out", str(keys)]) == 0
+    assert main(["keys", "--vehicles", "3", "--mtls", "--out", str(other)]) == 0
+    assert not (keys / access.DICTIONARY).exists() and not list(keys.glob("*.json"))[1:]  # acl.json only
+    rules = json.loads((keys / access.ACL).read_text())
+    assert all("cert_common_names" in sub and "usernames" not in sub for sub in rules["subjects"])
+    own = {n: _own_certificate(keys, n, tmp_path / access.user(n)) for n in ("recorder", "agent/1", "agent/2")}
+    stranger = _own_certificate(other, "agent/1", tmp_path / "stranger")
+    port = free_ports(1)[0]
+    router = subprocess.Popen([sys.executable, "-m", "coopcruise.tools.cli", "router", "--listen",
+                               f"tls/127.0.0.1:{port}", "--zenoh-keys", str(keys), "--run-id", RUN],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    got, diagnostics = [], []
+
+    def take(sample):
+        topic, msg = str(sample.key_expr).split("/", 2)[2], json.loads(sample.payload.to_bytes())
+        (diagnostics.append(msg) if topic == "node/router/diagnostics" else got.append((topic, msg["header"]["sender"])))
+
+    try:
+        while "access rules on" not in (line := router.stdout.readline()):
+            assert line, "the router ended"
+        with _session(port, own["recorder"], "recorder", link="tls") as rec:
+            rec.declare_subscriber(f"coopcruise/{RUN}/**", take)
+            for who in ("agent/1", "agent/2"):
+                with _session(port, own[who], who, link="tls") as s:
+                    time.sleep(0.5)
+                    s.put(topics.command(RUN, 1), _command(1, who).model_dump_json())
+                    time.sleep(0.3)
+            with pytest.raises(zenoh.ZError):  # another authority's certificate
+                _session(port, stranger, "agent/1", link="tls")
+            deadline = time.monotonic() + 5
+            while not diagnostics or sum(diagnostics[-1]["rejected"].values()) < 1:
+                assert time.monotonic() < deadline, diagnostics
+                time.sleep(0.1)
+    finally:
+        router.terminate()
+        router.communicate(timeout=10)
+    assert got == [("vehicle/1/command", "agent/1")]
+    assert diagnostics[-1]["rejected"] == {"denied by Zenoh: put by agent-2 on agent/1's topic": 1}
+
+
+def test_a_folder_of_mutual_tls_on_plain_links_is_one_line_and_status_2(tmp_path, capsys):
+    """The local launcher's peers dial tcp/: certificates would authenticate nobody there."""
+    keys = tmp_path / "keys"
+    assert main(["keys", "--vehicles", "4", "--mtls", "--out", str(keys)]) == 0
+    capsys.readouterr()
+    assert main(["emulate", "paper-emu-nonsymmetric", "--keys", str(keys), "--set", "duration_s=1", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "a folder of mutual TLS authenticates on tls/ links only, not tcp/" in err[0], err
+
+
 def test_a_tls_router_without_its_certificate_says_so_in_one_line(tmp_path):
     keys = access.write_keys(tmp_path / "keys", access.roles(2))
     (keys / access.ROUTER_KEY).unlink()

@@ -19,6 +19,13 @@ A keys folder (`coopcruise keys --out DIR`, or the launcher's per-run one) holds
   on a `tls/` link (compose), and `router.pem` / `router-key.pem`: the router's
   certificate (for the names `router`, `localhost` and 127.0.0.1) and its private key,
   signed by that authority (whose own key is not kept: nothing else is ever signed).
+
+With mutual TLS (`coopcruise keys --mtls`) there are no passwords and no dictionary:
+every node has `<user>.pem` / `<user>-key.pem`, a certificate of its own whose common name
+is its Zenoh user, signed by the folder's authority; every link presents it and checks the
+other end's against the authority, and the rules name their subjects by
+`cert_common_names`. A node with a certificate of another authority cannot connect, as
+one with a wrong password cannot.
 """
 
 from __future__ import annotations
@@ -49,11 +56,13 @@ def roles(n_vehicles: int) -> list[str]:
             OBSERVER, ROUTER]
 
 
-def acl(names: list[str]) -> dict:
+def acl(names: list[str], by_certificate: bool = False) -> dict:
     """Zenoh's `access_control` section for these roles: for each role that owns key
-    expressions, one rule denying put/delete on them, applied to every other role."""
+    expressions, one rule denying put/delete on them, applied to every other role. A role
+    is its Zenoh user name, or (`by_certificate`, mutual TLS) its certificate's common name."""
     rules, policies = [], []
-    subjects = [{"id": user(n), "usernames": [user(n)]} for n in names]
+    field = "cert_common_names" if by_certificate else "usernames"
+    subjects = [{"id": user(n), field: [user(n)]} for n in names]
     for n in names:
         keys = topics.owned(n) if n not in (OBSERVER, ROUTER) else []
         if not keys:
@@ -70,7 +79,7 @@ def allowed(rules: dict, name: str, key: str) -> bool:
     generated rules for tests and the documentation's table; key-expression matching of `*`
     and `**` only.)"""
     me = user(name)
-    subjects = {s["id"]: set(s["usernames"]) for s in rules["subjects"]}
+    subjects = {s["id"]: set(s.get("usernames") or s["cert_common_names"]) for s in rules["subjects"]}
     by_id = {r["id"]: r for r in rules["rules"]}
     for policy in rules["policies"]:
         if any(me in subjects[s] for s in policy["subjects"]):
@@ -92,38 +101,53 @@ def _matches(expr: str, key: str) -> bool:
     return match(expr.split("/"), key.split("/"))
 
 
-def write_keys(folder: str | Path, names: list[str], tls: bool = True, hosts: tuple[str, ...] = ()) -> Path:
+def write_keys(folder: str | Path, names: list[str], tls: bool = True, hosts: tuple[str, ...] = (),
+               mtls: bool = False) -> Path:
     """Fresh random passwords for every role, the dictionary and the rules, into `folder`
     (created private: 0700, files 0600); with `tls`, the router's certificate and its
     authority too (a bus on loopback, the local launcher's, has no router), valid also for
-    `hosts` (names or addresses the nodes dial the router by, on several hosts)."""
+    `hosts` (names or addresses the nodes dial the router by, on several hosts). With
+    `mtls`, no passwords: every node gets a certificate of its own (its common name its
+    Zenoh user), signed by the folder's authority, and the rules name nodes by it."""
     d = Path(folder)
     d.mkdir(parents=True, exist_ok=True)
     os.chmod(d, 0o700)
-    creds = {user(n): secrets.token_urlsafe(18) for n in names}
 
     def private(path: Path, text: str) -> None:
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
         with os.fdopen(fd, "w") as f:
             f.write(text)
 
-    private(d / DICTIONARY, "".join(f"{u}:{p}\n" for u, p in creds.items()))
-    for u, p in creds.items():
-        private(d / f"{u}.json", json.dumps({"user": u, "password": p}) + "\n")
-    private(d / ACL, json.dumps(acl(names), indent=2) + "\n")
-    if not tls:
+    private(d / ACL, json.dumps(acl(names, by_certificate=mtls), indent=2) + "\n")
+    if not mtls:
+        creds = {user(n): secrets.token_urlsafe(18) for n in names}
+        private(d / DICTIONARY, "".join(f"{u}:{p}\n" for u, p in creds.items()))
+        for u, p in creds.items():
+            private(d / f"{u}.json", json.dumps({"user": u, "password": p}) + "\n")
+    if not (tls or mtls):
         return d
-    ca, cert, key = tls_material(hosts=hosts)
+    ca, issued = certificates([n for n in names if n != ROUTER] if mtls else [], hosts=hosts)
     private(d / CA, ca)
-    private(d / ROUTER_CERT, cert)
-    private(d / ROUTER_KEY, key)
+    for u, (cert, key) in issued.items():
+        private(d / f"{u}.pem", cert)  # the router's: router.pem, router-key.pem
+        private(d / f"{u}-key.pem", key)
     return d
 
 
 def tls_material(days: int = 365, hosts: tuple[str, ...] = ()) -> tuple[str, str, str]:
-    """A fresh certificate authority and a router certificate signed by it (ECDSA P-256),
-    as PEM: (the authority's certificate, the router's certificate, the router's key). The
-    certificate is valid for TLS_NAMES, 127.0.0.1 and `hosts` (DNS names or IP addresses)."""
+    """A fresh certificate authority and a router certificate signed by it, as PEM: (the
+    authority's certificate, the router's certificate, the router's key)."""
+    ca, issued = certificates([], days, hosts)
+    return ca, *issued[ROUTER]
+
+
+def certificates(nodes: list[str], days: int = 365, hosts: tuple[str, ...] = ()) -> tuple[str, dict[str, tuple[str, str]]]:
+    """A fresh certificate authority, and certificates signed by it (ECDSA P-256) for the
+    router and for each of `nodes`, as PEM: (the authority's certificate, {user: (its
+    certificate, its key)}). The router's is valid for TLS_NAMES, 127.0.0.1 and `hosts` (DNS
+    names or IP addresses); a node's common name is its Zenoh user (what the rules'
+    `cert_common_names` match), and it may both dial and listen (peers do both). The
+    authority's own key is not kept: nothing else is ever signed."""
     import datetime
     import ipaddress
 
@@ -145,28 +169,35 @@ def tls_material(days: int = 365, hosts: tuple[str, ...] = ()) -> tuple[str, str
             b = b.add_extension(ext, critical=critical)
         return b.sign(issuer_key, hashes.SHA256())
 
-    ca_key, key = ec.generate_private_key(ec.SECP256R1()), ec.generate_private_key(ec.SECP256R1())
-    ca = signed(name("coopcruise run authority"), ca_key.public_key(), name("coopcruise run authority"), ca_key,
-                [(x509.BasicConstraints(ca=True, path_length=0), True),
-                 (x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True, content_commitment=False,
-                                key_encipherment=False, data_encipherment=False, key_agreement=False,
-                                encipher_only=False, decipher_only=False), True)])
     def san(host: str):
         try:
             return x509.IPAddress(ipaddress.ip_address(host))
         except ValueError:
             return x509.DNSName(host)
 
-    sans = [san(h) for h in dict.fromkeys([*TLS_NAMES, "127.0.0.1", *hosts])]
-    cert = signed(name("router"), key.public_key(), ca.subject, ca_key,
-                  [(x509.SubjectAlternativeName(sans), False), (x509.BasicConstraints(ca=False, path_length=None), True),
-                   (x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]), False)])
-
     def pem(c: x509.Certificate) -> str:
         return c.public_bytes(serialization.Encoding.PEM).decode()
 
-    return pem(ca), pem(cert), key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                                                 serialization.NoEncryption()).decode()
+    def key_pem(k) -> str:
+        return k.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                               serialization.NoEncryption()).decode()
+
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca = signed(name("coopcruise run authority"), ca_key.public_key(), name("coopcruise run authority"), ca_key,
+                [(x509.BasicConstraints(ca=True, path_length=0), True),
+                 (x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True, content_commitment=False,
+                                key_encipherment=False, data_encipherment=False, key_agreement=False,
+                                encipher_only=False, decipher_only=False), True)])
+    both = x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH])
+    issued = {}
+    for n in [ROUTER, *nodes]:
+        key = ec.generate_private_key(ec.SECP256R1())
+        names = [*TLS_NAMES, "127.0.0.1", *hosts] if n == ROUTER else [user(n), "localhost", "127.0.0.1"]
+        cert = signed(name(user(n)), key.public_key(), ca.subject, ca_key,
+                      [(x509.SubjectAlternativeName([san(h) for h in dict.fromkeys(names)]), False),
+                       (x509.BasicConstraints(ca=False, path_length=None), True), (both, False)])
+        issued[user(n)] = (pem(cert), key_pem(key))
+    return pem(ca), issued
 
 
 class KeysError(ValueError):
@@ -175,10 +206,17 @@ class KeysError(ValueError):
 
 def zenoh_auth(folder: str | Path, name: str) -> dict[str, str]:
     """The Zenoh config entries (path -> JSON) that make node `name` authenticate as
-    itself, and, where the folder holds the dictionary, check the others and apply the
-    rules; on a `tls/` link, check the router's certificate (the router: present it)."""
+    itself, and, where the folder holds the rules (and the dictionary), check the others
+    and apply them; on a `tls/` link, check the router's certificate (the router: present
+    it). A folder of mutual TLS (`write_keys(mtls=True)`: the node's own certificate, no
+    password) makes every link present the node's certificate and check the other end's."""
     d = Path(folder)
     own = d / f"{user(name)}.json"
+    cert, key = d / f"{user(name)}.pem", d / f"{user(name)}-key.pem"
+    if not own.exists() and name != ROUTER and cert.exists():
+        return _mutual_tls(d, cert, key)
+    if name == ROUTER and cert.exists() and not (d / DICTIONARY).exists():
+        return _mutual_tls(d, cert, key)
     try:
         creds = json.loads(own.read_text())
     except (OSError, ValueError) as exn:
@@ -195,4 +233,22 @@ def zenoh_auth(folder: str | Path, name: str) -> dict[str, str]:
         if (d / ACL).exists():
             out["access_control"] = (d / ACL).read_text()
     out["transport/auth/usrpwd"] = json.dumps(usrpwd)
+    return out
+
+
+def _mutual_tls(d: Path, cert: Path, key: Path) -> dict[str, str]:
+    """A node's mutual-TLS entries: its certificate and key on every link it dials or
+    listens on, the folder's authority to check the other end's, the rules where the
+    folder has them (whoever holds acl.json applies them)."""
+    for f in (key, d / CA):
+        if not f.exists():
+            raise KeysError(f"{f}: no such file (a node of mutual TLS needs its certificate, its key and the "
+                            "authority's certificate: coopcruise keys --mtls)")
+    path = lambda f: json.dumps(str(f.resolve()))  # noqa: E731
+    out = {"transport/link/tls/root_ca_certificate": path(d / CA), "transport/link/tls/enable_mtls": "true"}
+    for end in ("listen", "connect"):
+        out[f"transport/link/tls/{end}_certificate"] = path(cert)
+        out[f"transport/link/tls/{end}_private_key"] = path(key)
+    if (d / ACL).exists():
+        out["access_control"] = (d / ACL).read_text()
     return out

@@ -30,7 +30,7 @@ from zenoh import ext as zenoh_ext
 from pydantic import BaseModel
 
 from ...settings import settings
-from .access import zenoh_auth
+from .access import KeysError, zenoh_auth
 from ..wire.messages import ClockDone, ClockGo
 from ..wire.topics import model_for, node_of
 
@@ -81,7 +81,11 @@ def zenoh_config(ep: ZenohEndpoints, name: str | None = None) -> zenoh.Config:
     (holding the dictionary) checks its peers and applies the access rules (bus.zenoh.access)."""
     conf = _config(ep)
     if ep.keys and name:
-        for path, value in zenoh_auth(ep.keys, name).items():
+        auth = zenoh_auth(ep.keys, name)
+        plain = [e for e in (*ep.connect, *ep.listen) if not e.startswith("tls/")]
+        if "transport/link/tls/enable_mtls" in auth and plain:
+            raise KeysError(f"{ep.keys}: a folder of mutual TLS authenticates on tls/ links only, not {plain[0]}")
+        for path, value in auth.items():
             conf.insert_json5(path, value)
     return conf
 

@@ -41,10 +41,11 @@ READ_EVERY_S = 0.05
 _ANSI = re.compile(rb"\x1b\[[0-9;]*m")
 # the interceptor's decisions: `<zid> on <subject> is ...` (worked out), or `Using cached
 # result: <zid> is ...`; its subject names the user: `Interface(lo)+Username(agent-2)+...`
+# (with mutual TLS, the certificate's common name: `CertCommonName(agent-2)`)
 _DECISION = re.compile(rb"ThreadId\((\d+)\).*?: (Using cached result: )?(\w+)(?: on (\S+))? is (un)?authorized to "
                        rb"([\w/ ]+?) \((\w+)\) on (\S+)")
 _CACHING = re.compile(rb"ThreadId\((\d+)\).*caching permissions for `([^`]*)`")
-_USER = re.compile(rb"Username\(([^)]*)\)")
+_USER = re.compile(rb"(?:Username|CertCommonName)\(([^)]*)\)")
 _DROPPABLE = (b"Put", b"Delete")  # what the rules deny (bus.zenoh.access)
 _LEVEL = re.compile(rb"\b(TRACE|DEBUG|INFO|WARN|ERROR)\b")
 LEVELS = ("TRACE", "DEBUG", "INFO", "WARN", "ERROR")

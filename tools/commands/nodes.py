@@ -144,8 +144,9 @@ def cmd_keys(args) -> int:
     for host in args.router_host:
         if not re.fullmatch(r"[A-Za-z0-9.:-]+", host):
             raise UsageError(f"keys: --router-host {host!r}: a host name or an IP address")
-    write_keys(out, roles(n), hosts=tuple(args.router_host))
-    print(f"{out}: credentials, access rules and the router's TLS certificate for {', '.join(roles(n))} "
+    write_keys(out, roles(n), hosts=tuple(args.router_host), mtls=args.mtls)
+    what = "a certificate per node (mutual TLS)" if args.mtls else "credentials"
+    print(f"{out}: {what}, access rules and the router's TLS certificate for {', '.join(roles(n))} "
           "(keep this folder private)")
     return 0
 
@@ -201,6 +202,8 @@ def add_keys(sub) -> None:
     p.add_argument("--router-host", action="append", default=[], metavar="NAME",
                    help="a host name or address the nodes dial the router by (several hosts: tls/NAME:7447); "
                         "the router's certificate is valid for it (repeatable)")
+    p.add_argument("--mtls", action="store_true", help="no passwords: a certificate per node, signed by the "
+                   "folder's authority; the rules name nodes by their certificates' common names (tls/ links)")
     p.set_defaults(fn=cmd_keys)
 
 
