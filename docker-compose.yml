@@ -64,39 +64,39 @@ services:
       COOPCRUISE_SET: "${COOPCRUISE_SET:-}"
       COOPCRUISE_CLOCK: ${COOPCRUISE_CLOCK:-realtime}
       COOPCRUISE_SEED: ${COOPCRUISE_SEED:-}
-    volumes: [./scenarios:/work/scenarios:ro, ./examples:/work/examples:ro, "${COOPCRUISE_KEYS:-./keys}/coordinator.json:/keys/coordinator.json:ro", "${COOPCRUISE_KEYS:-./keys}/ca.pem:/keys/ca.pem:ro"]
+    volumes: [./scenarios:/work/scenarios:ro, ./examples:/work/examples:ro, "${COOPCRUISE_KEYS:-./keys}/nodes/coordinator:/keys:ro"]
 
   plant:
     <<: *node
     command: [node, plant]
-    volumes: ["${COOPCRUISE_KEYS:-./keys}/plant.json:/keys/plant.json:ro", "${COOPCRUISE_KEYS:-./keys}/ca.pem:/keys/ca.pem:ro"]
+    volumes: ["${COOPCRUISE_KEYS:-./keys}/nodes/plant:/keys:ro"]
 
   agent-0:
     <<: *node
     command: [node, agent, --vehicle, "0"]
     restart: on-failure:3  # it asks the bus whether its run is going, and rejoins it
-    volumes: [./examples:/work/examples:ro, "${COOPCRUISE_KEYS:-./keys}/agent-0.json:/keys/agent-0.json:ro", "${COOPCRUISE_KEYS:-./keys}/ca.pem:/keys/ca.pem:ro"]
+    volumes: [./examples:/work/examples:ro, "${COOPCRUISE_KEYS:-./keys}/nodes/agent-0:/keys:ro"]
 
   agent-1:
     <<: *node
     command: [node, agent, --vehicle, "1"]
     restart: on-failure:3  # it asks the bus whether its run is going, and rejoins it
-    volumes: [./examples:/work/examples:ro, "${COOPCRUISE_KEYS:-./keys}/agent-1.json:/keys/agent-1.json:ro", "${COOPCRUISE_KEYS:-./keys}/ca.pem:/keys/ca.pem:ro"]
+    volumes: [./examples:/work/examples:ro, "${COOPCRUISE_KEYS:-./keys}/nodes/agent-1:/keys:ro"]
 
   agent-2:
     <<: *node
     command: [node, agent, --vehicle, "2"]
     restart: on-failure:3  # it asks the bus whether its run is going, and rejoins it
-    volumes: [./examples:/work/examples:ro, "${COOPCRUISE_KEYS:-./keys}/agent-2.json:/keys/agent-2.json:ro", "${COOPCRUISE_KEYS:-./keys}/ca.pem:/keys/ca.pem:ro"]
+    volumes: [./examples:/work/examples:ro, "${COOPCRUISE_KEYS:-./keys}/nodes/agent-2:/keys:ro"]
 
   agent-3:
     <<: *node
     command: [node, agent, --vehicle, "3"]
     restart: on-failure:3  # it asks the bus whether its run is going, and rejoins it
-    volumes: [./examples:/work/examples:ro, "${COOPCRUISE_KEYS:-./keys}/agent-3.json:/keys/agent-3.json:ro", "${COOPCRUISE_KEYS:-./keys}/ca.pem:/keys/ca.pem:ro"]
+    volumes: [./examples:/work/examples:ro, "${COOPCRUISE_KEYS:-./keys}/nodes/agent-3:/keys:ro"]
 
   recorder:
     <<: *node
     command: [node, recorder, --out-dir, /runs]
     restart: on-failure:3  # it finds its run's log and continues it in a new segment
-    volumes: [./runs/compose:/runs, "${COOPCRUISE_KEYS:-./keys}/recorder.json:/keys/recorder.json:ro", "${COOPCRUISE_KEYS:-./keys}/ca.pem:/keys/ca.pem:ro"]
+    volumes: [./runs/compose:/runs, "${COOPCRUISE_KEYS:-./keys}/nodes/recorder:/keys:ro"]

@@ -241,9 +241,9 @@ class BaseController:
             return Certified("baseline", res.z, "optimal", res.residual)
         return Certified("fallback", None, "none", None, res.detail)
 
-    def _update(self, beta: float, psi: float) -> float:
+    def _update(self, beta: float, psi: float, scale: float) -> float:
         c = self.cfg
-        return update_beta(beta, psi, c.mu, c.eps_rel, c.eps_abs)
+        return update_beta(beta, psi, c.mu, c.eps_rel, c.eps_abs, scale)
 
     def decide(self, inp: StepInputs, memory: Memory) -> Decision:  # pragma: no cover
         raise NotImplementedError
@@ -317,7 +317,7 @@ class Bargaining(BaseController):
             U, X = self._from_moves(inp.x, cert.z)
             psi = own.value(cert.z)
         psi = self._psi(inp, U, X, psi)
-        beta = self._update(memory.beta, psi)
+        beta = self._update(memory.beta, psi, memory.cost_scale)
         d = self._finish(inp, memory, U, X, cert.status, beta=beta, psi=psi, cert=cert)
         return replace(d, left_out=tuple(left_out)) if left_out else d
 
@@ -392,12 +392,12 @@ class CentralizedBargaining(Centralized):
             U, X = self._fallback(inp, memory)
             d = self._finish(inp, memory, U, X, cert.status, cert=cert)
             new = list(betas)
-            new[self.i] = self._update(betas[self.i], d.psi)
+            new[self.i] = self._update(betas[self.i], d.psi, memory.cost_scale)
         else:
             U, X = self._from_moves(inp.x, self._own_moves(cert.z))
             psis = [t.value(cert.z) for t in terms]
             d = self._finish(inp, memory, U, X, cert.status, psi=psis[self.i], cert=cert)
-            new = [self._update(b, p) for b, p in zip(betas, psis)]
+            new = [self._update(b, p, memory.cost_scale) for b, p in zip(betas, psis)]
         beta = new[self.i]
         return replace(d, beta=beta, memory=replace(d.memory, beta=beta, betas=tuple(new)))
 

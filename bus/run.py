@@ -26,7 +26,10 @@ NAME = topics.COORDINATOR
 # a collision ends the run as `collided` (faults.on_collision = "stop", the default).
 # 6: a vehicle on the plant's fallback for longer than faults.uncontrolled_s ends the run as
 # `uncontrolled` (faults.on_uncontrolled = "stop", the default); the runs without one are as in 5.
-ENGINE_REVISION = 6
+# 7: beta stays BETA_FLOOR of the cost scale above psi (agents.disagreement): a run of more
+# than about two minutes of agreement (a bargain's beta at 1e-100 of its scale) differs
+# from 6 from there on; one of six minutes no longer ends with an undefined certificate.
+ENGINE_REVISION = 7
 
 
 def new_run_id() -> str:

@@ -58,7 +58,11 @@ def test_keys_are_private_and_fresh(tmp_path):
     a = access.write_keys(tmp_path / "a", access.roles(2))
     b = access.write_keys(tmp_path / "b", access.roles(2))
     assert oct(a.stat().st_mode & 0o777) == "0o700"
-    assert all(oct(f.stat().st_mode & 0o777) == "0o600" for f in a.iterdir())
+    assert all(oct(f.stat().st_mode & 0o777) == ("0o700" if f.is_dir() else "0o600") for f in a.rglob("*"))
+    # what each node mounts (compose): its own credentials and the authority, nothing else
+    assert {f.name for f in (a / access.NODES / "agent-1").iterdir()} == {"agent-1.json", access.CA}
+    assert (a / access.NODES / "agent-1" / "agent-1.json").read_text() == (a / "agent-1.json").read_text()
+    assert not (a / access.NODES / "router").exists()
     assert (a / "credentials.txt").read_text() != (b / "credentials.txt").read_text()
     assert {ln.split(":")[0] for ln in (a / "credentials.txt").read_text().split()} == {
         access.user(r) for r in access.roles(2)}
@@ -363,16 +367,6 @@ def test_links_to_the_compose_router_are_tls_and_check_its_certificate(tmp_path)
     assert got == ["vehicle/1/command"]
 
 
-def _own_certificate(keys, name, into):
-    """A folder holding only what node `name` needs under mutual TLS: its certificate, its
-    key and the authority's certificate (no password anywhere)."""
-    into.mkdir()
-    u = access.user(name)
-    for f in (f"{u}.pem", f"{u}-key.pem", access.CA):
-        (into / f).write_text((keys / f).read_text())
-    return into
-
-
 def test_with_mutual_tls_a_node_is_its_certificate(tmp_path):
     """`coopcruise keys --mtls`: no dictionary, no password; a router on tls/ applying the
     rules by certificate common name. Agent 1's certificate publishes on vehicle 1 and is
@@ -384,8 +378,9 @@ def test_with_mutual_tls_a_node_is_its_certificate(tmp_path):
     assert not (keys / access.DICTIONARY).exists() and not list(keys.glob("*.json"))[1:]  # acl.json only
     rules = json.loads((keys / access.ACL).read_text())
     assert all("cert_common_names" in sub and "usernames" not in sub for sub in rules["subjects"])
-    own = {n: _own_certificate(keys, n, tmp_path / access.user(n)) for n in ("recorder", "agent/1", "agent/2")}
-    stranger = _own_certificate(other, "agent/1", tmp_path / "stranger")
+    own = {n: keys / access.NODES / access.user(n) for n in ("recorder", "agent/1", "agent/2")}  # what each mounts
+    assert {f.name for f in own["agent/1"].iterdir()} == {"agent-1.pem", "agent-1-key.pem", access.CA}
+    stranger = other / access.NODES / "agent-1"
     port = free_ports(1)[0]
     router = subprocess.Popen([sys.executable, "-m", "coopcruise.tools.cli", "router", "--listen",
                                f"tls/127.0.0.1:{port}", "--zenoh-keys", str(keys), "--run-id", RUN],

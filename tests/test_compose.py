@@ -70,14 +70,14 @@ class Stack:
     """docker-compose.yml in a project of its own under tmp_path (its scenarios/ and
     runs/compose/ beside it), named uniquely."""
 
-    def __init__(self, tmp_path: Path, **env):
+    def __init__(self, tmp_path: Path, mtls: bool = False, **env):
         self.dir = tmp_path
         self.project = "cc" + uuid.uuid4().hex[:10]
         shutil.copy(ROOT / "docker-compose.yml", tmp_path / "docker-compose.yml")
         (tmp_path / "scenarios").mkdir()
         shutil.copytree(ROOT / "examples", tmp_path / "examples")  # the plug-ins the nodes mount
         (tmp_path / "runs" / "compose").mkdir(parents=True)
-        self.keys = write_keys(tmp_path / "keys", roles(4))  # what `coopcruise keys --out keys` makes
+        self.keys = write_keys(tmp_path / "keys", roles(4), mtls=mtls)  # what `coopcruise keys --out keys` makes
         self.env = {**os.environ, "COOPCRUISE_RUN_ID": self.project, "COOPCRUISE_IMAGE_TAG": TAG, **env}
         self.env.pop("COOPCRUISE_KEYS", None)
 
@@ -122,8 +122,8 @@ class Stack:
 def stack(tmp_path, image):
     made = []
 
-    def make(**env):
-        s = Stack(tmp_path, **env)
+    def make(mtls: bool = False, **env):
+        s = Stack(tmp_path, mtls=mtls, **env)
         made.append(s)
         return s
 
@@ -174,6 +174,45 @@ def test_lockstep_in_containers_equals_simulate(stack):
     assert r.returncode == 0, r.stdout[-3000:]
     [log] = s.logs()
     same_run(run_log("paper-emu-nonsymmetric", *NET), log)
+
+
+INTRUDER = """
+import sys, time, zenoh
+from coopcruise.bus.wire.messages import Command, Header
+from coopcruise.bus.zenoh.bus import ZenohEndpoints, zenoh_config
+run = sys.argv[1]
+ep = ZenohEndpoints(mode="client", connect=("tls/router:7447",), gossip=False, keys="/keys")
+with zenoh.open(zenoh_config(ep, "agent/2")) as s:
+    for k in range(300):
+        cmd = Command(header=Header(run_id=run, sender="agent/1", seq=10**6 + k, step=k, t=0.0), vehicle=1, u=-30.0)
+        s.put(f"coopcruise/{run}/vehicle/1/command", cmd.model_dump_json())
+        time.sleep(0.01)
+print("sent")
+"""
+
+
+def test_with_mutual_tls_in_containers_an_intruder_with_another_nodes_certificate_changes_nothing(stack):
+    """`coopcruise keys --mtls`: every container holds only its own certificate and key, no
+    password exists. An intruder in agent 2's container, holding agent 2's certificate,
+    sends vehicle 1 hard-braking commands that claim to be agent 1's during a lockstep run:
+    the router denies them (the rules name nodes by their certificates' common names) and
+    counts them in the log, and the run equals `simulate`'s bit for bit."""
+    from coopcruise.bus.wire.messages import Diagnostics
+
+    s = stack(mtls=True, COOPCRUISE_CLOCK="lockstep", COOPCRUISE_SET=" ".join(["duration_s=30", *NET[1:]]))
+    assert not (s.keys / "credentials.txt").exists()
+    p = subprocess.Popen(s.cmd("up", "--no-color", "--exit-code-from", "coordinator"), cwd=s.dir, env=s.env,
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    s.wait_for_log(20_000, 180)
+    intruder = subprocess.run(s.cmd("exec", "-T", "agent-2", "python", "-c", INTRUDER, s.project), cwd=s.dir,
+                              env=s.env, capture_output=True, text=True, timeout=120)
+    out, _ = p.communicate(timeout=300)
+    assert p.returncode == 0, out[-3000:]
+    assert intruder.stdout.strip() == "sent", intruder.stderr[-2000:]
+    [log] = s.logs()
+    same_run(run_log("paper-emu-nonsymmetric", "duration_s=30", *NET[1:]), log)
+    said = [m.msg.rejected for m in read_log(log) if isinstance(m.msg, Diagnostics) and m.msg.header.sender == "router"]
+    assert said and said[-1].get("denied by Zenoh: put by agent-2 on agent/1's topic", 0) > 0, said
 
 
 def test_a_controller_plugin_runs_in_containers_as_in_simulate(stack, monkeypatch):

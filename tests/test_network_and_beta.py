@@ -2,11 +2,13 @@
 disagreement-point update (SPEC §4, §5)."""
 
 import numpy as np
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
 from coopcruise.agents.disagreement import update_beta
 from coopcruise.bus.engine.network import NetworkModel
+from coopcruise.scenarios.load import load_scenario
 from coopcruise.scenarios.schema import Link, Network
 
 
@@ -53,3 +55,22 @@ def test_beta_moves_toward_psi_from_above_and_jumps_above_it_from_below(beta, ps
     else:
         assert new > psi  # the interior of the next bargain is never empty
         assert np.isclose(new, psi + max(1e-9, 1e-3 * psi))
+
+
+@pytest.mark.slow
+def test_a_long_run_keeps_beta_above_psi_and_every_decision_certified():
+    """Seven minutes of the paper's platoon in agreement: psi and beta both tend to zero.
+    Beta never comes closer to psi than BETA_FLOOR of the run's cost scale, so the bargain
+    keeps a slack a float holds and every decision a finite certificate. (Beta used to
+    reach 1e-308 after about six minutes, and the run ended on an undefined residual.)"""
+    from coopcruise.agents.disagreement import BETA_FLOOR
+    from coopcruise.bus.wire.messages import Plan
+    from coopcruise.tools.simulate import simulate
+
+    sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=420"])
+    plans = []
+    summary = simulate(sc, lambda topic, msg: plans.append(msg) if isinstance(msg, Plan) else None)
+    assert summary.reason == "completed" and len(plans) == 4 * sc.n_steps
+    assert all(p.certificate in ("optimal", "infeasible") and np.isfinite(p.kkt_residual) for p in plans)
+    assert min(p.beta for p in plans) < 1e-90 * plans[0].cost_scale  # psi and beta went that far down
+    assert all(p.beta - p.psi >= 0.99 * BETA_FLOOR * p.cost_scale for p in plans)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 
-from ..bus.zenoh.access import CA
+from ..bus.zenoh.access import NODES
 from ..scenarios.load import preset_names
 from ..scenarios.schema import Scenario
 
@@ -59,10 +59,10 @@ RESTART = "on-failure:3"  # a crashed agent or recorder is started again, at mos
 
 
 def _own(user: str) -> str:
-    """One node's own credentials and the run's certificate authority (it checks the
-    router's certificate), mounted read-only: a client needs no one else's."""
-    return (f'"${{COOPCRUISE_KEYS:-./keys}}/{user}.json:/keys/{user}.json:ro", '
-            f'"${{COOPCRUISE_KEYS:-./keys}}/{CA}:/keys/{CA}:ro"')
+    """One node's own folder of the keys (bus.zenoh.access: its password or its
+    certificate, and the run's certificate authority), mounted read-only as its /keys: a
+    client needs no one else's."""
+    return f'"${{COOPCRUISE_KEYS:-./keys}}/{NODES}/{user}:/keys:ro"'
 
 
 def compose_file(scenario: Scenario, source: str, overrides: list[str], seed: int | None) -> str:

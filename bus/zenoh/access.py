@@ -15,6 +15,7 @@ A keys folder (`coopcruise keys --out DIR`, or the launcher's per-run one) holds
   (compose), or every peer (the local launcher), checks a connecting node against;
 * `<user>.json`: one node's own user and password (all a client in compose needs);
 * `acl.json`: the `access_control` section, for whoever holds the dictionary;
+* `nodes/<user>/`: exactly what one node needs (its own credentials, `ca.pem`), to mount;
 * `ca.pem`: the certificate authority every node checks the router's certificate against
   on a `tls/` link (compose), and `router.pem` / `router-key.pem`: the router's
   certificate (for the names `router`, `localhost` and 127.0.0.1) and its private key,
@@ -38,6 +39,7 @@ from pathlib import Path
 from ..wire import topics
 
 DICTIONARY = "credentials.txt"
+NODES = "nodes"  # nodes/<user>/: what one node needs (write_keys)
 ACL = "acl.json"
 CA, ROUTER_CERT, ROUTER_KEY = "ca.pem", "router.pem", "router-key.pem"
 TLS_NAMES = ("router", "localhost")  # the router's certificate is valid for these (and 127.0.0.1)
@@ -124,14 +126,32 @@ def write_keys(folder: str | Path, names: list[str], tls: bool = True, hosts: tu
         private(d / DICTIONARY, "".join(f"{u}:{p}\n" for u, p in creds.items()))
         for u, p in creds.items():
             private(d / f"{u}.json", json.dumps({"user": u, "password": p}) + "\n")
-    if not (tls or mtls):
+    if not (tls or mtls):  # the launcher's, for a bus on loopback: nothing to hand out
         return d
     ca, issued = certificates([n for n in names if n != ROUTER] if mtls else [], hosts=hosts)
     private(d / CA, ca)
     for u, (cert, key) in issued.items():
         private(d / f"{u}.pem", cert)  # the router's: router.pem, router-key.pem
         private(d / f"{u}-key.pem", key)
+    _per_node(d, [n for n in names if n != ROUTER])
     return d
+
+
+def _per_node(d: Path, names: list[str]) -> None:
+    """`nodes/<user>/`: exactly what one node needs and no more (its password or its
+    certificate and key, and the authority's certificate), for a container or a host to
+    mount (compose mounts each node's folder as its /keys)."""
+    for n in names:
+        u = user(n)
+        mine = d / NODES / u
+        mine.mkdir(parents=True, exist_ok=True)
+        os.chmod(d / NODES, 0o700)
+        os.chmod(mine, 0o700)
+        for f in (f"{u}.json", f"{u}.pem", f"{u}-key.pem", CA):
+            if (d / f).exists():
+                fd = os.open(mine / f, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+                with os.fdopen(fd, "w") as out:
+                    out.write((d / f).read_text())
 
 
 def tls_material(days: int = 365, hosts: tuple[str, ...] = ()) -> tuple[str, str, str]:
