@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import platform
+import shutil
 import tempfile
 import threading
 from pathlib import Path
@@ -124,7 +125,7 @@ def bench_soak(scenario: Scenario, keep: Path | None = None, progress=None) -> d
     its log goes (default: a temporary folder, removed)."""
     from ..bus.log.recorder import read_segments
     from ..bus.run import new_run_id
-    from .emulate import emulate
+    from .emulate import EmulationError, emulate
     from .metrics import compute_metrics
 
     run_id = new_run_id()
@@ -134,6 +135,13 @@ def bench_soak(scenario: Scenario, keep: Path | None = None, progress=None) -> d
         sampler.start()
         try:
             s = emulate(scenario, clock="realtime", out=out, run_id=run_id, progress=progress, timeout=60)
+        except EmulationError as exn:  # what the nodes said outlives the temporary folder
+            logs = out.with_suffix(".logs")
+            if keep is None and logs.exists():
+                kept = Path.cwd() / f"soak-{run_id}.logs"
+                shutil.copytree(logs, kept)
+                raise EmulationError(f"{exn} (the nodes' output: {kept})") from None
+            raise
         finally:
             memory = sampler.stop()
         m = compute_metrics(s.run_data())

@@ -121,8 +121,14 @@ def cmd_bench(args) -> int:
             raise UsageError(f"bench soak: --duration {args.duration:g}: more than 0 s")
         sc = load_scenario(args.scenario or "paper-emu-nonsymmetric",
                            [*NETWORK, f"duration_s={args.duration:g}", *args.overrides], None)
-        res = bench_soak(sc, keep=Path(args.log) if args.log else None,
-                         progress=None if args.quiet else Progress(sc.duration_s, sc.dt, False))
+        from ..emulate import EmulationError
+
+        try:
+            res = bench_soak(sc, keep=Path(args.log) if args.log else None,
+                             progress=None if args.quiet else Progress(sc.duration_s, sc.dt, False))
+        except EmulationError as exn:  # the soak's finding: one line, and the nodes' output kept
+            print(f"coopcruise: bench soak: {exn}", file=sys.stderr)
+            return 1
         print(json.dumps(res, indent=2) if args.json else format_bench(res))
         return 0 if res["lost_in_log"] == 0 and res["lost_at_receivers"] == 0 else 1
     if args.what == "emulate":
