@@ -183,7 +183,8 @@ from coopcruise.bus.zenoh.bus import ZenohEndpoints, zenoh_config
 run = sys.argv[1]
 ep = ZenohEndpoints(mode="client", connect=("tls/router:7447",), gossip=False, keys="/keys")
 with zenoh.open(zenoh_config(ep, "agent/2")) as s:
-    for k in range(300):
+    print("connected", flush=True)
+    for k in range(200):
         cmd = Command(header=Header(run_id=run, sender="agent/1", seq=10**6 + k, step=k, t=0.0), vehicle=1, u=-30.0)
         s.put(f"coopcruise/{run}/vehicle/1/command", cmd.model_dump_json())
         time.sleep(0.01)
@@ -199,7 +200,8 @@ def test_with_mutual_tls_in_containers_an_intruder_with_another_nodes_certificat
     counts them in the log, and the run equals `simulate`'s bit for bit."""
     from coopcruise.bus.wire.messages import Diagnostics
 
-    s = stack(mtls=True, COOPCRUISE_CLOCK="lockstep", COOPCRUISE_SET=" ".join(["duration_s=30", *NET[1:]]))
+    # long enough in wall time (lockstep runs some 7 times faster than real time) for the intruder
+    s = stack(mtls=True, COOPCRUISE_CLOCK="lockstep", COOPCRUISE_SET=" ".join(["duration_s=150", *NET[1:]]))
     assert not (s.keys / "credentials.txt").exists()
     p = subprocess.Popen(s.cmd("up", "--no-color", "--exit-code-from", "coordinator"), cwd=s.dir, env=s.env,
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -208,9 +210,9 @@ def test_with_mutual_tls_in_containers_an_intruder_with_another_nodes_certificat
                               env=s.env, capture_output=True, text=True, timeout=120)
     out, _ = p.communicate(timeout=300)
     assert p.returncode == 0, out[-3000:]
-    assert intruder.stdout.strip() == "sent", intruder.stderr[-2000:]
+    assert intruder.stdout.split() == ["connected", "sent"], (intruder.stdout, intruder.stderr[-2000:])
     [log] = s.logs()
-    same_run(run_log("paper-emu-nonsymmetric", "duration_s=30", *NET[1:]), log)
+    same_run(run_log("paper-emu-nonsymmetric", "duration_s=150", *NET[1:]), log)
     said = [m.msg.rejected for m in read_log(log) if isinstance(m.msg, Diagnostics) and m.msg.header.sender == "router"]
     assert said and said[-1].get("denied by Zenoh: put by agent-2 on agent/1's topic", 0) > 0, said
 
