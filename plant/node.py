@@ -36,6 +36,8 @@ class _Pending:
 
 
 class PlantNode:
+    name = NAME
+
     def __init__(self, scenario: Scenario, run_id: str):
         self.sc = scenario
         self.run_id = run_id

@@ -36,7 +36,8 @@ class Node(Protocol):
         """Store a message that arrived at `arrival`; the instant of a step it asks for, or None."""
 
     def step(self, send_time: Callable[[], float] | None = None) -> list[tuple[str, BaseModel]]:
-        """Decide, and return what to send."""
+        """Decide, and return what to send (only a node whose `on_message` asks for steps:
+        the plant's periods end on its clock policy's word instead)."""
 
 
 class NodeDriver:

@@ -87,7 +87,7 @@ def _follow(driver: NodeDriver, rt: NodeRuntime, sc: Scenario, takes: set[str], 
 def lead(driver: NodeDriver, rt: NodeRuntime, sc: Scenario, takes: set[str], timeout: float) -> None:
     """The plant's side: run the periods until the plant is done."""
     rt.hold_network_events()
-    with Trace(topics.PLANT) as trace:
+    with Trace(driver.node.name) as trace:
         _lead(driver, rt, sc, takes, timeout, trace)
 
 
