@@ -27,6 +27,8 @@ from coopcruise.bus.log.recorder import McapRecorder, read_segments
 from coopcruise.scenarios.load import load_scenario
 from coopcruise.tools.simulate import simulate
 
+from runs import EVERY_MODEL
+
 V2V = ["network.v2v.delay_ms=100", "network.v2v.jitter_ms=20"]
 SHORT = ["duration_s=20"]
 RUNS: dict[str, tuple[str, str, list[str]]] = {  # name: (engine, preset, overrides)
@@ -52,16 +54,7 @@ RUNS: dict[str, tuple[str, str, list[str]]] = {  # name: (engine, preset, overri
         "duration_s=10", "network.v2v.delay_ms=130", "network.v2v.jitter_ms=60", "network.v2v.loss=0.1",
         "network.sensor.loss=0.05", "seed=5"]),
 }
-LITERATURE = [  # every network model and manoeuvre of scenarios.links / scenarios.leader at once
-    "duration_s=8", "seed=4", "graph.topology=bd", "graph.edges=[]",
-    "leader.kind=sine", "leader.profile=[]", "leader.amplitude_mps=1.5", "leader.frequency_hz=0.4",
-    'network.v2v={"delay_ms": 60, "jitter_ms": 30, "burst": {"p_good_bad": 0.1, "p_bad_good": 0.4}, '
-    '"duplicate": 0.2, "duplicate_delay_ms": 70, "reorder": 0.1, "reorder_delay_ms": 150}',
-    'network.sensor={"trace": {"delays_ms": [10, 35, 80, 20], "order": "random"}}',
-    'network.actuation={"delay_ms": 20, "jitter_ms": 10, "loss": 0.05}',
-    'network.links=[{"sender": 2, "receiver": "plant", "delay_ms": 95, "distribution": "constant"}]',
-    'network.blackouts=[{"start_s": 2.0, "end_s": 3.0, "vehicle": 1}]',
-]
+LITERATURE = ["duration_s=8", *EVERY_MODEL]  # every network model and manoeuvre at once
 RUNS["literature"] = ("simulate", "leader-brake", LITERATURE)
 RUNS["lockstep-literature"] = ("lockstep", "leader-brake", LITERATURE)
 KINDS = {PlantState: "states", Command: "commands", Plan: "plans", Tick: "ticks", NetEvent: "network",

@@ -59,3 +59,15 @@ def same_run_data(kept, read) -> None:
     assert kept.end == read.end and kept.meta == read.meta and kept.rejected == read.rejected
     assert kept.late == read.late and kept.path == read.path
     assert json.dumps(compute_metrics(kept), sort_keys=True) == json.dumps(compute_metrics(read), sort_keys=True)
+
+
+EVERY_MODEL = [  # every network model and manoeuvre of scenarios.links / scenarios.leader at once (on leader-brake)
+    "seed=4", "graph.topology=bd", "graph.edges=[]",
+    "leader.kind=sine", "leader.profile=[]", "leader.amplitude_mps=1.5", "leader.frequency_hz=0.4",
+    'network.v2v={"delay_ms": 60, "jitter_ms": 30, "burst": {"p_good_bad": 0.1, "p_bad_good": 0.4}, '
+    '"duplicate": 0.2, "duplicate_delay_ms": 70, "reorder": 0.1, "reorder_delay_ms": 150}',
+    'network.sensor={"trace": {"delays_ms": [10, 35, 80, 20], "order": "random"}}',
+    'network.actuation={"delay_ms": 20, "jitter_ms": 10, "loss": 0.05}',
+    'network.links=[{"sender": 2, "receiver": "plant", "delay_ms": 95, "distribution": "constant"}]',
+    'network.blackouts=[{"start_s": 2.0, "end_s": 3.0, "vehicle": 1}]',
+]

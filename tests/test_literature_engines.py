@@ -10,20 +10,11 @@ from coopcruise.scenarios.load import load_scenario
 from coopcruise.tools.emulate import emulate
 from coopcruise.tools.simulate import simulate
 
-from runs import same_run
+from runs import EVERY_MODEL, same_run
 
 pytestmark = pytest.mark.slow
 
-EVERYTHING = [
-    "duration_s=6", "seed=4", "graph.topology=bd", "graph.edges=[]",
-    "leader.kind=sine", "leader.profile=[]", "leader.amplitude_mps=1.5", "leader.frequency_hz=0.4",
-    'network.v2v={"delay_ms": 60, "jitter_ms": 30, "burst": {"p_good_bad": 0.1, "p_bad_good": 0.4}, '
-    '"duplicate": 0.2, "duplicate_delay_ms": 70, "reorder": 0.1, "reorder_delay_ms": 150}',
-    'network.sensor={"trace": {"delays_ms": [10, 35, 80, 20], "order": "random"}}',
-    'network.actuation={"delay_ms": 20, "jitter_ms": 10, "loss": 0.05}',
-    'network.links=[{"sender": 2, "receiver": "plant", "delay_ms": 95, "distribution": "constant"}]',
-    'network.blackouts=[{"start_s": 2.0, "end_s": 3.0, "vehicle": 1}]',
-]
+EVERYTHING = ["duration_s=6", *EVERY_MODEL]
 
 
 def _events(log) -> tuple[dict, dict]:
