@@ -92,14 +92,12 @@ class MemorySampler(threading.Thread):
 
 def lost(scenario: Scenario, msgs) -> tuple[int, int]:
     """(lost_in_log, lost_at_receivers) of a run's logged messages (the module's doc)."""
-    run_id = None
     seqs: dict[str, set[int]] = {}
     sent: dict[str, int] = {}
     heard: set[tuple[str, str, int]] = set()
     networked: list[tuple[str, int, object]] = []
     for lm in msgs:
         m = lm.msg
-        run_id = run_id or m.header.run_id
         seqs.setdefault(lm.topic, set()).add(m.header.seq)
         if isinstance(m, Bye):
             for topic, last in m.sent.items():

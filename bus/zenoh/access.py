@@ -103,6 +103,13 @@ def _matches(expr: str, key: str) -> bool:
     return match(expr.split("/"), key.split("/"))
 
 
+def private(path: Path, text: str) -> None:
+    """Write a file only its owner may read (0600)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+
+
 def write_keys(folder: str | Path, names: list[str], tls: bool = True, hosts: tuple[str, ...] = (),
                mtls: bool = False) -> Path:
     """Fresh random passwords for every role, the dictionary and the rules, into `folder`
@@ -114,11 +121,6 @@ def write_keys(folder: str | Path, names: list[str], tls: bool = True, hosts: tu
     d = Path(folder)
     d.mkdir(parents=True, exist_ok=True)
     os.chmod(d, 0o700)
-
-    def private(path: Path, text: str) -> None:
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
 
     private(d / ACL, json.dumps(acl(names, by_certificate=mtls), indent=2) + "\n")
     if not mtls:
@@ -149,9 +151,7 @@ def _per_node(d: Path, names: list[str]) -> None:
         os.chmod(mine, 0o700)
         for f in (f"{u}.json", f"{u}.pem", f"{u}-key.pem", CA):
             if (d / f).exists():
-                fd = os.open(mine / f, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-                with os.fdopen(fd, "w") as out:
-                    out.write((d / f).read_text())
+                private(mine / f, (d / f).read_text())
 
 
 def tls_material(days: int = 365, hosts: tuple[str, ...] = ()) -> tuple[str, str, str]:
