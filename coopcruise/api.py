@@ -58,8 +58,6 @@ class Run:
         self.path = Path(path)
         self._given = messages
         self.summary = summary  # what the engine said of a run it made (steps, end, wall time), else None
-        if getattr(summary, "run", None) is not None:  # an emulation's recorder handed the run over, as logged
-            self.__dict__["data"] = summary.run
         if _temporary is not None:  # the folder goes with the last reference to this run
             self._finalizer = weakref.finalize(self, shutil.rmtree, str(_temporary), True)
 

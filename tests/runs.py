@@ -46,7 +46,7 @@ def same_run(sim_path, emu_path) -> None:
 
 
 def same_run_data(kept, read) -> None:
-    """A run as handed over without reading its log (`kept`) is the run the log reads
+    """A run built without reading its log (`kept`: from the messages as written) is the run the log reads
     back: every array, event and figure alike."""
     import json
 

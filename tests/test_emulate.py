@@ -21,7 +21,7 @@ from coopcruise.tools.emulate import emulate
 from coopcruise.tools.metrics import compute_metrics
 from coopcruise.tools.runlog import load_run
 
-from runs import run_log, same_run as _same_run, same_run_data
+from runs import run_log, same_run as _same_run
 
 pytestmark = pytest.mark.slow
 
@@ -45,7 +45,6 @@ def test_lockstep_equals_simulate(tmp_path, overrides):
     s = emulate(sc, clock="lockstep", out=out, timeout=30)
     assert s.reason == "completed" and s.steps == sc.n_steps
     _same_run(run_log("paper-emu-nonsymmetric", *over), out)
-    same_run_data(s.run, load_run(out))  # the recorder's hand-over is its log, not read back
     if not overrides:
         _dones_go_after_the_plans(out, sc.n_vehicles)
 
@@ -129,7 +128,6 @@ def test_realtime_run_each_vehicle_its_own_process(tmp_path):
         assert sum(1 for m in msgs if m.topic.endswith(f"vehicle/{i}/command")) == 200
     m = compute_metrics(load_run(out))
     assert m["synchronized"]
-    same_run_data(s.run, load_run(out))  # receipt times and all
 
 
 def _procs_with(tag: str) -> list[int]:

@@ -39,7 +39,7 @@ from ..settings import settings
 PIN_SWITCH = "COOPCRUISE_PIN"  # settings().pin: 0, no agent pinned to a processor in lockstep (agent_cpus)
 from . import starter
 from .rundata import RunData
-from .runlog import default_log, load_run, saved_run
+from .runlog import default_log, load_run
 from .starter import die_with_parent
 
 EmulationError = RunFailed  # a child failed or the run could not complete (one line)
@@ -52,7 +52,6 @@ USAGE_STATUS = 2  # a node's bad input (one line): launching again would not hel
 # lockstep command took 11.6% longer with it at 0 than at 10, and 1.6-4% less at 19 than at 10
 RECORDER_NICE = 19
 RECORDER_FINISH_S = 2.0  # a failed run: how long the recorder may take to finish the log on the coordinator's word
-RUN_DATA = "run.pickle"  # the recorder's hand-over of the run it logged, in the launch's private folder
 # how a node is started (forked warm where it can be); -P: not from a `coopcruise` folder
 # that happens to be in the directory the command was typed in
 CLI = [sys.executable, "-P", "-m", "coopcruise.tools.cli"]
@@ -71,13 +70,13 @@ class EmulateSummary:
     pids: dict[str, int] = field(default_factory=dict)
     attempts: int = 1  # launches it took (a start not acknowledged in time is relaunched)
     restarts: dict[str, int] = field(default_factory=dict)  # nodes that died and were started again
-    # the log as read back (tools.runlog.load_run), handed over by the recorder that wrote
-    # all of it; None when a restarted recorder continued it (read the segments)
-    run: RunData | None = field(default=None, repr=False)
+    _run: RunData | None = field(default=None, init=False, repr=False, compare=False)
 
     def run_data(self) -> RunData:
-        """The run its log holds: as handed over, or read back."""
-        return self.run if self.run is not None else load_run(self.out)
+        """The run its log holds (every segment), read once."""
+        if self._run is None:
+            self._run = load_run(self.out)
+        return self._run
 
 
 def _restartable(name: str) -> bool:
@@ -220,8 +219,8 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
             key_dir = write_keys(tmpd / "keys", roles(scenario.n_vehicles), tls=False)  # loopback, no router
         else:
             key_dir = Path(keys).resolve() if keys else None
-        launch = _Launch(scenario, run_id, clock, out, timeout, tmpd / RUN_DATA, key_dir, t_start, progress, deadline)
-        names, run_data, interrupted = launch.names, launch.run_data, launch.interrupted
+        launch = _Launch(scenario, run_id, clock, out, timeout, key_dir, t_start, progress, deadline)
+        names, interrupted = launch.names, launch.interrupted
 
         def on_signal(signum, frame):
             interrupted.append(signum)
@@ -254,7 +253,6 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                         raise _kept(EmulationError(f"{exn}; after {attempt} attempts"), kept.parent) from exn
                     if progress is not None:
                         print(f"coopcruise: start failed ({exn}; logs in {kept}); launching again", file=sys.stderr)
-                    run_data.unlink(missing_ok=True)
                     continue
                 except BaseException as exn:
                     bad = kids.failed()
@@ -269,8 +267,6 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
                 finally:
                     kids.stop_all()
                 summary.restarts = dict(kids.restarted)
-                if "recorder" not in summary.restarts:
-                    summary.run = saved_run(run_data)
                 summary.wall_s = stopwatch() - t_start
                 summary.attempts = attempt
                 return summary
@@ -299,8 +295,8 @@ def _kept(exn: RunFailed, logs: Path) -> RunFailed:
 
 
 def _keep_logs(tmpd: Path, dest: Path) -> Path:
-    """Copy the children's output (not the scenario file, the run data or the keys) to `dest`."""
-    shutil.copytree(tmpd, dest, dirs_exist_ok=True, ignore=shutil.ignore_patterns("*.json", "*.pickle*", "keys"))
+    """Copy the children's output (not the scenario file or the keys) to `dest`."""
+    shutil.copytree(tmpd, dest, dirs_exist_ok=True, ignore=shutil.ignore_patterns("*.json", "keys"))
     return dest
 
 
@@ -313,7 +309,6 @@ class _Launch:
     clock: str
     out: Path
     timeout: float  # the nodes' patience, and the launcher's for the log and the exits
-    run_data: Path  # where the recorder hands over the run it logged
     key_dir: Path | None
     t_start: float  # when the emulation began (its start-up counts from there)
     progress: object = None  # progress(k, n) on every tick
@@ -353,8 +348,7 @@ class _Launch:
             # once it listens: nothing but hellos goes out before every node has heard every
             # other (the recorder too: it has subscribed by then), and it asks a publisher it
             # finds for what that one sent before (ZenohBus.subscribe's history)
-            kids.start("recorder", self.node("recorder", "recorder", ep, "--out", str(self.out),
-                                             "--run-data", str(self.run_data)),
+            kids.start("recorder", self.node("recorder", "recorder", ep, "--out", str(self.out)),
                        nice=RECORDER_NICE if clock == "lockstep" else 0)
             kids.start("plant", self.node("plant", "plant", ep))
             place = agent_cpus(sc.n_vehicles) if clock == "lockstep" else [None] * sc.n_vehicles

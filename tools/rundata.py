@@ -113,8 +113,7 @@ class RunBuilder:
     """A run's arrays built as its messages are logged (`add`: what a LoggedMessage holds),
     in any order: what a message says lands where its step says, and what is a sequence
     (the ticks, the receipts, the network events, the last reports) is put in log order at
-    the end (ties in the order added, as a log's reader has them). A recorder so has its
-    run once the log is complete, without keeping the messages."""
+    the end (ties in the order added, as a log's reader has them)."""
 
     def __init__(self, meta: RunMeta, scenario: Scenario):
         n, steps = scenario.n_vehicles, scenario.n_steps

@@ -3,8 +3,6 @@ alone."""
 
 from __future__ import annotations
 
-import os
-import pickle
 import sys
 from pathlib import Path
 
@@ -12,7 +10,7 @@ from ..bus.wire.messages import RunMeta
 from ..bus.log.recorder import MAGIC, LogSchemaError, read_log, read_segments
 from ..scenarios.load import validate
 from ..scenarios.schema import Scenario
-from .rundata import RunBuilder, RunData, run_data
+from .rundata import RunData, run_data
 
 
 def default_log(scenario: Scenario, run_id: str) -> Path:
@@ -107,54 +105,3 @@ def written_run(path: str | Path, kept: list | None, warn=_warn) -> RunData:
     """The run `path` holds: from what its writer kept (`kept_run`), or, when it kept
     nothing (`McapRecorder.kept` is None past KEEP_MAX), read back (`load_run`)."""
     return kept_run(path, kept) if kept is not None else load_run(path, warn)
-
-
-class RunHandOver:
-    """What a recorder hands its launcher (`coopcruise node recorder --run-data`): the run
-    it logs, built as it writes each message (`add`, what a LoggedMessage holds; run/meta
-    comes first), saved to `dest` once the log is complete (`done`), so that the launcher
-    has the run without reading the log back."""
-
-    def __init__(self, dest: str | Path):
-        self.dest = dest
-        self.run: RunBuilder | None = None
-        self._before: list = []  # what came before run/meta (nothing, as the recorder writes)
-
-    def add(self, topic: str, log_time_ns: int, msg, publish_time_ns: int) -> None:
-        if self.run is None:
-            if not isinstance(msg, RunMeta):
-                self._before.append((topic, log_time_ns, msg, publish_time_ns))
-                return
-            self.run = RunBuilder(msg, validate(msg.scenario, "run/meta.scenario"))
-            for early in self._before:
-                self.run.add(*early)
-            self._before = []
-        self.run.add(topic, log_time_ns, msg, publish_time_ns)
-
-    def done(self, path: str | Path) -> None:
-        if self.run is None:
-            raise LogError(f"{path}: run/meta: missing")
-        save_run(self.run.run(str(path)), self.dest)
-
-
-def save_run(run: RunData, dest: str | Path) -> None:
-    """`run` to `dest` for `saved_run` in another process of this machine (the recorder's
-    hand-over to its launcher); the file appears whole or not at all."""
-    dest = Path(dest)
-    part = dest.with_name(dest.name + ".part")
-    try:
-        with part.open("wb") as f:
-            pickle.dump(run, f, protocol=pickle.HIGHEST_PROTOCOL)
-        os.replace(part, dest)
-    finally:
-        part.unlink(missing_ok=True)
-
-
-def saved_run(src: str | Path) -> RunData | None:
-    """What `save_run` wrote to `src` (a file only coopcruise's own processes write: it is
-    unpickled), or None when there is none."""
-    try:
-        with Path(src).open("rb") as f:
-            return pickle.load(f)
-    except FileNotFoundError:
-        return None

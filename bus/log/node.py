@@ -49,16 +49,12 @@ GOING_WAIT_S = 10.0
 
 
 def main(run_id: str, out: str | Path | None, endpoints: ZenohEndpoints, timeout: float = 60.0,
-         hand_over=None, out_dir: str | Path | None = None) -> int:
+         out_dir: str | Path | None = None) -> int:
     """The log goes to `out`, or with `out_dir` to a new file there named by the start time
     and the run id (`<stamp>-<run id>.mcap`), never written over; either way a log of the
-    run that is going is continued in a new segment. `hand_over`: given every message as
-    it is written (`add(topic, log_time_ns, msg, publish_time_ns)`), and told once the file
-    is complete and the bye that says so is out (`done(out)`), before this process ends, so
-    that whoever waits for the process can have the run without reading the log back (the
-    launcher, which waits for every node's exit anyway: tools.runlog's RunHandOver). Not
-    for a log that continues earlier segments (it would be only part of the run), nor an
-    interrupted or failed one."""
+    run that is going is continued in a new segment. Whoever wants the run reads the log:
+    the recorder keeps nothing of what it wrote, so its memory stays flat however long
+    the run."""
     stops = _Stops()
     with open_session(endpoints, NAME) as session:
         out, earlier = _place(session, run_id, out, out_dir)
@@ -69,7 +65,7 @@ def main(run_id: str, out: str | Path | None, endpoints: ZenohEndpoints, timeout
         rt = NodeRuntime(bus, run_id, NAME, os.getpid(), log=seqs)  # reads the events riding on puts
         byes: dict[str, Bye] = {}
         lost: set[int] = set()
-        write = _Writer(rc, stops, hand_over if not earlier else None)
+        write = _Writer(rc, stops)
         if earlier:
             write.resume(_resume(rt, seqs, earlier, byes, lost))
             for f in segments(out):  # a killed recorder's file, complete now for every reader
@@ -111,22 +107,15 @@ def main(run_id: str, out: str | Path | None, endpoints: ZenohEndpoints, timeout
         if interrupted and write.realtime is None:  # stopped before run/meta: the file holds no run
             Path(out).unlink(missing_ok=True)
         if not interrupted:
-            _complete(rt, rc.now() + write.shift, write.keeper, out, failed, timeout)
+            _complete(rt, rc.now() + write.shift, failed, timeout)
         bus.close()
     return 0
 
 
-def _complete(rt: NodeRuntime, t: float, keeper, out: Path, failed: bool, timeout: float) -> None:
-    """The log is complete: say so (the coordinator waits for this bye, and the nodes end
-    while the run is handed over: its launcher waits for this process's exit), hand the
-    run over, and wait for the coordinator's last word."""
+def _complete(rt: NodeRuntime, t: float, failed: bool, timeout: float) -> None:
+    """The log is complete: say so (the coordinator waits for this bye), and wait for the
+    coordinator's last word."""
     rt.bye(t, reason="log complete")
-    if keeper is not None and not failed:  # (a failed run's figures are not asked for)
-        try:
-            keeper.done(out)
-        except Exception as exn:  # noqa: BLE001 - a speed-up only: the log is complete, and is read back
-            print(f"recorder: the run not handed over ({type(exn).__name__}: {exn}); "
-                  "the log is read back instead", flush=True)
     if failed:  # the coordinator's failure was its last word: in containers, it exits first
         rt.linger_aborted()
     else:
@@ -167,8 +156,8 @@ class _Writer:
     it. Receipts are stamped on the recorder's own clock (its origin never moves, so no
     stamp taken while run/meta waits is off) and shifted onto the run's as written."""
 
-    def __init__(self, rc: RunClock, stops: _Stops, keeper) -> None:
-        self.rc, self.stops, self.keeper = rc, stops, keeper
+    def __init__(self, rc: RunClock, stops: _Stops) -> None:
+        self.rc, self.stops = rc, stops
         self.rec: McapRecorder | None = None
         self.realtime: bool | None = None  # None: run/meta not yet here
         self.shift = 0.0  # the recorder's clock to the run's
@@ -200,12 +189,12 @@ class _Writer:
             if self.realtime:
                 self.shift = self.rc.origin - inc.msg.t0_unix
             for p in (inc, *self._pending):
-                _write(self.rec, replace(p, wall=p.wall + self.shift), self.realtime, self.keeper)
+                _write(self.rec, replace(p, wall=p.wall + self.shift), self.realtime)
             self._pending.clear()
             return
         if inc.msg.header.t < self.joined:  # from a cache: sent before this recorder was up
             inc = replace(inc, wall=inc.msg.header.t - self.shift)
-        _write(self.rec, replace(inc, wall=inc.wall + self.shift) if self.shift else inc, self.realtime, self.keeper)
+        _write(self.rec, replace(inc, wall=inc.wall + self.shift) if self.shift else inc, self.realtime)
 
 
 def _publishers_back(session, run_id: str, wanted: set[str], timeout: float = 10.0) -> None:
@@ -298,15 +287,13 @@ def _resume(rt: NodeRuntime, seqs: EveryOnce, earlier: list, byes: dict, lost: s
     return meta
 
 
-def _write(rec: McapRecorder, inc, realtime: bool, keeper=None) -> None:
-    """Log `inc` (and hand it to `keeper`, as its log will read it)."""
+def _write(rec: McapRecorder, inc, realtime: bool) -> None:
+    """Log `inc`."""
     sent = max(0, int(round(inc.msg.header.t * 1e9)))
     # real time: log time = receipt on the run clock, publish time = the header's send time;
     # virtual time: both the send time (the log is ordered by it)
     logged = max(0, int(round(inc.wall * 1e9))) if realtime else sent
     rec.write_raw(inc.topic, inc.payload, logged, sent)
-    if keeper is not None:
-        keeper.add(inc.topic, logged, inc.msg, sent)
 
 
 def _record(rt: NodeRuntime, write, byes: dict, lost: set, start) -> bool:

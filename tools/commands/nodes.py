@@ -81,12 +81,7 @@ def _run_node(args) -> int:
     # --out-dir: one file per run, named by its start time and run id (bus.log.node)
     out = None if args.out_dir else Path(args.out or f"runs/{run_id}.mcap")
     (Path(args.out_dir) if args.out_dir else out.parent).mkdir(parents=True, exist_ok=True)
-    hand_over = None
-    if args.run_data:
-        from ..runlog import RunHandOver
-
-        hand_over = RunHandOver(args.run_data)
-    return recorder_main(run_id, out, ep, args.timeout, hand_over, args.out_dir)
+    return recorder_main(run_id, out, ep, args.timeout, args.out_dir)
 
 
 def _run_coordinator(args, run_id: str, ep) -> int:
@@ -176,8 +171,6 @@ def add_node(sub) -> None:
                     "dictionary, check the others and apply the access rules")
     p.add_argument("--out", help="recorder: the MCAP file (default runs/<run id>.mcap)")
     p.add_argument("--out-dir", help="recorder: a folder for <start time>-<run id>.mcap")
-    p.add_argument("--run-data", metavar="FILE", help="recorder: once the log is complete, also write the run "
-                   "as read from it (tools.runlog.save_run), for a launcher that need not read it back")
     p.add_argument("--timeout", type=float, default=60.0)
     p.set_defaults(fn=cmd_node)
 

@@ -68,7 +68,7 @@ def _run(task: dict, path: Path) -> dict:
 
     t0 = stopwatch()
     status, reason = "ok", ""
-    run = kept = None  # the run as its log holds it, when it need not be read back
+    kept = None  # simulate's messages as written, when its log need not be read back
     try:
         sc = validate(task["scenario"], f"sweep:{task['name']}")
         deadline = _Deadline(task["timeout_s"])
@@ -90,7 +90,6 @@ def _run(task: dict, path: Path) -> dict:
                 # the point's limit is the deadline, checked without the ticks (reading 10 a
                 # second cost the run 6%); the nodes keep their own patience
                 summary = emulate(sc, clock=task["clock"], out=path, deadline=deadline.check, timeout=NODE_TIMEOUT_S)
-                run = summary.run  # the recorder's hand-over, if it wrote the whole log
             except EmulationError as exn:
                 raise _Failed(f"emulate: {exn}") from exn
         if summary.reason not in ("completed", "collided", "uncontrolled"):  # the point's result
@@ -102,9 +101,7 @@ def _run(task: dict, path: Path) -> dict:
     metrics = None
     if path.exists():
         try:
-            if run is None:
-                run = written_run(path, kept, warn=lambda line: None)
-            metrics = compute_metrics(run)
+            metrics = compute_metrics(written_run(path, kept, warn=lambda line: None))
         except Exception as exn:  # noqa: BLE001 - an unreadable log is the run's failure too
             if status == "ok":
                 status, reason = "failed", f"metrics: {type(exn).__name__}: {_first_line(exn)}"
