@@ -335,3 +335,29 @@ def test_a_torn_file_is_finished_with_the_messages_it_held_and_a_whole_one_left_
     with whole.open("rb") as f:  # byte for byte what the whole file holds up to the cut
         first = [(ch.topic, m.data) for _s, ch, m in make_reader(f).iter_messages(log_time_order=True)][: len(got)]
     assert [(t, d) for t, _, _, d in got] == first
+
+
+def test_a_log_written_over_one_with_segments_is_read_as_the_new_run_alone(tmp_path):
+    """A restarted recorder's segments belong to the log they continue: `simulate --out`
+    and `merge --out` over such a log leave none of them to be read with the new one."""
+    from coopcruise.tools.runlog import read_run
+
+    old = tmp_path / "old.mcap"
+    with McapRecorder.to_path(old) as rec:
+        simulate(load_scenario("paper-emu-nonsymmetric", ["duration_s=3"]), rec.write, run_id="earlier")
+    log = tmp_path / "run.mcap"
+    log.write_bytes(old.read_bytes())
+    (tmp_path / "run.seg1.mcap").write_bytes(old.read_bytes())  # the earlier run's, continued
+    fresh = tmp_path / "fresh.mcap"
+    for out in (log, fresh):
+        r = cli("simulate", "paper-emu-nonsymmetric", "--set", "duration_s=1", "--quiet", "--out", str(out))
+        assert r.returncode == 0, r.stderr
+    assert not (tmp_path / "run.seg1.mcap").exists()
+    msgs, meta, _ = read_run(log)
+    assert {m.msg.header.run_id for m in msgs} == {meta.header.run_id} != {"earlier"}
+    assert len(msgs) == len(read_run(fresh)[0])
+
+    (tmp_path / "one.seg1.mcap").write_bytes(old.read_bytes())
+    r = cli("merge", str(log), "--out", str(tmp_path / "one.mcap"))
+    assert r.returncode == 0, r.stderr
+    assert read_run(tmp_path / "one.mcap")[0] == msgs

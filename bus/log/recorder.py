@@ -56,8 +56,10 @@ class McapRecorder:
 
     @classmethod
     def to_path(cls, path: str | Path, keep: bool = False) -> "McapRecorder":
+        """A new log at `path`, written over what is there (and over its segments)."""
         p = Path(path)
         p.parent.mkdir(parents=True, exist_ok=True)
+        drop_segments(p)
         rec = cls(p.open("wb"), keep)
         rec._owns = True
         return rec
@@ -181,6 +183,14 @@ def log_topics(path: str | Path) -> set[str] | None:
     return None if summary is None else {c.topic for c in summary.channels.values()}
 
 
+def drop_segments(path: str | Path) -> None:
+    """Remove the segments a restarted recorder continued the log at `path` into (not the
+    file itself): a new log written there would be read with them as one run."""
+    for seg in segments(path):
+        if seg != Path(path):
+            seg.unlink(missing_ok=True)
+
+
 def segment(path: str | Path, k: int) -> Path:
     """Segment k of the log `path` (0: the file itself)."""
     p = Path(path)
@@ -289,8 +299,10 @@ def merge(msgs: list, out: str | Path) -> int:
     seeking reader, Foxglove) has the whole run. Each message keeps its log and publish
     times; its bytes are its model's JSON, which is what the nodes send. Returns the number
     of messages written."""
-    return _write_complete(out, ((m.topic, m.msg.__pydantic_serializer__.to_json(m.msg), m.log_time_ns,
-                                  m.publish_time_ns) for m in msgs))
+    n = _write_complete(out, ((m.topic, m.msg.__pydantic_serializer__.to_json(m.msg), m.log_time_ns,
+                               m.publish_time_ns) for m in msgs))
+    drop_segments(out)
+    return n
 
 
 def finish_torn(path: str | Path) -> int | None:
