@@ -16,6 +16,7 @@ from ..bus.wire.messages import Plan
 from ..bus.zenoh import lockstep, realtime
 from ..bus.zenoh.runtime import NodeRuntime, NodeTimeout, node_driver, zenoh_node
 from ..bus.zenoh.bus import ZenohEndpoints, open_session
+from ..bus.zenoh.presence import Presence
 from .node import AgentNode, agent_name
 
 FORKED = "COOPCRUISE_FORKED"  # set in every node the node starter forked (tools.starter)
@@ -121,6 +122,7 @@ def _rejoin(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float
         ev = fetch(session, topics.net_events(run_id, name), 2.0)
         seq = NetEvent.model_validate_json(ev).header.seq + 1 if ev is not None else 0
         rt = NodeRuntime(bus, run_id, name, os.getpid())
+        coordinator = Presence(session, run_id, topics.COORDINATOR, rc.now)
         print(f"{name}: rejoined run {run_id} at t={rc.now():.1f} s, after step {node.last_step}", flush=True)
         try:
             node.keep_to_budget()
@@ -128,6 +130,6 @@ def _rejoin(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float
         finally:
             rt.count(node.ignored)
             rt.bye(rc.now())
-        rt.linger(timeout)
+        rt.linger(timeout, coordinator=coordinator)
         bus.close()
     return 0

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .wire import topics
+from .zenoh import presence
 from .zenoh.catchup import CatchUp
 from .engine.clock import RunClock, stopwatch, unix_now
 from .wire.messages import Bye, Hello, RunEnd, Tick
@@ -183,6 +184,7 @@ def main(scenario: Scenario, run_id: str, clock: str, endpoints: ZenohEndpoints,
         for key in keys(run_id, True):
             bus.subscribe(key)
         rt = NodeRuntime(bus, run_id, NAME, os.getpid())
+        here = presence.declare(session, run_id, NAME)  # the nodes watch it (a coordinator killed says no last word)
         log(f"coordinator: run {run_id}, {scenario.name}, {scenario.n_vehicles} vehicles, {clock}; "
             f"waiting for {', '.join(n for n in names if n != NAME)}")
         shown = [0]
@@ -202,6 +204,7 @@ def main(scenario: Scenario, run_id: str, clock: str, endpoints: ZenohEndpoints,
         log(f"coordinator: run/end: {out.end.reason} after {out.end.steps} steps "
             f"({out.run_s:.1f} s); waiting for the recorder")
         recorded = close(rt, rc, timeout, serving=out.serving)
+        here.undeclare()
         bus.close()
     if not recorded:
         log("coordinator: the recorder did not say it has the whole log")

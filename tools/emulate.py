@@ -31,6 +31,7 @@ from ..bus.zenoh.access import roles, write_keys
 from ..bus.engine.clock import RunClock, stalls_count, stopwatch
 from ..bus.coordinator import NAME, RunFailed, StartFailed, close, coordinate, keys
 from ..bus.run import new_run_id, node_names
+from ..bus.zenoh import presence
 from ..bus.zenoh.runtime import NodeRuntime
 from ..bus.zenoh.bus import ZenohBus, ZenohEndpoints, free_ports, open_session
 from ..scenarios.schema import Scenario
@@ -342,6 +343,7 @@ class _Launch:
             for key in keys(self.run_id, self.progress is not None):  # the ticks only to show progress
                 bus.subscribe(key)
             rt = NodeRuntime(bus, self.run_id, NAME, os.getpid())
+            here = presence.declare(session, self.run_id, NAME)  # the nodes watch it
             # in lockstep the recorder is off the critical path (the run ends when it has caught
             # up): it yields the CPU to the plant and agents. In real time its receipt times are
             # the latency figures, so it runs at normal priority. The others start at once, not
@@ -375,6 +377,7 @@ class _Launch:
                 raise EmulationError(f"the recorder did not finish the log within {timeout:.0f} s")
             kids.wait_all(timeout, interrupted=self.stopped)
             kids.check(EmulationError)
+            here.undeclare()
             bus.close()
         end = outcome.end
         return EmulateSummary(run_id=self.run_id, steps=end.steps, reason=end.reason, detail=end.detail, wall_s=0.0,

@@ -33,7 +33,8 @@ from ..engine.clock import RunClock, sleep, stopwatch, utc_stamp
 from ..wire.messages import Bye, RunEnd, RunMeta
 from .recorder import McapRecorder, finish_torn, log_topics, read_segments, segment, segments
 from .sequences import EveryOnce
-from ..zenoh.runtime import Incoming, NodeRuntime, RunAborted
+from ..zenoh.presence import Presence
+from ..zenoh.runtime import COORDINATOR_AWAY_S, Incoming, NodeRuntime, RunAborted
 from ..zenoh.bus import ZenohBus, ZenohEndpoints, open_session
 
 NAME = "recorder"
@@ -63,6 +64,7 @@ def main(run_id: str, out: str | Path | None, endpoints: ZenohEndpoints, timeout
         bus = ZenohBus(session, rc.now)
         seqs = EveryOnce()
         rt = NodeRuntime(bus, run_id, NAME, os.getpid(), log=seqs)  # reads the events riding on puts
+        coordinator = Presence(session, run_id, topics.COORDINATOR, rc.now)
         byes: dict[str, Bye] = {}
         lost: set[int] = set()
         write = _Writer(rc, stops)
@@ -84,12 +86,14 @@ def main(run_id: str, out: str | Path | None, endpoints: ZenohEndpoints, timeout
             else:
                 start = lambda: rt.handshake({topics.COORDINATOR}, rc.now, timeout, tap=write)  # noqa: E731
             try:
-                failed = _record(rt, write, byes, lost, start)
+                ended = _record(rt, write, byes, lost, start, coordinator)
             except _Stop:
                 stops.phase = "finishing"
                 for inc in rt.drain():
                     write(inc)
                 interrupted = True
+                if coordinator.away_s() > 0 and write.realtime is not None:  # (compose stops every node once it exits)
+                    _say(rt, write, rc, f"stopped {coordinator.away_s():.1f} s after the coordinator left the bus")
             except RunAborted:  # the coordinator gave up: no log, unless the run had begun
                 rec.close()
                 if write.realtime is None:  # (run/meta not written yet)
@@ -101,15 +105,26 @@ def main(run_id: str, out: str | Path | None, endpoints: ZenohEndpoints, timeout
                 if rt.dropped():  # its own last report, which it does not hear
                     msg = rt.report(write.last_t)
                     write(Incoming(topics.diagnostics(run_id, NAME), msg, rc.now(), msg.model_dump_json().encode()))
+                if ended == ORPHANED:  # the log says why it ends without the coordinator's close
+                    _say(rt, write, rc, f"failed: the coordinator left the bus {coordinator.away_s():.1f} s before "
+                                        "the log was finished and did not come back: the run is logged, its close is not")
         stops.phase = "finished"
         if stops.signals and not interrupted:  # stopped while it finished a complete log: nothing more is wanted
             os._exit(0)
         if interrupted and write.realtime is None:  # stopped before run/meta: the file holds no run
             Path(out).unlink(missing_ok=True)
-        if not interrupted:
-            _complete(rt, rc.now() + write.shift, failed, timeout)
+        if not interrupted and ended != ORPHANED:
+            _complete(rt, rc.now() + write.shift, ended == GIVEN_UP, timeout)
         bus.close()
     return 0
+
+
+def _say(rt: NodeRuntime, write, rc: RunClock, reason: str) -> None:
+    """The recorder's bye, in the log too (its usual one, `log complete`, is not): why the
+    log ends as it does."""
+    rt.bye(rc.now() + write.shift if write.realtime else write.last_t, reason=reason)
+    print(f"recorder: {reason}", flush=True)
+    write(Incoming(topics.bye(rt.run_id, NAME), rt.last_bye, rc.now(), rt.last_bye.model_dump_json().encode()))
 
 
 def _complete(rt: NodeRuntime, t: float, failed: bool, timeout: float) -> None:
@@ -296,22 +311,29 @@ def _write(rec: McapRecorder, inc, realtime: bool) -> None:
     rec.write_raw(inc.topic, inc.payload, logged, sent)
 
 
-def _record(rt: NodeRuntime, write, byes: dict, lost: set, start) -> bool:
+COMPLETE, GIVEN_UP, ORPHANED = "complete", "given up", "orphaned"  # how a recording ends
+
+
+def _record(rt: NodeRuntime, write, byes: dict, lost: set, start, coordinator: Presence) -> str:
     """Everything until every node of run/meta has said bye and what their byes list is in
-    (False), or until the coordinator gives the run up (True: a node died, and the launcher
-    stops the others; its bye, which says why, is the log's last message)."""
+    (COMPLETE), until the coordinator gives the run up (GIVEN_UP: a node died, and the
+    launcher stops the others; its bye, which says why, is the log's last message), or until
+    every other node has said bye while the coordinator is away from the bus for
+    COORDINATOR_AWAY_S (ORPHANED: it was killed, and will say no bye)."""
     start()  # writes what it reads as it goes, run/meta included
     others = set(rt.meta.nodes) - {NAME} - {topics.agent(i) for i in lost}
     one_process = rt.meta.engine == "simulate"  # a replayed simulate log: no byes, run/end is its last word
     while True:
-        if others <= set(byes):
+        orphaned = (others - {topics.COORDINATOR} <= set(byes) and topics.COORDINATOR not in byes
+                    and coordinator.away_s() > COORDINATOR_AWAY_S)
+        if others <= set(byes) or orphaned:
             expect: dict[str, int] = {}
             for b in byes.values():
                 expect.update(b.sent)
             rt.wait_for(expect, 10.0, write)
             for m in rt.drain():
                 write(m)
-            return False
+            return ORPHANED if orphaned else COMPLETE
         inc = rt.get(timeout=0.2)
         if inc is None:
             continue
@@ -319,9 +341,9 @@ def _record(rt: NodeRuntime, write, byes: dict, lost: set, start) -> bool:
         if topics.gave_up(inc.msg):
             for m in rt.drain():  # what came with it
                 write(m)
-            return True
+            return GIVEN_UP
         if one_process and isinstance(inc.msg, RunEnd):
-            return False
+            return COMPLETE
         if isinstance(inc.msg, RunEnd):  # controllers the run went on without say no bye
             others -= {topics.agent(i) for i in inc.msg.lost}
         if isinstance(inc.msg, Bye):

@@ -60,6 +60,11 @@ def bye(run_id: str, name: str) -> str:
     return f"{root(run_id)}/node/{name}/bye"
 
 
+def presence(run_id: str, name: str) -> str:
+    """The key of node `name`'s liveliness token (bus.zenoh.presence): not a topic."""
+    return f"{root(run_id)}/node/{name}/alive"
+
+
 def diagnostics(run_id: str, name: str) -> str:
     return f"{root(run_id)}/node/{name}/diagnostics"
 

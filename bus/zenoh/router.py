@@ -19,6 +19,8 @@ import signal
 from ..wire import topics
 from .access import ROUTER
 from ..engine.clock import sleep, stopwatch
+from ..wire.messages import Bye
+from .presence import Presence
 from .runtime import ABORT_LINGER_S, LINGER_AFTER_S, NodeRuntime, _closing
 from .bus import ZenohBus, ZenohEndpoints, open_session
 
@@ -44,7 +46,8 @@ def main(listen: list[str], run_id: str | None = None, log=print, keys: str | No
                     sleep(0.2)  # would never wake it; the handler runs here within 0.2 s
             bus = ZenohBus(session, stopwatch)
             bus.subscribe(topics.nodes(run_id))
-            reason = _until_the_run_ends(bus, _Reporter(bus, run_id, log))
+            coordinator = Presence(session, run_id, topics.COORDINATOR, stopwatch)
+            reason = _until_the_run_ends(bus, _Reporter(bus, run_id, log), coordinator)
             log(f"router: run {run_id}: {reason}")
             # the coordinator exits first (`up --exit-code-from coordinator` takes its status)
             sleep(ABORT_LINGER_S if reason.startswith("failed") else LINGER_AFTER_S)
@@ -70,9 +73,16 @@ class _Reporter:
         self.said |= set(rejected)
 
 
-def _until_the_run_ends(bus: ZenohBus, report) -> str:
+def _until_the_run_ends(bus: ZenohBus, report, coordinator: Presence) -> str:
+    """The coordinator's last word; or, with the coordinator away from the bus, the
+    recorder's bye (the log is finished: nothing more will come)."""
     while True:
         report()
         got = bus.receive(timeout=0.5)
-        if got is not None and _closing(got[1]):
-            return got[1].reason
+        if got is None:
+            continue
+        msg = got[1]
+        if _closing(msg):
+            return msg.reason
+        if isinstance(msg, Bye) and msg.header.sender == topics.RECORDER and coordinator.away_s() > 0:
+            return f"the recorder finished the log without the coordinator: {msg.reason}"

@@ -27,6 +27,7 @@ from ..engine.network import NetworkModel
 from ..engine.gate import OLD, Newest, refused, undecodable
 from ..wire.messages import Bye, Diagnostics, Header, Hello, NetEvent, RunMeta
 from ...settings import settings
+from .presence import Presence
 from .bus import Received, ZenohBus, ZenohEndpoints, decode_attachment, open_session, own_riders
 from ...scenarios.load import validate
 
@@ -47,6 +48,7 @@ def _closing(msg) -> bool:
 
 CLOSED = "closed"  # the coordinator's reason once the recorder has the whole log
 LINGER_AFTER_S = 1.0
+COORDINATOR_AWAY_S = 5.0  # a coordinator away from the bus this long is taken for gone (bus.zenoh.presence)
 ABORT_LINGER_S = 6.0  # longer than a failing coordinator repeats its last word
 
 
@@ -390,18 +392,24 @@ class NodeRuntime:
         if settings("linger").linger:
             sleep(ABORT_LINGER_S)
 
-    def linger(self, timeout: float, caches: bool = True) -> None:
+    def linger(self, timeout: float, caches: bool = True, coordinator: Presence | None = None) -> None:
         """Wait for the coordinator's last word (its bye saying `closed` or `failed`) before
         leaving: until the recorder has the whole log, this node's publisher caches are what
         a restarted recorder recovers the run from (`caches` False: a node whose own
         messages the log does not need, the recorder, waits only in containers). With
         COOPCRUISE_LINGER=1 (containers), also a moment after it, so that the coordinator
-        is the first node to exit (`docker-compose up --exit-code-from coordinator`)."""
+        is the first node to exit (`docker-compose up --exit-code-from coordinator`). A
+        `coordinator` away from the bus for COORDINATOR_AWAY_S will say no last word: the
+        node leaves then."""
         lingering = settings("linger").linger
         if not caches and not lingering:
             return
         deadline = self.bus.now() + timeout
         while self.bus.now() < deadline:
+            if coordinator is not None and coordinator.away_s() > COORDINATOR_AWAY_S:
+                print(f"{self.name}: the coordinator left the bus {coordinator.away_s():.1f} s ago and has not "
+                      "come back: no last word will come; leaving", flush=True)
+                return
             inc = self.get(timeout=0.2)
             if inc is not None and _closing(inc.msg):
                 if lingering:
@@ -438,6 +446,7 @@ def zenoh_node(endpoints: ZenohEndpoints, run_id: str, name: str, keys_for, time
         for key in (topics.run_topics(run_id), topics.nodes(run_id)):
             bus.subscribe(key)
         rt = NodeRuntime(bus, run_id, name, os.getpid())
+        coordinator = Presence(session, run_id, topics.COORDINATOR, rc.now)
         rt.ready = False
         rt.handshake({topics.COORDINATOR}, rc.now, timeout, until=lambda: rt.meta is not None and rt.meta_seen)
         meta = rt.meta
@@ -452,7 +461,7 @@ def zenoh_node(endpoints: ZenohEndpoints, run_id: str, name: str, keys_for, time
         others = set(meta.nodes) - {name, topics.COORDINATOR}
         rt.handshake(others, rc.now, timeout, until=lambda: others <= rt.started_nodes())
         yield rt, rc, meta, scenario
-        rt.linger(timeout)
+        rt.linger(timeout, coordinator=coordinator)
         bus.close()
 
 
