@@ -405,6 +405,41 @@ def test_a_router_restarted_mid_run_never_leaves_the_run_hanging(stack):
         assert why and why[-1], out[-3000:]
 
 
+@pytest.mark.parametrize("exit_code_from", [False, True], ids=["up", "up-exit-code-from"])
+def test_a_coordinator_killed_mid_run_leaves_nothing_waiting_and_the_log_says_why(stack, exit_code_from):
+    """The coordinator's container crashes mid-run (it has no restart policy). With plain
+    `up`, the run goes on to its end, every other container exits by itself, status 0,
+    within a bounded time (the `communicate` below), and the recorder's bye in the log says
+    why the run has no close. With `up --exit-code-from coordinator`, compose stops every
+    container at once: the log, readable, says it was stopped after the coordinator left."""
+    from coopcruise.bus.wire.messages import Bye, RunEnd
+    from coopcruise.tools.runlog import read_run
+
+    s = stack(COOPCRUISE_SET="duration_s=30")
+    p = subprocess.Popen(s.cmd("up", "--no-color", *(("--exit-code-from", "coordinator") if exit_code_from else ())),
+                         cwd=s.dir, env=s.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    s.wait_for_log(300_000, 180)
+    _crash(s, "coordinator")
+    out, _ = p.communicate(timeout=180)
+    label = f"label=com.docker.compose.project={s.project}"
+    status = dict(line.split(" ", 1) for line in subprocess.run(
+        ["docker", "ps", "-a", "--filter", label, "--format", "{{.Label \"com.docker.compose.service\"}} "
+         "{{.State}}:{{.Status}}"], capture_output=True, text=True).stdout.split("\n") if line)
+    assert not any(st.startswith("running") for st in status.values()), (status, out[-3000:])
+    [first] = [f for f in s.logs() if ".seg" not in f.name]
+    msgs, _meta, sc = read_run(first)  # readable
+    why = [m.msg.reason for m in msgs if isinstance(m.msg, Bye) and m.msg.header.sender == "recorder"]
+    if exit_code_from:
+        assert p.returncode != 0, out[-3000:]
+        assert len(why) == 1 and why[0].startswith("stopped ") and why[0].endswith(
+            "after the coordinator left the bus"), why
+        return
+    assert all("Exited (0)" in st for name, st in status.items() if name != "coordinator"), status
+    [end] = [m.msg for m in msgs if isinstance(m.msg, RunEnd)]
+    assert end.steps == sc.n_steps  # the run went on without the coordinator
+    assert len(why) == 1 and why[0].startswith("failed: the coordinator left the bus"), (why, out[-3000:])
+
+
 # the host's Python and the image's may differ in their patch version (docs/how-to/sweeps.md)
 @pytest.mark.filterwarnings("ignore:Mismatched versions found")
 def test_a_sweep_runs_on_the_dask_cluster_the_compose_file_starts(image, tmp_path):
