@@ -81,6 +81,27 @@ def _session(port, keys, name, mode="client", link="tcp"):
     return zenoh.open(conf)
 
 
+def _through(s, who, heard, timeout=10.0):
+    """Put a hello of `who` on `s` until the subscriber has one more of them (`heard()`:
+    how many it has): the route is there, and everything `s` put before has arrived or
+    been denied (one session's puts arrive in order)."""
+    before, n = heard(), 0
+    deadline = time.monotonic() + timeout
+    while heard() == before:
+        assert time.monotonic() < deadline, f"no hello of {who} got through"
+        h = Header(run_id=RUN, sender=who, seq=n, step=0, t=0.0)
+        s.put(topics.hello(RUN, who), json.dumps({"header": h.model_dump()}))
+        n += 1
+        pause = time.monotonic() + 0.2
+        while heard() == before and time.monotonic() < pause:
+            time.sleep(0.005)
+
+
+def _hellos(got):
+    """How many of `got`'s (topic, ...) are hellos; and `got` without them."""
+    return sum(1 for g in got if g[0].endswith("/hello")), [g for g in got if not g[0].endswith("/hello")]
+
+
 def _command(vehicle, sender, seq=0):
     return Command(header=Header(run_id=RUN, sender=sender, seq=seq, step=seq, t=0.0), vehicle=vehicle, u=9.0)
 
@@ -95,10 +116,10 @@ def test_zenoh_denies_another_vehicles_keys_and_refuses_a_wrong_identity(tmp_pat
         plant.declare_subscriber(f"coopcruise/{RUN}/**", lambda s: got.append((str(s.key_expr), s.payload.to_bytes())))
         for who in ("agent/1", "agent/2"):  # each puts on both vehicles' command topics
             with _session(port, keys, who, mode) as s:
-                time.sleep(0.5)
+                _through(s, who, lambda: _hellos(got)[0])
                 for i in (1, 2):
                     s.put(topics.command(RUN, i), _command(i, who).model_dump_json())
-                time.sleep(0.3)
+                _through(s, who, lambda: _hellos(got)[0])
         # a wrong password, and no credentials at all: no connection
         stolen = tmp_path / "stolen"
         stolen.mkdir()
@@ -113,7 +134,7 @@ def test_zenoh_denies_another_vehicles_keys_and_refuses_a_wrong_identity(tmp_pat
                     assert list(s.info.peers_zid()) == []
                     s.put(topics.command(RUN, 1), _command(1, "agent/1").model_dump_json())
         time.sleep(0.3)
-    assert [(t.split("/", 2)[2], json.loads(p)["header"]["sender"]) for t, p in got] == [
+    assert [(t.split("/", 2)[2], json.loads(p)["header"]["sender"]) for t, p in _hellos(got)[1]] == [
         ("vehicle/1/command", "agent/1"), ("vehicle/2/command", "agent/2")]
 
 
@@ -258,10 +279,10 @@ def test_the_compose_router_authenticates_clients_and_applies_the_rules(tmp_path
             rec.declare_subscriber(f"coopcruise/{RUN}/**", take)
             for who in ("agent/1", "agent/2"):
                 with _session(port, own[who], who) as s:
-                    time.sleep(0.5)
+                    _through(s, who, lambda: _hellos(got)[0])
                     for i in (1, 2):
                         s.put(topics.command(RUN, i), _command(i, who).model_dump_json())
-                    time.sleep(0.3)
+                    _through(s, who, lambda: _hellos(got)[0])
             with pytest.raises(zenoh.ZError):  # agent 1's name with agent 2's password
                 (own["agent/2"] / "agent-1.json").write_text(json.dumps(
                     {"user": "agent-1", "password": json.loads((keys / "agent-2.json").read_text())["password"]}))
@@ -273,7 +294,7 @@ def test_the_compose_router_authenticates_clients_and_applies_the_rules(tmp_path
     finally:
         router.terminate()
         said = router.communicate(timeout=10)[0]
-    assert got == [("vehicle/1/command", "agent/1"), ("vehicle/2/command", "agent/2")]
+    assert _hellos(got)[1] == [("vehicle/1/command", "agent/1"), ("vehicle/2/command", "agent/2")]
     # the attempts Zenoh denied are counted where it denied them, by who tried whose topic
     denied = {"denied by Zenoh: put by agent-1 on agent/2's topic": 1, "denied by Zenoh: put by agent-2 on agent/1's topic": 1}
     assert diagnostics[-1]["rejected"] == denied and diagnostics[-1]["header"]["sender"] == "router"
@@ -352,11 +373,11 @@ def test_links_to_the_compose_router_are_tls_and_check_its_certificate(tmp_path)
         while "access rules on" not in (line := router.stdout.readline()):
             assert line, "the router ended"
         with _session(port, own["recorder"], "recorder", link="tls") as rec:
-            rec.declare_subscriber(f"coopcruise/{RUN}/**", lambda s: got.append(str(s.key_expr).split("/", 2)[2]))
+            rec.declare_subscriber(f"coopcruise/{RUN}/**", lambda s: got.append((str(s.key_expr).split("/", 2)[2],)))
             with _session(port, own["agent/1"], "agent/1", link="tls") as s:
-                time.sleep(0.5)
+                _through(s, "agent/1", lambda: _hellos(got)[0])
                 s.put(topics.command(RUN, 1), _command(1, "agent/1").model_dump_json())
-                time.sleep(0.3)
+                _through(s, "agent/1", lambda: _hellos(got)[0])
             with pytest.raises(zenoh.ZError):  # the right password, another run's authority
                 _session(port, own["agent/2"], "agent/2", link="tls")
             with pytest.raises(zenoh.ZError):  # plain TCP to the TLS port
@@ -364,7 +385,7 @@ def test_links_to_the_compose_router_are_tls_and_check_its_certificate(tmp_path)
     finally:
         router.terminate()
         router.wait(timeout=10)
-    assert got == ["vehicle/1/command"]
+    assert _hellos(got)[1] == [("vehicle/1/command",)]
 
 
 def test_with_mutual_tls_a_node_is_its_certificate(tmp_path):
@@ -398,9 +419,9 @@ def test_with_mutual_tls_a_node_is_its_certificate(tmp_path):
             rec.declare_subscriber(f"coopcruise/{RUN}/**", take)
             for who in ("agent/1", "agent/2"):
                 with _session(port, own[who], who, link="tls") as s:
-                    time.sleep(0.5)
+                    _through(s, who, lambda: _hellos(got)[0])
                     s.put(topics.command(RUN, 1), _command(1, who).model_dump_json())
-                    time.sleep(0.3)
+                    _through(s, who, lambda: _hellos(got)[0])
             with pytest.raises(zenoh.ZError):  # another authority's certificate
                 _session(port, stranger, "agent/1", link="tls")
             deadline = time.monotonic() + 5
@@ -410,7 +431,7 @@ def test_with_mutual_tls_a_node_is_its_certificate(tmp_path):
     finally:
         router.terminate()
         router.communicate(timeout=10)
-    assert got == [("vehicle/1/command", "agent/1")]
+    assert _hellos(got)[1] == [("vehicle/1/command", "agent/1")]
     assert diagnostics[-1]["rejected"] == {"denied by Zenoh: put by agent-2 on agent/1's topic": 1}
 
 

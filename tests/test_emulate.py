@@ -10,7 +10,6 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from coopcruise.bus.wire.messages import Plan, PlantState, RunMeta
@@ -218,6 +217,19 @@ def test_ctrl_c_while_the_launcher_waits_for_the_recorder_stops_it(tmp_path):
     assert _procs_with(str(out)) == []
 
 
+def _until_logged(log: Path, kind: type, count: int, timeout: float = 60.0) -> None:
+    """Until `log`, being written, holds `count` messages of `kind` (read to its torn end)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            if sum(isinstance(m.msg, kind) for m in read_log(log, on_truncated=lambda detail: None)) >= count:
+                return
+        except Exception:  # noqa: BLE001 - not there yet, or not yet as much as an MCAP file's start
+            pass
+        time.sleep(0.05)
+    raise AssertionError(f"{log}: not {count} {kind.__name__} messages within {timeout:.0f} s")
+
+
 @pytest.mark.parametrize("clock", ["realtime", "lockstep"])
 def test_ctrl_c_at_a_terminal_stops_every_node_without_a_traceback(tmp_path, clock):
     """A Ctrl-C at a terminal reaches the whole process group: the launcher and every node.
@@ -232,7 +244,7 @@ def test_ctrl_c_at_a_terminal_stops_every_node_without_a_traceback(tmp_path, clo
         for line in p.stderr:  # the progress: the run is under way
             if line.startswith("step "):
                 break
-        time.sleep(1.0)  # some steps in, so that the log has states to keep
+        _until_logged(out, PlantState, 8)  # some steps in, so that the log has states to keep
         os.killpg(p.pid, signal.SIGINT)
         rest = p.communicate(timeout=60)[1]
     finally:
