@@ -335,7 +335,7 @@ def _run_killing_the_recorder(tmp_path, clock, *overrides):
     s = emulate(sc, clock=clock, out=out, run_id=run_id, timeout=30, restart=1)
     t.join()
     assert s.reason == "completed" and s.restarts == {"recorder": 1}
-    assert s.run is None  # the restarted recorder wrote part of the log: it is read back
+    assert s.run_data().x.shape[0] == sc.n_steps + 1  # the summary's run is read from every segment
     from mcap.reader import make_reader
 
     from coopcruise.bus.log.recorder import segments
