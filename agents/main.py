@@ -56,7 +56,7 @@ def main(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float = 
                 node.keep_to_budget()  # a plug-in's decision that comes too late is a fallback
                 realtime.follow(driver, rt, rc, scenario, takes)
         finally:
-            rt.count(node.ignored)  # reported with what was dropped on decoding
+            rt.reporter.count(node.ignored)  # reported with what was dropped on decoding
             rt.bye(rc.now() if meta.clock == "realtime" else 0.0)
     return 0
 
@@ -128,7 +128,7 @@ def _rejoin(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float
             node.keep_to_budget()
             realtime.follow(node_driver(rt, node, sc, seq=seq), rt, rc, sc, set(node.subscriptions()))
         finally:
-            rt.count(node.ignored)
+            rt.reporter.count(node.ignored)
             rt.bye(rc.now())
         rt.linger(timeout, coordinator=coordinator)
         bus.close()

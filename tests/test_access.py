@@ -170,8 +170,8 @@ def test_a_node_drops_and_counts_a_message_whose_sender_does_not_own_its_topic()
         rest = rt.drain()
         assert taken == good and all(i.topic == topics.diagnostics(RUN, "plant") for i in rest)
         counts = {"sender does not own the topic": 2, "vehicle does not match the topic": 1, "another run": 1}
-        assert rt.rejected == counts
-        rt.report(1.0)  # what the diagnostics topic (and the recorder) gets
+        assert rt.reporter.rejected == counts
+        rt.reporter.report(1.0)  # what the diagnostics topic (and the recorder) gets
         time.sleep(0.3)
         assert [i.msg.rejected for i in rt.drain()] == [counts]
     finally:

@@ -101,9 +101,9 @@ def test_a_number_that_is_not_finite_is_dropped_and_every_finite_one_taken(one_s
                '"x": [%s, 0.0], "u_applied": 0.0, "speed": 25.0, "gap": null}' % (RUN, literal)).encode()
     got = rt._decode(Received(topics.state(RUN, 1), payload, 0.0))
     if math.isfinite(float(literal)):
-        assert got is not None and got.msg.x[0] == float(literal) and not rt.rejected
+        assert got is not None and got.msg.x[0] == float(literal) and not rt.reporter.rejected
     else:
-        assert got is None and rt.rejected == {NOT_FINITE: 1}
+        assert got is None and rt.reporter.rejected == {NOT_FINITE: 1}
 
 
 def _event(receiver: str, seq: int) -> NetEvent:
@@ -134,12 +134,12 @@ def test_messages_riding_on_a_put_are_read_by_the_recorder_as_if_sent_alone(one_
     assert [(r.topic, r.msg) for r in riders] == mine
     assert [r.payload for r in riders] == [m.model_dump_json().encode() for _, m in mine]
     assert recorder.has_all({topics.net_events(RUN, "agent/1"): 1})
-    assert recorder.rejected == {"a rider of another node": 2}
+    assert recorder.reporter.rejected == {"a rider of another node": 2}
 
     plant = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "plant", 1)
     got = plant._decode(raw)
     assert got.msg == cmd and got.barrier == done
-    assert plant.drain() == [] and plant.rejected == {}
+    assert plant.drain() == [] and plant.reporter.rejected == {}
 
 
 @settings(max_examples=60, deadline=None)
@@ -171,7 +171,7 @@ def test_a_replay_ahead_of_the_originals_costs_the_recorder_none_of_them(one_ses
         if (got := plant._decode(command(seq))) is not None:
             handed.append(got.msg.header.seq)
     assert sorted(logged) == originals
-    assert recorder.rejected.get("old sequence number", 0) == len(order) - n
+    assert recorder.reporter.rejected.get("old sequence number", 0) == len(order) - n
     assert recorder.has_all({topic: n - 1})
     assert handed == sorted(set(handed)) and handed[-1] == n - 1  # only ever newer
 
@@ -198,8 +198,8 @@ def test_the_recorder_takes_network_events_out_of_order_and_waits_for_the_gap(on
     for seq, events in ((0, [0, 1]), (1, [2, 3])):
         assert recorder._decode(riding(seq, events)) is not None
     assert [r.msg.header.seq for r in recorder.drain()] == [0, 1, 2, 3]
-    assert recorder.has_all({topic: 4}) and recorder.rejected == {}
-    assert recorder._decode(alone(2)) is None and recorder.rejected == {"old sequence number": 1}  # a repeat
+    assert recorder.has_all({topic: 4}) and recorder.reporter.rejected == {}
+    assert recorder._decode(alone(2)) is None and recorder.reporter.rejected == {"old sequence number": 1}  # a repeat
 
 
 def test_a_restarted_recorder_takes_the_riders_its_torn_file_lacks_and_fills_earlier_gaps(one_session):
@@ -237,7 +237,7 @@ def test_a_restarted_recorder_takes_the_riders_its_torn_file_lacks_and_fills_ear
     assert recorder._decode(Received(topic, _event("agent/1", 5).model_dump_json().encode(), 0.3)) is None
     assert [r.msg.header.seq for r in recorder.drain()] == [3, 4]
     assert recorder.has_all({topic: 5, topics.command(RUN, 1): 2})
-    assert recorder.rejected == {}  # the repeats are expected
+    assert recorder.reporter.rejected == {}  # the repeats are expected
 
 
 def test_a_put_carries_its_riders_and_counts_them_sent(one_session):
@@ -276,6 +276,6 @@ def test_a_copy_that_comes_first_does_not_take_the_originals_riders_with_it(one_
     recorder = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", 1, log=EveryOnce())
     assert recorder._decode(Received(topics.command(RUN, 1), payload, 0.5)) is not None  # the copy
     original = Received(topics.command(RUN, 1), payload, 0.6, encode_attachment(ClockDone(header=h, sent={}), riders))
-    assert recorder._decode(original) is None and recorder.rejected == {"old sequence number": 1}
+    assert recorder._decode(original) is None and recorder.reporter.rejected == {"old sequence number": 1}
     assert [(r.topic, r.msg) for r in recorder.drain()] == riders
     assert recorder.has_all({topic: 1})

@@ -102,8 +102,8 @@ def main(run_id: str, out: str | Path | None, endpoints: ZenohEndpoints, timeout
             else:
                 stops.phase = "finishing"
                 interrupted = False
-                if rt.dropped():  # its own last report, which it does not hear
-                    msg = rt.report(write.last_t)
+                if rt.reporter.dropped():  # its own last report, which it does not hear
+                    msg = rt.reporter.report(write.last_t)
                     write(Incoming(topics.diagnostics(run_id, NAME), msg, rc.now(), msg.model_dump_json().encode()))
                 if ended == ORPHANED:  # the log says why it ends without the coordinator's close
                     _say(rt, write, rc, f"failed: the coordinator left the bus {coordinator.away_s():.1f} s before "

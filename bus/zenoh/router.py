@@ -13,7 +13,6 @@ each new kind of denial.
 
 from __future__ import annotations
 
-import os
 import signal
 
 from ..wire import topics
@@ -21,7 +20,8 @@ from .access import ROUTER
 from ..engine.clock import sleep, stopwatch
 from ..wire.messages import Bye
 from .presence import Presence
-from .runtime import ABORT_LINGER_S, LINGER_AFTER_S, NodeRuntime, _closing
+from .reporter import Reporter
+from .runtime import ABORT_LINGER_S, LINGER_AFTER_S, closing
 from .bus import ZenohBus, ZenohEndpoints, open_session
 
 
@@ -58,16 +58,16 @@ def main(listen: list[str], run_id: str | None = None, log=print, keys: str | No
 
 class _Reporter:
     """The router's diagnostics: what Zenoh's rules denied so far, by reason, published as
-    a node publishes what it drops (NodeRuntime.report), and each new reason printed."""
+    a node publishes what it drops (bus.zenoh.reporter), and each new reason printed."""
 
     def __init__(self, bus: ZenohBus, run_id: str, log):
-        self.rt = NodeRuntime(bus, run_id, ROUTER, os.getpid())
+        self.reporter = Reporter(bus, run_id, ROUTER)
         self.log, self.said = log, set()
 
     def __call__(self) -> None:
-        if not self.rt.denials_news():
+        if not self.reporter.news():
             return
-        rejected = self.rt.report(0.0).rejected
+        rejected = self.reporter.report(0.0).rejected
         for r in sorted(set(rejected) - self.said):
             self.log(f"router: {r}")
         self.said |= set(rejected)
@@ -82,7 +82,7 @@ def _until_the_run_ends(bus: ZenohBus, report, coordinator: Presence) -> str:
         if got is None:
             continue
         msg = got[1]
-        if _closing(msg):
+        if closing(msg):
             return msg.reason
         if isinstance(msg, Bye) and msg.header.sender == topics.RECORDER and coordinator.away_s() > 0:
             return f"the recorder finished the log without the coordinator: {msg.reason}"

@@ -17,7 +17,6 @@ from dataclasses import dataclass
 
 from pydantic import BaseModel, ValidationError
 
-from . import denials
 from ..wire import topics
 from ..engine.clock import RunClock, sleep
 from ..engine.delivery import Receiver
@@ -25,9 +24,10 @@ from ..engine.driver import NodeDriver
 from ..engine.events import EventQueue
 from ..engine.network import NetworkModel
 from ..engine.gate import OLD, Newest, refused, undecodable
-from ..wire.messages import Bye, Diagnostics, Header, Hello, NetEvent, RunMeta
+from ..wire.messages import Bye, Header, Hello, NetEvent, RunMeta
 from ...settings import settings
 from .presence import Presence
+from .reporter import Reporter
 from .bus import Received, ZenohBus, ZenohEndpoints, decode_attachment, open_session, own_riders
 from ...scenarios.load import validate
 
@@ -40,7 +40,7 @@ class RunAborted(NodeTimeout):
     """The coordinator said the run will not start or go on (its bye: "failed: ...")."""
 
 
-def _closing(msg) -> bool:
+def closing(msg) -> bool:
     """The coordinator's last word: the run is over (closed) or will not go on (failed)."""
     return topics.gave_up(msg) or (isinstance(msg, Bye) and msg.header.sender == topics.COORDINATOR
                              and msg.reason == CLOSED)
@@ -53,7 +53,6 @@ ABORT_LINGER_S = 6.0  # longer than a failing coordinator repeats its last word
 
 
 HELLO_S = 0.05  # a node repeats its hello this often while it waits for the start
-DIAGNOSTICS_S = 1.0  # a node reports what it dropped at most this often
 
 
 @dataclass(frozen=True)
@@ -88,12 +87,9 @@ class NodeRuntime:
         self.start_t0: float | None = None  # launcher: the start it announces in its hellos
         self._started: set[str] = set()
         self._root = topics.root(run_id) + "/"
-        self.rejected: dict[str, int] = {}  # reason -> messages dropped on decoding (reported in the bye)
-        self._diag_t = -DIAGNOSTICS_S
-        self._diag_seq = 0
+        self.reporter = Reporter(bus, run_id, name)  # what it drops, on its diagnostics topic
         self._bye_seq = 0
         self.last_bye: Bye | None = None  # what this node's latest bye said
-        self._denied = denials.generation  # Zenoh's denials in this process, when last reported
         # lockstep: this node's network events wait here to ride on its next put (`riders`)
         # instead of being a put each; None (real time): each is published at once
         self.held: list[tuple[str, BaseModel]] | None = None
@@ -154,9 +150,7 @@ class NodeRuntime:
             raw = self.bus.inbox.get(timeout=timeout)
         except queue.Empty:
             return None
-        if self.denials_news() and raw.wall - self._diag_t >= DIAGNOSTICS_S:
-            self._diag_t = raw.wall
-            self.report(raw.wall)
+        self.reporter.on_receipt(raw.wall)
         return self._decode(raw)
 
     def get(self, timeout: float | None) -> Incoming | None:
@@ -225,19 +219,8 @@ class NodeRuntime:
             sink(inc)
         return True
 
-    def count(self, reasons: dict[str, int]) -> None:
-        """Report these (reason -> messages) with what was dropped on decoding: what the
-        node itself ignored."""
-        self.rejected.update(reasons)
-
     def _drop(self, reason: str, now: float) -> None:
-        """Count a message not taken; say so on the diagnostics topic (at most every
-        DIAGNOSTICS_S, and in the bye)."""
-        self.rejected[reason] = self.rejected.get(reason, 0) + 1
-        if now - self._diag_t >= DIAGNOSTICS_S:
-            self._diag_t = now
-            self.report(now)
-        return None
+        self.reporter.drop(reason, now)
 
     def resume(self, meta: RunMeta) -> None:
         """A restarted node that has read what it sent before: the run is `meta`'s, its start
@@ -248,26 +231,8 @@ class NodeRuntime:
             return self.seqs.seen.get(topic, -1) + 1
 
         self._hello_seq = after(topics.hello(self.run_id, self.name))
-        self._diag_seq = after(topics.diagnostics(self.run_id, self.name))
+        self.reporter.seq = after(topics.diagnostics(self.run_id, self.name))
         self._bye_seq = after(topics.bye(self.run_id, self.name))
-
-    def denials_news(self) -> bool:
-        """Has Zenoh denied something in this process since the last report?"""
-        return denials.generation != self._denied
-
-    def report(self, t: float) -> Diagnostics:
-        """Publish what this node has dropped so far, by reason (and return it)."""
-        h = Header(run_id=self.run_id, sender=self.name, seq=self._diag_seq, step=0, t=max(t, 0.0))
-        self._diag_seq += 1
-        self._denied = denials.generation
-        msg = Diagnostics(header=h, rejected=self.dropped())
-        self.bus.publish(topics.diagnostics(self.run_id, self.name), msg)
-        return msg
-
-    def dropped(self) -> dict[str, int]:
-        """What this node dropped on decoding, and what Zenoh's rules denied before it."""
-        denials.sync()
-        return {**self.rejected, **denials.counts()}
 
     # -- the network events of this end ------------------------------------------------
     def hold_network_events(self) -> None:
@@ -380,7 +345,7 @@ class NodeRuntime:
         the run (the recorder has the whole log), False for any other message."""
         if topics.gave_up(msg):
             self._abort(msg)
-        return _closing(msg)
+        return closing(msg)
 
     def _abort(self, bye: Bye) -> None:
         raise RunAborted(f"{self.name}: the coordinator gave up: {bye.reason}")
@@ -411,7 +376,7 @@ class NodeRuntime:
                       "come back: no last word will come; leaving", flush=True)
                 return
             inc = self.get(timeout=0.2)
-            if inc is not None and _closing(inc.msg):
+            if inc is not None and closing(inc.msg):
                 if lingering:
                     sleep(LINGER_AFTER_S)  # the coordinator exits first
                 return
@@ -425,9 +390,9 @@ class NodeRuntime:
         sent = dict(self.bus.sent)
         h = Header(run_id=self.run_id, sender=self.name, seq=self._bye_seq, step=0, t=max(t, 0.0))
         self._bye_seq += 1
-        rejected = self.dropped()
+        rejected = self.reporter.dropped()
         if rejected:
-            self.report(t)
+            self.reporter.report(t)
         msg = Bye(header=h, sent=sent, reason=reason, rejected=rejected)
         self.bus.publish(topic, msg)
         self.last_bye = msg
