@@ -52,7 +52,7 @@ def main(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float = 
             if meta.clock == "lockstep":
                 lockstep.follow(driver, rt, scenario, takes, timeout)
             else:
-                rc.set_origin(rt.t0_unix)  # the start the coordinator announced
+                rc.set_origin(rt.start.t0_unix)  # the start the coordinator announced
                 node.keep_to_budget()  # a plug-in's decision that comes too late is a fallback
                 realtime.follow(driver, rt, rc, scenario, takes)
         finally:

@@ -69,7 +69,7 @@ def coordinate(scenario: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc:
     t_start = stopwatch()
     watch = watch or (lambda error: None)
     _mesh(rt, rc, names, timeout, watch, interrupted)
-    pids = {n: p for n, p in {**rt.peers_pids, NAME: os.getpid()}.items() if n in names}
+    pids = {n: p for n, p in {**rt.start.pids, NAME: os.getpid()}.items() if n in names}
     t0 = unix_now() + START_MARGIN_S if clock == "realtime" else 0.0
     if clock == "realtime":
         rc.set_origin(t0)  # its header times on the run's clock, like every node's
@@ -79,20 +79,20 @@ def coordinate(scenario: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc:
     catch_up = CatchUp(rt.bus.session, run_id, meta.model_dump_json().encode(), rejoin=clock == "realtime")
     handed = False
     try:
-        rt.announce_start(t0, rc.now())
+        rt.start.announce(t0, rc.now())
         started = stopwatch()
         others = set(names) - {NAME}
         last = started
         end: RunEnd | None = None
         n = scenario.n_steps
         while end is None:
-            all_started = others <= rt.started_nodes()
+            all_started = others <= rt.start.started_nodes()
             if not all_started and stopwatch() - last > 0.1:  # run/meta and the start, again
                 rt.bus.publish(topics.meta(run_id), meta)
-                rt.announce_start(t0, rc.now())
+                rt.start.announce(t0, rc.now())
                 last = stopwatch()
             if not all_started and stopwatch() - started > START_ACK_S:
-                raise StartFailed(f"no start acknowledged by {sorted(others - rt.started_nodes())}")
+                raise StartFailed(f"no start acknowledged by {sorted(others - rt.start.started_nodes())}")
             if interrupted():
                 raise KeyboardInterrupt
             watch(RunFailed if all_started else StartFailed)
@@ -102,7 +102,7 @@ def coordinate(scenario: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc:
                     raise RunFailed(f"no run/end after {stopwatch() - started:.0f} s")
                 continue
             if isinstance(inc.msg, Hello):
-                rt.note_hello(inc.msg)
+                rt.start.note_hello(inc.msg)
             elif isinstance(inc.msg, Tick) and progress:
                 progress(inc.msg.header.step + 1, n)
             elif isinstance(inc.msg, RunEnd):
@@ -157,14 +157,14 @@ def _mesh(rt: NodeRuntime, rc: RunClock, names: list[str], timeout: float, watch
     t0 = stopwatch()
     while True:
         try:
-            rt.handshake(set(names), rc.now, timeout=1.0, until=lambda: rt.mesh_complete(set(names)))
+            rt.handshake(set(names), rc.now, timeout=1.0, until=lambda: rt.start.mesh_complete(set(names)))
             return
         except NodeTimeout:
             if interrupted():
                 raise KeyboardInterrupt
             watch(StartFailed)
             if stopwatch() - t0 > min(timeout, MESH_S):
-                heard = rt.heard() | {NAME}
+                heard = rt.start.heard() | {NAME}
                 raise StartFailed(f"the nodes did not all hear each other (missing: {sorted(set(names) - heard)})")
 
 

@@ -34,7 +34,7 @@ def main(run_id: str, endpoints: ZenohEndpoints, timeout: float = 60.0) -> int:
             if meta.clock == "lockstep":
                 lockstep.lead(driver, rt, scenario, takes, timeout)
             else:
-                rc.set_origin(rt.t0_unix)  # the start the coordinator announced
+                rc.set_origin(rt.start.t0_unix)  # the start the coordinator announced
                 realtime.lead(driver, rt, rc, scenario, takes)
         finally:
             rt.bye(rc.now() if meta.clock == "realtime" else step_instant(plant.k, scenario.dt))

@@ -56,7 +56,7 @@ def test_messages_before_the_start_are_kept_and_the_start_still_seen(two_session
     sc = load_scenario("paper-emu-nonsymmetric")
     other.publish(topics.meta(RUN), run_meta(sc, RUN, "emulate", "lockstep", ["agent/0"]))
     rt.handshake({"agent/0"}, rc.now, timeout=3.0)
-    assert rt.meta_seen
+    assert rt.start.meta_seen
     kept = {inc.topic for inc in rt.drain()}
     assert wanted <= kept and topics.meta(RUN) in kept
 
@@ -99,7 +99,7 @@ def test_a_number_that_is_not_finite_is_dropped_and_every_finite_one_taken(one_s
     rt = NodeRuntime(bus, RUN, "agent/1", 1)
     payload = ('{"header": {"run_id": "%s", "sender": "plant", "seq": 0, "step": 0, "t": 0.0}, "vehicle": 1, '
                '"x": [%s, 0.0], "u_applied": 0.0, "speed": 25.0, "gap": null}' % (RUN, literal)).encode()
-    got = rt._decode(Received(topics.state(RUN, 1), payload, 0.0))
+    got = rt.admit(Received(topics.state(RUN, 1), payload, 0.0))
     if math.isfinite(float(literal)):
         assert got is not None and got.msg.x[0] == float(literal) and not rt.reporter.rejected
     else:
@@ -128,7 +128,7 @@ def test_messages_riding_on_a_put_are_read_by_the_recorder_as_if_sent_alone(one_
                    encode_attachment(done, [mine[0], forged[0], mine[1], forged[1]]))
 
     recorder = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", 1, log=EveryOnce())
-    got = recorder._decode(raw)
+    got = recorder.admit(raw)
     assert got.msg == cmd and got.barrier is None and got.payload == raw.payload  # the barrier passed by
     riders = recorder.drain()
     assert [(r.topic, r.msg) for r in riders] == mine
@@ -137,7 +137,7 @@ def test_messages_riding_on_a_put_are_read_by_the_recorder_as_if_sent_alone(one_
     assert recorder.reporter.rejected == {"a rider of another node": 2}
 
     plant = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "plant", 1)
-    got = plant._decode(raw)
+    got = plant.admit(raw)
     assert got.msg == cmd and got.barrier == done
     assert plant.drain() == [] and plant.reporter.rejected == {}
 
@@ -166,9 +166,9 @@ def test_a_replay_ahead_of_the_originals_costs_the_recorder_none_of_them(one_ses
     plant = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "plant", 1)
     logged, handed = [], []
     for seq in order:
-        if (got := recorder._decode(command(seq))) is not None:
+        if (got := recorder.admit(command(seq))) is not None:
             logged.append(got.msg.header.seq)
-        if (got := plant._decode(command(seq))) is not None:
+        if (got := plant.admit(command(seq))) is not None:
             handed.append(got.msg.header.seq)
     assert sorted(logged) == originals
     assert recorder.reporter.rejected.get("old sequence number", 0) == len(order) - n
@@ -193,13 +193,13 @@ def test_the_recorder_takes_network_events_out_of_order_and_waits_for_the_gap(on
         return Received(topics.command(RUN, 1), Command(header=h, vehicle=1, u=0.0).model_dump_json().encode(),
                         0.3, encode_attachment(done, [(topic, _event("agent/1", e)) for e in events]))
 
-    assert recorder._decode(alone(4)).msg.header.seq == 4
+    assert recorder.admit(alone(4)).msg.header.seq == 4
     assert not recorder.has_all({topic: 4})
     for seq, events in ((0, [0, 1]), (1, [2, 3])):
-        assert recorder._decode(riding(seq, events)) is not None
+        assert recorder.admit(riding(seq, events)) is not None
     assert [r.msg.header.seq for r in recorder.drain()] == [0, 1, 2, 3]
     assert recorder.has_all({topic: 4}) and recorder.reporter.rejected == {}
-    assert recorder._decode(alone(2)) is None and recorder.reporter.rejected == {"old sequence number": 1}  # a repeat
+    assert recorder.admit(alone(2)) is None and recorder.reporter.rejected == {"old sequence number": 1}  # a repeat
 
 
 def test_a_restarted_recorder_takes_the_riders_its_torn_file_lacks_and_fills_earlier_gaps(one_session):
@@ -231,10 +231,10 @@ def test_a_restarted_recorder_takes_the_riders_its_torn_file_lacks_and_fills_ear
     seqs.already_logged(earlier)
     assert not recorder.has_all({topic: 2, topics.command(RUN, 1): 2})
 
-    assert recorder._decode(riding(0, [0, 1])) is None  # the caches give the run back from the start
-    assert recorder._decode(riding(1, [2, 3])) is None
-    assert recorder._decode(riding(2, [4])).msg == command(2)
-    assert recorder._decode(Received(topic, _event("agent/1", 5).model_dump_json().encode(), 0.3)) is None
+    assert recorder.admit(riding(0, [0, 1])) is None  # the caches give the run back from the start
+    assert recorder.admit(riding(1, [2, 3])) is None
+    assert recorder.admit(riding(2, [4])).msg == command(2)
+    assert recorder.admit(Received(topic, _event("agent/1", 5).model_dump_json().encode(), 0.3)) is None
     assert [r.msg.header.seq for r in recorder.drain()] == [3, 4]
     assert recorder.has_all({topic: 5, topics.command(RUN, 1): 2})
     assert recorder.reporter.rejected == {}  # the repeats are expected
@@ -274,8 +274,8 @@ def test_a_copy_that_comes_first_does_not_take_the_originals_riders_with_it(one_
     payload = Command(header=h, vehicle=1, u=0.1).model_dump_json().encode()
     riders = [(topic, _event("agent/1", e)) for e in (0, 1)]
     recorder = NodeRuntime(ZenohBus(one_session, lambda: 0.0), RUN, "recorder", 1, log=EveryOnce())
-    assert recorder._decode(Received(topics.command(RUN, 1), payload, 0.5)) is not None  # the copy
+    assert recorder.admit(Received(topics.command(RUN, 1), payload, 0.5)) is not None  # the copy
     original = Received(topics.command(RUN, 1), payload, 0.6, encode_attachment(ClockDone(header=h, sent={}), riders))
-    assert recorder._decode(original) is None and recorder.reporter.rejected == {"old sequence number": 1}
+    assert recorder.admit(original) is None and recorder.reporter.rejected == {"old sequence number": 1}
     assert [(r.topic, r.msg) for r in recorder.drain()] == riders
     assert recorder.has_all({topic: 1})

@@ -122,9 +122,9 @@ def main(run_id: str, out: str | Path | None, endpoints: ZenohEndpoints, timeout
 def _say(rt: NodeRuntime, write, rc: RunClock, reason: str) -> None:
     """The recorder's bye, in the log too (its usual one, `log complete`, is not): why the
     log ends as it does."""
-    rt.bye(rc.now() + write.shift if write.realtime else write.last_t, reason=reason)
+    said = rt.bye(rc.now() + write.shift if write.realtime else write.last_t, reason=reason)
     print(f"recorder: {reason}", flush=True)
-    write(Incoming(topics.bye(rt.run_id, NAME), rt.last_bye, rc.now(), rt.last_bye.model_dump_json().encode()))
+    write(Incoming(topics.bye(rt.run_id, NAME), said, rc.now(), said.model_dump_json().encode()))
 
 
 def _complete(rt: NodeRuntime, t: float, failed: bool, timeout: float) -> None:

@@ -13,6 +13,8 @@ go, marked final, goes out alone.
 
 from __future__ import annotations
 
+from pydantic import BaseModel
+
 from ..engine.driver import NodeDriver
 from ..engine.trace import Trace
 from ..wire import topics
@@ -30,14 +32,37 @@ def _take(driver: NodeDriver, takes: set[str]):
     return sink
 
 
+class Riders:
+    """A node's network events, held to ride on its next put instead of being a put each."""
+
+    def __init__(self, bus):
+        self.bus = bus
+        self.held: list[tuple[str, BaseModel]] = []
+
+    def add(self, topic: str, event: BaseModel) -> None:
+        self.held.append((topic, event))
+
+    def take(self) -> list[tuple[str, BaseModel]]:
+        """What is held since the last call, to ride on the next put."""
+        out, self.held = self.held, []
+        return out
+
+    def flush(self) -> None:
+        """Publish what is held, each message alone (nothing left to ride on)."""
+        for topic, msg in self.take():
+            self.bus.publish(topic, msg)
+
+
 def follow(driver: NodeDriver, rt: NodeRuntime, sc: Scenario, takes: set[str], timeout: float) -> None:
     """Run windows until the final go; `takes`: the topics the node subscribed to."""
-    rt.hold_network_events()
+    riders = Riders(rt.bus)
+    driver.log_net = riders.add
     with Trace(driver.node.name) as trace:
-        _follow(driver, rt, sc, takes, timeout, trace)
+        _follow(driver, rt, riders, sc, takes, timeout, trace)
 
 
-def _follow(driver: NodeDriver, rt: NodeRuntime, sc: Scenario, takes: set[str], timeout: float, trace) -> None:
+def _follow(driver: NodeDriver, rt: NodeRuntime, riders: Riders, sc: Scenario, takes: set[str], timeout: float,
+            trace) -> None:
     out: list = []
     driver.send = lambda topic, msg: out.append((topic, msg))  # sent at the end of the window
     name, run_id, dt = driver.node.name, rt.run_id, sc.dt
@@ -58,7 +83,7 @@ def _follow(driver: NodeDriver, rt: NodeRuntime, sc: Scenario, takes: set[str], 
         go = got[0]
         rt.wait_for({t: s for t, s in go.expect.items() if t in takes}, timeout, sink)
         if go.final:
-            rt.flush_held()
+            riders.flush()
             return
         k = go.header.step
         k_next = k + 1
@@ -78,20 +103,22 @@ def _follow(driver: NodeDriver, rt: NodeRuntime, sc: Scenario, takes: set[str], 
             if n != last:
                 rt.bus.publish(topic, msg)
         if last is None:
-            rt.bus.publish(topics.done(run_id, name), done, riders=rt.riders())
+            rt.bus.publish(topics.done(run_id, name), done, riders=riders.take())
         else:
-            rt.bus.publish(*out[last], barrier=done, riders=rt.riders())
+            rt.bus.publish(*out[last], barrier=done, riders=riders.take())
         trace.mark("sent", k)
 
 
 def lead(driver: NodeDriver, rt: NodeRuntime, sc: Scenario, takes: set[str], timeout: float) -> None:
     """The plant's side: run the periods until the plant is done."""
-    rt.hold_network_events()
+    riders = Riders(rt.bus)
+    driver.log_net = riders.add
     with Trace(driver.node.name) as trace:
-        _lead(driver, rt, sc, takes, timeout, trace)
+        _lead(driver, rt, riders, sc, takes, timeout, trace)
 
 
-def _lead(driver: NodeDriver, rt: NodeRuntime, sc: Scenario, takes: set[str], timeout: float, trace) -> None:
+def _lead(driver: NodeDriver, rt: NodeRuntime, riders: Riders, sc: Scenario, takes: set[str], timeout: float,
+          trace) -> None:
     plant, run_id, name = driver.node, rt.run_id, topics.PLANT
     agents = [topics.agent(i) for i in range(sc.n_vehicles)]
     dead: set[str] = set()  # agents declared dead: the barrier goes on without them
@@ -107,9 +134,9 @@ def _lead(driver: NodeDriver, rt: NodeRuntime, sc: Scenario, takes: set[str], ti
         trace.mark("publish", k)
         for topic, msg in out:
             rt.bus.publish(topic, msg, barrier=go if isinstance(msg, PlantState) and not plant.done else None,
-                           riders=rt.riders() if isinstance(msg, Tick) else ())
+                           riders=riders.take() if isinstance(msg, Tick) else ())
         if plant.done:
-            rt.flush_held()
+            riders.flush()
             rt.bus.publish(topics.go(run_id), go)
             return
         reported: dict[str, int] = {}

@@ -1,6 +1,8 @@
-"""What every Zenoh node shell shares: the start handshake, the gate's decoding and drops
-(bus.engine.gate), diagnostics and byes, and the accounting that lets a node wait until a
-known set of messages is in (the lockstep barrier and the recorder's last flush).
+"""What every Zenoh node shell reads through: the gate (decoding, bus.engine.gate's checks,
+sequence numbers, what rides on a put), the waits (until a known set of messages is in:
+the lockstep barrier, the recorder's last flush), the bye and the coordinator's last word.
+Its parts: `start` (bus.zenoh.handshake: hellos, the mesh, the run's start) and
+`reporter` (bus.zenoh.reporter: what the node dropped, on its diagnostics topic).
 
 A node's main owns a `NodeRuntime`; the node itself (plant, agent) stays a step function
 in its `NodeDriver` (bus.engine.driver, made by `node_driver`), which the clock policy
@@ -27,6 +29,7 @@ from ..engine.gate import OLD, Newest, refused, undecodable
 from ..wire.messages import Bye, Header, Hello, NetEvent, RunMeta
 from ...settings import settings
 from .presence import Presence
+from .handshake import HELLO_S, Handshake
 from .reporter import Reporter
 from .bus import Received, ZenohBus, ZenohEndpoints, decode_attachment, open_session, own_riders
 from ...scenarios.load import validate
@@ -52,7 +55,6 @@ COORDINATOR_AWAY_S = 5.0  # a coordinator away from the bus this long is taken f
 ABORT_LINGER_S = 6.0  # longer than a failing coordinator repeats its last word
 
 
-HELLO_S = 0.05  # a node repeats its hello this often while it waits for the start
 
 
 @dataclass(frozen=True)
@@ -65,38 +67,29 @@ class Incoming:
 
 
 class NodeRuntime:
-    def __init__(self, bus: ZenohBus, run_id: str, name: str, pid: int, log: Newest | None = None):
+    def __init__(self, bus: ZenohBus, run_id: str, name: str, pid: int, log: Newest | None = None,
+                 ready: bool = True):
         """`log`: the recorder's sequence accounting (bus.log.sequences.EveryOnce); a
         recorder also reads the messages riding on a put, and passes the lockstep barrier
-        by (the log holds the message alone)."""
+        by (the log holds the message alone). `ready` False: acknowledge the start only
+        after `start.set_ready` (a node that subscribes to what run/meta asks for first)."""
         self.bus = bus
         self.run_id = run_id
         self.name = name
         self.pid = pid
         self.seqs = log if log is not None else Newest()
         self._backlog: deque[Incoming] = deque()  # read before the bus
-        self._hello_seq = 0
-        self._net_topic = topics.net_events(run_id, name)
-        self.peers_pids: dict[str, int] = {}
-        self._heard: dict[str, set[str]] = {}
-        self.meta_seen = False  # the coordinator's start has come (run/meta or its hello)
-        self.meta: RunMeta | None = None  # run/meta: the scenario every node runs
-        self.ready = True  # acknowledge the start (a started hello) only once ready
-        self.t0_unix = 0.0
-        self._last_ack = -1.0
-        self.start_t0: float | None = None  # launcher: the start it announces in its hellos
-        self._started: set[str] = set()
+        self.start = Handshake(bus, run_id, name, pid, ready)  # its hellos, the others', the run's start
         self._root = topics.root(run_id) + "/"
         self.reporter = Reporter(bus, run_id, name)  # what it drops, on its diagnostics topic
         self._bye_seq = 0
-        self.last_bye: Bye | None = None  # what this node's latest bye said
-        # lockstep: this node's network events wait here to ride on its next put (`riders`)
-        # instead of being a put each; None (real time): each is published at once
-        self.held: list[tuple[str, BaseModel]] | None = None
+        self._last_bye: Bye | None = None  # what this node's latest bye said
         self._riders = log is not None  # read the messages riding on a put
 
     # -- receiving -------------------------------------------------------------------
-    def _decode(self, raw) -> Incoming | None:
+    def admit(self, raw: Received) -> Incoming | None:
+        """The gate: what a received sample becomes, or None (dropped and counted, a repeat an
+        earlier segment holds, or a repeat of the start: nothing more to read in it)."""
         try:
             msg = self.bus.decode(raw.topic, raw.payload)
         except KeyError:
@@ -106,20 +99,8 @@ class NodeRuntime:
         verdict = refused(self.run_id, raw.topic, msg, self._root)
         if verdict is not None:
             return self._drop(verdict, raw.wall)
-        if isinstance(msg, RunMeta) and self.meta is None and msg.header.sender == topics.COORDINATOR:
-            self.meta = msg
-        start = msg.t0_unix if isinstance(msg, RunMeta) else (
-            msg.start_t0 if isinstance(msg, Hello) and msg.header.sender == topics.COORDINATOR else None)
-        if start is not None and self.name != topics.COORDINATOR and self.meta is not None:
-            # the coordinator repeats its start (in its hellos) until every node acknowledges it
-            first = not self.meta_seen
-            self.meta_seen = True
-            self.t0_unix = start
-            if self.ready and (first or raw.wall - self._last_ack > 0.05):
-                self._last_ack = raw.wall
-                self._send_hello(sorted(self._heard), max(raw.wall, 0.0), started=True)
-            if not first and isinstance(msg, RunMeta):
-                return None
+        if self.start.on_message(msg, raw.wall):  # a repeat of the start
+            return None
         taken = self.seqs.take(raw.topic, msg.header.seq, isinstance(msg, NetEvent))
         if not taken:
             if raw.attachment and self._riders:  # a copy of it came first (a replay, or an earlier
@@ -140,7 +121,7 @@ class NodeRuntime:
         for _ in range(foreign):
             self._drop("a rider of another node", carrier.wall)
         for topic, payload in own:
-            inc = self._decode(Received(topic, payload, carrier.wall))
+            inc = self.admit(Received(topic, payload, carrier.wall))
             if inc is not None:
                 self._backlog.append(inc)
 
@@ -151,7 +132,7 @@ class NodeRuntime:
         except queue.Empty:
             return None
         self.reporter.on_receipt(raw.wall)
-        return self._decode(raw)
+        return self.admit(raw)
 
     def get(self, timeout: float | None) -> Incoming | None:
         """Next message (hellos included), or None after `timeout` seconds: first what the
@@ -175,7 +156,7 @@ class NodeRuntime:
                 raw = self.bus.inbox.get_nowait()
             except queue.Empty:
                 return out
-            inc = self._decode(raw)
+            inc = self.admit(raw)
             if inc is not None:
                 out.append(inc)
 
@@ -222,43 +203,20 @@ class NodeRuntime:
     def _drop(self, reason: str, now: float) -> None:
         self.reporter.drop(reason, now)
 
+    @property
+    def meta(self) -> RunMeta | None:
+        """run/meta, once it has come: the scenario every node runs."""
+        return self.start.meta
+
     def resume(self, meta: RunMeta) -> None:
         """A restarted node that has read what it sent before: the run is `meta`'s, its start
         has come, and its own topics go on with the sequence numbers of what it has taken."""
-        self.meta, self.meta_seen = meta, True
-
         def after(topic: str) -> int:
             return self.seqs.seen.get(topic, -1) + 1
 
-        self._hello_seq = after(topics.hello(self.run_id, self.name))
+        self.start.resume(meta, after(topics.hello(self.run_id, self.name)))
         self.reporter.seq = after(topics.diagnostics(self.run_id, self.name))
         self._bye_seq = after(topics.bye(self.run_id, self.name))
-
-    # -- the network events of this end ------------------------------------------------
-    def hold_network_events(self) -> None:
-        """Lockstep: from now on this node's network events wait to ride on its next put
-        (`riders`) instead of being a put each."""
-        self.held = []
-
-    def log_net(self, topic: str, event: BaseModel) -> None:
-        """A network event of this node's receiver (bus.engine.driver): published, or held
-        to ride on the next put."""
-        if self.held is None:
-            self.bus.publish(topic, event)
-        else:
-            self.held.append((topic, event))
-
-    def riders(self) -> list[tuple[str, BaseModel]]:
-        """The network events held since the last call, to ride on the next put."""
-        if not self.held:
-            return []
-        out, self.held = self.held, []
-        return out
-
-    def flush_held(self) -> None:
-        """Publish what is held, each message alone (nothing left to ride on)."""
-        for topic, msg in self.riders():
-            self.bus.publish(topic, msg)
 
     # -- start and end ------------------------------------------------------------------
     def handshake(self, expected: set[str], now, timeout: float = 30.0, tap=None, until=None) -> None:
@@ -270,13 +228,12 @@ class NodeRuntime:
         the coordinator's hellos that repeat it; `t0_unix` then holds the run's origin);
         the coordinator itself passes `mesh_complete`. `tap` sees every message read
         here (the recorder keeps the hellos too)."""
-        heard = self._heard  # kept across calls, so a caller may wait in slices
-        done = until or (lambda: self.meta_seen)
+        done = until or (lambda: self.start.meta_seen)
         deadline, last_sent = now() + timeout, -1.0
         while not done():
             t = now()
             if t - last_sent >= HELLO_S:
-                self._send_hello(sorted(heard), t)
+                self.start.send_hello(t)
                 last_sent = t
             # from the bus, never the backlog: what is set aside here must not come back
             # round (a state that came before the start once kept a node from seeing it)
@@ -285,60 +242,16 @@ class NodeRuntime:
                 if tap is not None:
                     tap(inc)
                 if isinstance(inc.msg, Hello):
-                    if self.note_hello(inc.msg):  # a node heard for the first time: say so at once
+                    if self.start.note_hello(inc.msg):  # a node heard for the first time: say so at once
                         last_sent = -1.0
                 elif topics.gave_up(inc.msg):
                     self._abort(inc.msg)
                 elif tap is None:
                     self._backlog.append(inc)
             if now() > deadline:
-                missing = sorted(set(expected) - set(heard) - {self.name})
+                missing = sorted(set(expected) - self.start.heard() - {self.name})
                 raise NodeTimeout(f"{self.name}: no start after {timeout:.0f} s (not heard: {missing or 'none'})")
-        self._send_hello(sorted(heard), now())
-
-    def note_hello(self, hello: Hello) -> bool:
-        """Keep what a hello says; True when its sender was not heard before."""
-        sender = hello.header.sender
-        if sender == self.name:
-            return False
-        new = sender not in self._heard
-        self._heard[sender] = set(hello.heard)
-        self.peers_pids[sender] = hello.pid
-        if hello.started:
-            self._started.add(sender)
-        return new
-
-    def heard(self) -> set[str]:
-        """The nodes whose hellos have come."""
-        return set(self._heard)
-
-    def mesh_complete(self, expected: set[str]) -> bool:
-        """Every expected node has said it hears every other one (the launcher's test)."""
-        others = set(expected) - {self.name}
-        return others <= set(self._heard) and all(set(expected) - {n} <= self._heard[n] for n in others)
-
-    def set_ready(self, t: float) -> None:
-        """The node has subscribed to what the scenario in run/meta asks for: acknowledge
-        the start from now on (at once, if it has come)."""
-        self.ready = True
-        if self.meta_seen:
-            self._send_hello(sorted(self._heard), t, started=True)
-
-    def _send_hello(self, heard: list[str], t: float, started: bool = False) -> None:
-        h = Header(run_id=self.run_id, sender=self.name, seq=self._hello_seq, step=0, t=max(t, 0.0))
-        self._hello_seq += 1
-        msg = Hello(header=h, heard=heard, pid=self.pid, started=started or (self.meta_seen and self.ready),
-                    start_t0=self.start_t0)
-        self.bus.publish(topics.hello(self.run_id, self.name), msg)
-
-    def announce_start(self, t0_unix: float, t: float) -> None:
-        """Launcher: say (again) that the run starts; nodes acknowledge with started hellos."""
-        self.start_t0 = t0_unix
-        self._send_hello(sorted(self._heard), t)
-
-    def started_nodes(self) -> set[str]:
-        """Nodes whose latest hello says they have run/meta."""
-        return set(self._started)
+        self.start.send_hello(now())
 
     def heed(self, msg: BaseModel) -> bool:
         """The coordinator's last word: RunAborted if it gave the run up, True if it closed
@@ -383,9 +296,10 @@ class NodeRuntime:
 
     def gave_up(self) -> bool:
         """Has this node (the coordinator) said that the run will not go on?"""
-        return self.last_bye is not None and topics.gave_up(self.last_bye)
+        return self._last_bye is not None and topics.gave_up(self._last_bye)
 
-    def bye(self, t: float, reason: str = "done") -> None:
+    def bye(self, t: float, reason: str = "done") -> Bye:
+        """Say this node's last word (and return it): all it has published, and why it ends."""
         topic = topics.bye(self.run_id, self.name)
         sent = dict(self.bus.sent)
         h = Header(run_id=self.run_id, sender=self.name, seq=self._bye_seq, step=0, t=max(t, 0.0))
@@ -395,7 +309,8 @@ class NodeRuntime:
             self.reporter.report(t)
         msg = Bye(header=h, sent=sent, reason=reason, rejected=rejected)
         self.bus.publish(topic, msg)
-        self.last_bye = msg
+        self._last_bye = msg
+        return msg
 
 
 @contextmanager
@@ -410,21 +325,20 @@ def zenoh_node(endpoints: ZenohEndpoints, run_id: str, name: str, keys_for, time
         bus = ZenohBus(session, rc.now)
         for key in (topics.run_topics(run_id), topics.nodes(run_id)):
             bus.subscribe(key)
-        rt = NodeRuntime(bus, run_id, name, os.getpid())
+        rt = NodeRuntime(bus, run_id, name, os.getpid(), ready=False)
         coordinator = Presence(session, run_id, topics.COORDINATOR, rc.now)
-        rt.ready = False
-        rt.handshake({topics.COORDINATOR}, rc.now, timeout, until=lambda: rt.meta is not None and rt.meta_seen)
+        rt.handshake({topics.COORDINATOR}, rc.now, timeout, until=lambda: rt.meta is not None and rt.start.meta_seen)
         meta = rt.meta
         scenario = validate(meta.scenario, "run/meta.scenario")
         for key in keys_for(meta, scenario):
             bus.subscribe(key)
-        rt.set_ready(rc.now())
+        rt.start.set_ready(rc.now())
         # nothing goes out before every other node has acknowledged the start: a node's
         # subscriptions reach each link before its acknowledgement does, so a message sent
         # after hearing it reaches it (a plan sent before a partner's subscription had
         # reached its sender's session was lost, in lockstep under load)
         others = set(meta.nodes) - {name, topics.COORDINATOR}
-        rt.handshake(others, rc.now, timeout, until=lambda: others <= rt.started_nodes())
+        rt.handshake(others, rc.now, timeout, until=lambda: others <= rt.start.started_nodes())
         yield rt, rc, meta, scenario
         rt.linger(timeout, coordinator=coordinator)
         bus.close()
@@ -433,6 +347,7 @@ def zenoh_node(endpoints: ZenohEndpoints, run_id: str, name: str, keys_for, time
 def node_driver(rt: NodeRuntime, node, scenario, seq: int = 0) -> NodeDriver:
     """A node's driver on Zenoh: its own event queue, the scenario's network model at this
     end (`seq`: the first sequence number of its network events; a rejoining node goes on
-    from its predecessor's), what it sends published and its network events logged by `rt`."""
+    from its predecessor's), what it sends and its network events published (lockstep
+    holds the events to ride on its puts: bus.zenoh.lockstep)."""
     receiver = Receiver(rt.run_id, rt.name, NetworkModel.of(scenario), seq=seq)
-    return NodeDriver(node, EventQueue(), rt.bus.publish, rt.log_net, receiver)
+    return NodeDriver(node, EventQueue(), rt.bus.publish, rt.bus.publish, receiver)

@@ -52,7 +52,7 @@ from .journal import JOURNAL, MANIFEST, MANIFEST_VERSION, _done, _open_folder, _
 from .plan import ENGINE_REVISION, Plan, RunSpec, command_line, plan_sweep  # noqa: F401 - the surface
 from .pool import pool_context, run_local  # noqa: F401 - the surface
 from .report import _duration, cell_text, counted, report_text  # noqa: F401 - the surface
-from .runner import default_timeout
+from .runner import RunResult, RunTask, default_timeout  # noqa: F401 - RunResult: the surface
 from .tables import TIMING_COLUMNS, csv_text, metrics_rows, summarize  # noqa: F401 - the surface
 
 class SweepProgress:
@@ -123,9 +123,8 @@ def run_sweep(plan: Plan, out: str | Path, *, jobs: int | None = None, scheduler
         print(f"sweep: {counted(len(stale), 'run')} made by another revision of the engines "
               f"({made_by}; this one is {ENGINE_REVISION}) run again", file=stream or sys.stderr)
     by_name = {r.name: r for r in todo}
-    tasks = [{"name": r.name, "scenario": r.scenario, "engine": plan.engine, "clock": plan.clock,
-              "timeout_s": timeout or default_timeout(r.scenario["duration_s"]),
-              "out_dir": None if scheduler else str(out.resolve())} for r in todo]
+    tasks = [RunTask(r.name, r.scenario, plan.engine, plan.clock, timeout or default_timeout(r.scenario["duration_s"]),
+                     None if scheduler else str(out.resolve())) for r in todo]
     try:
         client = connect_dask(scheduler) if scheduler and tasks else None
     except SweepError:
@@ -152,16 +151,16 @@ def run_sweep(plan: Plan, out: str | Path, *, jobs: int | None = None, scheduler
         results = run_dask(tasks, client) if client else run_local(tasks, workers)
         with (out / JOURNAL).open("a") as journal:
             for task, res in results:
-                run = by_name[task["name"]]
+                run = by_name[task.name]
                 log = f"{run.name}.mcap"
-                if res.get("mcap") is not None:
-                    _write_atomic(out / log, res["mcap"])
+                if res.mcap is not None:
+                    _write_atomic(out / log, res.mcap)
                 rec = _record(plan, run, res, log)
                 journal.write(json.dumps(rec) + "\n")
                 journal.flush()
                 records[run.key] = rec
                 ran += 1
-                progress.update(res["status"])
+                progress.update(res.status)
                 if helper and core_idle(len(tasks) - ran):
                     helper.warm()
     finally:
@@ -192,11 +191,11 @@ def _check_options(out: Path, jobs: int | None, scheduler: str | None, timeout: 
         _check_address(scheduler)
 
 
-def _record(plan: Plan, run: RunSpec, res: dict, log: str) -> dict:
+def _record(plan: Plan, run: RunSpec, res: RunResult, log: str) -> dict:
     """A finished run's line of runs.jsonl."""
     return {"key": run.key, "name": run.name, "overrides": plan.grid.assignments(run.values), "seed": run.seed,
-            "status": res["status"], "reason": res["reason"], "wall_s": res["wall_s"],
-            "log": log if res.get("log") else "", "metrics": res["metrics"], "revision": _revision(res)}
+            "status": res.status, "reason": res.reason, "wall_s": res.wall_s,
+            "log": log if res.log else "", "metrics": res.metrics, "revision": res.revision}
 
 
 def write_outputs(plan: Plan, out: Path, records: dict[str, dict], manifest: dict, where: str | None,

@@ -6,7 +6,7 @@ import os
 from typing import Iterator
 
 from .grid import SweepError
-from .runner import _failed, _first_line, run_point
+from .runner import RunResult, RunTask, _first_line, failed, run_point
 
 
 DASK_CONNECT_S = 10.0  # to reach the scheduler
@@ -44,13 +44,13 @@ def connect_dask(address: str):
     return client
 
 
-def run_dask(tasks: list[dict], client) -> Iterator[tuple[dict, dict]]:
+def run_dask(tasks: list[RunTask], client) -> Iterator[tuple[RunTask, RunResult]]:
     """Run the tasks on the Dask cluster of `client`, yielding (task, result) as they
     finish; each result carries its log's bytes (the workers may be on other hosts). Dask
     reruns a task whose worker died on another one; a task it gives up on is failed."""
     from distributed import as_completed
 
-    futures = {client.submit(run_point, t, pure=False, key=f"coopcruise-sweep-{t['name']}-{os.urandom(4).hex()}"): t
+    futures = {client.submit(run_point, t, pure=False, key=f"coopcruise-sweep-{t.name}-{os.urandom(4).hex()}"): t
                for t in tasks}
     try:
         for f in as_completed(list(futures), loop=client.loop):
@@ -58,7 +58,7 @@ def run_dask(tasks: list[dict], client) -> Iterator[tuple[dict, dict]]:
             try:
                 res = f.result()
             except Exception as exn:  # noqa: BLE001 - the cluster lost the task (KilledWorker, ...)
-                res = _failed(f"crash: {type(exn).__name__}: {_first_line(exn)}")
+                res = failed(f"crash: {type(exn).__name__}: {_first_line(exn)}")
             f.release()
             yield t, res
     finally:

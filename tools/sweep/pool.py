@@ -8,10 +8,10 @@ import sys
 from collections import Counter, deque
 from typing import Iterator
 
-from .runner import _failed, run_point
+from .runner import RunResult, RunTask, failed, run_point
 
 
-def run_local(tasks: list[dict], jobs: int) -> Iterator[tuple[dict, dict]]:
+def run_local(tasks: list[RunTask], jobs: int) -> Iterator[tuple[RunTask, RunResult]]:
     """Run the tasks on a process pool of `jobs` workers (see `pool_context`), yielding
     (task, result) as they finish. At most `jobs` are in flight, so a worker that dies
     (the pool breaks) is pinned on the runs it held: they are redone in a new pool, and a
@@ -21,12 +21,12 @@ def run_local(tasks: list[dict], jobs: int) -> Iterator[tuple[dict, dict]]:
 
     queue = deque(tasks)
     strikes: Counter = Counter()
-    engines = {t["engine"] for t in tasks}
+    engines = {t.engine for t in tasks}
     while queue:
         pool = ProcessPoolExecutor(max_workers=max(1, min(jobs, len(queue))), mp_context=pool_context(engines),
                                    initializer=_interrupts_off)
         inflight: dict = {}
-        broken: list[dict] = []
+        broken: list[RunTask] = []
         try:
             while (queue or inflight) and not broken:
                 while queue and len(inflight) < jobs:
@@ -41,14 +41,14 @@ def run_local(tasks: list[dict], jobs: int) -> Iterator[tuple[dict, dict]]:
                         broken.append(t)
                         continue
                     except Exception as exn:  # noqa: BLE001
-                        res = _failed(f"crash: {type(exn).__name__}: {exn}")
+                        res = failed(f"crash: {type(exn).__name__}: {exn}")
                     yield t, res
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
         for t in [*broken, *inflight.values()]:
-            strikes[t["name"]] += 1
-            if strikes[t["name"]] >= 2:
-                yield t, _failed("crash: its worker process died (twice)")
+            strikes[t.name] += 1
+            if strikes[t.name] >= 2:
+                yield t, failed("crash: its worker process died (twice)")
             else:
                 queue.appendleft(t)
 
@@ -59,7 +59,7 @@ def _interrupts_off() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def _run_point_here(task: dict) -> dict:
+def _run_point_here(task: RunTask) -> RunResult:
     """`run_point` in a local pool's worker: Ctrl-C interrupts the run (which ends its log
     as interrupted), and is let pass again once it is over."""
     signal.signal(signal.SIGINT, signal.default_int_handler)

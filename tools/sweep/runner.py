@@ -2,11 +2,40 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from ...bus.engine.clock import stopwatch
 from ...scenarios.load import validate
 from .plan import ENGINE_REVISION
+
+
+@dataclass(frozen=True)
+class RunTask:
+    """One run of a sweep, as a worker takes it (a local pool's, or a Dask worker's on any host)."""
+    name: str  # its log is `<name>.mcap`
+    scenario: dict  # resolved, as JSON
+    engine: str  # simulate or emulate
+    clock: str | None  # emulate's: realtime or lockstep
+    timeout_s: float  # its wall-time limit
+    out_dir: str | None  # where its log goes; None: a temporary folder, and its bytes come back
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """What a worker says of a run."""
+    status: str  # ok or failed
+    reason: str  # why it failed
+    wall_s: float | None
+    metrics: dict | None  # those of `coopcruise metrics`; None when no log could be read
+    log: bool = False  # a log was written
+    mcap: bytes | None = None  # its bytes, for a task without out_dir
+    revision: int = ENGINE_REVISION  # the ENGINE_REVISION of the code that ran it (a worker's own)
+
+
+def failed(reason: str) -> RunResult:
+    """A run that could not be made at all (its worker or the cluster lost it)."""
+    return RunResult("failed", reason, None, None)
 
 
 class RunTimeout(Exception):
@@ -38,31 +67,21 @@ def default_timeout(duration_s: float) -> float:
     return 600.0 + duration_s
 
 
-def run_point(task: dict) -> dict:
-    """Run one point and seed; the function every worker (process pool or Dask) runs.
-
-    `task`: `name`, `scenario` (resolved, JSON), `engine`, `clock`, `timeout_s`, `out_dir`
-    (write `<name>.mcap` there; None: in a temporary folder, and return its bytes, for a
-    worker on another host). Returns `status` (`ok` or `failed`), `reason`, `wall_s`,
-    `metrics` (those of `coopcruise metrics`, or None when no log could be read), `log`
-    (whether a log was kept), `mcap` (the bytes, or None) and `revision` (the
-    ENGINE_REVISION of the code that ran it: a worker's own)."""
+def run_point(task: RunTask) -> RunResult:
+    """Run one point and seed: the function every worker (process pool or Dask) runs."""
     import tempfile
     import warnings
 
     with tempfile.TemporaryDirectory(prefix="coopcruise-sweep-") as tmp:
-        folder = Path(task["out_dir"] or tmp)
-        path = folder / f"{task['name']}.mcap"
+        path = Path(task.out_dir or tmp) / f"{task.name}.mcap"
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # a solver's warning in every run would bury the progress bar
             res = _run(task, path)
-        res["log"] = path.exists()
-        res["mcap"] = path.read_bytes() if res["log"] and not task["out_dir"] else None
-    res["revision"] = ENGINE_REVISION
-    return res
+        log = path.exists()
+        return replace(res, log=log, mcap=path.read_bytes() if log and not task.out_dir else None)
 
 
-def _run(task: dict, path: Path) -> dict:
+def _run(task: RunTask, path: Path) -> RunResult:
     from ..metrics import compute_metrics
     from ..runlog import written_run
 
@@ -70,9 +89,9 @@ def _run(task: dict, path: Path) -> dict:
     status, reason = "ok", ""
     kept = None  # simulate's messages as written, when its log need not be read back
     try:
-        sc = validate(task["scenario"], f"sweep:{task['name']}")
-        deadline = _Deadline(task["timeout_s"])
-        if task["engine"] == "simulate":
+        sc = validate(task.scenario, f"sweep:{task.name}")
+        deadline = _Deadline(task.timeout_s)
+        if task.engine == "simulate":
             from ...bus.log.recorder import McapRecorder
             from ..heap import settle_heap
             from ..simulate import simulate
@@ -89,7 +108,7 @@ def _run(task: dict, path: Path) -> dict:
             try:
                 # the point's limit is the deadline, checked without the ticks (reading 10 a
                 # second cost the run 6%); the nodes keep their own patience
-                summary = emulate(sc, clock=task["clock"], out=path, deadline=deadline.check, timeout=NODE_TIMEOUT_S)
+                summary = emulate(sc, clock=task.clock, out=path, deadline=deadline.check, timeout=NODE_TIMEOUT_S)
             except EmulationError as exn:
                 raise _Failed(f"emulate: {exn}") from exn
         if summary.reason not in ("completed", "collided", "uncontrolled"):  # the point's result
@@ -105,7 +124,7 @@ def _run(task: dict, path: Path) -> dict:
         except Exception as exn:  # noqa: BLE001 - an unreadable log is the run's failure too
             if status == "ok":
                 status, reason = "failed", f"metrics: {type(exn).__name__}: {_first_line(exn)}"
-    return {"status": status, "reason": reason, "wall_s": stopwatch() - t0, "metrics": metrics}
+    return RunResult(status, reason, stopwatch() - t0, metrics)
 
 
 class _Failed(Exception):
@@ -115,6 +134,3 @@ class _Failed(Exception):
 def _first_line(exn: BaseException) -> str:
     return (str(exn).strip().splitlines() or [""])[0]
 
-
-def _failed(reason: str) -> dict:
-    return {"status": "failed", "reason": reason, "wall_s": None, "metrics": None, "log": False, "mcap": None}
