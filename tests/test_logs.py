@@ -361,3 +361,24 @@ def test_a_log_written_over_one_with_segments_is_read_as_the_new_run_alone(tmp_p
     r = cli("merge", str(log), "--out", str(tmp_path / "one.mcap"))
     assert r.returncode == 0, r.stderr
     assert read_run(tmp_path / "one.mcap")[0] == msgs
+
+
+def test_reading_a_log_pauses_the_collector_and_leaves_it_as_it_was(tmp_path, monkeypatch):
+    import gc
+
+    from coopcruise.tools import runlog
+
+    log = tmp_path / "run.mcap"
+    with McapRecorder.to_path(log) as rec:
+        simulate(load_scenario("paper-emu-nonsymmetric", ["duration_s=1"]), rec.write)
+    seen = []
+    real = runlog.run_data
+    monkeypatch.setattr(runlog, "run_data", lambda *a: (seen.append(gc.isenabled()), real(*a))[1])
+    try:
+        for enabled in (True, False):
+            (gc.enable if enabled else gc.disable)()
+            assert runlog.load_run(log).x.shape[0] == 11
+            assert gc.isenabled() == enabled
+    finally:
+        gc.enable()
+    assert seen == [False, False]  # no collection while the run's arrays are built

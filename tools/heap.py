@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+from contextlib import contextmanager
 
 
 def settle_heap() -> None:
@@ -17,3 +18,18 @@ def settle_heap() -> None:
     gc.collect()
     gc.freeze()
     gc.set_threshold(20_000, *gc.get_threshold()[1:])
+
+
+@contextmanager
+def collector_paused():
+    """No cyclic collection while the block runs (then as before): for a block that only
+    allocates what it keeps and makes no cycles, such as parsing a log's messages, whose
+    every young-generation collection would walk all that it has parsed so far (a quarter
+    of reading a 30 s run's log)."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()

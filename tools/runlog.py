@@ -10,6 +10,7 @@ from ..bus.wire.messages import RunMeta
 from ..bus.log.recorder import MAGIC, LogSchemaError, read_log, read_segments
 from ..scenarios.load import validate
 from ..scenarios.schema import Scenario
+from .heap import collector_paused
 from .rundata import RunData, run_data
 
 
@@ -38,7 +39,8 @@ def read_run(path: str | Path, warn=_warn) -> tuple[list, RunMeta, Scenario]:
     def read(f, last: bool) -> list:  # only the newest file's torn end is worth a word
         return _read_file(str(f), (lambda detail: torn.append(f"{f}: {detail}")) if last else (lambda detail: None))
 
-    msgs = read_segments(path, read)
+    with collector_paused():
+        msgs = read_segments(path, read)
     if torn and not any(isinstance(m.msg, RunMeta) for m in msgs):  # one line: nothing of a run is there
         raise LogError(f"{torn[0]}; it holds no run/meta (not a coopcruise run log, or its writer stopped "
                        "before the run began)")
@@ -86,7 +88,8 @@ def _not_readable(path: str, exn: Exception) -> str:
 def load_run(path: str | Path, warn=_warn) -> RunData:
     path = str(path)
     msgs, meta, scenario = read_run(path, warn)
-    return run_data(path, msgs, meta, scenario)
+    with collector_paused():
+        return run_data(path, msgs, meta, scenario)
 
 
 def read_kept(path: str | Path, kept: list) -> tuple[list, RunMeta, Scenario]:
