@@ -64,7 +64,7 @@ def main(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float = 
 def import_solvers() -> None:
     """The solvers' backends, which the programs import on first use (a run seldom needs
     them), imported now: in real time, an agent's first fallback to Clarabel must not stall
-    its step for the imports (0.2-0.4 s). In lockstep a stall costs no virtual time, so an
+    its step for the imports. In lockstep a stall costs no virtual time, so an
     agent the starter forked for a lockstep run leaves them for their first use; one forked
     for a real-time run has them already (tools.starter)."""
     import clarabel  # noqa: F401
@@ -107,8 +107,7 @@ def _rejoin(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float
             raise NodeTimeout(f"{name}: rejoin: no run/meta of run {run_id} after {timeout:.0f} s")
         meta = RunMeta.model_validate_json(raw)
         # on the run's clock before the first subscription: every receipt is stamped on it
-        # (a state stamped on this process's own clock looked seconds old, and the agent
-        # took the plant for gone the moment it rejoined)
+        # (a state stamped on another clock would look old, the plant gone)
         rc.set_origin(meta.t0_unix)
         if meta.clock != "realtime":
             raise NodeTimeout(f"{name}: rejoin: only a real-time run can be rejoined ({meta.clock})")

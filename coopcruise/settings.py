@@ -8,7 +8,7 @@ The documentation's table of variables is made from this model at build time
 variable is also read before this module is imported: `COOPCRUISE_WARM_START`, by the
 console command (tools.starter.enabled), so that the node starter's imports begin before
 any of its own. (pydantic-settings does what `settings()` does, but costs every process
-started cold 0.1-0.2 s more of imports: docs/benchmarks.md.)
+started cold more imports: docs/benchmarks.md.)
 """
 
 from __future__ import annotations

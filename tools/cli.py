@@ -9,8 +9,7 @@ import sys
 
 # One OpenBLAS thread in every coopcruise process, set before numpy loads (a value the
 # user set stands): the solves' products are of a few dozen rows, and OpenBLAS's threads
-# only take the cores from the other processes of a sweep or an emulation (a 5 x 5 sweep
-# on 2 cores, 2 workers: 29.0-29.6 s with them, 27.8-27.9 s without). Every process the
+# only take the cores from the other processes of a sweep or an emulation. Every process the
 # command starts inherits it: sweep workers, emulated nodes, containers' commands.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 

@@ -49,8 +49,7 @@ _StartFailed = StartFailed  # the nodes did not all come up and start: the launc
 START_ATTEMPTS = 3
 USAGE_STATUS = 2  # a node's bad input (one line): launching again would not help
 # lockstep: the recorder takes what the run's processes leave of the processors (its log is
-# in virtual time, so when it writes changes nothing in it); alternated on one machine, a
-# lockstep command took 11.6% longer with it at 0 than at 10, and 1.6-4% less at 19 than at 10
+# in virtual time, so when it writes changes nothing in it: docs/benchmarks.md)
 RECORDER_NICE = 19
 RECORDER_FINISH_S = 2.0  # a failed run: how long the recorder may take to finish the log on the coordinator's word
 # how a node is started (forked warm where it can be); -P: not from a `coopcruise` folder

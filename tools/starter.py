@@ -1,8 +1,7 @@
 """Nodes started warm: forked from a process that has imported them once.
 
 A node is a Python process that spends most of its start importing numpy, scipy,
-clarabel, pydantic and zenoh (about 0.6 s of CPU each, so about 2 s on two cores for the
-seven processes of a 4-vehicle run, more than a third of a lockstep minute). The starter
+clarabel, pydantic and zenoh, seven times over for a 4-vehicle run. The starter
 is one process that imports all of it once and then forks a node per request: a fork
 costs milliseconds. A launcher keeps one starter for its life (`shared()`), so a sweep
 pays the imports once per worker, not seven times per run. The solvers' backends (a third
@@ -40,7 +39,7 @@ _EXITED: tuple[int, int] = ()  # the starter's wake-up pipe (read end, write end
 def enabled() -> bool:
     """COOPCRUISE_WARM_START (coopcruise.settings), read from the environment itself: the
     console asks before any other import, so that the starter's imports begin at once
-    (the settings' own take 0.2-0.3 s)."""
+    (before the settings' own)."""
     return os.environ.get(ENV_SWITCH, "1") != "0"
 
 

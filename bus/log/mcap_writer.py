@@ -3,9 +3,9 @@ every index, statistics, summary offsets, CRCs), byte for byte, at a fraction of
 per message.
 
 The library writes a message through a record object and six small writes into a
-seekable buffer, and a chunk's message index with two writes per message: 6-10 us a
-message, 5-10% of a simulated run's wall time. Here a message is one `struct.pack` onto
-the open chunk, and each channel's message index one more (2.5-2.9 us a message). Every
+seekable buffer, and a chunk's message index with two writes per message. Here a message
+is one `struct.pack` onto the open chunk, and each channel's message index one more (what
+that saves a run: docs/benchmarks.md). Every
 other record (header, schemas, channels, chunks, chunk indexes, the summary, the footer)
 is the library's own record class, written where and as its writer writes it.
 `tests/test_logs.py` holds the two writers to the same bytes over random sequences of

@@ -166,9 +166,8 @@ class ZenohBus:
         as their caches hold), each sample once, in order per publisher (zenoh.ext's
         advanced subscriber: the recorder's). Publishers found after joining are not asked
         for their caches: with eclipse-zenoh 1.10 a live sample that comes while such a
-        query is answered is delivered first and the older ones never are (a fresh
-        recorder, which found every publisher after it joined, lost 218 plans of one
-        vehicle in a row mid-run while other sessions joined the bus). A fresh recorder
+        query is answered is delivered first and the older ones never are
+        (docs/how-to/faults.md). A fresh recorder
         needs no cache: no node sends before every other has acknowledged the start
         (runtime.zenoh_node), so all of it comes live."""
         if not history:
@@ -203,8 +202,7 @@ class ZenohBus:
         (this node's own messages for the recorder, such as its network events) may ride
         along in the put's attachment instead of being puts of their own. The payload, the
         part that is logged, is the message alone; a rider is logged as if sent alone."""
-        # not express: letting Zenoh batch cost no latency here (p50 2.3 ms vs 2.7 ms) and
-        # saved enough CPU on 2 cores to make lockstep 15% faster
+        # not express: letting Zenoh batch costs no latency here and saves CPU (docs/benchmarks.md)
         att = encode_attachment(barrier, riders) if barrier is not None or riders else None
         payload = msg.model_dump_json().encode()
         if self.history:

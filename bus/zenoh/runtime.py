@@ -236,7 +236,7 @@ class NodeRuntime:
                 self.start.send_hello(t)
                 last_sent = t
             # from the bus, never the backlog: what is set aside here must not come back
-            # round (a state that came before the start once kept a node from seeing it)
+            # round (a state that came before the start would hide the start)
             inc = self._read(timeout=0.02)
             if inc is not None:
                 if tap is not None:

@@ -111,8 +111,7 @@ def _pyplot():
 
 class FigureHelper:
     """A second process for the report's figures, started (`warm`) once the sweep's last
-    runs leave a core idle: its start and matplotlib's import (about 0.5 s each side) then
-    cost no run anything, and the figures are drawn two at a time. This process imports
+    runs leave a core idle: its start and matplotlib's import then cost no run anything, and the figures are drawn two at a time. This process imports
     matplotlib meanwhile too."""
 
     def __init__(self):

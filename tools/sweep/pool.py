@@ -74,8 +74,8 @@ def pool_context(engines: set[str]):
     (Linux, and this process runs no other thread, Python's or native, whose locks a fork
     could copy held: OpenBLAS has one unless it runs one thread, as the CLI has it), after
     importing what the runs of `engines` need, so that a worker starts with it all (and
-    shares its pages): its first run then starts about 0.9 s sooner than in a fresh
-    interpreter (spawn), which imports it all again. Spawn elsewhere."""
+    shares its pages) instead of importing it all again, as a fresh interpreter (spawn)
+    would. Spawn elsewhere."""
     import multiprocessing
 
     if not _single_threaded():

@@ -106,8 +106,8 @@ def _run(task: RunTask, path: Path) -> RunResult:
             from ..emulate import EmulationError, emulate
 
             try:
-                # the point's limit is the deadline, checked without the ticks (reading 10 a
-                # second cost the run 6%); the nodes keep their own patience
+                # the point's limit is the deadline, checked without reading the ticks (they
+                # cost the run time); the nodes keep their own patience
                 summary = emulate(sc, clock=task.clock, out=path, deadline=deadline.check, timeout=NODE_TIMEOUT_S)
             except EmulationError as exn:
                 raise _Failed(f"emulate: {exn}") from exn
