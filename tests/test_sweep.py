@@ -22,6 +22,7 @@ from coopcruise.tools.runlog import load_run
 from coopcruise.tools.sweep import ENGINE_REVISION, TIMING_COLUMNS, Grid, SweepError, axis_label, parse_grid, plan_sweep
 from coopcruise.tools.sweep.figures import FigureHelper, _pyplot, figure, figure_context, plot_sweep
 from coopcruise.tools.sweep.tables import summarize
+from coopcruise.tools.sweep.journal import RunRecord
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -164,7 +165,8 @@ def test_summary_is_mean_and_std_over_the_seeds_of_the_runs_that_completed(tmp_p
         m = {"synchronized": r.values[0] == 0, "sync_error_rms": x, "agreement_time_s": None, "min_gap_m": 10.0,
              "disagreement_steps": 3, "string_stability_gain": 1.5, "end_reason": "completed"}
         failed = r.values == (100, 5) and r.seed == 1
-        records[r.key] = {"status": "failed" if failed else "ok", "metrics": m, "wall_s": 0.5}
+        records[r.key] = RunRecord.from_json({"key": r.key, "status": "failed" if failed else "ok", "metrics": m,
+                                              "wall_s": 0.5})
     header, rows = summarize(plan.grid, plan.runs, records)
     assert "end_reason_mean" not in header and "agreement_time_s_mean" in header
     by = {(row["network.v2v.delay_ms"], row["network.v2v.jitter_ms"]): row for row in rows}

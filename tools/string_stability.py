@@ -76,11 +76,11 @@ def run_string_stability(ref: str, freqs_text: str, out: str | Path, *, amplitud
     responses, failed = [], []
     for run in plan.runs:
         f = float(run.values[axis])
-        rec = records.get(run.key, {})
-        if rec.get("status") != "ok":
-            failed.append(f"{f:g} Hz: {rec.get('reason') or 'did not run'}")
+        rec = records.get(run.key)
+        if rec is None or rec.status != "ok":
+            failed.append(f"{f:g} Hz: {(rec.reason if rec else '') or 'did not run'}")
             continue
-        rd = load_run(out / "runs" / rec["log"], warn=lambda line: None)
+        rd = load_run(out / "runs" / rec.log, warn=lambda line: None)
         responses.append(response(rd.t, rd.x, f, transient_s))
     responses.sort(key=lambda r: r.freq_hz)
     peaks = peak_table(responses)

@@ -48,7 +48,7 @@ from ..progress import ProgressLine
 from .cluster import _check_address, connect_dask, run_dask
 from .figures import FigureHelper, expected_figures, figure, figure_context, plot_sweep  # noqa: F401 - figure: the surface
 from .grid import Axis, Grid, SweepError, axis_label, expand_range, parse_axis, parse_grid  # noqa: F401 - the surface
-from .journal import JOURNAL, MANIFEST, MANIFEST_VERSION, _done, _open_folder, _read_manifest, _revision, _write_atomic
+from .journal import JOURNAL, MANIFEST, MANIFEST_VERSION, RunRecord, _done, _open_folder, _read_manifest, _write_atomic
 from .plan import ENGINE_REVISION, Plan, RunSpec, command_line, plan_sweep  # noqa: F401 - the surface
 from .pool import pool_context, run_local  # noqa: F401 - the surface
 from .report import _duration, cell_text, counted, report_text  # noqa: F401 - the surface
@@ -117,9 +117,9 @@ def run_sweep(plan: Plan, out: str | Path, *, jobs: int | None = None, scheduler
     todo = [r for r in plan.runs if not _done(records.get(r.key), out)]
     skipped = len(plan.runs) - len(todo)
     stale = [rec for rec in (records.get(r.key) for r in todo)
-             if rec and rec["status"] == "ok" and _revision(rec) != ENGINE_REVISION]
+             if rec and rec.status == "ok" and rec.revision != ENGINE_REVISION]
     if stale and not quiet:
-        made_by = ", ".join(map(str, sorted({_revision(rec) for rec in stale})))
+        made_by = ", ".join(map(str, sorted({rec.revision for rec in stale})))
         print(f"sweep: {counted(len(stale), 'run')} made by another revision of the engines "
               f"({made_by}; this one is {ENGINE_REVISION}) run again", file=stream or sys.stderr)
     by_name = {r.name: r for r in todo}
@@ -156,7 +156,7 @@ def run_sweep(plan: Plan, out: str | Path, *, jobs: int | None = None, scheduler
                 if res.mcap is not None:
                     _write_atomic(out / log, res.mcap)
                 rec = _record(plan, run, res, log)
-                journal.write(json.dumps(rec) + "\n")
+                journal.write(rec.to_json() + "\n")
                 journal.flush()
                 records[run.key] = rec
                 ran += 1
@@ -173,7 +173,7 @@ def run_sweep(plan: Plan, out: str | Path, *, jobs: int | None = None, scheduler
         finally:
             if helper:
                 helper.close()
-    failed = sum(1 for r in plan.runs if r.key in records and records[r.key]["status"] != "ok")
+    failed = sum(1 for r in plan.runs if r.key in records and records[r.key].status != "ok")
     return SweepResult(out, len(plan.runs), ran, skipped, failed, stopwatch() - t0, report)
 
 
@@ -191,14 +191,13 @@ def _check_options(out: Path, jobs: int | None, scheduler: str | None, timeout: 
         _check_address(scheduler)
 
 
-def _record(plan: Plan, run: RunSpec, res: RunResult, log: str) -> dict:
+def _record(plan: Plan, run: RunSpec, res: RunResult, log: str) -> RunRecord:
     """A finished run's line of runs.jsonl."""
-    return {"key": run.key, "name": run.name, "overrides": plan.grid.assignments(run.values), "seed": run.seed,
-            "status": res.status, "reason": res.reason, "wall_s": res.wall_s,
-            "log": log if res.log else "", "metrics": res.metrics, "revision": res.revision}
+    return RunRecord(run.key, run.name, plan.grid.assignments(run.values), run.seed, res.status, res.reason,
+                     res.wall_s, log if res.log else "", res.metrics, res.revision)
 
 
-def write_outputs(plan: Plan, out: Path, records: dict[str, dict], manifest: dict, where: str | None,
+def write_outputs(plan: Plan, out: Path, records: dict[str, RunRecord], manifest: dict, where: str | None,
                   wall_s: float, helper: FigureHelper | None = None) -> Path:
     """metrics.csv, summary.csv, the figures and report.md. `where` None: nothing ran
     (a rerun of a finished sweep), so what the folder holds is kept where it is already

@@ -8,6 +8,7 @@ from typing import Any
 
 from .tables import FIGURES, not_synchronized
 from .grid import assignment, axis_label, format_value
+from .journal import RunRecord
 from .plan import Plan
 
 
@@ -45,11 +46,11 @@ def counted(n: int, one: str, many: str | None = None) -> str:
     return f"{n:,} {one if n == 1 else many or one + 's'}"
 
 
-def report_text(plan: Plan, command: str, records: dict[str, dict], srows: list[dict], figures: list[Path],
+def report_text(plan: Plan, command: str, records: dict[str, RunRecord], srows: list[dict], figures: list[Path],
                 where: str, wall_s: float) -> str:
     g = plan.grid
     recs = [records[r.key] for r in plan.runs if r.key in records]
-    failed = [(r, records[r.key]) for r in plan.runs if r.key in records and records[r.key]["status"] != "ok"]
+    failed = [(r, records[r.key]) for r in plan.runs if r.key in records and records[r.key].status != "ok"]
     lines = [f"# Sweep of {plan.ref}", "", "Reproduce it (a rerun skips the runs done and redoes the failed ones):", "",
              "```sh", command, "```", ""]
     axes = ", ".join(f"`{a.path}` ({len(a.values)}: {', '.join(format_value(v) for v in a.values[:12])}"
@@ -66,24 +67,24 @@ def report_text(plan: Plan, command: str, records: dict[str, dict], srows: list[
                   + (f" and {len(unsynced) - 50} more" if len(unsynced) > 50 else ""), ""]
     if failed:
         lines += ["Failed runs:", ""]
-        lines += [f"* `{r.name}`: {rec['reason']}" for r, rec in failed[:30]]
+        lines += [f"* `{r.name}`: {rec.reason}" for r, rec in failed[:30]]
         if len(failed) > 30:
             lines.append(f"* ... and {len(failed) - 30} more (metrics.csv has them all)")
         lines.append("")
     hits = [(r, records[r.key]) for r in plan.runs if r.key in records
-            and (records[r.key].get("metrics") or {}).get("collided")]
+            and records[r.key].figures.get("collided")]
     if hits:
         lines += ["Runs with a collision (a result, not a failure):", ""]
         for r, rec in hits[:30]:
-            first = rec["metrics"]["collisions"][0]
+            first = rec.metrics["collisions"][0]
             lines.append(f"* `{r.name}`: vehicle {first['vehicle']} at t={first['t']:g} s (gap {first['gap_m']:.3g} m)"
-                         + (f", and {len(rec['metrics']['collisions']) - 1} more" if len(rec["metrics"]["collisions"]) > 1
+                         + (f", and {len(rec.metrics['collisions']) - 1} more" if len(rec.metrics["collisions"]) > 1
                             else ""))
         if len(hits) > 30:
             lines.append(f"* ... and {len(hits) - 30} more (metrics.csv has them all)")
         lines.append("")
-    astray = [(r, records[r.key]["metrics"]["uncontrolled"]) for r in plan.runs if r.key in records
-              and (records[r.key].get("metrics") or {}).get("uncontrolled")]
+    astray = [(r, records[r.key].metrics["uncontrolled"]) for r in plan.runs if r.key in records
+              and records[r.key].figures.get("uncontrolled")]
     if astray:
         lines += ["Runs in which a vehicle lost its controller for longer than faults.uncontrolled_s:", ""]
         lines += [f"* `{r.name}`: " + ", ".join(f"vehicle {u['vehicle']} at t={u['t']:g} s" for u in us)

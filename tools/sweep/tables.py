@@ -9,6 +9,7 @@ import math
 from typing import Any, Iterable
 
 from .grid import Grid
+from .journal import RunRecord
 from .plan import RunSpec
 
 # the figures drawn as heatmaps (two axes) or line plots (one axis): key, title, unit
@@ -26,16 +27,16 @@ FIGURES: tuple[tuple[str, str, str], ...] = (
 TIMING_COLUMNS = ("wall_s", "solve_ms_p50", "solve_ms_p99")
 
 
-def metric_columns(records: Iterable[dict]) -> list[str]:
+def metric_columns(records: Iterable["RunRecord"]) -> list[str]:
     """Every figure the records have, in the order `compute_metrics` gives them."""
     cols: dict[str, None] = {}
     for r in records:
-        for k in r.get("metrics") or {}:
+        for k in r.figures:
             cols.setdefault(k, None)
     return list(cols)
 
 
-def metrics_rows(grid: Grid, runs: list["RunSpec"], records: dict[str, dict]) -> tuple[list[str], list[dict]]:
+def metrics_rows(grid: Grid, runs: list["RunSpec"], records: dict[str, "RunRecord"]) -> tuple[list[str], list[dict]]:
     """metrics.csv: one row per run that has a record, in grid order. A figure whose name is
     an axis's path (or `seed`) is prefixed `metrics.`."""
     done = [(r, records[r.key]) for r in runs if r.key in records]
@@ -48,11 +49,11 @@ def metrics_rows(grid: Grid, runs: list["RunSpec"], records: dict[str, dict]) ->
     for run, rec in done:
         row: dict[str, Any] = dict(zip(axis_cols, run.values))
         row["seed"] = run.seed
-        m = rec.get("metrics") or {}
+        m = rec.figures
         for k, col in fig_cols.items():
             v = m.get(k)
             row[col] = json.dumps(v) if isinstance(v, (list, dict)) else v  # per-vehicle lists as JSON
-        row.update(wall_s=rec.get("wall_s"), status=rec["status"], reason=rec.get("reason", ""), log=rec.get("log", ""))
+        row.update(wall_s=rec.wall_s, status=rec.status, reason=rec.reason, log=rec.log)
         rows.append(row)
     return header, rows
 
@@ -61,11 +62,11 @@ def _numeric(v: Any) -> bool:
     return isinstance(v, (int, float)) and not (isinstance(v, float) and math.isnan(v))
 
 
-def summarize(grid: Grid, runs: list["RunSpec"], records: dict[str, dict]) -> tuple[list[str], list[dict]]:
+def summarize(grid: Grid, runs: list["RunSpec"], records: dict[str, "RunRecord"]) -> tuple[list[str], list[dict]]:
     """summary.csv: per point, `runs` (with a record), `failed`, and `<figure>_mean`,
     `<figure>_std` (population std over the seeds, 0 for one seed) of every numeric figure
     over its runs with status ok (booleans count 0/1; a null is left out)."""
-    by_point: dict[int, list[dict]] = {}
+    by_point: dict[int, list[RunRecord]] = {}
     for run in runs:
         if run.key in records:
             by_point.setdefault(run.point, []).append(records[run.key])
@@ -73,7 +74,7 @@ def summarize(grid: Grid, runs: list["RunSpec"], records: dict[str, dict]) -> tu
     drawn = {k for k, _, _ in FIGURES}
 
     def numeric_figure(k: str) -> bool:  # numbers where not null; a drawn figure also when always null
-        vals = [(r.get("metrics") or {}).get(k) for r in every]
+        vals = [r.figures.get(k) for r in every]
         given = [v for v in vals if v is not None]
         return all(_numeric(v) for v in given) and (bool(given) or k in drawn)
 
@@ -85,12 +86,12 @@ def summarize(grid: Grid, runs: list["RunSpec"], records: dict[str, dict]) -> tu
     rows = []
     for p, values in enumerate(grid.points()):
         recs = by_point.get(p, [])
-        ok = [r for r in recs if r["status"] == "ok"]
+        ok = [r for r in recs if r.status == "ok"]
         row: dict[str, Any] = dict(zip(axis_cols, values))
         row.update(runs=len(recs), failed=len(recs) - len(ok))
         for k in [*numeric, "wall_s"]:
-            xs = [float((r.get("metrics") or {}).get(k) if k != "wall_s" else r.get("wall_s")) for r in ok
-                  if _numeric((r.get("metrics") or {}).get(k) if k != "wall_s" else r.get("wall_s"))]
+            xs = [float(r.figures.get(k) if k != "wall_s" else r.wall_s) for r in ok
+                  if _numeric(r.figures.get(k) if k != "wall_s" else r.wall_s)]
             mean = sum(xs) / len(xs) if xs else None
             row[f"{k}_mean"] = mean
             row[f"{k}_std"] = math.sqrt(sum((x - mean) ** 2 for x in xs) / len(xs)) if xs else None
