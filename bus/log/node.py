@@ -4,8 +4,10 @@ It subscribes to the run's whole key space, takes each message from a FIFO (neve
 dropped), writes the bytes exactly as they crossed the bus, and finishes when every node
 named in run/meta has said `bye` and everything their byes list has arrived (a replayed
 `simulate` log has no byes: it finishes at its run/end), or on SIGTERM / Ctrl-C (the file
-is finished either way, so an interrupted run leaves a readable log). Its own bye, once the file is complete, is the one message of a run that
-is not in the log: the coordinator waits for it.
+is finished either way, so an interrupted run leaves a readable log). Its own bye, once
+the file is complete, is the one message of a run that is not in the log: the coordinator
+waits for it. A coordinator that has left the bus (bus.zenoh.presence) says no bye: the
+recorder then finishes on every other node's, and logs a bye of its own saying why.
 
 A recorder started again in a run that is going (its file already holds the beginning of
 this run: the file's run/meta is the one the coordinator serves now, and it has no
