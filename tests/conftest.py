@@ -32,6 +32,34 @@ os.environ["HYPOTHESIS_STORAGE_DIRECTORY"] = _HYPOTHESIS_HOME
 atexit.register(shutil.rmtree, _HYPOTHESIS_HOME, True)
 
 
+# What a test needs beyond this process's Python, each tier needing what the one before it
+# does: `zenoh` (a Zenoh session in this process), `procs` (processes of its own: nodes,
+# commands, a pool), `docker` (a Docker engine). A test with none of these marks is pure.
+# `./dev test --tier pure|zenoh|procs|docker` runs one tier; a test that does more than
+# its marks say fails here.
+
+
+@pytest.fixture(autouse=True)
+def _held_to_its_tier(request, monkeypatch):
+    marks = {m.name for m in request.node.iter_markers()}
+    if not marks & {"procs", "docker"}:
+        def no_process(*args, **kwargs):
+            raise AssertionError(f"{request.node.nodeid} starts a process: mark it `procs`")
+
+        import multiprocessing.process
+
+        monkeypatch.setattr(subprocess.Popen, "__init__", no_process)
+        monkeypatch.setattr(multiprocessing.process.BaseProcess, "start", no_process)
+        monkeypatch.setattr(os, "fork", no_process)
+    if not marks & {"zenoh", "procs", "docker"}:
+        import zenoh
+
+        def no_session(*args, **kwargs):
+            raise AssertionError(f"{request.node.nodeid} opens a Zenoh session: mark it `zenoh`")
+
+        monkeypatch.setattr(zenoh, "open", no_session)
+
+
 @pytest.fixture
 def two_sessions():
     """Two Zenoh sessions in this process, the second connected to the first on loopback."""

@@ -29,6 +29,8 @@ from coopcruise.tools.cli import main
 from procs import endpoint, run_id as unique_run_id, wait_for_node
 from runs import run_log, same_run
 
+pytestmark = pytest.mark.procs
+
 RUN = "r1"
 
 

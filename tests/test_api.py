@@ -15,6 +15,8 @@ from mcap.reader import make_reader
 
 import coopcruise as cc
 
+pytestmark = pytest.mark.procs
+
 SHORT = {"duration_s": 6.0}
 
 

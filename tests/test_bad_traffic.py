@@ -20,7 +20,7 @@ from coopcruise.tools.emulate import emulate
 from runs import run_log, same_run
 from procs import endpoint, nodes, run_id as unique_run_id, wait_for_node
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.procs]
 
 FUZZER = textwrap.dedent('''
     import json, math, os, sys, time

@@ -8,6 +8,8 @@ import sys
 import pytest
 from pathlib import Path
 
+pytestmark = pytest.mark.procs
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

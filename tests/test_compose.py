@@ -22,7 +22,7 @@ from coopcruise.tools.runlog import load_run
 
 from runs import run_log, same_run
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.docker]
 ROOT = Path(__file__).resolve().parents[1]
 NET = ["duration_s=8", "network.v2v.delay_ms=130", "network.v2v.jitter_ms=60", "network.v2v.loss=0.1", "seed=5"]
 

@@ -20,6 +20,8 @@ from coopcruise.tools.runlog import read_run
 
 from procs import run_id as unique_run_id
 
+pytestmark = pytest.mark.procs
+
 CLI = [sys.executable, "-m", "coopcruise.tools.cli"]
 
 

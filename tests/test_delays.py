@@ -18,6 +18,8 @@ from coopcruise.tools.simulate import simulate
 
 from netref import reference_deliver
 
+pytestmark = pytest.mark.procs
+
 NET = ["network.v2v.delay_ms=130", "network.v2v.jitter_ms=60", "network.v2v.loss=0.1",
        "network.sensor.delay_ms=40", "network.sensor.jitter_ms=30", "network.sensor.distribution=normal",
        "network.actuation.delay_ms=50", "network.actuation.jitter_ms=20", "network.actuation.distribution=pareto",

@@ -22,7 +22,7 @@ from coopcruise.tools.runlog import load_run
 
 from runs import run_log, same_run as _same_run
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.procs]
 
 # sensor loss leaves windows in which an agent sends no command (its clock/done goes alone)
 NET = ["network.v2v.delay_ms=130", "network.v2v.jitter_ms=60", "network.v2v.loss=0.1",

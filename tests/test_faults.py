@@ -19,6 +19,8 @@ from coopcruise.tools.simulate import simulate
 
 from procs import run_id as unique_run_id, wait_for_node
 
+pytestmark = pytest.mark.procs
+
 SILENT_FROM = 30
 
 

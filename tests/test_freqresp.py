@@ -9,6 +9,8 @@ import pytest
 from coopcruise.tools.cli import main
 from coopcruise.tools.freqresp import phasor
 
+pytestmark = pytest.mark.procs
+
 T, KP, KD = 0.1, 1.0, 2.0
 
 

@@ -12,7 +12,7 @@ from coopcruise.tools.simulate import simulate
 
 from runs import EVERY_MODEL, same_run
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.procs]
 
 EVERYTHING = ["duration_s=6", *EVERY_MODEL]
 

@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from mcap.writer import Writer
@@ -15,6 +16,8 @@ from coopcruise.scenarios.load import load_scenario
 from coopcruise.tools.simulate import simulate
 
 from runs import same_run_data
+
+pytestmark = pytest.mark.procs
 
 
 def cli(*args):

@@ -4,11 +4,14 @@ import ast
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from coopcruise.bus.wire.messages import Command, Header
 from coopcruise.plant.dynamics import VehicleModel, integrate_period
 from coopcruise.plant.node import PlantNode
 from coopcruise.scenarios.load import load_scenario
+
+pytestmark = pytest.mark.procs
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -24,6 +24,8 @@ from coopcruise.tools.plots import (LOG_FLOOR, compare_figure, floored, gap_mini
 from coopcruise.tools.runlog import load_run, read_run
 from coopcruise.tools.simulate import simulate
 
+pytestmark = pytest.mark.procs
+
 # every link class delayed, jittered and lossy, so every kind of link has deliveries and drops
 NET = ["network.v2v.delay_ms=150", "network.v2v.jitter_ms=30", "network.v2v.loss=0.1",
        "network.sensor.delay_ms=30", "network.sensor.jitter_ms=10", "network.sensor.loss=0.1",

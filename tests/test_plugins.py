@@ -19,6 +19,8 @@ import pytest
 import coopcruise as cc
 from coopcruise.scenarios.load import ScenarioError
 
+pytestmark = pytest.mark.procs
+
 ROOT = Path(__file__).resolve().parent.parent
 SHORT = {"duration_s": 6.0, "network.v2v.delay_ms": 60, "network.v2v.jitter_ms": 30}
 TIGHT = {"tol_gap_abs": 1e-11, "tol_gap_rel": 1e-11, "tol_feas": 1e-11}

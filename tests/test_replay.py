@@ -15,6 +15,8 @@ from coopcruise.scenarios.load import load_scenario
 from coopcruise.tools.emulate import emulate
 from coopcruise.tools.simulate import simulate
 
+pytestmark = pytest.mark.procs
+
 NET = ["network.v2v.delay_ms=130", "network.v2v.jitter_ms=60", "network.v2v.loss=0.1",
        "network.sensor.delay_ms=40", "network.sensor.loss=0.2", "seed=5"]
 

@@ -5,6 +5,8 @@ process (two sessions on loopback) and the coordinator's own catch-up store."""
 
 import time
 
+import pytest
+
 from coopcruise.bus.log import node as recorder_node
 from coopcruise.bus.wire import topics
 from coopcruise.bus.zenoh.catchup import CatchUp, fetch
@@ -12,6 +14,8 @@ from coopcruise.bus.wire.messages import RunEnd, RunMeta
 from coopcruise.bus.log.recorder import McapRecorder, read_log
 from coopcruise.scenarios.load import load_scenario
 from coopcruise.tools.simulate import simulate
+
+pytestmark = pytest.mark.zenoh
 
 RUN = "compose"  # the compose file's default id
 

@@ -18,6 +18,8 @@ from coopcruise.bus.zenoh.bus import (Received, ZenohBus, ZenohEndpoints, encode
 from coopcruise.scenarios.load import load_scenario
 from coopcruise.bus.run import run_meta
 
+pytestmark = pytest.mark.zenoh
+
 RUN = "rt0001"
 
 

@@ -8,6 +8,8 @@ import pytest
 
 from coopcruise.scenarios.load import ScenarioError, load_scenario, preset_names
 
+pytestmark = pytest.mark.procs
+
 PRESETS = ["paper-sim-symmetric", "paper-sim-nonsymmetric", "paper-emu-symmetric", "paper-emu-nonsymmetric", "nonbargaining"]
 
 

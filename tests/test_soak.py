@@ -12,7 +12,7 @@ from coopcruise.tools.cli import main
 from coopcruise.tools.emulate import emulate
 from coopcruise.tools.soak import NETWORK, lost
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.procs]
 
 
 def test_a_short_soak_loses_nothing_and_reports_every_nodes_memory(tmp_path, capsys):

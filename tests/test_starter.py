@@ -19,6 +19,8 @@ from coopcruise.tools.emulate import emulate
 
 from runs import run_log, same_run
 
+pytestmark = pytest.mark.procs
+
 
 def test_a_forked_node_has_its_own_output_environment_title_and_status(tmp_path):
     s = starter.shared()

@@ -21,6 +21,8 @@ from coopcruise.tools.simulate import simulate
 
 from runs import same_run
 
+pytestmark = pytest.mark.procs
+
 
 # -- the reference profile ------------------------------------------------------------
 

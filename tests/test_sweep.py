@@ -24,6 +24,8 @@ from coopcruise.tools.sweep.figures import FigureHelper, _pyplot, figure, figure
 from coopcruise.tools.sweep.tables import summarize
 from coopcruise.tools.sweep.journal import RunRecord
 
+pytestmark = pytest.mark.procs
+
 ROOT = Path(__file__).resolve().parents[1]
 PNG = b"\x89PNG\r\n\x1a\n"
 # 15 s of paper-emu-nonsymmetric: the platoon agrees at 0 and 2000 ms of v2v delay, not at 4000

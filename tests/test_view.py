@@ -29,6 +29,8 @@ from coopcruise.tools.simulate import simulate
 from coopcruise.tools.view import (AFTER_BYE_S, FoxgloveView, ViewError, channel_topic, layout, log_topics, play,
                                    port_free, serve_live, serve_log)
 
+pytestmark = pytest.mark.procs
+
 ROOT = Path(__file__).resolve().parents[1]
 LAYOUT = ROOT / "layouts" / "foxglove.json"
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]  # the SDK's, and older servers'
