@@ -462,3 +462,21 @@ def test_a_vehicle_standing_at_its_speed_bound_gets_a_certified_decision():
     assert res.found and res.residual <= CERTIFIED
     assert np.allclose(res.z, 0.0, atol=1e-12) and res.objective == pytest.approx(5.0, rel=1e-12)
     assert (bounds.G @ res.z <= bounds.h + 1e-12).all()
+
+
+def test_the_finish_solves_as_numpys_public_solve_bit_for_bit():
+    """`exact._lin_solve` calls the kernel behind np.linalg.solve without its checks: the
+    same numbers, over random systems of the finish's sizes; a singular one gives no
+    finite step where np.linalg.solve raises."""
+    from coopcruise.agents.exact import _lin_solve
+
+    rng = np.random.default_rng(7)
+    for _ in range(300):
+        n = int(rng.integers(1, 31))
+        a, b = rng.standard_normal((n, n)), rng.standard_normal(n)
+        assert np.array_equal(_lin_solve(a, b), np.linalg.solve(a, b))
+    singular = np.array([[1.0, 2.0], [2.0, 4.0]])
+    with pytest.raises(np.linalg.LinAlgError):
+        np.linalg.solve(singular, np.ones(2))
+    with np.errstate(invalid="ignore"):
+        assert not np.all(np.isfinite(_lin_solve(singular, np.ones(2))))
