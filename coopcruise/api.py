@@ -207,12 +207,10 @@ def _out(sc: Scenario, out: str | Path | None) -> tuple[Path, Path | None]:
 def simulate(sc: Scenario | str, out: str | Path | None = None, progress=None, run_id: str | None = None) -> Run:
     """Run a scenario in one process in virtual time (`coopcruise simulate`); the log goes
     to `out` (default: a temporary file). `progress(step, steps)` is called every step."""
-    from .tools.heap import settle_heap
     from .tools.simulate import simulate as run
 
     sc = scenario(sc) if isinstance(sc, str) else sc
     path, tmp = _out(sc, out)
-    settle_heap()
     with McapRecorder.to_path(path, keep=True) as rec:  # the run as written: not read back
         summary = run(sc, rec.write, run_id=run_id, progress=progress)
     return Run(path, rec.kept, _temporary=tmp, summary=summary)

@@ -1,4 +1,4 @@
-"""The speed tricks that replace a library call, each timed against that library in the
+"""The speed tricks that replace a library call (or a default), each timed against it in the
 same process: `simulate` of paper-emu-nonsymmetric (60 s, v2v 100 +- 20 ms uniform jitter,
 5% loss), written to an MCAP file, with the trick and without it, alternated. Prints each
 trick's median run time both ways and their ratio (docs/benchmarks.md). Each trick has its
@@ -24,7 +24,6 @@ from coopcruise.agents import exact
 from coopcruise.bus.engine import network
 from coopcruise.bus.log import recorder
 from coopcruise.scenarios.load import load_scenario
-from coopcruise.tools.heap import settle_heap
 from coopcruise.tools.simulate import simulate
 
 OVERRIDES = ["duration_s=60", "network.v2v.delay_ms=100", "network.v2v.jitter_ms=20", "network.v2v.loss=0.05"]
@@ -75,7 +74,6 @@ TRICKS = {
 
 def one_run(out: Path) -> float:
     sc = load_scenario("paper-emu-nonsymmetric", OVERRIDES)
-    settle_heap()
     t0 = time.perf_counter()
     with recorder.McapRecorder.to_path(out) as rec:
         simulate(sc, rec.write)
@@ -96,7 +94,7 @@ def main() -> None:
                 with without():
                     off.append(one_run(out))
             a, b = statistics.median(on), statistics.median(off)
-            print(f"{name}: {a:.3f} s with it, {b:.3f} s with the library ({b / a:.3f}x; "
+            print(f"{name}: {a:.3f} s with it, {b:.3f} s without ({b / a:.3f}x; "
                   f"{min(on):.3f}-{max(on):.3f} against {min(off):.3f}-{max(off):.3f})", flush=True)
 
 

@@ -37,7 +37,6 @@ from ..agents.costs import Bounds, LsqCost
 from ..agents.exact import Outcome
 from ..agents.qp import QuadProgram
 from ..scenarios.schema import Scenario
-from .heap import settle_heap
 from .simulate import simulate
 
 
@@ -272,7 +271,6 @@ def _timed_run(scenario: Scenario, out) -> tuple:
             if hasattr(c, name):
                 setattr(c, name, timed(getattr(c, name), "solve"))
 
-    settle_heap()
     with McapRecorder.to_path(out, keep=True) as rec:  # as a sweep's point and `coopcruise simulate` do
         summary = simulate(scenario, timed(rec.write, "record"), agent_hook=hook)
     t0 = stopwatch()
@@ -299,8 +297,8 @@ def _network_share(scenario: Scenario, log) -> tuple[float, int]:
 
 def bench_simulate(scenario: Scenario, repeat: int = 3, progress=None) -> dict:
     """`coopcruise bench simulate`: one scenario simulated `repeat` times, each run recorded
-    to an MCAP file as `coopcruise simulate` and a sweep point do (the heap settled
-    before, the run kept as written), then its metrics. Figures are medians over the
+    to an MCAP file as `coopcruise simulate` and a sweep point do (the run kept as
+    written), then its metrics. Figures are medians over the
     runs (the spread is in `run_wall_s_range`).
 
     Per control step (all vehicles of the platoon) the wall time splits into the

@@ -49,9 +49,7 @@ def _run_node_reporting(args) -> int:
 
 def _run_node(args) -> int:
     from ...bus.zenoh import denials
-    from ..heap import settle_heap
 
-    settle_heap()  # the node's loop runs from here (a forked node's imports are frozen already)
     ep = endpoints(args)
 
     # a peer applies the rules to what reaches it (an intruder reaches only the peer it

@@ -93,10 +93,8 @@ def _run(task: RunTask, path: Path) -> RunResult:
         deadline = _Deadline(task.timeout_s)
         if task.engine == "simulate":
             from ...bus.log.recorder import McapRecorder
-            from ..heap import settle_heap
             from ..simulate import simulate
 
-            settle_heap()
             with McapRecorder.to_path(path, keep=True) as rec:
                 summary = simulate(sc, rec.write, progress=deadline)
             # the run's messages go with this frame: the run's objects refer to the
