@@ -20,7 +20,7 @@ from coopcruise.tools import cli
 from coopcruise.tools.metrics import compute_metrics
 from coopcruise.tools.runlog import load_run
 from coopcruise.tools.sweep import ENGINE_REVISION, TIMING_COLUMNS, Grid, SweepError, axis_label, parse_grid, plan_sweep
-from coopcruise.tools.sweep.figures import FigureHelper, _pyplot, figure, figure_context, plot_sweep
+from coopcruise.tools.sweep.figures import _pyplot, figure, figure_context, plot_sweep
 from coopcruise.tools.sweep.tables import summarize
 from coopcruise.tools.sweep.journal import RunRecord
 
@@ -181,16 +181,6 @@ def test_summary_is_mean_and_std_over_the_seeds_of_the_runs_that_completed(tmp_p
         "sync_error_rms", "agreement_time_s", "disagreement_steps", "min_gap_m"))
     assert all(p.read_bytes()[:8] == PNG for p in written)
     assert plot_sweep(Grid(plan.grid.axes[:0]), rows[:1], tmp_path / "none") == []  # one point: nothing to draw
-    # a helper process draws every other figure, the same files, in the same order
-    helper = FigureHelper()
-    helper.warm()
-    try:
-        (tmp_path / "helped").mkdir()
-        helped = plot_sweep(plan.grid, rows, tmp_path / "helped", helper)
-    finally:
-        helper.close()
-    assert helper.drawn == (len(written) + 1) // 2 == 2 and [p.name for p in helped] == [p.name for p in written]
-    assert all(p.read_bytes() == (tmp_path / p.name).read_bytes() for p in helped)
 
 
 def test_every_figure_names_what_the_sweep_holds_fixed():

@@ -46,7 +46,7 @@ from pathlib import Path
 from ...bus.engine.clock import stopwatch
 from ..progress import ProgressLine
 from .cluster import _check_address, connect_dask, run_dask
-from .figures import FigureHelper, expected_figures, figure, figure_context, plot_sweep  # noqa: F401 - figure: the surface
+from .figures import expected_figures, figure, figure_context, plot_sweep  # noqa: F401 - figure: the surface
 from .grid import Axis, Grid, SweepError, axis_label, expand_range, parse_axis, parse_grid  # noqa: F401 - the surface
 from .journal import JOURNAL, MANIFEST, MANIFEST_VERSION, RunRecord, _done, _open_folder, _read_manifest, _write_atomic
 from .plan import ENGINE_REVISION, Plan, RunSpec, command_line, plan_sweep  # noqa: F401 - the surface
@@ -137,14 +137,7 @@ def run_sweep(plan: Plan, out: str | Path, *, jobs: int | None = None, scheduler
     progress = SweepProgress(len(plan.runs), skipped, quiet, stream)
     ran = 0
     workers = jobs or default_jobs(plan.engine)
-    helper = FigureHelper() if plan.engine == "simulate" and plan.grid.varying else None  # an emulated run wants every core
-
-    def core_idle(left: int) -> bool:  # no run needs one of the cores from now on
-        return (os.cpu_count() or 1) > (0 if client else min(workers, left))
-
     try:
-        if helper and core_idle(len(tasks)):
-            helper.warm()
         _write_atomic(out / MANIFEST, json.dumps(manifest, indent=2) + "\n")
         if todo:
             progress.update()
@@ -161,18 +154,12 @@ def run_sweep(plan: Plan, out: str | Path, *, jobs: int | None = None, scheduler
                 records[run.key] = rec
                 ran += 1
                 progress.update(res.status)
-                if helper and core_idle(len(tasks) - ran):
-                    helper.warm()
     finally:
         if client is not None:
             client.close()
         where = (f"the Dask cluster at {scheduler}" if scheduler else
                  f"a local pool of {counted(min(workers, len(tasks)), 'worker process', 'worker processes')}")
-        try:
-            report = write_outputs(plan, out, records, manifest, where if tasks else None, stopwatch() - t0, helper)
-        finally:
-            if helper:
-                helper.close()
+        report = write_outputs(plan, out, records, manifest, where if tasks else None, stopwatch() - t0)
     failed = sum(1 for r in plan.runs if r.key in records and records[r.key].status != "ok")
     return SweepResult(out, len(plan.runs), ran, skipped, failed, stopwatch() - t0, report)
 
@@ -198,7 +185,7 @@ def _record(plan: Plan, run: RunSpec, res: RunResult, log: str) -> RunRecord:
 
 
 def write_outputs(plan: Plan, out: Path, records: dict[str, RunRecord], manifest: dict, where: str | None,
-                  wall_s: float, helper: FigureHelper | None = None) -> Path:
+                  wall_s: float) -> Path:
     """metrics.csv, summary.csv, the figures and report.md. `where` None: nothing ran
     (a rerun of a finished sweep), so what the folder holds is kept where it is already
     what these records give: the figures are not drawn again, and report.md still says
@@ -213,7 +200,7 @@ def write_outputs(plan: Plan, out: Path, records: dict[str, RunRecord], manifest
         _write_atomic(out / name, text)
     for old in manifest.get("figures", []):
         (out / old).unlink(missing_ok=True)
-    figures = plot_sweep(plan.grid, srows, out, helper, figure_context(plan))
+    figures = plot_sweep(plan.grid, srows, out, figure_context(plan))
     manifest["figures"] = [p.name for p in figures]
     _write_atomic(out / MANIFEST, json.dumps(manifest, indent=2) + "\n")
     _write_atomic(report, report_text(plan, manifest["command"], records, srows, figures,

@@ -5,7 +5,6 @@ from __future__ import annotations
 import itertools
 import math
 import re
-import signal
 from pathlib import Path
 from typing import Any
 
@@ -47,29 +46,13 @@ def expected_figures(grid: Grid, srows: list[dict]) -> list[str]:
     return [f"{key}.png" for key, _, _ in _figure_specs(grid, srows)]
 
 
-def plot_sweep(grid: Grid, srows: list[dict], out: Path, helper: "FigureHelper | None" = None,
-               context: str = "") -> list[Path]:
+def plot_sweep(grid: Grid, srows: list[dict], out: Path, context: str = "") -> list[Path]:
     """One PNG per figure of FIGURES that the runs have: a heatmap over the two leading
     varying axes (one panel per combination of the further ones, up to MAX_FACETS), or a
     line (mean, std over the seeds as error bars) when one axis varies; none for a single
     point. An x marks a point where a run did not synchronize; `context` (what the sweep
-    holds fixed: `figure_context`) is in each figure's title. With a started `helper`, it
-    draws every other figure meanwhile, the first among them (the same file as drawn
-    here)."""
-    keys = _figure_specs(grid, srows)
-    if not keys:
-        return []
-    # the larger half goes to the helper: this process has the tables too
-    away = helper.draw(grid, srows, out, keys[0::2], context) if helper else []
-    written = [draw_figure(grid, srows, out, *spec, context) for spec in (keys[1::2] if away else keys)]
-    for spec, future in zip(keys[0::2], away):
-        try:
-            written.append(future.result())
-            helper.drawn += 1
-        except Exception:  # noqa: BLE001 - the helper died: the figure is drawn here
-            written.append(draw_figure(grid, srows, out, *spec, context))
-    order = {k[0]: i for i, k in enumerate(keys)}
-    return sorted(written, key=lambda p: order[p.stem])
+    holds fixed: `figure_context`) is in each figure's title."""
+    return [draw_figure(grid, srows, out, *spec, context) for spec in _figure_specs(grid, srows)]
 
 
 def draw_figure(grid: Grid, srows: list[dict], out: Path, key: str, title: str, unit: str, context: str = "") -> Path:
@@ -93,12 +76,6 @@ def figure(grid: Grid, srows: list[dict], key: str, title: str, unit: str, conte
     return _heatmaps(plt, np, grid, vary, srows, key, label, context)
 
 
-def _quiet_pyplot():
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
-    return _pyplot()
-
-
 def _pyplot():
     import matplotlib
 
@@ -107,48 +84,6 @@ def _pyplot():
     import numpy as np
 
     return plt, np
-
-
-class FigureHelper:
-    """A second process for the report's figures, started (`warm`) once the sweep's last
-    runs leave a core idle: its start and matplotlib's import then cost no run anything, and the figures are drawn two at a time. This process imports
-    matplotlib meanwhile too."""
-
-    def __init__(self):
-        self._pool = None
-        self.drawn = 0  # figures it drew
-
-    def warm(self) -> None:
-        if self._pool is not None:
-            return
-        import multiprocessing
-        import threading
-        from concurrent.futures import ProcessPoolExecutor
-
-        self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=_quiet_pyplot)
-        # the process starts now, not at the first figure, with Ctrl-C blocked until it
-        # ignores it (the sweep stops it): it printed a traceback of its imports otherwise
-        old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-        try:
-            self._pool.submit(int)
-        finally:
-            signal.pthread_sigmask(signal.SIG_SETMASK, old)
-        threading.Thread(target=_pyplot, name="matplotlib-import", daemon=True).start()
-
-    def draw(self, grid: Grid, srows: list[dict], out: Path, specs: list[tuple[str, str, str]],
-             context: str = "") -> list:
-        """Futures of `draw_figure` for `specs`; none if the helper was never started."""
-        if self._pool is None:
-            return []
-        try:
-            return [self._pool.submit(draw_figure, grid, srows, out, *spec, context) for spec in specs]
-        except RuntimeError:  # a broken pool: everything is drawn here
-            return []
-
-    def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
 
 
 def _numeric_axis(values) -> bool:
