@@ -46,8 +46,8 @@ def same_run(sim_path, emu_path) -> None:
 
 
 def same_run_data(kept, read) -> None:
-    """A run built without reading its log (`kept`: from the messages as written) is the run the log reads
-    back: every array, event and figure alike."""
+    """A run built without reading its log (`kept`: from the messages as written) is the
+    run the log reads back: every array, event and figure alike."""
     import json
 
     for field in ("t", "x", "speed", "gap", "plan_t", "u", "psi", "beta", "solve_ms", "kkt_residual",

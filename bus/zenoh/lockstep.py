@@ -53,12 +53,18 @@ class Riders:
             self.bus.publish(topic, msg)
 
 
-def follow(driver: NodeDriver, rt: NodeRuntime, sc: Scenario, takes: set[str], timeout: float) -> None:
-    """Run windows until the final go; `takes`: the topics the node subscribed to."""
+def _policy(side, driver: NodeDriver, rt: NodeRuntime, sc: Scenario, takes: set[str], timeout: float) -> None:
+    """Run one side of the barrier (`_follow`, `_lead`) with the node's network events held
+    to ride on its puts, and where its windows go traced."""
     riders = Riders(rt.bus)
     driver.log_net = riders.add
     with Trace(driver.node.name) as trace:
-        _follow(driver, rt, riders, sc, takes, timeout, trace)
+        side(driver, rt, riders, sc, takes, timeout, trace)
+
+
+def follow(driver: NodeDriver, rt: NodeRuntime, sc: Scenario, takes: set[str], timeout: float) -> None:
+    """Run windows until the final go; `takes`: the topics the node subscribed to."""
+    _policy(_follow, driver, rt, sc, takes, timeout)
 
 
 def _follow(driver: NodeDriver, rt: NodeRuntime, riders: Riders, sc: Scenario, takes: set[str], timeout: float,
@@ -111,10 +117,7 @@ def _follow(driver: NodeDriver, rt: NodeRuntime, riders: Riders, sc: Scenario, t
 
 def lead(driver: NodeDriver, rt: NodeRuntime, sc: Scenario, takes: set[str], timeout: float) -> None:
     """The plant's side: run the periods until the plant is done."""
-    riders = Riders(rt.bus)
-    driver.log_net = riders.add
-    with Trace(driver.node.name) as trace:
-        _lead(driver, rt, riders, sc, takes, timeout, trace)
+    _policy(_lead, driver, rt, sc, takes, timeout)
 
 
 def _lead(driver: NodeDriver, rt: NodeRuntime, riders: Riders, sc: Scenario, takes: set[str], timeout: float,

@@ -131,4 +131,3 @@ class _Failed(Exception):
 
 def _first_line(exn: BaseException) -> str:
     return (str(exn).strip().splitlines() or [""])[0]
-
