@@ -16,7 +16,7 @@ from ..bus.wire.messages import Plan
 from ..bus.zenoh import lockstep, realtime
 from ..bus.zenoh.runtime import NodeRuntime, NodeTimeout, node_driver, zenoh_node
 from ..bus.zenoh.bus import ZenohEndpoints, open_session
-from ..bus.zenoh.presence import Presence
+from ..bus.zenoh.presence import Presence, publishers_on_bus
 from .node import AgentNode, agent_name
 
 FORKED = "COOPCRUISE_FORKED"  # set in every node the node starter forked (tools.starter)
@@ -86,16 +86,17 @@ def _going(run_id: str, endpoints: ZenohEndpoints, name: str) -> bool:
 
 
 def _rejoin(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float) -> int:
-    """A restarted controller back in its running run (real time): the scenario, its own
-    last plan (memory and sequence numbers) and its last network event come from the run's
-    catch-up store (bus.zenoh.catchup); its partners' plans come with their next step."""
+    """A restarted controller back in its running run: the scenario, its own last plan
+    (memory and sequence numbers) and its last network event come from the run's catch-up
+    store (bus.zenoh.catchup). In real time its partners' plans come with their next step;
+    in lockstep it takes what they sent since its last plan from their publishers' caches
+    and comes back at the next window (bus.zenoh.lockstep)."""
     from ..bus.zenoh.catchup import fetch
     from ..bus.wire.messages import NetEvent, RunMeta
     from ..bus.zenoh.bus import ZenohBus
     from ..scenarios.load import validate
 
     name = agent_name(vehicle)
-    import_solvers()  # only a real-time run can be rejoined
     with open_session(endpoints, name) as session:
         rc = RunClock()
         bus = ZenohBus(session, rc.now)
@@ -106,14 +107,19 @@ def _rejoin(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float
         if raw is None:
             raise NodeTimeout(f"{name}: rejoin: no run/meta of run {run_id} after {timeout:.0f} s")
         meta = RunMeta.model_validate_json(raw)
-        # on the run's clock before the first subscription: every receipt is stamped on it
-        # (a state stamped on another clock would look old, the plant gone)
-        rc.set_origin(meta.t0_unix)
-        if meta.clock != "realtime":
-            raise NodeTimeout(f"{name}: rejoin: only a real-time run can be rejoined ({meta.clock})")
+        realtime_run = meta.clock == "realtime"
+        if realtime_run:
+            import_solvers()
+            # on the run's clock before the first subscription: every receipt is stamped on it
+            # (a state stamped on another clock would look old, the plant gone)
+            rc.set_origin(meta.t0_unix)
         sc = validate(meta.scenario, "run/meta.scenario")
         node = AgentNode(sc, vehicle, run_id, stopwatch=stopwatch)
-        for key in [*node.subscriptions(), topics.end(run_id), topics.bye(run_id, topics.COORDINATOR)]:
+        if not realtime_run:  # its partners' caches and the plant within reach before it asks
+            publishers_on_bus(session, run_id, {topics.PLANT, *(agent_name(j) for j in node.reads)}, timeout)
+        for key in node.subscriptions():  # lockstep: the plans its partners sent while it was gone too
+            bus.subscribe(key, history=not realtime_run and key.endswith("/plan"))
+        for key in [topics.end(run_id), topics.bye(run_id, topics.COORDINATOR)] + ([] if realtime_run else [topics.go(run_id)]):
             bus.subscribe(key)
         last = fetch(session, topics.plan(run_id, vehicle), 2.0)
         if last is not None:
@@ -122,13 +128,28 @@ def _rejoin(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float
         seq = NetEvent.model_validate_json(ev).header.seq + 1 if ev is not None else 0
         rt = NodeRuntime(bus, run_id, name, os.getpid())
         coordinator = Presence(session, run_id, topics.COORDINATOR, rc.now)
-        print(f"{name}: rejoined run {run_id} at t={rc.now():.1f} s, after step {node.last_step}", flush=True)
+        driver = node_driver(rt, node, sc, seq=seq)
+        takes = set(node.subscriptions())
         try:
-            node.keep_to_budget()
-            realtime.follow(node_driver(rt, node, sc, seq=seq), rt, rc, sc, set(node.subscriptions()))
+            if realtime_run:
+                print(f"{name}: rejoined run {run_id} at t={rc.now():.1f} s, after step {node.last_step}", flush=True)
+                node.keep_to_budget()
+                realtime.follow(driver, rt, rc, sc, takes)
+            else:
+                print(f"{name}: rejoining run {run_id} after step {node.last_step}", flush=True)
+                lockstep.follow(driver, rt, sc, takes, timeout, rejoin=lockstep.Rejoin(
+                    node.last_step, _newest(session, [t for t in takes if t.endswith("/plan")])))
         finally:
             rt.reporter.count(node.ignored)
-            rt.bye(rc.now())
+            rt.bye(rc.now() if realtime_run else 0.0)
         rt.linger(timeout, coordinator=coordinator)
         bus.close()
     return 0
+
+
+def _newest(session, keys: list[str]) -> dict[str, int]:
+    """The sequence number of the newest plan the catch-up store holds on each of `keys`."""
+    from ..bus.zenoh.catchup import fetch
+
+    found = {key: fetch(session, key, 2.0) for key in keys}
+    return {key: Plan.model_validate_json(raw).header.seq for key, raw in found.items() if raw is not None}

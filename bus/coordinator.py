@@ -62,10 +62,11 @@ class RunOutcome:
 
 
 def coordinate(scenario: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc: RunClock, names: list[str],
-               timeout: float, watch=None, progress=None, interrupted=lambda: False) -> RunOutcome:
+               timeout: float, watch=None, progress=None, interrupted=lambda: False, rejoin: bool = True) -> RunOutcome:
     """Run the protocol over `rt` (subscribed to run/end, the nodes' hellos and, to show
     progress, the ticks). `watch(error_class)` is called while waiting (the launcher
-    checks its children there); `interrupted()` true raises KeyboardInterrupt."""
+    checks its children there); `interrupted()` true raises KeyboardInterrupt. `rejoin`
+    False: no node will be restarted, so the catch-up store keeps only run/meta."""
     t_start = stopwatch()
     watch = watch or (lambda error: None)
     _mesh(rt, rc, names, timeout, watch, interrupted)
@@ -75,8 +76,9 @@ def coordinate(scenario: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc:
         rc.set_origin(t0)  # its header times on the run's clock, like every node's
     meta = run_meta(scenario, run_id, "emulate", clock, names, pids, t0)
     rt.bus.publish(topics.meta(run_id), meta)
-    # what a restarted node needs to rejoin the running run (lockstep: only run/meta)
-    catch_up = CatchUp(rt.bus.session, run_id, meta.model_dump_json().encode(), rejoin=clock == "realtime")
+    # what a restarted node needs to rejoin the running run
+    catch_up = CatchUp(rt.bus.session, run_id, meta.model_dump_json().encode(), rejoin=rejoin,
+                       riders=clock == "lockstep")
     handed = False
     try:
         rt.start.announce(t0, rc.now())

@@ -50,6 +50,9 @@ class Settings(BaseModel):
     trace: str | None = Field(None, description="a folder: the plant and agents stamp each lockstep window's "
                               "moments there (`bench emulate`'s window split)")
     profile: str | None = Field(None, description="a folder: every node writes its cProfile statistics there")
+    exit_at: str = Field("", description="fault injection: `NODE@K[,NODE@K...]`, e.g. `agent/1@40`: that "
+                         "lockstep node exits with status 70 as its window K begins (a controller that dies at a "
+                         "known instant; `--restart` brings it back)")
     debug_starter: bool = Field(False, description="the node starter says what it forks, on stderr")
     forked: bool = Field(False, description="set by the node starter in every node it forked (not for users)")
 

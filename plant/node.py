@@ -132,6 +132,10 @@ class PlantNode:
             return max(-self.sc.u_max, -f.brake_decel / self.models[i].b1)
         return float(self.u[i])
 
+    def rejoin(self, vehicles: list[int]) -> None:
+        """Their controllers are back (restarted, lockstep): the run no longer goes on without them."""
+        self.lost = [i for i in self.lost if i not in vehicles]
+
     def end_period(self, lost: tuple[int, ...] = ()) -> list[tuple[str, object]]:
         """Integrate period k over `[t_k, t_{k+1})` and publish the states of step k+1.
         `lost`: vehicles whose controller the shell declared dead in this period (logged on

@@ -259,42 +259,66 @@ def test_a_killed_agent_is_restarted_rejoins_and_the_platoon_still_synchronizes(
 
 
 @pytest.mark.slow
-def test_lockstep_goes_on_without_a_dead_agent_until_its_vehicle_is_uncontrolled(tmp_path):
-    """Agent 2 SIGKILLed during a lockstep run: the plant declares it dead once its window
-    has waited faults.lockstep_dead_s, logs it on the tick and in run/end, applies its
-    fallback, and the run goes on without it; once the fallback has lasted longer than
-    faults.uncontrolled_s (10 s, the default: 101 periods), the run ends `uncontrolled`,
-    never `completed` in silence. The paper's vehicles are open-loop unstable, so without
-    its controller vehicle 2 drifts off: the divergence bound is lifted, and the run goes
-    on past the collisions."""
+def test_lockstep_goes_on_without_a_dead_agent_until_its_vehicle_is_uncontrolled(tmp_path, monkeypatch):
+    """Agent 2 exits as window 30 begins (COOPCRUISE_EXIT_AT, as if killed) and, restarted,
+    exits again as its first window back begins: with its one restart spent, the plant
+    declares it dead once its window has waited faults.lockstep_dead_s, logs it on the tick
+    and in run/end, applies its fallback, and the run goes on without it; once the
+    fallback has lasted longer than faults.uncontrolled_s (10 s, the default: 101
+    periods), the run ends `uncontrolled`, never `completed` in silence. The paper's
+    vehicles are open-loop unstable, so without its controller vehicle 2 drifts off: the
+    divergence bound is lifted, and the run goes on past the collisions."""
+    monkeypatch.setenv("COOPCRUISE_EXIT_AT", "agent/2@30,agent/2@31")
     sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=60", "divergence_bound=1e300", "faults.lockstep_dead_s=2",
                                                    "faults.fallback=coast", "faults.on_collision=continue"])
-    run_id = unique_run_id("lockstepdeath")
     out = tmp_path / "run.mcap"
-
-    def kill_agent_2():
-        pid = wait_for_node(run_id, "agent/2")[0]
-        while not out.exists() or out.stat().st_size < 300_000:  # some windows in
-            time.sleep(0.05)
-        os.kill(pid, signal.SIGKILL)
-
-    t = threading.Thread(target=kill_agent_2)
-    t.start()
-    s = emulate(sc, clock="lockstep", out=out, run_id=run_id, timeout=30, restart=1)
-    t.join()
+    s = emulate(sc, clock="lockstep", out=out, run_id=unique_run_id("lockstepdeath"), timeout=30, restart=1)
     from coopcruise.bus.wire.messages import RunEnd
 
     msgs = list(read_log(out))
     lost = [lm.msg for lm in msgs if isinstance(lm.msg, Tick) and lm.msg.lost]
-    assert [t.lost for t in lost] == [[2]]
+    assert [(t.header.step, t.lost) for t in lost] == [(30, [2]), (31, [2])]  # back for 31, and dead in it
     end = next(lm.msg for lm in msgs if isinstance(lm.msg, RunEnd))
-    assert s.reason == end.reason == "uncontrolled" and end.lost == [2]
-    k = lost[0].header.step
+    assert s.reason == end.reason == "uncontrolled" and end.lost == [2] and s.restarts == {"agent/2": 1}
     coasting = [lm.msg for lm in msgs if isinstance(lm.msg, PlantState) and lm.msg.vehicle == 2 and lm.msg.fallback]
     assert coasting and all(m.fallback == "coast" for m in coasting)
     first = min(m.header.step for m in coasting)  # the state after its first period on the fallback
-    assert first > k and end.steps == s.steps == first + 100
+    assert first > 31 and end.steps == s.steps == first + 100
     assert [lm.msg.uncontrolled for lm in msgs if isinstance(lm.msg, Tick) and lm.msg.uncontrolled] == [[2]]
+
+
+@pytest.mark.slow
+def test_a_restarted_lockstep_agent_is_back_at_the_next_window_and_the_run_repeats(tmp_path, monkeypatch):
+    """Agent 1 exits as window 30 begins (COOPCRUISE_EXIT_AT, as if killed) and `--restart 1`
+    starts it again. The plant goes on without it for window 30 alone: the tick says so, and
+    vehicle 1 keeps its last input (late). It is back for window 31 with its predecessor's
+    memory (every decision replays, its first after the restart included) and sequence
+    numbers; the run completes with no vehicle lost. A second run killed at the same
+    window has the same numbers, message for message."""
+    from digest_runs import digest
+
+    from coopcruise.bus.wire.messages import RunEnd
+    from coopcruise.tools.replay import check
+
+    monkeypatch.setenv("COOPCRUISE_EXIT_AT", "agent/1@30")
+    sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=6", "faults.lockstep_dead_s=5"])
+    digests = []
+    for n in range(2):
+        out = tmp_path / f"run{n}.mcap"
+        run_id = unique_run_id("rejoin")
+        s = emulate(sc, clock="lockstep", out=out, run_id=run_id, timeout=30, restart=1)
+        assert s.reason == "completed" and s.restarts == {"agent/1": 1}
+        msgs = list(read_log(out))
+        ticks = [(m.msg.header.step, m.msg.late, m.msg.lost) for m in msgs
+                 if isinstance(m.msg, Tick) and (m.msg.late or m.msg.lost)]
+        assert ticks == [(30, [1], [1])]
+        plans = [m.msg for m in msgs if isinstance(m.msg, Plan) and m.msg.vehicle == 1]
+        assert [p.header.step for p in plans] == [*range(30), *range(31, 60)]
+        assert [p.header.seq for p in plans] == list(range(59))
+        assert next(m.msg for m in msgs if isinstance(m.msg, RunEnd)).lost == []
+        assert check(sc, run_id, msgs).reproduced
+        digests.append(digest(out))
+    assert digests[0] == digests[1]
 
 
 @pytest.mark.slow

@@ -134,27 +134,28 @@ class _Children:
 
     def check(self, error: type[Exception]) -> None:
         """Restart an agent or the recorder that died while it has restarts left (the agent
-        rejoins the running run, the recorder continues the log); otherwise raise `error` naming the first child that exited with a non-zero
-        status."""
+        rejoins the running run, the recorder continues the log); in lockstep, leave an
+        agent with none left behind (the plant goes on without it); otherwise raise
+        `error` naming the first child that exited with a non-zero status."""
         bad = self.failed()
-        while bad and bad[0].startswith("agent/") and self.left_behind is not None:
-            name, rc = bad  # lockstep: the plant goes on without it (faults.lockstep_dead_s)
-            self.say(f"{name} exited with status {rc}; the run goes on without it")
-            self.left_behind.append(name)
-            del self.procs[name]
-            bad = self.failed()
-        while bad and _restartable(bad[0]) and self.restarted.get(bad[0], 0) < self.restarts_left:
+        while bad and (_restartable(bad[0]) and self.restarted.get(bad[0], 0) < self.restarts_left
+                       or bad[0].startswith("agent/") and self.left_behind is not None):
             name, rc = bad
-            self.restarted[name] = self.restarted.get(name, 0) + 1
-            if name == "recorder":  # it sees its file holds the run's beginning and goes on in a new segment
+            if self.restarted.get(name, 0) >= self.restarts_left:  # (faults.lockstep_dead_s)
+                self.say(f"{name} exited with status {rc}; the run goes on without it")
+                self.left_behind.append(name)
+                del self.procs[name]
+            elif name == "recorder":  # it sees its file holds the run's beginning and goes on in a new segment
+                self.restarted[name] = self.restarted.get(name, 0) + 1
                 self.say(f"recorder exited with status {rc}; restarting it "
                          f"({self.restarted[name]} of {self.restarts_left}): it continues the log in a new segment")
                 self.start(name, self.argv[name], nice=self.nice.get(name, 0), cpus=self.cpus.get(name))
             else:
+                self.restarted[name] = self.restarted.get(name, 0) + 1
                 self.say(f"{name} exited with status {rc}; restarting it "
                          f"({self.restarted[name]} of {self.restarts_left}): it rejoins the run")
                 self.start(name, [*self.argv[name], "--rejoin"] if "--rejoin" not in self.argv[name] else self.argv[name],
-                           cpus=self.cpus.get(name), solvers=True)  # a rejoin is real time's
+                           cpus=self.cpus.get(name), solvers=self.left_behind is None)  # real time: solvers at once
             bad = self.failed()
         if bad:
             last = self.tail(bad[0], 1)
@@ -366,7 +367,8 @@ class _Launch:
 
             try:
                 outcome = coordinate(sc, self.run_id, clock, rt, rc, self.names, timeout, watch=watch,
-                                     progress=self.progress, interrupted=self.stopped)
+                                     progress=self.progress, interrupted=self.stopped,
+                                     rejoin=clock == "realtime" or kids.restarts_left > 0)
             except Exception:
                 if rt.gave_up():  # the coordinator said the run failed: the recorder finishes the log on it
                     kids.wait_all(RECORDER_FINISH_S, names={"recorder"})

@@ -35,7 +35,7 @@ from ..engine.clock import RunClock, sleep, stopwatch, utc_stamp
 from ..wire.messages import Bye, RunEnd, RunMeta
 from .recorder import McapRecorder, finish_torn, log_topics, read_segments, segment, segments
 from .sequences import EveryOnce
-from ..zenoh.presence import Presence
+from ..zenoh.presence import Presence, publishers_on_bus
 from ..zenoh.runtime import COORDINATOR_AWAY_S, Incoming, NodeRuntime, RunAborted
 from ..zenoh.bus import ZenohBus, ZenohEndpoints, open_session
 
@@ -79,7 +79,7 @@ def main(run_id: str, out: str | Path | None, endpoints: ZenohEndpoints, timeout
             print(f"recorder: run {run_id} already has {len(earlier)} message(s) in {n} segment(s); "
                   f"continuing into {out}", flush=True)
             gone = {NAME, "", *(topics.agent(i) for i in lost)}
-            _publishers_back(session, run_id, {topics.node_of(t) for t in seqs.logged} - gone)
+            publishers_on_bus(session, run_id, {topics.node_of(t) for t in seqs.logged} - gone)
         bus.subscribe(topics.everything(run_id), history=True)
         with McapRecorder.to_path(out) as rec:
             write.rec = rec
@@ -212,24 +212,6 @@ class _Writer:
         if inc.msg.header.t < self.joined:  # from a cache: sent before this recorder was up
             inc = replace(inc, wall=inc.msg.header.t - self.shift)
         _write(self.rec, replace(inc, wall=inc.wall + self.shift) if self.shift else inc, self.realtime)
-
-
-def _publishers_back(session, run_id: str, wanted: set[str], timeout: float = 10.0) -> None:
-    """A restarted recorder: wait until every node in `wanted` has its publishers on the bus
-    again (their liveliness tokens: zenoh.ext's publisher detection), so that the history
-    query its subscriber makes when declared reaches their caches (ZenohBus.subscribe).
-    Counted by node, not by topic: a node that was restarted too does not publish again on
-    every topic its predecessor did (its hellos). A node gone for good (an agent the run
-    went on without) only costs the timeout."""
-    deadline = stopwatch() + timeout
-    while stopwatch() < deadline:
-        found = set()
-        for reply in session.liveliness().get(f"{topics.root(run_id)}/**/@adv/pub/**", timeout=1.0):
-            if reply.ok is not None:
-                found.add(topics.node_of(str(reply.ok.key_expr).split("/@adv/", 1)[0]))
-        if wanted <= found:
-            return
-        sleep(0.1)
 
 
 def _place(session, run_id: str, out: str | Path | None, out_dir: str | Path | None) -> tuple[Path, list]:

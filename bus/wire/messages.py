@@ -187,6 +187,9 @@ class ClockGo(_Msg):
 
 
 class ClockDone(_Msg):
+    """A follower's window is done (lockstep); with nothing in `sent`, a restarted agent
+    says it is back at the barrier (bus.zenoh.lockstep)."""
+
     header: Header
     sent: dict[str, int] = Field(description="topic -> last seq this node has published")
 

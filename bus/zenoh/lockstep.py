@@ -9,19 +9,52 @@ follower's done is in (or `faults.lockstep_dead_s` has passed: the dead are left
 and the commands they list, the plant's driver hands it the period's commands and the
 plant integrates the period. Each node's network events ride on its next put. The last
 go, marked final, goes out alone.
+
+An agent declared dead in window k may come back at window k+1: the plant waits
+`faults.lockstep_dead_s` once more for a restarted agent (`emulate --restart`) to say it
+is back, a done of its own (`rejoin`); its vehicle had no command for the windows it
+missed. The window it comes back at depends on the virtual time it died at alone, so two
+runs whose agent dies at the same window give the same log.
 """
 
 from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
 
 from pydantic import BaseModel
 
 from ..engine.driver import NodeDriver
 from ..engine.trace import Trace
 from ..wire import topics
-from ..wire.messages import ClockDone, ClockGo, Header, PlantState, Tick
+from ..wire.messages import ClockDone, ClockGo, Header, Plan, PlantState, Tick
 from ...scenarios.instants import step_instant, window
 from ...scenarios.schema import Scenario
+from ...settings import SettingsError, settings
 from .runtime import NodeRuntime
+
+EXIT_INJECTED = 70  # the status of a node that COOPCRUISE_EXIT_AT had exit
+
+
+def exits(name: str) -> set[int]:
+    """The windows at which COOPCRUISE_EXIT_AT has node `name` exit (fault injection)."""
+    out: set[int] = set()
+    for part in filter(None, (p.strip() for p in settings("exit_at").exit_at.split(","))):
+        node, _, k = part.rpartition("@")
+        if not node or not k.isdigit():
+            raise SettingsError(f"COOPCRUISE_EXIT_AT: {part!r}: not NODE@WINDOW (e.g. agent/1@40)")
+        if node == name:
+            out.add(int(k))
+    return out
+
+
+@dataclass(frozen=True)
+class Rejoin:
+    """What a restarted follower needs before it says it is back: `since`, the step of its
+    own last plan (what its partners sent before that, its predecessor had), and `expect`,
+    the newest message on each topic it reads (topic -> seq, from the run's catch-up store)."""
+    since: int
+    expect: dict[str, int] = field(default_factory=dict)
 
 
 def _take(driver: NodeDriver, takes: set[str]):
@@ -62,9 +95,34 @@ def _policy(side, driver: NodeDriver, rt: NodeRuntime, sc: Scenario, takes: set[
         side(driver, rt, riders, sc, takes, timeout, trace)
 
 
-def follow(driver: NodeDriver, rt: NodeRuntime, sc: Scenario, takes: set[str], timeout: float) -> None:
-    """Run windows until the final go; `takes`: the topics the node subscribed to."""
-    _policy(_follow, driver, rt, sc, takes, timeout)
+def follow(driver: NodeDriver, rt: NodeRuntime, sc: Scenario, takes: set[str], timeout: float,
+           rejoin: Rejoin | None = None) -> None:
+    """Run windows until the final go; `takes`: the topics the node subscribed to (a
+    restarted node's, with history: `rejoin`)."""
+    def side(driver, rt, riders, sc, takes, timeout, trace):
+        if rejoin is not None:
+            _come_back(driver, rt, riders, sc, takes, timeout, rejoin)
+        _follow(driver, rt, riders, sc, takes, timeout, trace)
+
+    _policy(side, driver, rt, sc, takes, timeout)
+
+
+def _come_back(driver: NodeDriver, rt: NodeRuntime, riders: Riders, sc: Scenario, takes: set[str], timeout: float,
+               rejoin: Rejoin) -> None:
+    """Take what the partners sent since this node's last plan (their publishers' caches),
+    then say it is back: a done of the window after that plan, sending nothing."""
+    sink = _take(driver, takes)
+
+    def take(inc) -> None:
+        if isinstance(inc.msg, Plan) and inc.msg.header.step < rejoin.since:
+            return  # its predecessor had it
+        sink(inc)
+
+    rt.wait_for(rejoin.expect, timeout, take)
+    k = rejoin.since + 1
+    back = ClockDone(header=Header(run_id=rt.run_id, sender=driver.node.name, seq=k, step=k,
+                                   t=step_instant(k, sc.dt)), sent={})
+    rt.bus.publish(topics.done(rt.run_id, driver.node.name), back, riders=riders.take())
 
 
 def _follow(driver: NodeDriver, rt: NodeRuntime, riders: Riders, sc: Scenario, takes: set[str], timeout: float,
@@ -73,6 +131,7 @@ def _follow(driver: NodeDriver, rt: NodeRuntime, riders: Riders, sc: Scenario, t
     driver.send = lambda topic, msg: out.append((topic, msg))  # sent at the end of the window
     name, run_id, dt = driver.node.name, rt.run_id, sc.dt
     sink = _take(driver, takes)
+    leave = exits(name)
     k_next = 0
     while True:
         got: list[ClockGo] = []
@@ -87,6 +146,9 @@ def _follow(driver: NodeDriver, rt: NodeRuntime, riders: Riders, sc: Scenario, t
 
         rt.until(lambda: bool(got), timeout, take, lambda: f"for clock/go {k_next}")
         go = got[0]
+        if not go.final and go.header.step in leave:  # as if killed: nothing of this window goes out
+            print(f"{name}: exiting as window {go.header.step} begins (COOPCRUISE_EXIT_AT)", flush=True)
+            os._exit(EXIT_INJECTED)
         rt.wait_for({t: s for t, s in go.expect.items() if t in takes}, timeout, sink)
         if go.final:
             riders.flush()
@@ -127,6 +189,23 @@ def _lead(driver: NodeDriver, rt: NodeRuntime, riders: Riders, sc: Scenario, tak
     dead: set[str] = set()  # agents declared dead: the barrier goes on without them
     plan_topics = {topics.plan(run_id, i) for i in range(sc.n_vehicles)}
     sink = _take(driver, takes)
+    said_back: dict[str, int] = {}  # restarted agents that said they are back: the step of their word
+
+    def note(inc) -> ClockDone | None:
+        """Hand `inc` on; the done it is or carries, a restarted agent's (it sends nothing) noted."""
+        sink(inc)
+        done = inc.msg if isinstance(inc.msg, ClockDone) else inc.barrier
+        if not isinstance(done, ClockDone):
+            return None
+        if not done.sent:
+            said_back[done.header.sender] = done.header.step
+        return done
+
+    def back(k: int) -> set[str]:
+        """The agents back for window k: their word is of k or later (an older one was a
+        restart that is in the barrier again)."""
+        return {a for a, step in said_back.items() if step >= k}
+
     expect: dict[str, int] = {}
     out = plant.start()
     k = 0
@@ -146,22 +225,30 @@ def _lead(driver: NodeDriver, rt: NodeRuntime, riders: Riders, sc: Scenario, tak
         waiting = set(agents) - dead
 
         def take(inc, k=k) -> None:
-            sink(inc)
-            done = inc.msg if isinstance(inc.msg, ClockDone) else inc.barrier
-            if isinstance(done, ClockDone) and done.header.step == k:
+            done = note(inc)
+            if done is not None and done.sent and done.header.step == k:
                 waiting.discard(done.header.sender)
                 reported.update(done.sent)
 
-        lost: tuple[int, ...] = ()
-        if not rt.within(lambda: not waiting, sc.faults.lockstep_dead_s, take):
-            # an agent that has not finished its window by now is dead: go on without it
-            lost = tuple(sorted(int(a.rsplit("/", 1)[1]) for a in waiting))
+        # an agent that has not finished its window within lockstep_dead_s is dead, and
+        # so is one whose restart says it is back: go on without it
+        rt.within(lambda: not waiting - back(k), sc.faults.lockstep_dead_s, take)
+        lost = tuple(sorted(int(a.rsplit("/", 1)[1]) for a in waiting))
+        if waiting:
             dead.update(waiting)
-            print(f"plant: window {k}: no clock/done from {sorted(waiting)} within "
-                  f"{sc.faults.lockstep_dead_s:g} s: going on without them", flush=True)
+            print(f"plant: window {k}: no clock/done from {sorted(waiting)}"
+                  + ("" if waiting <= back(k) else f" within {sc.faults.lockstep_dead_s:g} s") + ": going on without them",
+                  flush=True)
         trace.mark("dones", k)
-        rt.wait_for({t: s for t, s in reported.items() if t.endswith("/command")}, timeout, sink)
+        rt.wait_for({t: s for t, s in reported.items() if t.endswith("/command")}, timeout, note)
         expect.update({t: s for t, s in reported.items() if t in plan_topics})
         driver.run_before(step_instant(k + 1, sc.dt))  # the period's commands
         out = plant.end_period(lost)
         k += 1
+        if waiting and not plant.done:  # once more as long for them to come back (`_come_back`)
+            rt.within(lambda: waiting <= back(k - 1), sc.faults.lockstep_dead_s, note)
+            returned = waiting & back(k - 1)
+            if returned:
+                dead.difference_update(returned)
+                plant.rejoin([int(a.rsplit("/", 1)[1]) for a in returned])
+                print(f"plant: {sorted(returned)} back for window {k}", flush=True)

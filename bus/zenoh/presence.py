@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import zenoh
 
+from ..engine.clock import sleep, stopwatch
 from ..wire import topics
 
 
@@ -47,3 +48,22 @@ class Presence:
 
     def close(self) -> None:
         self._sub.undeclare()
+
+
+def publishers_on_bus(session: zenoh.Session, run_id: str, wanted: set[str], timeout: float = 10.0) -> bool:
+    """Wait until every node in `wanted` has its publishers on the bus (their liveliness
+    tokens: zenoh.ext's publisher detection), so that a history query reaches their caches
+    (ZenohBus.subscribe) and a put reaches their subscribers: a restarted node's links
+    come up one by one. Counted by node, not by topic: a node that was restarted too does
+    not publish again on every topic its predecessor did (its hellos). False after
+    `timeout` (a node gone for good only costs the wait)."""
+    deadline = stopwatch() + timeout
+    while stopwatch() < deadline:
+        found = set()
+        for reply in session.liveliness().get(f"{topics.root(run_id)}/**/@adv/pub/**", timeout=1.0):
+            if reply.ok is not None:
+                found.add(topics.node_of(str(reply.ok.key_expr).split("/@adv/", 1)[0]))
+        if wanted <= found:
+            return True
+        sleep(0.1)
+    return False
