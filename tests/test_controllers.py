@@ -5,6 +5,7 @@ feasible bargain is certified by the independent KKT check."""
 import numpy as np
 import pytest
 
+from coopcruise.agents.disagreement import update_beta
 from coopcruise.agents.controllers import Memory, StepInputs, initial_plan_view, make_controller
 from coopcruise.agents.certificate import CERTIFIED
 from coopcruise.agents.platoon import build_platoon
@@ -41,8 +42,9 @@ def test_a_bargain_below_its_floor_applies_the_decentralized_solution():
     # optimum of the same strictly convex program, to round-off
     assert d.u == pytest.approx(dec.u, rel=1e-12) and np.allclose(d.plan_u, dec.plan_u, rtol=1e-12, atol=1e-14)
     assert d.kkt_residual <= CERTIFIED
-    c = sc.controller  # beta < psi: the update lands just above psi
-    assert d.beta == pytest.approx(d.psi + max(c.eps_abs, c.eps_rel * d.psi), rel=1e-12)
+    c = sc.controller  # beta < psi: the disagreement point moves by its rule (witnessed in test_network_and_beta)
+    assert d.psi == pytest.approx(floor.objective, rel=1e-9)  # the cost of the decentralized optimum it applied
+    assert d.beta == update_beta(beta, d.psi, c.mu, c.eps_rel, c.eps_abs, floor.objective) and d.beta > d.psi
 
 
 def test_an_infeasibility_within_round_off_counts_as_agreed():
@@ -61,7 +63,9 @@ def test_a_feasible_bargain_is_agreed_and_certified():
     assert kkt_violation([own], bounds, z, [1.0], np.array([beta])) <= CERTIFIED
     # one term: the bargain is the cost minimiser, the decentralized solution
     assert np.allclose(z, floor.z, rtol=0, atol=1e-9)
-    assert d.beta == pytest.approx(beta - sc.controller.mu * (beta - d.psi), rel=1e-12)
+    c = sc.controller  # the disagreement point moves by its rule (witnessed in test_network_and_beta)
+    assert d.psi == pytest.approx(floor.objective, rel=1e-9)  # one term: the cost minimiser's cost
+    assert d.beta == update_beta(beta, d.psi, c.mu, c.eps_rel, c.eps_abs, floor.objective)
 
 
 @pytest.mark.parametrize("kind", ["decentralized", "centralized"])

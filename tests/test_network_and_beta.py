@@ -46,15 +46,26 @@ def test_ideal_link_delivers_at_once():
     assert not f.dropped and f.delay_s == 0.0
 
 
-@given(st.floats(1e-9, 1e3), st.floats(0, 1e3), st.floats(0, 1))
-def test_beta_moves_toward_psi_from_above_and_jumps_above_it_from_below(beta, psi, mu):
-    new = update_beta(beta, psi, mu, 1e-3, 1e-9)
-    if beta >= psi:
-        assert psi <= new <= beta
-        assert np.isclose(new - psi, (1 - mu) * (beta - psi))
-    else:
-        assert new > psi  # the interior of the next bargain is never empty
-        assert np.isclose(new, psi + max(1e-9, 1e-3 * psi))
+@given(st.floats(0, 1e3), st.floats(1e-6, 1e3), st.floats(0, 0.9), st.integers(1, 20))
+def test_beta_approaches_psi_geometrically_from_above(psi, excess, mu, n):
+    """n updates toward a fixed psi solve the recurrence beta_{k+1} - psi = (1 - mu)(beta_k - psi):
+    beta_n - psi = (1 - mu)^n (beta_0 - psi), never below psi (the floor lies far below)."""
+    beta = psi + excess
+    for _ in range(n):
+        beta = update_beta(beta, psi, mu, 1e-3, 1e-9)
+        assert beta >= psi
+    ulp = np.spacing(psi + excess)  # each update rounds to the floats about psi
+    assert np.isclose(beta - psi, (1 - mu) ** n * excess, rtol=1e-9, atol=4 * (n + 1) * ulp)
+
+
+@given(st.floats(0, 1e3), st.floats(1e-9, 1.0), st.floats(1e-12, 1e-6), st.floats(1e-12, 1e-3))
+def test_beta_below_psi_jumps_above_it_by_the_least_margin_both_tolerances_allow(psi, short, eps_abs, eps_rel):
+    """From below, the next bargain's interior is never empty: beta lands above psi by at
+    least eps_abs and at least eps_rel |psi|, and by no more than the larger of the two."""
+    new = update_beta(psi - short, psi, 0.5, eps_rel, eps_abs)
+    margin, ulp = new - psi, 2 * np.spacing(new)  # new - psi, to the floats about psi
+    assert margin > 0 and margin >= eps_abs - ulp and margin >= eps_rel * psi - ulp
+    assert abs(margin - eps_abs) <= ulp or abs(margin - eps_rel * psi) <= ulp
 
 
 @pytest.mark.slow

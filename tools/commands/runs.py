@@ -172,8 +172,9 @@ def add_emulate(sub) -> None:
     p.add_argument("--no-auth", action="store_true", help="no credentials, no access rules: any process on the "
                    "bus may join and publish")
     p.add_argument("--restart", type=int, default=0, metavar="N", help="start a node that dies again, at most N "
-                   "times each: an agent rejoins the running run (real time; in lockstep the run goes on without it), "
-                   "the recorder continues the log in a new segment (default 0: a dead node fails the run)")
+                   "times each: an agent rejoins the running run (in lockstep at the next window; one whose restarts are "
+                   "spent is left behind), the recorder continues the log in a new segment (default 0: a dead node "
+                   "fails the run)")
     p.set_defaults(fn=cmd_emulate)
 
 
