@@ -128,19 +128,26 @@ def coordinate(scenario: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc:
             catch_up.close()
 
 
+SLOW_RECORDER_S = 1.0  # a recorder still finishing the log after this is slow (`close`'s `slow`)
+
+
 def close(rt: NodeRuntime, rc: RunClock, timeout: float, watch=None, interrupted=lambda: False,
-          serving: CatchUp | None = None) -> bool:
+          serving: CatchUp | None = None, slow=None) -> bool:
     """After run/end: wait for the recorder's bye (the log is complete), then say the run is
     closed (or failed). The nodes wait for that word before they exit (NodeRuntime.linger):
     until then their publishers' caches are what a restarted recorder recovers the run
     from. True when the recorder finished. `watch()` is called while waiting (the launcher
     restarts a recorder that died there); `interrupted()` true raises KeyboardInterrupt, as
     in `coordinate` (a recorder that is slow to finish must not hold a Ctrl-C for
-    `timeout`). `serving`: the run's catch-up store, closed with the run."""
+    `timeout`). `serving`: the run's catch-up store, closed with the run. `slow()` is called
+    once if the recorder has not finished within SLOW_RECORDER_S (the launcher says so)."""
     t = stopwatch()
     recorded = False
     try:
         while stopwatch() - t < timeout and not recorded:
+            if slow is not None and stopwatch() - t > SLOW_RECORDER_S:
+                slow()
+                slow = None
             if interrupted():
                 raise KeyboardInterrupt
             if watch is not None:

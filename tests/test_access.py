@@ -16,7 +16,7 @@ import zenoh
 from coopcruise.bus.zenoh import access
 
 from coopcruise.bus.wire import topics
-from coopcruise.bus.wire.messages import Bye, Command, Diagnostics, Header, PlantState
+from coopcruise.bus.wire.messages import Bye, Command, Diagnostics, Header, Hello, PlantState
 from coopcruise.bus.log.recorder import read_log
 from coopcruise.bus.zenoh.runtime import NodeRuntime
 from coopcruise.bus.zenoh.bus import ZenohBus, ZenohEndpoints, free_ports, zenoh_config
@@ -79,7 +79,9 @@ def test_keys_are_private_and_fresh(tmp_path):
 def _session(port, keys, name, mode="client", link="tcp"):
     ep = ZenohEndpoints(mode=mode, connect=(f"{link}/127.0.0.1:{port}",), gossip=False, keys=str(keys) if keys else None)
     conf = zenoh_config(ep, name)
-    conf.insert_json5("connect/timeout_ms", '{"client": 2000}')  # a refused client gives up soon
+    # a refused session gives up soon, a peer as a client does (its open fails)
+    conf.insert_json5("connect/timeout_ms", '{"client": 2000, "peer": 2000}')
+    conf.insert_json5("connect/exit_on_failure", '{"client": true, "peer": true}')
     return zenoh.open(conf)
 
 
@@ -126,16 +128,9 @@ def test_zenoh_denies_another_vehicles_keys_and_refuses_a_wrong_identity(tmp_pat
         stolen = tmp_path / "stolen"
         stolen.mkdir()
         (stolen / "agent-1.json").write_text(json.dumps({"user": "agent-1", "password": "guess"}))
-        for k in (stolen, None):
-            if mode == "client":
-                with pytest.raises(zenoh.ZError):
-                    _session(port, k, "agent/1", "client")
-            else:
-                with _session(port, k, "agent/1", "peer") as s:
-                    time.sleep(0.5)
-                    assert list(s.info.peers_zid()) == []
-                    s.put(topics.command(RUN, 1), _command(1, "agent/1").model_dump_json())
-        time.sleep(0.3)
+        for k in (stolen, None):  # (a peer, too, is told to give up when it cannot connect)
+            with pytest.raises(zenoh.ZError, match="Unable to connect"):
+                _session(port, k, "agent/1", mode)
     assert [(t.split("/", 2)[2], json.loads(p)["header"]["sender"]) for t, p in _hellos(got)[1]] == [
         ("vehicle/1/command", "agent/1"), ("vehicle/2/command", "agent/2")]
 
@@ -149,7 +144,30 @@ def test_a_node_drops_and_counts_a_message_whose_sender_does_not_own_its_topic()
         bus.subscribe(f"coopcruise/{RUN}/**")
         bus.subscribe("coopcruise/r2/**")
         rt = NodeRuntime(bus, RUN, "plant", os.getpid())
-        time.sleep(0.5)
+        diagnostics = topics.diagnostics(RUN, "plant")
+        read: list = []  # what the node took, but its own diagnostics
+
+        def heard() -> int:
+            for inc in rt.drain():
+                if inc.topic != diagnostics:  # its own report of its first drop (two sessions race)
+                    read.append(inc)
+            return sum(isinstance(i.msg, Hello) for i in read)
+
+        hellos = iter(range(1000))
+
+        def through() -> None:
+            """A hello of agent 1 from b until the node has one more: b's puts reach it, and
+            everything b put before has been read (one session's puts arrive in order)."""
+            before, deadline = heard(), time.monotonic() + 10
+            while heard() == before:
+                assert time.monotonic() < deadline, "no hello got through"
+                h = Header(run_id=RUN, sender="agent/1", seq=next(hellos), step=0, t=0.0)
+                b.put(topics.hello(RUN, "agent/1"), Hello(header=h, heard=[], pid=1).model_dump_json())
+                pause = time.monotonic() + 0.2
+                while heard() == before and time.monotonic() < pause:
+                    time.sleep(0.005)
+
+        through()  # b's puts reach the node
         state = PlantState(header=Header(run_id=RUN, sender="plant", seq=0, step=0, t=0.0), vehicle=1, x=(0.0, 0.0),
                            u_applied=0.0, speed=25.0, gap=20.0)
         bad = [(topics.command(RUN, 1), _command(1, "agent/2")),  # agent 2 speaking for vehicle 1
@@ -160,22 +178,19 @@ def test_a_node_drops_and_counts_a_message_whose_sender_does_not_own_its_topic()
         good = [(topics.command(RUN, 1), _command(1, "agent/1")), (topics.state(RUN, 1), state)]
         for topic, msg in bad + good:
             b.put(topic, msg.model_dump_json())
-        taken = []
-        deadline = time.monotonic() + 5
-        while len(taken) < len(good) and time.monotonic() < deadline:
-            inc = rt.get(timeout=0.1)
-            # the node's own report of its first drop reaches its subscription too, before
-            # or after the good messages (two sessions race): it is no message taken
-            if inc is not None and inc.topic != topics.diagnostics(RUN, "plant"):
-                taken.append((inc.topic, inc.msg))
-        time.sleep(0.2)
-        rest = rt.drain()
-        assert taken == good and all(i.topic == topics.diagnostics(RUN, "plant") for i in rest)
+        read.clear()
+        through()  # and everything b put before
+        assert [(i.topic, i.msg) for i in read if not isinstance(i.msg, Hello)] == good
         counts = {"sender does not own the topic": 2, "vehicle does not match the topic": 1, "another run": 1}
         assert rt.reporter.rejected == counts
         rt.reporter.report(1.0)  # what the diagnostics topic (and the recorder) gets
-        time.sleep(0.3)
-        assert [i.msg.rejected for i in rt.drain()] == [counts]
+        deadline = time.monotonic() + 10
+        reports = []
+        while not reports and time.monotonic() < deadline:
+            inc = rt.get(timeout=0.1)
+            if inc is not None and inc.topic == diagnostics and inc.msg.rejected == counts:
+                reports.append(inc.msg)
+        assert reports
     finally:
         b.close()
         a.close()

@@ -193,12 +193,10 @@ def test_ctrl_c_while_the_launcher_waits_for_the_recorder_stops_it(tmp_path):
             lines.append(line)  # it acknowledged the start would only make the launch retry)
             if line.startswith("step "):
                 os.kill(recorder, signal.SIGSTOP)  # the run goes on without it
-            if "step 20/20" in line:
+            if "waiting for the recorder" in line:  # the launcher says it waits for the recorder's bye
                 break
         assert any("step 20/20" in line for line in lines), lines
-        # run/end follows the last tick at once: a second on, the launcher waits in `close`
-        # for the recorder's bye (a signal that came sooner would only make this test weaker)
-        time.sleep(1.0)
+        assert "waiting for the recorder" in lines[-1], lines
         p.send_signal(signal.SIGINT)
         rest = p.communicate(timeout=60)[1]  # the grace a stopped child gets, not the 600 s
         assert p.returncode == 130, (p.returncode, rest[-2000:])

@@ -128,10 +128,9 @@ def test_a_dead_plant_is_noticed_named_and_the_log_kept(tmp_path, clock):
         pid = wait_for_node(run_id, "plant")[0]
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:
-            if out.exists() and out.stat().st_size > 200_000:  # some steps in
+            if out.exists() and out.stat().st_size > 500_000:  # some steps in (some 30)
                 break
             time.sleep(0.02)
-        time.sleep(2.0 if clock == "realtime" else 0.5)
         os.kill(pid, signal.SIGKILL)
 
     t = threading.Thread(target=kill_some_steps_in)
@@ -227,7 +226,8 @@ def test_a_killed_agent_is_restarted_rejoins_and_the_platoon_still_synchronizes(
 
     def kill_agent_1():
         pid = wait_for_node(run_id, "agent/1")[0]
-        time.sleep(6.0)  # a few seconds into the run
+        while not out.exists() or out.stat().st_size < 800_000:  # a few seconds into the run
+            time.sleep(0.02)
         # it hangs for a second first: a restart forked warm is back within steps, before
         # its partners would count its plan stale
         os.kill(pid, signal.SIGSTOP)

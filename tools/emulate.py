@@ -205,8 +205,9 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
     `view_port`, a `coopcruise view --run-id` child serves the run live to Foxglove there.
     `keys`: True, fresh credentials and access rules for this run (bus.zenoh.access); a folder,
     those; False, none (any process on the bus may join and publish). `restart`: how many
-    times an agent that dies is started again (real time: it rejoins the running run;
-    lockstep: it is not, and the plant goes on without it). `progress(k, n)` is called on
+    times an agent that dies is started again (it rejoins the running run; in lockstep at
+    the next window, and one whose restarts are spent is left behind: the plant goes on
+    without it). `progress(k, n)` is called on
     every tick (the coordinator then reads them all); `deadline()` at least every 0.2 s
     while the launch and the run go, without the ticks: an exception it raises stops the
     run (a sweep's wall-time limit)."""
@@ -286,6 +287,11 @@ def agent_cpus(n: int, cpus: list[int] | None = None) -> list[list[int] | None]:
     if not settings("pin").pin or len(cpus) >= n or len(cpus) < 2:
         return [None] * n
     return [[cpus[i * len(cpus) // n]] for i in range(n)]
+
+
+def _slow_recorder() -> None:
+    print("coopcruise: the run has ended; waiting for the recorder to finish the log (Ctrl-C stops it)",
+          file=sys.stderr, flush=True)
 
 
 def _kept(exn: RunFailed, logs: Path) -> RunFailed:
@@ -374,7 +380,7 @@ class _Launch:
                     kids.wait_all(RECORDER_FINISH_S, names={"recorder"})
                 raise
             if not close(rt, rc, timeout, watch=lambda: kids.check(EmulationError), interrupted=self.stopped,
-                         serving=outcome.serving):
+                         serving=outcome.serving, slow=None if self.progress is None else _slow_recorder):
                 raise EmulationError(f"the recorder did not finish the log within {timeout:.0f} s")
             kids.wait_all(timeout, interrupted=self.stopped)
             kids.check(EmulationError)
