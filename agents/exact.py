@@ -399,6 +399,7 @@ def active_set(obj, lifted: Lifted, b: np.ndarray, x0: np.ndarray, active: list[
     def bscale(x):  # the moves' scale, where a vertex is tested (seldom)
         return max(float(np.abs(b).max(initial=0.0)), float(np.abs(x).max(initial=0.0)), _TINY)
     it = 0
+    met: set[tuple[int, ...]] = set()  # the working sets stepped from
     for it in range(1, max_iter + 1):
         if it > 1:
             g, H, _ = obj.derivatives(x)
@@ -410,12 +411,17 @@ def active_set(obj, lifted: Lifted, b: np.ndarray, x0: np.ndarray, active: list[
             return _finish(A, x, W, lam, it, False, initial)
         p, lam = sol[:m], sol[m:]
         pmax = float(np.abs(p).max()) if m else 0.0
+        # a working set met again with a step that moves nothing the bounds can tell: at a
+        # degenerate vertex, round-off's steps of 1e-14 cycle between two sets (a row
+        # taken in, dropped again) where the method stands already
+        again = tuple(sorted(W)) in met and pmax <= 1e-12 * bscale(x)
+        met.add(tuple(sorted(W)))
         on_W = not nW or float((np.abs(tight) / (np.abs(AW) @ np.abs(x) + np.abs(b[W]) + _TINY)).max()) <= 1e-15
         # a working set of as many rows as moves is a vertex: once on it, no move is left
         # (a vehicle standing at its speed bound, whose rows read zero: the tests of size
         # after it have nothing to measure against there)
         stationary = (nW >= m and pmax <= 1e-15 * bscale(x)) or pmax <= 1e-15 * max(float(np.abs(x).max()), _TINY) \
-            or (on_W and float(np.abs(H @ p).max()) <= 1e-14 * scale0)
+            or (on_W and float(np.abs(H @ p).max()) <= 1e-14 * scale0) or again
         if stationary:
             j = _to_drop(lam, row_norm, W, 1e-13 * scale0) if nW else None
             if j is None:
@@ -441,6 +447,24 @@ def active_set(obj, lifted: Lifted, b: np.ndarray, x0: np.ndarray, active: list[
     else:
         return _finish(A, x, W, lam, max_iter, False, initial)
     return _finish(A, x, W, lam, it, True, initial)
+
+
+def settle(obj, lifted: Lifted, b: np.ndarray, fin: Finish) -> Finish | None:
+    """A quadratic's point on `fin`'s working set solved for afresh,
+    `[H A_W'; A_W 0] [x; lam] = [H x - g; b_W]`, where the method's steps reached it: their
+    round-off is of the gradient's size (1e-14 at moves of order one), which at a degenerate
+    vertex, where the tight rows read moves at zero (a vehicle standing at its speed
+    bound), is far above the rows' own. None where the system cannot be solved. The
+    caller keeps it only where it certifies and the stepped point does not. The working
+    set's independent rows only: a step that a row blocks at such a vertex can leave it
+    singular."""
+    W = independent_rows(lifted.A, list(fin.active))
+    g, H, _ = obj.derivatives(fin.x)
+    sol = _kkt_solve(H, lifted.A[W], g - H @ fin.x, b[W])
+    if sol is None:
+        return None
+    m = fin.x.size
+    return _finish(lifted.A, sol[:m], W, sol[m:], fin.iterations, fin.converged, fin.initial)
 
 
 def _kkt_solve(H: np.ndarray, AW: np.ndarray, g: np.ndarray, tight: np.ndarray) -> np.ndarray | None:

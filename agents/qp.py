@@ -25,7 +25,7 @@ import numpy as np
 
 from .costs import Bounds, LsqCost
 from .certificate import CERTIFIED, kkt_residual
-from .exact import Costs, Finish, Lifted, Outcome, WeightedSum, finish, without_raising
+from .exact import Costs, Finish, Lifted, Outcome, WeightedSum, finish, settle, without_raising
 
 QP_SOLVER = "clarabel"
 
@@ -108,6 +108,10 @@ class QuadProgram:
             else:
                 fin = finish(obj, L, b, x0)
             res = kkt_residual(obj, L, b, fin)
+            if res > CERTIFIED and fin.active:  # the working set's point solved for, not stepped to
+                settled = settle(obj, L, b, fin)
+                if settled is not None and (again := kkt_residual(obj, L, b, settled)) <= CERTIFIED:
+                    fin, res = settled, again
             if res <= CERTIFIED:
                 z = fin.x[: self.n].copy()
                 return QPResult(Outcome.OPTIMAL, z, obj.value(fin.x), res, how == "solver" and fin.changed, how, fin.x)

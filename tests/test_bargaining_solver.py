@@ -464,6 +464,28 @@ def test_a_vehicle_standing_at_its_speed_bound_gets_a_certified_decision():
     assert (bounds.G @ res.z <= bounds.h + 1e-12).all()
 
 
+@given(st.integers(8, 40), st.integers(2, 6), st.floats(0.05, 0.2),
+       st.lists(st.floats(-2.0, -0.01), min_size=6, max_size=6))
+def test_every_vehicle_standing_at_its_speed_bound_gets_the_other_solvers_decision_certified(Np, Nu, dt, want):
+    """Standstill, as above, over random horizons, move counts, periods and wishes to go
+    back: far more rows tight than moves, and round-off of the active set's steps that
+    differs from machine to machine. Each decision is certified and is the one a second
+    solver (DAQP, a dual active-set method) finds."""
+    import qpsolvers
+
+    rows = [[dt] * min(t, Nu - 1) + [0.0] * (Nu - 1 - min(t, Nu - 1)) + [dt * max(t - Nu + 1, 0)]
+            for t in range(1, Np + 1)]
+    G = np.vstack([-np.array(rows), np.eye(Nu), -np.eye(Nu)])
+    h = np.concatenate([np.zeros(Np), np.full(2 * Nu, 30.0)])
+    c = np.asarray(want[:Nu])
+    terms = [LsqCost(np.eye(Nu), -c, 0.0, np.zeros((0, Nu)), np.zeros(0), 0.0)]  # min |u - c|^2
+    res = QuadProgram(terms, Bounds(G, h)).solve(terms, Bounds(G, h))
+    other = qpsolvers.solve_qp(2 * np.eye(Nu), -2 * c, G, h, solver="daqp")
+    assert res.found and res.residual <= CERTIFIED
+    assert np.allclose(res.z, other, atol=1e-9)
+    assert (G @ res.z <= h + 1e-12).all()
+
+
 def test_the_finish_solves_as_numpys_public_solve_bit_for_bit():
     """`exact._lin_solve` calls the kernel behind np.linalg.solve without its checks: the
     same numbers, over random systems of the finish's sizes; a singular one gives no
