@@ -25,7 +25,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .wire import topics
-from .zenoh import presence
+from .engine.driver import NodeDriver
+from .engine.events import EventQueue
+from .zenoh import presence, realtime
 from .zenoh.catchup import CatchUp
 from .engine.clock import RunClock, stopwatch, unix_now
 from .wire.messages import Bye, Hello, RunEnd, Tick
@@ -61,6 +63,38 @@ class RunOutcome:
     serving: CatchUp | None = None
 
 
+class CoordinatorNode:
+    """The coordinator as a node of its driver (bus.engine.driver, served:
+    bus.zenoh.realtime): it takes the nodes' hellos (the start's acknowledgements), the
+    ticks (progress), run/end and the recorder's bye, and asks for no step; what it sends
+    (run/meta, the start, its byes) follows from the protocol's timers in `coordinate` and
+    `close`."""
+
+    name = NAME
+
+    def __init__(self, rt: NodeRuntime, progress=None, n_steps: int = 0):
+        self.rt, self.progress, self.n_steps = rt, progress, n_steps
+        self.end: RunEnd | None = None  # the plant's last word
+        self.recorded = False  # the recorder's bye: the log is complete
+        self.said = False  # `close` has said the recorder is slow
+
+    def on_message(self, topic: str, inc, arrival: float) -> None:
+        msg = inc.msg
+        if isinstance(msg, Hello):
+            self.rt.start.note_hello(msg)
+        elif isinstance(msg, Tick) and self.progress:
+            self.progress(msg.header.step + 1, self.n_steps)
+        elif isinstance(msg, RunEnd) and self.end is None:
+            self.end = msg
+            if self.progress:  # the steps done, whatever ticks are still on their way
+                self.progress(msg.steps, self.n_steps, final=True)
+        elif isinstance(msg, Bye) and msg.header.sender == topics.RECORDER:
+            self.recorded = True
+
+    def step(self, send_time=None) -> list:
+        return []
+
+
 def coordinate(scenario: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc: RunClock, names: list[str],
                timeout: float, watch=None, progress=None, interrupted=lambda: False, rejoin: bool = True) -> RunOutcome:
     """Run the protocol over `rt` (subscribed to run/end, the nodes' hellos and, to show
@@ -81,36 +115,30 @@ def coordinate(scenario: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc:
                        riders=clock == "lockstep")
     handed = False
     try:
+        node = CoordinatorNode(rt, progress, scenario.n_steps)
         rt.start.announce(t0, rc.now())
         started = stopwatch()
         others = set(names) - {NAME}
-        last = started
-        end: RunEnd | None = None
-        n = scenario.n_steps
-        while end is None:
+        last = [started]
+        limit = timeout + scenario.duration_s * (2 if clock == "realtime" else 50)
+
+        def timers() -> None:  # the start's repeats, the waits' limits, the launcher's watch
             all_started = others <= rt.start.started_nodes()
-            if not all_started and stopwatch() - last > 0.1:  # run/meta and the start, again
+            if not all_started and stopwatch() - last[0] > 0.1:  # run/meta and the start, again
                 rt.bus.publish(topics.meta(run_id), meta)
                 rt.start.announce(t0, rc.now())
-                last = stopwatch()
+                last[0] = stopwatch()
             if not all_started and stopwatch() - started > START_ACK_S:
                 raise StartFailed(f"no start acknowledged by {sorted(others - rt.start.started_nodes())}")
             if interrupted():
                 raise KeyboardInterrupt
             watch(RunFailed if all_started else StartFailed)
-            inc = rt.get(timeout=0.2)
-            if inc is None:
-                if all_started and stopwatch() - started > timeout + scenario.duration_s * (2 if clock == "realtime" else 50):
-                    raise RunFailed(f"no run/end after {stopwatch() - started:.0f} s")
-                continue
-            if isinstance(inc.msg, Hello):
-                rt.start.note_hello(inc.msg)
-            elif isinstance(inc.msg, Tick) and progress:
-                progress(inc.msg.header.step + 1, n)
-            elif isinstance(inc.msg, RunEnd):
-                end = inc.msg
-                if progress:  # the steps done, whatever ticks are still on their way
-                    progress(end.steps, n, final=True)
+            if all_started and stopwatch() - started > limit:
+                raise RunFailed(f"no run/end after {stopwatch() - started:.0f} s")
+
+        realtime.serve(NodeDriver(node, EventQueue(), send=None, log_net=None), rt, lambda: node.end is not None,
+                       idle=timers)
+        end = node.end
         ended = stopwatch()
         rt.bye(rc.now() if clock == "realtime" else end.header.t)
         handed = True
@@ -142,21 +170,24 @@ def close(rt: NodeRuntime, rc: RunClock, timeout: float, watch=None, interrupted
     `timeout`). `serving`: the run's catch-up store, closed with the run. `slow()` is called
     once if the recorder has not finished within SLOW_RECORDER_S (the launcher says so)."""
     t = stopwatch()
-    recorded = False
+    node = CoordinatorNode(rt)
+
+    def timers() -> None:
+        if slow is not None and not node.said and stopwatch() - t > SLOW_RECORDER_S:
+            node.said = True
+            slow()
+        if interrupted():
+            raise KeyboardInterrupt
+        if watch is not None:
+            watch()
+
     try:
-        while stopwatch() - t < timeout and not recorded:
-            if slow is not None and stopwatch() - t > SLOW_RECORDER_S:
-                slow()
-                slow = None
-            if interrupted():
-                raise KeyboardInterrupt
-            if watch is not None:
-                watch()
-            inc = rt.get(timeout=0.2)
-            recorded = inc is not None and isinstance(inc.msg, Bye) and inc.msg.header.sender == topics.RECORDER
+        realtime.serve(NodeDriver(node, EventQueue(), send=None, log_net=None), rt,
+                       lambda: node.recorded or stopwatch() - t >= timeout, idle=timers)
     finally:
         if serving is not None:
             serving.close()
+    recorded = node.recorded
     rt.bye(rc.now(), reason=CLOSED if recorded else "failed: the recorder did not finish the log")
     return recorded
 

@@ -12,6 +12,9 @@ What differs between engines is only the clock policy that feeds `deliver` and d
 how far `run` may go: `virtual` (tools.simulate: every driver on one `VirtualClock`),
 `lockstep` (bus.zenoh.lockstep: a window per period, in virtual time, over the bus) and
 `realtime` (bus.zenoh.realtime: wall time). So lockstep equals `simulate` by construction.
+The recorder and the coordinator, which keep no clock of their own, are served: each
+message is theirs at its receipt (bus.zenoh.realtime.serve), handed over whole, as it came
+off the bus (the recorder logs its bytes).
 """
 
 from __future__ import annotations

@@ -35,6 +35,9 @@ from ..engine.clock import RunClock, sleep, stopwatch, utc_stamp
 from ..wire.messages import Bye, RunEnd, RunMeta
 from .recorder import McapRecorder, finish_torn, log_topics, read_segments, segment, segments
 from .sequences import EveryOnce
+from ..engine.driver import NodeDriver
+from ..engine.events import EventQueue
+from ..zenoh import realtime
 from ..zenoh.presence import Presence, publishers_on_bus
 from ..zenoh.runtime import COORDINATOR_AWAY_S, Incoming, NodeRuntime, RunAborted
 from ..zenoh.bus import ZenohBus, ZenohEndpoints, open_session
@@ -70,6 +73,7 @@ def main(run_id: str, out: str | Path | None, endpoints: ZenohEndpoints, timeout
         byes: dict[str, Bye] = {}
         lost: set[int] = set()
         write = _Writer(rc, stops)
+        node = RecorderNode(write, byes)
         if earlier:
             write.resume(_resume(rt, seqs, earlier, byes, lost))
             for f in segments(out):  # a killed recorder's file, complete now for every reader
@@ -84,11 +88,11 @@ def main(run_id: str, out: str | Path | None, endpoints: ZenohEndpoints, timeout
         with McapRecorder.to_path(out) as rec:
             write.rec = rec
             if earlier:
-                start = lambda: None  # noqa: E731 - the run started long ago
+                start = lambda take: None  # noqa: E731 - the run started long ago
             else:
-                start = lambda: rt.handshake({topics.COORDINATOR}, rc.now, timeout, tap=write)  # noqa: E731
+                start = lambda take: rt.handshake({topics.COORDINATOR}, rc.now, timeout, tap=take)  # noqa: E731
             try:
-                ended = _record(rt, write, byes, lost, start, coordinator)
+                ended = _record(rt, node, lost, start, coordinator)
             except _Stop:
                 stops.phase = "finishing"
                 for inc in rt.drain():
@@ -298,37 +302,73 @@ def _write(rec: McapRecorder, inc, realtime: bool) -> None:
 COMPLETE, GIVEN_UP, ORPHANED = "complete", "given up", "orphaned"  # how a recording ends
 
 
-def _record(rt: NodeRuntime, write, byes: dict, lost: set, start, coordinator: Presence) -> str:
+class RecorderNode:
+    """The recorder as a node of its driver (bus.engine.driver, served: bus.zenoh.realtime):
+    every message it is handed goes to the log as it crossed the bus, and it asks for no
+    step. It keeps what tells when the log is complete: who has said bye, whom the run
+    went on without, and a message that ends the recording (`ended`)."""
+
+    name = NAME
+
+    def __init__(self, write, byes: dict[str, Bye]):
+        self.write = write
+        self.byes = byes
+        self.others: set[str] = set()  # the nodes whose bye it waits for (`expect_byes`)
+        self.one_process = False  # a replayed simulate log: no byes, run/end is its last word
+        self.ended: str | None = None  # GIVEN_UP, or COMPLETE for a replayed simulate log
+
+    def expect_byes(self, meta: RunMeta, lost: set[int]) -> None:
+        """The run's nodes, once run/meta is here, but those the run went on without."""
+        self.others = set(meta.nodes) - {NAME} - {topics.agent(i) for i in lost}
+        self.one_process = meta.engine == "simulate"
+
+    def on_message(self, topic: str, inc: Incoming, arrival: float) -> None:
+        self.write(inc)
+        msg = inc.msg
+        if topics.gave_up(msg):
+            self.ended = GIVEN_UP
+        elif isinstance(msg, RunEnd):
+            if self.one_process:
+                self.ended = COMPLETE
+            self.others -= {topics.agent(i) for i in msg.lost}  # controllers the run went on without say no bye
+        elif isinstance(msg, Bye):
+            self.byes[msg.header.sender] = msg
+
+    def step(self, send_time=None) -> list:
+        return []
+
+    def heard_all(self, coordinator: Presence) -> str | None:
+        """COMPLETE once every node has said bye, ORPHANED once every other node has while
+        the coordinator has been away from the bus for COORDINATOR_AWAY_S (it was killed, and
+        will say no bye), None before."""
+        if self.others <= set(self.byes):
+            return COMPLETE
+        if (self.others - {topics.COORDINATOR} <= set(self.byes) and topics.COORDINATOR not in self.byes
+                and coordinator.away_s() > COORDINATOR_AWAY_S):
+            return ORPHANED
+        return None
+
+
+def _record(rt: NodeRuntime, node: RecorderNode, lost: set, start, coordinator: Presence) -> str:
     """Everything until every node of run/meta has said bye and what their byes list is in
     (COMPLETE), until the coordinator gives the run up (GIVEN_UP: a node died, and the
     launcher stops the others; its bye, which says why, is the log's last message), or until
     every other node has said bye while the coordinator is away from the bus for
     COORDINATOR_AWAY_S (ORPHANED: it was killed, and will say no bye)."""
-    start()  # writes what it reads as it goes, run/meta included
-    others = set(rt.meta.nodes) - {NAME} - {topics.agent(i) for i in lost}
-    one_process = rt.meta.engine == "simulate"  # a replayed simulate log: no byes, run/end is its last word
-    while True:
-        orphaned = (others - {topics.COORDINATOR} <= set(byes) and topics.COORDINATOR not in byes
-                    and coordinator.away_s() > COORDINATOR_AWAY_S)
-        if others <= set(byes) or orphaned:
-            expect: dict[str, int] = {}
-            for b in byes.values():
-                expect.update(b.sent)
-            rt.wait_for(expect, 10.0, write)
-            for m in rt.drain():
-                write(m)
-            return ORPHANED if orphaned else COMPLETE
-        inc = rt.get(timeout=0.2)
-        if inc is None:
-            continue
-        write(inc)
-        if topics.gave_up(inc.msg):
-            for m in rt.drain():  # what came with it
-                write(m)
-            return GIVEN_UP
-        if one_process and isinstance(inc.msg, RunEnd):
-            return COMPLETE
-        if isinstance(inc.msg, RunEnd):  # controllers the run went on without say no bye
-            others -= {topics.agent(i) for i in inc.msg.lost}
-        if isinstance(inc.msg, Bye):
-            byes[inc.msg.header.sender] = inc.msg
+    driver = NodeDriver(node, EventQueue(), send=None, log_net=None)
+    take = realtime.hand_to(driver)
+    start(take)  # hands it what it reads as it goes, run/meta included
+    node.expect_byes(rt.meta, lost)
+    realtime.serve(driver, rt, lambda: node.ended is not None or node.heard_all(coordinator) is not None)
+    if node.ended is not None:
+        for inc in rt.drain():  # what came with its last word
+            take(inc)
+        return node.ended
+    ended = node.heard_all(coordinator)
+    expect: dict[str, int] = {}
+    for b in node.byes.values():
+        expect.update(b.sent)
+    rt.wait_for(expect, 10.0, take)
+    for inc in rt.drain():
+        take(inc)
+    return ended

@@ -8,6 +8,9 @@ for `faults.plant_silence_periods` periods is cut off (the bus or the plant is g
 waits for the states to come back (a Zenoh client reconnects by itself) and goes on with
 them, until the run ends, the coordinator gives the run up, or `faults.bus_lost_s` passes
 (then it gives up: NodeTimeout, exit status 1).
+
+A node without a clock of its own (the coordinator, the recorder) is `serve`d: each
+message is its own at its receipt, in the order it came.
 """
 
 from __future__ import annotations
@@ -18,6 +21,28 @@ from ..wire.messages import PlantState, RunEnd, Tick
 from ...scenarios.instants import step_instant
 from ...scenarios.schema import Scenario
 from .runtime import NodeRuntime, NodeTimeout
+
+
+def hand_to(driver: NodeDriver):
+    """A sink that gives the node each message at its receipt, whole (the recorder logs the
+    bytes that crossed the bus), and runs what it asks for at once."""
+    def take(inc) -> None:
+        driver.deliver(inc.topic, inc, inc.wall)
+        driver.run(lambda t: True)
+    return take
+
+
+def serve(driver: NodeDriver, rt: NodeRuntime, done, idle=None, poll: float = 0.2) -> None:
+    """Every message the gate admits to the node (`hand_to`), until `done()`; `idle()` runs
+    before each wait for the next (the node's timers and watches: at least every `poll`
+    seconds)."""
+    take = hand_to(driver)
+    while not done():
+        if idle is not None:
+            idle()
+        inc = rt.get(timeout=poll)
+        if inc is not None:
+            take(inc)
 
 
 def follow(driver: NodeDriver, rt: NodeRuntime, rc: RunClock, sc: Scenario, takes: set[str]) -> None:
