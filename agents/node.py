@@ -50,9 +50,11 @@ class AgentNode:
         run_id: str,
         platoon: Platoon | None = None,
         stopwatch: Callable[[], float] | None = None,
+        controller=None,
     ):
         """`stopwatch` (monotonic seconds) times each decision for `solve_ms`; without one
-        the solve time is reported as 0."""
+        the solve time is reported as 0. `controller`: one made already for this vehicle
+        (replay runs many nodes around one)."""
         self.sc = scenario
         self.i = i
         self.run_id = run_id
@@ -60,8 +62,8 @@ class AgentNode:
         self.platoon = platoon or build_platoon(scenario)
         kind = scenario.controller.kind
         v = scenario.vehicles[i]
-        self.controller = make_controller(kind, self.platoon, i, scenario.controller, VehicleModel(v.a1, v.a2, v.b1),
-                                          scenario)
+        self.controller = controller or make_controller(kind, self.platoon, i, scenario.controller,
+                                                        VehicleModel(v.a1, v.a2, v.b1), scenario)
         self.central = kind in CENTRAL_KINDS
         others = range(self.platoon.n) if self.central else self.platoon.reads(i)
         self.reads = tuple(j for j in others if j != i)

@@ -3,11 +3,12 @@
 A decision depends only on what its plan message names (`used`: the measured state, the
 partners' plans, the other vehicles' states for the centralized kinds) and on the agent's
 memory after its previous step, which its previous plan message carries (beta, every
-beta for centralized-bargaining, the cost scale, the plan itself). `check` rebuilds the
-step's inputs from those messages with the agent node's own pure `decision_inputs` and
-runs the controller's `decide` again, so a run of any engine (simulate, lockstep or
-real-time emulation, containers) replays with no difference: a real-time run is not
-deterministic, but each decision given its recorded inputs is.
+beta for centralized-bargaining, the cost scale, the plan itself). `check` hands exactly
+those messages to a fresh agent node, its memory its previous plan's, in its
+`NodeDriver` on a virtual clock: the node and the driver of every engine decide again, so
+a run of any engine (simulate, lockstep or real-time emulation, containers) replays with
+no difference: a real-time run is not deterministic, but each decision given its
+recorded inputs is.
 
 With another controller (`counterfactual`) the same recorded inputs go to that
 controller, whose own memory carries from step to step: an open-loop "what would it
@@ -20,12 +21,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..agents.controllers import Memory, make_controller
-from ..agents.node import CENTRAL_KINDS, decision_inputs, memory_from_plan
+from ..agents.controllers import make_controller
+from ..agents.node import CENTRAL_KINDS, AgentNode
 from ..agents.platoon import build_platoon
+from ..bus.engine.driver import NodeDriver
+from ..bus.engine.events import EventQueue
 from ..bus.wire import topics
-from ..bus.wire.messages import Plan, PlantState
+from ..bus.wire.messages import Command, Plan, PlantState
 from ..plant.dynamics import VehicleModel
+from ..scenarios.instants import step_instant, window
 from ..scenarios.schema import BARGAINING_KINDS, Scenario
 
 TOLERANCE = 1e-9
@@ -118,39 +122,42 @@ def check(scenario: Scenario, run_id: str, messages, vehicle: int | None = None,
         reads = [j for j in (range(platoon.n) if central else platoon.reads(i)) if j != i]
         rep = VehicleReport(i)
         recorded = sorted(plans_of[i], key=lambda p: p.header.seq)
-        mem = Memory()
+        before: Plan | None = None  # the plan whose memory the next decision starts from
         for n, p in enumerate(recorded):
             k = p.header.step
             if k < from_step:
                 continue
             used = {(r.topic, r.seq) for r in p.used}
-            plans = {}
+            heard: list[tuple[str, object]] = []  # what the node is handed: (topic, message)
             for j in reads:
                 topic = topics.plan(run_id, j)
                 hit = [by_ref[u] for u in used if u[0] == topic and u in by_ref]
                 if hit:
-                    plans[j] = hit[0]
+                    heard.append((topic, hit[0]))
                 elif counterfactual:  # a vehicle the run did not read: its latest earlier plan
                     older = [q for q in plans_of[j] if q.header.step < k]
-                    plans[j] = max(older, key=lambda q: q.header.step) if older else None
-                else:
-                    plans[j] = None
-            states = {}
+                    if older:
+                        heard.append((topic, max(older, key=lambda q: q.header.step)))
             if central:
                 for j in reads:
                     topic = topics.state(run_id, j)
                     hit = [by_ref[u] for u in used if u[0] == topic and u in by_ref]
-                    states[j] = hit[0] if hit else (states_at.get((j, k)) if counterfactual else None)
+                    st = hit[0] if hit else (states_at.get((j, k)) if counterfactual else None)
+                    if st is not None:
+                        heard.append((topic, st))
             if not counterfactual:
-                mem = memory_from_plan(recorded[n - 1] if n > 0 else None)
-            x = np.asarray(p.x_measured, dtype=float)
-            d = ctrl.decide(decision_inputs(sc, platoon, i, k, x, plans, states, mem), mem)
+                before = recorded[n - 1] if n > 0 else None
+            mine = topics.state(run_id, i)  # its measurement, as logged (or as its plan restates it)
+            own = next((by_ref[u] for u in used if u[0] == mine and u in by_ref), None) or PlantState(
+                header=p.header.model_copy(update={"sender": topics.PLANT}), vehicle=i, x=p.x_measured,
+                u_applied=0.0, speed=0.0)
+            cmd, plan = _decide_again(sc, platoon, ctrl, i, run_id, before, own, heard)
             if counterfactual:
-                mem = d.memory
-            du = abs(d.u - p.plan_u[0])
-            dplan = max(float(np.max(np.abs(np.asarray(d.plan_u) - np.asarray(p.plan_u)))),
-                        float(np.max(np.abs(np.asarray(d.plan_x) - np.asarray(p.plan_x)))))
-            db = _beta_diff(d.beta, p.beta) if not counterfactual else 0.0
+                before = plan
+            du = abs(cmd.u - p.plan_u[0])
+            dplan = max(float(np.max(np.abs(np.asarray(plan.plan_u) - np.asarray(p.plan_u)))),
+                        float(np.max(np.abs(np.asarray(plan.plan_x) - np.asarray(p.plan_x)))))
+            db = _beta_diff(plan.beta, p.beta) if not counterfactual else 0.0
             rep.steps += 1
             rep.max_command_diff = max(rep.max_command_diff, du)
             rep.max_plan_diff = max(rep.max_plan_diff, dplan)
@@ -159,9 +166,32 @@ def check(scenario: Scenario, run_id: str, messages, vehicle: int | None = None,
                 rep.first_diff_step = k
             rep.step_index.append(k)
             rep.recorded_u.append(p.plan_u[0])
-            rep.replayed_u.append(d.u)
+            rep.replayed_u.append(cmd.u)
         report.vehicles.append(rep)
     return report
+
+
+def _decide_again(sc: Scenario, platoon, ctrl, i: int, run_id: str, before: Plan | None, own: PlantState,
+                  heard: list[tuple[str, object]]) -> tuple[Command, Plan]:
+    """One decision of vehicle i again: a fresh agent node around `ctrl`, its memory that
+    of `before` (its previous plan; None: its first step), in its NodeDriver on a virtual
+    clock, handed `heard` at their send times and its measurement `own` at a trigger
+    instant in the window after the newest of them, so the node's visibility rule takes
+    every one of them, as the recorded decision did."""
+    node = AgentNode(sc, i, run_id, platoon, controller=ctrl)
+    if before is not None:
+        node.resume(before)
+    sent: list = []
+    driver = NodeDriver(node, EventQueue(), lambda topic, msg: sent.append(msg), log_net=None)
+    k, dt = own.header.step, sc.dt
+    newest = max((m.header.t for _, m in heard), default=None)
+    T = step_instant(k, dt) if newest is None else max(step_instant(k, dt), step_instant(window(newest, dt) + 1, dt))
+    for topic, msg in heard:
+        driver.deliver(topic, msg, min(msg.header.t, T))
+    driver.deliver(topics.state(run_id, i), own, T)
+    driver.run(lambda t: t <= T)
+    cmd = next(m for m in sent if isinstance(m, Command))
+    return cmd, next(m for m in sent if isinstance(m, Plan))
 
 
 def format_report(r: ReplayReport) -> str:
