@@ -29,7 +29,6 @@ from coopcruise.tools.cli import main
 from procs import endpoint, run_id as unique_run_id, wait_for_node
 from runs import run_log, same_run
 
-pytestmark = pytest.mark.procs
 
 RUN = "r1"
 
@@ -110,6 +109,7 @@ def _command(vehicle, sender, seq=0):
     return Command(header=Header(run_id=RUN, sender=sender, seq=seq, step=seq, t=0.0), vehicle=vehicle, u=9.0)
 
 
+@pytest.mark.zenoh
 @pytest.mark.parametrize("mode", ["client", "peer"])
 def test_zenoh_denies_another_vehicles_keys_and_refuses_a_wrong_identity(tmp_path, mode):
     keys = access.write_keys(tmp_path / "keys", access.roles(3))
@@ -135,6 +135,7 @@ def test_zenoh_denies_another_vehicles_keys_and_refuses_a_wrong_identity(tmp_pat
         ("vehicle/1/command", "agent/1"), ("vehicle/2/command", "agent/2")]
 
 
+@pytest.mark.zenoh
 def test_a_node_drops_and_counts_a_message_whose_sender_does_not_own_its_topic():
     port = free_ports(1)[0]
     a = zenoh.open(zenoh_config(ZenohEndpoints(listen=(f"tcp/127.0.0.1:{port}",), gossip=False)))
@@ -220,6 +221,7 @@ INTRUDER = textwrap.dedent("""
 """)
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_intruders_do_not_change_a_lockstep_run(tmp_path):
     """Agent 2's credentials publishing vehicle 1's commands, and a stranger with a wrong
@@ -263,6 +265,7 @@ def test_intruders_do_not_change_a_lockstep_run(tmp_path):
     assert (m["messages_denied"], m["messages_rejected"]) == (denied, 0)
 
 
+@pytest.mark.procs
 @pytest.mark.parametrize("rust_log", ["", "info"])
 def test_the_compose_router_authenticates_clients_and_applies_the_rules(tmp_path, rust_log):
     """The compose topology: a `coopcruise router` holding the keys folder, nodes as
@@ -368,6 +371,7 @@ def test_the_router_certificate_is_valid_for_its_names_under_the_runs_authority_
     assert not handshake(c / access.CA, "bench-4.lab")
 
 
+@pytest.mark.procs
 def test_links_to_the_compose_router_are_tls_and_check_its_certificate(tmp_path):
     """A router listening on tls/ with the keys folder: a client holding its credentials
     and the run's authority connects and is heard; one holding another run's authority, or
@@ -405,6 +409,7 @@ def test_links_to_the_compose_router_are_tls_and_check_its_certificate(tmp_path)
     assert _hellos(got)[1] == [("vehicle/1/command",)]
 
 
+@pytest.mark.procs
 def test_with_mutual_tls_a_node_is_its_certificate(tmp_path):
     """`coopcruise keys --mtls`: no dictionary, no password; a router on tls/ applying the
     rules by certificate common name. Agent 1's certificate publishes on vehicle 1 and is
@@ -452,6 +457,7 @@ def test_with_mutual_tls_a_node_is_its_certificate(tmp_path):
     assert diagnostics[-1]["rejected"] == {"denied by Zenoh: put by agent-2 on agent/1's topic": 1}
 
 
+@pytest.mark.procs
 def test_a_folder_of_mutual_tls_on_plain_links_is_one_line_and_status_2(tmp_path, capsys):
     """The local launcher's peers dial tcp/: certificates would authenticate nobody there."""
     keys = tmp_path / "keys"
@@ -462,6 +468,7 @@ def test_a_folder_of_mutual_tls_on_plain_links_is_one_line_and_status_2(tmp_path
     assert len(err) == 1 and "a folder of mutual TLS authenticates on tls/ links only, not tcp/" in err[0], err
 
 
+@pytest.mark.procs
 def test_a_tls_router_without_its_certificate_says_so_in_one_line(tmp_path):
     keys = access.write_keys(tmp_path / "keys", access.roles(2))
     (keys / access.ROUTER_KEY).unlink()
@@ -473,6 +480,7 @@ def test_a_tls_router_without_its_certificate_says_so_in_one_line(tmp_path):
         "(a tls/ endpoint needs the keys folder of coopcruise keys, --zenoh-keys)"]
 
 
+@pytest.mark.procs
 def test_a_router_ends_on_sigterm_whichever_of_its_threads_takes_it(tmp_path):
     """The kernel hands a process's SIGTERM to any of its threads: one of Zenoh's must not
     leave the router serving (a main thread in signal.pause() is never woken)."""

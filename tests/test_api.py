@@ -15,7 +15,6 @@ from mcap.reader import make_reader
 
 import coopcruise as cc
 
-pytestmark = pytest.mark.procs
 
 SHORT = {"duration_s": 6.0}
 
@@ -54,6 +53,7 @@ def test_a_run_from_simulate_equals_the_load_of_its_log(tmp_path):
     assert other != run
 
 
+@pytest.mark.procs
 def test_metrics_are_typed_and_say_what_the_command_says(tmp_path):
     out = tmp_path / "run.mcap"
     run = cc.simulate(cc.scenario("paper-emu-nonsymmetric", SHORT), out=out)
@@ -122,6 +122,7 @@ def test_bad_input_is_one_line_naming_the_field(tmp_path):
     assert "paper-emu-nonsymmetric" in cc.presets()
 
 
+@pytest.mark.procs
 def test_a_script_beside_a_folder_named_coopcruise_imports_the_package(tmp_path):
     """A clone is a folder named coopcruise; a script beside it must still get the
     installed package, not the folder as a namespace package."""
@@ -132,6 +133,7 @@ def test_a_script_beside_a_folder_named_coopcruise_imports_the_package(tmp_path)
     assert got.stdout.split() == [cc.__version__, "paper-emu-nonsymmetric"]
 
 
+@pytest.mark.procs
 def test_importing_coopcruise_costs_a_node_none_of_the_analysis():
     code = textwrap.dedent("""
         import sys
@@ -142,6 +144,7 @@ def test_importing_coopcruise_costs_a_node_none_of_the_analysis():
     assert got.stdout.strip() == "[]"
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_lockstep_emulate_equals_simulate_through_the_api(tmp_path):
     sc = cc.scenario("paper-emu-nonsymmetric", {**SHORT, "network.v2v.jitter_ms": 30})
@@ -155,6 +158,7 @@ def test_lockstep_emulate_equals_simulate_through_the_api(tmp_path):
     assert emu.metrics.sync_error_final == sim.metrics.sync_error_final
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_a_sweep_is_the_runs_made_one_by_one(tmp_path):
     sc = cc.scenario("paper-sim-symmetric", SHORT)

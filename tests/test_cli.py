@@ -8,7 +8,6 @@ import sys
 import pytest
 from pathlib import Path
 
-pytestmark = pytest.mark.procs
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -17,6 +16,7 @@ def cli(*args, cwd=None):
     return subprocess.run([sys.executable, "-m", "coopcruise.tools.cli", *args], capture_output=True, text=True, cwd=cwd)
 
 
+@pytest.mark.procs
 def test_simulate_metrics_plot(tmp_path):
     log = tmp_path / "run.mcap"
     r = cli("simulate", "paper-emu-nonsymmetric", "--set", "duration_s=3", "--out", str(log), "--quiet")
@@ -34,6 +34,7 @@ def test_simulate_metrics_plot(tmp_path):
         assert (tmp_path / "png" / f"{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.procs
 def test_default_log_path_and_compare(tmp_path):
     logs = []
     for kind in ("bargaining", "centralized", "decentralized"):
@@ -49,6 +50,7 @@ def test_default_log_path_and_compare(tmp_path):
     assert r.returncode == 2 and "--compare" in r.stderr
 
 
+@pytest.mark.procs
 def test_bench_solver_on_real_instances():
     r = cli("bench", "solver", "--set", "duration_s=1.5", "--instances", "60", "--slsqp-instances", "10", "--json", "--quiet")
     assert r.returncode == 0, r.stderr
@@ -58,6 +60,7 @@ def test_bench_solver_on_real_instances():
     assert b["max_objective_gap"] <= 1e-6  # SLSQP never finds a better bargain
 
 
+@pytest.mark.procs
 def test_bench_simulate_splits_the_step():
     r = cli("bench", "simulate", "--set", "duration_s=2", "--set", "network.v2v.delay_ms=100",
             "--set", "network.v2v.jitter_ms=20", "--repeat", "2", "--json", "--quiet")
@@ -70,6 +73,7 @@ def test_bench_simulate_splits_the_step():
     assert cli("bench", "simulate", "--repeat", "0").returncode == 2
 
 
+@pytest.mark.procs
 def test_bench_emulate_splits_the_lockstep_window():
     """Every part of the split is an interval inside its window, so each part's median is
     at most the window's; every window of the run is stamped by every node."""
@@ -81,6 +85,7 @@ def test_bench_emulate_splits_the_lockstep_window():
     assert all(0 < w[p] <= w["window_ms"] for p in parts), w
 
 
+@pytest.mark.procs
 def test_node_roles_other_than_the_coordinator_take_no_scenario():
     r = cli("node", "agent", "paper-emu-nonsymmetric", "--run-id", "x", "--vehicle", "1")
     assert r.returncode == 2 and "runs the one the coordinator sends" in r.stderr and "Traceback" not in r.stderr
@@ -88,6 +93,7 @@ def test_node_roles_other_than_the_coordinator_take_no_scenario():
     assert r.returncode == 2 and "--vehicle is required" in r.stderr
 
 
+@pytest.mark.procs
 def test_a_coordinator_with_a_bad_scenario_fails_in_one_line():
     env = {**os.environ, "COOPCRUISE_SET": "vehicles.9.a1=1", "COOPCRUISE_RUN_ID": "badrun"}
     r = subprocess.run([sys.executable, "-m", "coopcruise.tools.cli", "node", "coordinator"], capture_output=True,
@@ -96,6 +102,7 @@ def test_a_coordinator_with_a_bad_scenario_fails_in_one_line():
     assert r.stderr.count("\n") == 1 and "vehicles.9" in r.stderr
 
 
+@pytest.mark.procs
 def test_the_compose_file_is_the_generated_one(tmp_path):
     """docker-compose.yml is `coopcruise compose paper-emu-nonsymmetric`; a 7-vehicle
     scenario gets 7 agent services."""
@@ -111,6 +118,7 @@ def test_the_compose_file_is_the_generated_one(tmp_path):
     assert r.returncode == 2 and "must lie under scenarios/" in r.stderr
 
 
+@pytest.mark.procs
 def test_ctrl_c_during_simulate_names_the_partial_log(tmp_path):
     """A run interrupted without --out: its log went to a name the user never typed, so
     the interruption says where it is; what is there is a readable log of the steps done."""
@@ -157,6 +165,7 @@ def test_the_documentation_lists_every_environment_variable_as_the_settings_read
     assert page.count("| `COOPCRUISE_") == len(Settings.model_fields)
 
 
+@pytest.mark.procs
 @pytest.mark.parametrize("name, value", [("COOPCRUISE_SEED", "three"), ("COOPCRUISE_CLOCK", "sundial"),
                                          ("COOPCRUISE_ZENOH_MODE", "router-ish")])
 def test_a_variable_that_does_not_parse_is_one_line_naming_it_and_exit_2(name, value):
@@ -187,6 +196,7 @@ def test_a_bad_variable_fails_only_where_it_is_read(monkeypatch):
         settings("clocks")
 
 
+@pytest.mark.procs
 def test_a_command_whose_extra_is_not_installed_says_which_in_one_line(tmp_path):
     """A lean installation (the node image: no analysis extra) asked to plot: one line
     naming the extra, exit 2; the node commands need none of them."""

@@ -20,7 +20,6 @@ from coopcruise.tools.runlog import read_run
 
 from procs import run_id as unique_run_id
 
-pytestmark = pytest.mark.procs
 
 CLI = [sys.executable, "-m", "coopcruise.tools.cli"]
 
@@ -32,6 +31,7 @@ def _until(cond, timeout: float, what: str) -> None:
         time.sleep(0.01)
 
 
+@pytest.mark.zenoh
 def test_a_nodes_presence_goes_with_its_session_and_comes_back_with_a_new_one():
     ep = f"tcp/127.0.0.1:{free_ports(1)[0]}"
     hub = zenoh.open(zenoh_config(ZenohEndpoints(listen=(ep,), gossip=False)))
@@ -59,6 +59,7 @@ def test_a_nodes_presence_goes_with_its_session_and_comes_back_with_a_new_one():
         hub.close()
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_a_coordinator_killed_mid_run_leaves_no_node_waiting_and_the_log_says_why(tmp_path):
     rid = unique_run_id("orphan")

@@ -18,7 +18,6 @@ from coopcruise.tools.simulate import simulate
 
 from netref import reference_deliver
 
-pytestmark = pytest.mark.procs
 
 NET = ["network.v2v.delay_ms=130", "network.v2v.jitter_ms=60", "network.v2v.loss=0.1",
        "network.sensor.delay_ms=40", "network.sensor.jitter_ms=30", "network.sensor.distribution=normal",
@@ -61,6 +60,7 @@ def test_simulate_applies_the_models_draw_exactly(tmp_path):
     _check_virtual(sc, log)
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_lockstep_applies_the_models_draw_exactly(tmp_path):
     sc = load_scenario("paper-emu-nonsymmetric", ["duration_s=6", *NET])

@@ -5,11 +5,11 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = pytest.mark.procs
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_the_tour_notebook_runs_and_shows_what_it_says():
     import jupytext
@@ -50,6 +50,7 @@ def test_the_plugin_the_guide_writes_runs_as_written(tmp_path, monkeypatch):
     assert m.completed and m.synchronized and m.fallback_steps == 0
 
 
+@pytest.mark.procs
 def test_the_comparison_script_tables_every_controller_as_its_runs_measure_it(tmp_path):
     """`examples/compare_controllers.py` on one short preset: a row per controller, whose
     smallest gap is the one its own run's metrics give."""

@@ -19,7 +19,6 @@ from coopcruise.tools.simulate import simulate
 
 from procs import run_id as unique_run_id, wait_for_node
 
-pytestmark = pytest.mark.procs
 
 SILENT_FROM = 30
 
@@ -114,6 +113,7 @@ def test_the_fallback_is_on_the_state_of_that_vehicle_only(tmp_path):
     assert not any(lm.msg.fallback for lm in read_log(log) if isinstance(lm.msg, PlantState))
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 @pytest.mark.parametrize("clock", ["realtime", "lockstep"])
 def test_a_dead_plant_is_noticed_named_and_the_log_kept(tmp_path, clock):
@@ -169,6 +169,7 @@ def _stop_plant_some_steps_in(run_id: str, out, seconds: float | None) -> thread
     return t
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_an_agent_cut_off_from_the_states_waits_and_goes_on_when_they_come_back(tmp_path):
     """The plant stopped for 1.8 s in a real-time run: every agent hears no state for more
@@ -195,6 +196,7 @@ def test_an_agent_cut_off_from_the_states_waits_and_goes_on_when_they_come_back(
     assert not any(m.uncontrolled for m in msgs if isinstance(m, Tick))
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_an_agent_cut_off_for_longer_than_faults_allow_gives_up_with_status_1(tmp_path):
     """The plant stopped for good: after faults.bus_lost_s (2 s here) of silence an agent
@@ -211,6 +213,7 @@ def test_an_agent_cut_off_for_longer_than_faults_allow_gives_up_with_status_1(tm
     assert "no state for 2 s (faults.bus_lost_s)" in said and "giving up" in said
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_a_killed_agent_is_restarted_rejoins_and_the_platoon_still_synchronizes(tmp_path):
     """Agent 1 hung, then SIGKILLed, a few seconds into a real-time run with --restart 1: the plant
@@ -258,6 +261,7 @@ def test_a_killed_agent_is_restarted_rejoins_and_the_platoon_still_synchronizes(
     assert compute_metrics(load_run(out))["synchronized"] is True
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_lockstep_goes_on_without_a_dead_agent_until_its_vehicle_is_uncontrolled(tmp_path, monkeypatch):
     """Agent 2 exits as window 30 begins (COOPCRUISE_EXIT_AT, as if killed) and, restarted,
@@ -287,6 +291,7 @@ def test_lockstep_goes_on_without_a_dead_agent_until_its_vehicle_is_uncontrolled
     assert [lm.msg.uncontrolled for lm in msgs if isinstance(lm.msg, Tick) and lm.msg.uncontrolled] == [[2]]
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_a_restarted_lockstep_agent_is_back_at_the_next_window_and_the_run_repeats(tmp_path, monkeypatch):
     """Agent 1 exits as window 30 begins (COOPCRUISE_EXIT_AT, as if killed) and `--restart 1`
@@ -321,6 +326,7 @@ def test_a_restarted_lockstep_agent_is_back_at_the_next_window_and_the_run_repea
     assert digests[0] == digests[1]
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_a_node_refusing_its_input_is_not_launched_again(tmp_path):
     """A keys folder without the plant's credentials: the plant exits with status 2 at
@@ -403,6 +409,7 @@ def _every_message_once(out):
     return msgs
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_a_killed_recorder_is_restarted_and_its_segments_hold_every_message_realtime(tmp_path):
     """The recorder SIGKILLed mid-run (its file torn, its last chunk never written) with
@@ -420,6 +427,7 @@ def test_a_killed_recorder_is_restarted_and_its_segments_hold_every_message_real
     assert compute_metrics(load_run(out))["synchronized"] is True
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_a_killed_recorder_in_lockstep_loses_nothing_and_the_run_equals_simulate(tmp_path):
     """The same in lockstep: the merged segments are the very run simulate gives. With v2v

@@ -9,7 +9,6 @@ import pytest
 from coopcruise.tools.cli import main
 from coopcruise.tools.freqresp import phasor
 
-pytestmark = pytest.mark.procs
 
 T, KP, KD = 0.1, 1.0, 2.0
 
@@ -45,6 +44,7 @@ def _gains(out) -> list[dict]:
         return list(csv.DictReader(f))
 
 
+@pytest.mark.procs
 def test_string_stability_of_the_linear_law_is_its_closed_form_within_1_percent(tmp_path, capsys):
     out = tmp_path / "ss"
     assert main(["string-stability", str(_scenario(tmp_path)), "--freqs", "0.1:0.7:0.3", "--out", str(out),
@@ -69,6 +69,7 @@ def test_string_stability_of_the_linear_law_is_its_closed_form_within_1_percent(
     assert all(float(p["at_hz"]) == pytest.approx(0.1) for p in peaks)
 
 
+@pytest.mark.procs
 def test_above_its_peak_the_linear_law_is_string_stable(tmp_path, capsys):
     assert all(abs(gamma(f)) < 1 for f in (0.5, 0.8))
     out = tmp_path / "ss"
@@ -96,6 +97,7 @@ def test_the_fit_recovers_a_sine_of_known_frequency_from_its_samples():
         assert abs(p) == pytest.approx(amp, rel=1e-9) and np.angle(p) == pytest.approx(phase, abs=1e-9)
 
 
+@pytest.mark.procs
 def test_the_python_api_gives_the_gains_as_a_table_with_the_peaks_and_verdict(tmp_path):
     import coopcruise as cc
 
@@ -118,6 +120,7 @@ def test_the_fit_says_how_much_of_a_signal_a_sine_explains():
     assert fit(t, square, 0.25)[1] == pytest.approx(8 / np.pi**2, abs=0.02)
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_string_stability_in_lockstep_emulation_is_the_closed_form_too(tmp_path):
     """`--engine emulate --clock lockstep`: every node its own process, the same gains."""

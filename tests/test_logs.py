@@ -17,8 +17,6 @@ from coopcruise.tools.simulate import simulate
 
 from runs import same_run_data
 
-pytestmark = pytest.mark.procs
-
 
 def cli(*args):
     return subprocess.run([sys.executable, "-m", "coopcruise.tools.cli", *args], capture_output=True, text=True)
@@ -46,6 +44,7 @@ def _another_programs_log(path):
     return path
 
 
+@pytest.mark.procs
 def test_a_log_cut_in_half_is_read_to_its_torn_end(tmp_path):
     whole, cut = _cut(tmp_path)
     r = cli("metrics", str(cut), "--json")
@@ -84,6 +83,7 @@ def test_a_run_the_coordinator_gave_up_reads_failed_and_one_stopped_interrupted(
     assert all(f["synchronized"] is None and not f["completed"] for f in figures.values())
 
 
+@pytest.mark.procs
 def test_replay_of_a_cut_log_checks_every_decision_it_holds(tmp_path):
     _, cut = _cut(tmp_path, 0.7)
     r = cli("replay", str(cut), "--check", "--json")
@@ -92,6 +92,7 @@ def test_replay_of_a_cut_log_checks_every_decision_it_holds(tmp_path):
     assert rep["reproduced"] and rep["decisions"] > 50
 
 
+@pytest.mark.procs
 def test_an_mcap_of_another_program_is_one_line_and_exit_2(tmp_path):
     other = _another_programs_log(tmp_path / "other.mcap")
     for cmd in (["metrics", str(other)], ["replay", str(other), "--check"]):
@@ -254,6 +255,7 @@ def test_the_lean_writer_writes_the_librarys_file_byte_for_byte(ops, chunk_size,
     assert ours.getvalue() == theirs.getvalue()
 
 
+@pytest.mark.procs
 def test_a_file_that_is_no_run_log_says_why_in_one_line(tmp_path):
     """Each in words naming the file, exit 2, no traceback: an empty file, a text file, a
     folder, a log cut before its first message (the run/meta), and another program's MCAP."""
@@ -274,6 +276,7 @@ def test_a_file_that_is_no_run_log_says_why_in_one_line(tmp_path):
             assert r.stderr.startswith(f"coopcruise: {tmp_path / name}: {words}"), (cmd, name, r.stderr)
 
 
+@pytest.mark.procs
 def test_merge_joins_a_restarted_recorders_segments_into_one_file_every_message_once(tmp_path):
     """A killed recorder's torn first file and the segment its successor continued into
     (the two overlapping, as the successor rewrites what the caches still hold): `merge`
@@ -309,6 +312,7 @@ def test_merge_joins_a_restarted_recorders_segments_into_one_file_every_message_
     assert sorted(got) == sorted(expect) and len(got) == len(expect)
 
 
+@pytest.mark.procs
 def test_merge_refuses_to_write_over_the_log_it_reads(tmp_path):
     run = tmp_path / "run.mcap"
     with McapRecorder.to_path(run) as rec:
@@ -340,6 +344,7 @@ def test_a_torn_file_is_finished_with_the_messages_it_held_and_a_whole_one_left_
     assert [(t, d) for t, _, _, d in got] == first
 
 
+@pytest.mark.procs
 def test_a_log_written_over_one_with_segments_is_read_as_the_new_run_alone(tmp_path):
     """A restarted recorder's segments belong to the log they continue: `simulate --out`
     and `merge --out` over such a log leave none of them to be read with the new one."""

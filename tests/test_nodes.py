@@ -11,7 +11,6 @@ from coopcruise.plant.dynamics import VehicleModel, integrate_period
 from coopcruise.plant.node import PlantNode
 from coopcruise.scenarios.load import load_scenario
 
-pytestmark = pytest.mark.procs
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -175,6 +174,7 @@ def test_the_purity_walk_follows_relative_and_transitive_imports():
     assert "mcap" in ext
 
 
+@pytest.mark.procs
 def test_the_solvers_backends_come_only_when_asked_for():
     """The programs import Clarabel, qpsolvers and scipy.sparse on first use: a simulation
     and the nodes' code start without them (the starter forks a lockstep run's agents so);

@@ -24,7 +24,6 @@ from coopcruise.tools.plots import (LOG_FLOOR, compare_figure, floored, gap_mini
 from coopcruise.tools.runlog import load_run, read_run
 from coopcruise.tools.simulate import simulate
 
-pytestmark = pytest.mark.procs
 
 # every link class delayed, jittered and lossy, so every kind of link has deliveries and drops
 NET = ["network.v2v.delay_ms=150", "network.v2v.jitter_ms=30", "network.v2v.loss=0.1",
@@ -146,6 +145,7 @@ def test_csv_and_parquet_hold_the_same_values(exported):
             assert a[col] == b[col], (name, col)
 
 
+@pytest.mark.procs
 def test_the_cli_writes_beside_the_log_by_default(lossy, tmp_path):
     log = tmp_path / "mine.mcap"
     log.write_bytes(lossy.read_bytes())
@@ -168,6 +168,7 @@ def test_an_ideal_network_exports_an_empty_network_table(tmp_path):
     assert pq.read_schema(write_tables(tables(msgs), tmp_path / "pq", "parquet")[-1]).names == SCHEMAS["network"].names
 
 
+@pytest.mark.procs
 def test_a_bad_log_is_one_line_and_exit_2(tmp_path):
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"not an mcap file at all" * 100)
@@ -254,6 +255,7 @@ def test_compare_shares_the_y_axis_along_each_row(tmp_path):
         assert np.nanmin(ys) >= LOG_FLOOR and not math.isnan(np.nanmax(ys))
 
 
+@pytest.mark.procs
 def test_compare_titles_each_column_by_what_differs_or_by_its_label(tmp_path):
     """Four runs, two controllers by two seeds: each column says its controller and seed,
     not only the controller (which read "bargaining | bargaining | centralized | ...")."""
@@ -271,6 +273,7 @@ def test_compare_titles_each_column_by_what_differs_or_by_its_label(tmp_path):
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "one per log" in r.stderr
 
 
+@pytest.mark.procs
 def test_the_cli_plot_writes_the_new_views(lossy, tmp_path):
     r = cli("plot", str(lossy), "--out", str(tmp_path / "png"))
     assert r.returncode == 0, r.stderr

@@ -19,7 +19,6 @@ import pytest
 import coopcruise as cc
 from coopcruise.scenarios.load import ScenarioError
 
-pytestmark = pytest.mark.procs
 
 ROOT = Path(__file__).resolve().parent.parent
 SHORT = {"duration_s": 6.0, "network.v2v.delay_ms": 60, "network.v2v.jitter_ms": 30}
@@ -112,6 +111,7 @@ def test_a_plugin_written_as_the_built_in_law_decides_exactly_as_it(plugin_dir):
     assert meta.plugin["file"] == str(plugin_dir / "consensus.py") and meta.plugin["kind"] == "consensus.py:Consensus"
 
 
+@pytest.mark.procs
 def test_replay_reproduces_a_plugins_decisions_and_a_plugin_can_be_the_counterfactual(plugin_dir):
     run = cc.simulate(cc.scenario("paper-emu-nonsymmetric", {**SHORT, "controller.kind": "consensus.py:Consensus"}),
                       out=plugin_dir / "run.mcap")
@@ -145,6 +145,7 @@ def test_a_failing_plugin_is_a_counted_fallback_and_the_run_goes_on(plugin_dir):
     assert run.replay_check().reproduced  # the fallbacks too
 
 
+@pytest.mark.procs
 def test_bad_plugin_input_is_one_line_naming_the_field(plugin_dir):
     cases = [({"controller.kind": "consensus.py:Consensus", "controller.params": {"kp": "fast"}},
               "controller.params.kp: Input should be a valid number"),
@@ -209,6 +210,7 @@ def test_the_qp_example_gives_the_same_decisions_on_two_solvers():
     assert np.allclose(a["u0"], b["u0"], atol=1e-5) and not np.array_equal(a["u0"], b["u0"])
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_a_plugin_runs_in_lockstep_and_real_time_emulation(plugin_dir):
     # leader-brake's double integrators: the paper's vehicles are open-loop unstable, and a
@@ -229,6 +231,7 @@ def test_a_plugin_runs_in_lockstep_and_real_time_emulation(plugin_dir):
     assert real.metrics.completed and set(real.plans["controller"]) == {cacc} and real.replay_check().reproduced
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_a_plugin_past_its_budget_in_real_time_is_that_steps_fallback(plugin_dir):
     sc = cc.scenario("leader-brake", {**SHORT, "controller.kind": "consensus.py:Slow", "controller.budget_ms": 80})
@@ -244,6 +247,7 @@ def test_a_plugin_past_its_budget_in_real_time_is_that_steps_fallback(plugin_dir
     assert lock.metrics.fallback_steps == 0
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_a_plugin_in_a_sweep_beside_bargaining(plugin_dir):
     sc = cc.scenario("paper-emu-nonsymmetric", {"duration_s": 6.0})
@@ -257,6 +261,7 @@ def test_a_plugin_in_a_sweep_beside_bargaining(plugin_dir):
         assert row["sync_error_final"] == pytest.approx(one.metrics.sync_error_final, rel=1e-12)
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_a_plugin_sweep_on_a_dask_cluster(plugin_dir, dask_cluster):
     """The cluster's workers start in the plug-in's folder (the fixture's), as a user's
@@ -272,6 +277,7 @@ def test_a_plugin_sweep_on_a_dask_cluster(plugin_dir, dask_cluster):
     assert table["controller"].iloc[2] == "cacc.py:PloegCacc"
 
 
+@pytest.mark.procs
 def test_a_plugins_log_reads_without_the_plugin_and_replay_says_what_is_missing(plugin_dir):
     cc.simulate(cc.scenario("paper-emu-nonsymmetric", {**SHORT, "controller.kind": "consensus.py:Consensus"}),
                 out=plugin_dir / "run.mcap")

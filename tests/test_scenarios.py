@@ -8,7 +8,6 @@ import pytest
 
 from coopcruise.scenarios.load import ScenarioError, load_scenario, preset_names
 
-pytestmark = pytest.mark.procs
 
 PRESETS = ["paper-sim-symmetric", "paper-sim-nonsymmetric", "paper-emu-symmetric", "paper-emu-nonsymmetric", "nonbargaining"]
 
@@ -72,6 +71,7 @@ def _cli(*args, cwd=None):
     return subprocess.run([sys.executable, "-m", "coopcruise.tools.cli", *args], capture_output=True, text=True, cwd=cwd)
 
 
+@pytest.mark.procs
 def test_cli_bad_scenario_is_one_line_exit_2(tmp_path):
     f = tmp_path / "bad.toml"
     f.write_text('dt = 0.1\nduration_s = 5\nwheels = 4\n[graph]\nedges=[[0,1]]\n'
@@ -82,6 +82,7 @@ def test_cli_bad_scenario_is_one_line_exit_2(tmp_path):
     assert len(lines) == 1 and "bad.toml" in lines[0] and "wheels" in lines[0] and "Traceback" not in r.stderr
 
 
+@pytest.mark.procs
 def test_cli_missing_file_and_bad_log_exit_2(tmp_path):
     r = _cli("simulate", str(tmp_path / "nope.toml"))
     assert r.returncode == 2 and "nope.toml" in r.stderr and "Traceback" not in r.stderr
@@ -91,6 +92,7 @@ def test_cli_missing_file_and_bad_log_exit_2(tmp_path):
     assert r.returncode == 2 and "junk.mcap" in r.stderr and "Traceback" not in r.stderr
 
 
+@pytest.mark.procs
 def test_cli_scenario_prints_the_resolved_scenario():
     r = _cli("scenario", "nonbargaining", "--set", "seed=9")
     assert r.returncode == 0

@@ -21,8 +21,6 @@ from coopcruise.tools.simulate import simulate
 
 from runs import same_run
 
-pytestmark = pytest.mark.procs
-
 
 # -- the reference profile ------------------------------------------------------------
 
@@ -222,6 +220,7 @@ def brake_log(tmp_path_factory):
     return path
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_leader_brake_synchronizes_after_the_brake_and_is_string_stable(brake_log):
     run = load_run(brake_log)
@@ -239,6 +238,7 @@ def test_leader_brake_synchronizes_after_the_brake_and_is_string_stable(brake_lo
     assert all(p > 0.01 for p in m["spacing_error_peak_m"][1:])  # the brake did reach every follower
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_a_plan_carried_on_at_constant_speed_leaves_no_standing_spacing_error(brake_log, tmp_path):
     """SPEC §2: holding a shifted plan's last state predicts a vehicle with a speed
@@ -256,6 +256,7 @@ def test_a_plan_carried_on_at_constant_speed_leaves_no_standing_spacing_error(br
     assert standing["constant_speed"] < 1e-6
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_predecessor_following_without_preview_is_not_string_stable(tmp_path):
     """The linear consensus law feeds back on the predecessor's measured state only: the
@@ -270,6 +271,7 @@ def test_predecessor_following_without_preview_is_not_string_stable(tmp_path):
     assert peaks[1] < peaks[2] < peaks[3]
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_lockstep_emulation_and_replay_follow_the_same_reference(tmp_path):
     """The reference reaches every engine through one function: over the brake, lockstep

@@ -24,7 +24,6 @@ from coopcruise.tools.sweep.figures import _pyplot, figure, figure_context, plot
 from coopcruise.tools.sweep.tables import summarize
 from coopcruise.tools.sweep.journal import RunRecord
 
-pytestmark = pytest.mark.procs
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -222,6 +221,7 @@ def test_a_heatmap_without_a_single_value_draws_no_colour_scale():
     assert bars == [[], ["agreement time (s)"]]
 
 
+@pytest.mark.procs
 @pytest.mark.parametrize("user,threads", [(None, 1), ("2", 2)])
 def test_a_coopcruise_process_runs_one_blas_thread_unless_the_user_set_it(user, threads):
     """Set before numpy loads, it shows in the process's threads: OpenBLAS starts one per
@@ -255,6 +255,7 @@ def delay_sweep(tmp_path_factory):
     return code, out
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_delay_sweep_shows_the_error_grow_and_the_agreement_break(delay_sweep):
     code, out = delay_sweep
@@ -292,6 +293,7 @@ def test_delay_sweep_shows_the_error_grow_and_the_agreement_break(delay_sweep):
     assert manifest["axes"] == [["duration_s", [15]], ["network.v2v.delay_ms", [0, 2000, 4000]]]
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_a_lockstep_emulation_gives_the_same_metrics_as_simulate(delay_sweep, tmp_path):
     code, sim = delay_sweep
@@ -304,6 +306,7 @@ def test_a_lockstep_emulation_gives_the_same_metrics_as_simulate(delay_sweep, tm
     assert comparable(emu) == comparable(ref)
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_the_command_forks_its_workers_and_they_run_what_spawned_ones_do(tmp_path, monkeypatch):
     """The `coopcruise` process runs one thread (OpenBLAS's is off), so its pool forks;
@@ -326,6 +329,7 @@ def test_the_command_forks_its_workers_and_they_run_what_spawned_ones_do(tmp_pat
     assert len(a) == 2 and comparable(a) == comparable(b)
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_a_rerun_skips_the_runs_done_and_redoes_the_failed_ones(tmp_path, capsys):
     # sensor delay 200 ms drives the platoon past a tight divergence bound: that run fails
@@ -350,6 +354,7 @@ def test_a_rerun_skips_the_runs_done_and_redoes_the_failed_ones(tmp_path, capsys
     assert len((tmp_path / "runs.jsonl").read_text().splitlines()) == 3
 
 
+@pytest.mark.procs
 def test_a_rerun_redoes_the_runs_another_revision_of_the_engines_made(tmp_path, capsys):
     grid = ["--set", "duration_s=1", "--set", "network.v2v.delay_ms=0,100", "--jobs", "1", "--out", str(tmp_path)]
     assert sweep(*grid, "--quiet") == 0
@@ -366,6 +371,7 @@ def test_a_rerun_redoes_the_runs_another_revision_of_the_engines_made(tmp_path, 
     assert json.loads(journal.read_text().splitlines()[-1])["revision"] == ENGINE_REVISION
 
 
+@pytest.mark.procs
 def test_a_rerun_with_nothing_left_to_run_keeps_the_report_and_figures_unless_one_is_missing(tmp_path, capsys):
     grid = ["--set", "duration_s=2", "--set", "network.v2v.delay_ms=0,100", "--quiet", "--out", str(tmp_path)]
     assert sweep(*grid) == 0
@@ -385,6 +391,7 @@ def test_a_rerun_with_nothing_left_to_run_keeps_the_report_and_figures_unless_on
     assert "nothing left to run" in (tmp_path / "report.md").read_text()
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 @pytest.mark.parametrize("engine,limit", [(["--engine", "simulate"], "0.01"),
                                           (["--engine", "emulate", "--clock", "lockstep"], "0.05")])
@@ -401,6 +408,7 @@ def test_a_run_past_its_time_limit_fails_and_is_redone(tmp_path, capsys, engine,
     assert [r["status"] for r in read_csv(tmp_path / "metrics.csv")] == ["ok", "ok"]
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_another_grid_in_the_same_folder_is_refused_unless_forced(tmp_path, capsys):
     first = ["--set", "duration_s=0.5", "--set", "network.v2v.delay_ms=0,150", "--jobs", "1", "--quiet"]
@@ -427,6 +435,7 @@ def test_another_grid_in_the_same_folder_is_refused_unless_forced(tmp_path, caps
     assert [r["network.v2v.delay_ms"] for r in read_csv(tmp_path / "metrics.csv")] == ["0", "300"]
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_a_dask_cluster_gives_the_same_metrics_as_the_local_pool(delay_sweep, dask_cluster, tmp_path):
     code, local = delay_sweep
@@ -441,6 +450,7 @@ def test_a_dask_cluster_gives_the_same_metrics_as_the_local_pool(delay_sweep, da
     assert "the Dask cluster at tcp://127.0.0.1:" in (out / "report.md").read_text()
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_lockstep_emulations_on_a_dask_cluster_give_the_same_metrics_as_simulate(delay_sweep, dask_cluster, tmp_path):
     """A Dask worker runs a point in a thread of its own: the launcher runs there (taking no
@@ -466,6 +476,7 @@ def test_no_scheduler_at_the_address_is_one_line(tmp_path, capsys, monkeypatch):
     assert not out.exists()  # the folder it made for the sweep is gone again
 
 
+@pytest.mark.procs
 def test_a_pool_worker_lets_ctrl_c_pass_between_runs_and_takes_it_during_one():
     """Ctrl-C reaches the whole process group. A worker waiting for work lets it pass (it
     printed a traceback of its wait, and the pool broke); during a run it interrupts the
@@ -498,6 +509,7 @@ def test_a_run_in_a_pool_worker_takes_ctrl_c_and_lets_it_pass_after(monkeypatch)
         signal.signal(signal.SIGINT, before)
 
 
+@pytest.mark.procs
 def test_a_value_written_another_way_is_the_same_run(tmp_path, capsys):
     """A rerun with `duration_s=1.0` where the sweep had `duration_s=1` resumes it: the runs
     are known by the scenario they run, not by how its values were written."""
@@ -515,6 +527,7 @@ def test_a_heatmap_cell_reads_as_a_number_a_person_writes():
         "1008", "250", "99.9", "0.0123", "2.5e-07", "3.2e+06", "-1500"]
 
 
+@pytest.mark.procs
 def test_a_collided_run_is_a_result_marked_in_the_table_the_report_and_the_figures(tmp_path, capsys):
     """One point starts with vehicle 2 into vehicle 1 (gap -2 m): its run ends `collided`,
     which the sweep records as a result (status ok, collided), lists in the report and marks

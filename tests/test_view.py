@@ -29,7 +29,6 @@ from coopcruise.tools.simulate import simulate
 from coopcruise.tools.view import (AFTER_BYE_S, FoxgloveView, ViewError, channel_topic, layout, log_topics, play,
                                    port_free, serve_live, serve_log)
 
-pytestmark = pytest.mark.procs
 
 ROOT = Path(__file__).resolve().parents[1]
 LAYOUT = ROOT / "layouts" / "foxglove.json"
@@ -169,6 +168,7 @@ def _net_event(run, receiver, seq):
                     msg_sender="agent/0", msg_seq=seq, receiver=receiver, link="v2v", delay_ms=40.0, dropped=False)
 
 
+@pytest.mark.zenoh
 def test_a_live_run_on_zenoh_reaches_the_client_and_the_view_ends_with_the_run():
     """An in-process Zenoh publisher on loopback (explicit endpoints, scouting off) plays a
     run's nodes: run/meta advertises the per-vehicle channels, vehicle 1's states come
@@ -237,6 +237,7 @@ def test_a_live_run_on_zenoh_reaches_the_client_and_the_view_ends_with_the_run()
     assert c.payloads(5) == []
 
 
+@pytest.mark.procs
 def test_a_taken_port_is_one_line_and_exit_2(tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -253,6 +254,7 @@ def test_a_taken_port_is_one_line_and_exit_2(tmp_path):
             assert len(r.stderr.strip().splitlines()) == 1 and "in use" in r.stderr, r.stderr
 
 
+@pytest.mark.procs
 def test_the_command_plays_a_log_and_exits_when_done(tmp_path):
     log = _simulated(tmp_path, ["duration_s=1"])
     want = [lm.msg for lm in read_log(log) if lm.topic.endswith("/plant/1/state")]
@@ -287,6 +289,7 @@ def test_the_command_plays_a_log_and_exits_when_done(tmp_path):
     assert [s for _, s in _states_of(c, 1)] == want
 
 
+@pytest.mark.procs
 @pytest.mark.slow
 def test_emulate_with_view_serves_the_run_live(tmp_path):
     """`emulate --view-port P`: a live view beside the nodes; the client gets vehicle 1's
@@ -390,6 +393,7 @@ def test_every_path_the_layout_plots_is_in_a_real_run_for_every_vehicle(tmp_path
     assert "/net/plant/events.delay_ms" in paths and len(titles) == 6
 
 
+@pytest.mark.procs
 def test_the_layout_for_another_platoon_size_is_printed():
     r = cli("view", "--layout", "7")
     assert r.returncode == 0, r.stderr
@@ -398,6 +402,7 @@ def test_the_layout_for_another_platoon_size_is_printed():
     assert r.returncode == 2 and len(r.stderr.splitlines()) == 1
 
 
+@pytest.mark.procs
 def test_a_live_view_told_the_vehicles_has_their_channels_before_the_run_starts(tmp_path):
     """`view --run-id R --vehicles N` (how emulate starts it): every vehicle's channels are
     in a client's first advertise, with no run on the bus yet (a channel made while a
