@@ -45,7 +45,11 @@ def main(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float = 
         found["topics"] = set(node.subscriptions())
         return [*sorted(found["topics"]), topics.go(run_id)]
 
-    with zenoh_node(endpoints, run_id, name, keys, timeout) as (rt, rc, meta, scenario):
+    def sends(meta, sc):
+        return [topics.plan(run_id, vehicle), topics.command(run_id, vehicle), topics.net_events(run_id, name),
+                *([topics.done(run_id, name)] if meta.clock == "lockstep" else [])]
+
+    with zenoh_node(endpoints, run_id, name, keys, timeout, sends) as (rt, rc, meta, scenario):
         node, takes = found["node"], found["topics"]
         driver = node_driver(rt, node, scenario)
         try:

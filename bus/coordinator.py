@@ -38,7 +38,16 @@ from .run import node_names, run_meta
 
 NAME = topics.COORDINATOR
 START_ACK_S = 3.0  # every node acknowledges the start within this, or the start failed
-START_MARGIN_S = 0.5  # realtime: the run's clock starts this long after run/meta
+START_MARGIN_S = 0.5  # realtime: the run's clock starts this long after run/meta (the default platoon's run) ...
+START_MARGIN_PER_NODE_S = 0.1  # ... and this much later per node beyond its seven
+
+
+def start_margin_s(n_nodes: int) -> float:
+    """How long after run/meta a real-time run's clock starts: every node must have
+    subscribed, declared its publishers and heard every other one's acknowledgement by
+    then, or the plant's first ticks are late. That takes longer the more nodes there are
+    (N = 16 on two cores: 0.8 s after run/meta)."""
+    return START_MARGIN_S + START_MARGIN_PER_NODE_S * max(0, n_nodes - 7)
 MESH_S = 15.0  # every node hears every other within this (containers start in any order)
 
 
@@ -105,7 +114,7 @@ def coordinate(scenario: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc:
     watch = watch or (lambda error: None)
     _mesh(rt, rc, names, timeout, watch, interrupted)
     pids = {n: p for n, p in {**rt.start.pids, NAME: os.getpid()}.items() if n in names}
-    t0 = unix_now() + START_MARGIN_S if clock == "realtime" else 0.0
+    t0 = unix_now() + start_margin_s(len(names)) if clock == "realtime" else 0.0
     if clock == "realtime":
         rc.set_origin(t0)  # its header times on the run's clock, like every node's
     meta = run_meta(scenario, run_id, "emulate", clock, names, pids, t0)

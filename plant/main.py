@@ -26,8 +26,12 @@ def main(run_id: str, endpoints: ZenohEndpoints, timeout: float = 60.0) -> int:
         takes.update(commands)
         return [*commands, topics.dones(run_id)]
 
+    def sends(meta, sc):
+        return [*(topics.state(run_id, i) for i in range(sc.n_vehicles)), topics.tick(run_id), topics.end(run_id),
+                topics.net_events(run_id, NAME), *([topics.go(run_id)] if meta.clock == "lockstep" else [])]
+
     # the clock starts once every node has what it needs (zenoh_node: they all acknowledged the start)
-    with zenoh_node(endpoints, run_id, NAME, keys, timeout) as (rt, rc, meta, scenario):
+    with zenoh_node(endpoints, run_id, NAME, keys, timeout, sends) as (rt, rc, meta, scenario):
         plant = PlantNode(scenario, run_id)
         driver = node_driver(rt, plant, scenario)
         try:

@@ -196,6 +196,14 @@ class ZenohBus:
                 sample_miss_detection=zenoh_ext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=None))
         return pub
 
+    def declare(self, topics: list[str]) -> None:
+        """Declare the publishers of `topics` now, rather than at their first put: a
+        declaration costs round trips on every link, which a real-time plant's first tick
+        must not wait for (N = 16: 0.7 s late)."""
+        if self.history:
+            for topic in topics:
+                self._publisher(topic)
+
     def publish(self, topic: str, msg: BaseModel, barrier: BaseModel | None = None,
                 riders: list[tuple[str, BaseModel]] | tuple = ()) -> None:
         """Send `msg` on `topic`; a lockstep `barrier` (ClockGo, ClockDone) and `riders`

@@ -314,10 +314,11 @@ class NodeRuntime:
 
 
 @contextmanager
-def zenoh_node(endpoints: ZenohEndpoints, run_id: str, name: str, keys_for, timeout: float):
+def zenoh_node(endpoints: ZenohEndpoints, run_id: str, name: str, keys_for, timeout: float, sends_for=None):
     """A node shell's Zenoh side: open the session, wait for the coordinator's start (the
-    handshake) and the scenario it sends in run/meta, subscribe to what `keys_for(meta)`
-    asks for, acknowledge the start and
+    handshake) and the scenario it sends in run/meta, subscribe to what `keys_for(meta,
+    scenario)` asks for, declare the publishers of what `sends_for(meta, scenario)` names
+    (before the run's clock starts, not at the first put), acknowledge the start and
     wait until every other node has acknowledged it too.
     Yields the `NodeRuntime`, the node's `RunClock` and the `RunMeta`."""
     with open_session(endpoints, name) as session:
@@ -332,6 +333,8 @@ def zenoh_node(endpoints: ZenohEndpoints, run_id: str, name: str, keys_for, time
         scenario = validate(meta.scenario, "run/meta.scenario")
         for key in keys_for(meta, scenario):
             bus.subscribe(key)
+        if sends_for is not None:
+            bus.declare(sends_for(meta, scenario))
         rt.start.set_ready(rc.now())
         # nothing goes out before every other node has acknowledged the start: a node's
         # subscriptions reach each link before its acknowledgement does, so a message sent
