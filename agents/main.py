@@ -119,8 +119,11 @@ def _rejoin(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float
             rc.set_origin(meta.t0_unix)
         sc = validate(meta.scenario, "run/meta.scenario")
         node = AgentNode(sc, vehicle, run_id, stopwatch=stopwatch)
-        if not realtime_run:  # its partners' caches and the plant within reach before it asks
-            publishers_on_bus(session, run_id, {topics.PLANT, *(agent_name(j) for j in node.reads)}, timeout)
+        present: set[str] = set()
+        if not realtime_run:  # its partners' caches and the plant within reach before it asks (a partner
+            # gone for good, too, must leave time for the plant's wait for this node: lockstep_dead_s)
+            present = publishers_on_bus(session, run_id, {topics.PLANT, *(agent_name(j) for j in node.reads)},
+                                        min(timeout, sc.faults.lockstep_dead_s / 2))
         for key in node.subscriptions():  # lockstep: the plans its partners sent while it was gone too
             bus.subscribe(key, history=not realtime_run and key.endswith("/plan"))
         for key in [topics.end(run_id), topics.bye(run_id, topics.COORDINATOR)] + ([] if realtime_run else [topics.go(run_id)]):
@@ -141,8 +144,9 @@ def _rejoin(run_id: str, vehicle: int, endpoints: ZenohEndpoints, timeout: float
                 realtime.follow(driver, rt, rc, sc, takes)
             else:
                 print(f"{name}: rejoining run {run_id} after step {node.last_step}", flush=True)
+                partners = [topics.plan(run_id, j) for j in node.reads if agent_name(j) in present]
                 lockstep.follow(driver, rt, sc, takes, timeout, rejoin=lockstep.Rejoin(
-                    node.last_step, _newest(session, [t for t in takes if t.endswith("/plan")])))
+                    node.last_step, _newest(session, partners)))
         finally:
             rt.reporter.count(node.ignored)
             rt.bye(rc.now() if realtime_run else 0.0)

@@ -50,20 +50,20 @@ class Presence:
         self._sub.undeclare()
 
 
-def publishers_on_bus(session: zenoh.Session, run_id: str, wanted: set[str], timeout: float = 10.0) -> bool:
+def publishers_on_bus(session: zenoh.Session, run_id: str, wanted: set[str], timeout: float = 10.0) -> set[str]:
     """Wait until every node in `wanted` has its publishers on the bus (their liveliness
     tokens: zenoh.ext's publisher detection), so that a history query reaches their caches
     (ZenohBus.subscribe) and a put reaches their subscribers: a restarted node's links
     come up one by one. Counted by node, not by topic: a node that was restarted too does
-    not publish again on every topic its predecessor did (its hellos). False after
-    `timeout` (a node gone for good only costs the wait)."""
+    not publish again on every topic its predecessor did (its hellos). The nodes of
+    `wanted` found: all of them, or those found when `timeout` passed (a node gone for
+    good only costs the wait)."""
     deadline = stopwatch() + timeout
-    while stopwatch() < deadline:
+    while True:
         found = set()
         for reply in session.liveliness().get(f"{topics.root(run_id)}/**/@adv/pub/**", timeout=1.0):
             if reply.ok is not None:
                 found.add(topics.node_of(str(reply.ok.key_expr).split("/@adv/", 1)[0]))
-        if wanted <= found:
-            return True
+        if wanted <= found or stopwatch() >= deadline:
+            return wanted & found
         sleep(0.1)
-    return False
