@@ -25,8 +25,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .wire import topics
-from .engine.driver import NodeDriver
-from .engine.events import EventQueue
 from .zenoh import presence, realtime
 from .zenoh.catchup import CatchUp
 from .engine.clock import RunClock, stopwatch, unix_now
@@ -40,15 +38,15 @@ NAME = topics.COORDINATOR
 START_ACK_S = 3.0  # every node acknowledges the start within this, or the start failed
 START_MARGIN_S = 0.5  # realtime: the run's clock starts this long after run/meta (the default platoon's run) ...
 START_MARGIN_PER_NODE_S = 0.1  # ... and this much later per node beyond its seven
+MESH_S = 15.0  # every node hears every other within this (containers start in any order)
 
 
 def start_margin_s(n_nodes: int) -> float:
     """How long after run/meta a real-time run's clock starts: every node must have
     subscribed, declared its publishers and heard every other one's acknowledgement by
-    then, or the plant's first ticks are late. That takes longer the more nodes there are
-    (N = 16 on two cores: 0.8 s after run/meta)."""
+    then, or the plant's first ticks are late, and that takes longer the more nodes there
+    are (docs/benchmarks.md)."""
     return START_MARGIN_S + START_MARGIN_PER_NODE_S * max(0, n_nodes - 7)
-MESH_S = 15.0  # every node hears every other within this (containers start in any order)
 
 
 class RunFailed(RuntimeError):
@@ -85,7 +83,6 @@ class CoordinatorNode:
         self.rt, self.progress, self.n_steps = rt, progress, n_steps
         self.end: RunEnd | None = None  # the plant's last word
         self.recorded = False  # the recorder's bye: the log is complete
-        self.said = False  # `close` has said the recorder is slow
 
     def on_message(self, topic: str, inc, arrival: float) -> None:
         msg = inc.msg
@@ -99,9 +96,6 @@ class CoordinatorNode:
                 self.progress(msg.steps, self.n_steps, final=True)
         elif isinstance(msg, Bye) and msg.header.sender == topics.RECORDER:
             self.recorded = True
-
-    def step(self, send_time=None) -> list:
-        return []
 
 
 def coordinate(scenario: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc: RunClock, names: list[str],
@@ -145,8 +139,7 @@ def coordinate(scenario: Scenario, run_id: str, clock: str, rt: NodeRuntime, rc:
             if all_started and stopwatch() - started > limit:
                 raise RunFailed(f"no run/end after {stopwatch() - started:.0f} s")
 
-        realtime.serve(NodeDriver(node, EventQueue(), send=None, log_net=None), rt, lambda: node.end is not None,
-                       idle=timers)
+        realtime.serve(realtime.served(node), rt, lambda: node.end is not None, idle=timers)
         end = node.end
         ended = stopwatch()
         rt.bye(rc.now() if clock == "realtime" else end.header.t)
@@ -182,17 +175,17 @@ def close(rt: NodeRuntime, rc: RunClock, timeout: float, watch=None, interrupted
     node = CoordinatorNode(rt)
 
     def timers() -> None:
-        if slow is not None and not node.said and stopwatch() - t > SLOW_RECORDER_S:
-            node.said = True
+        nonlocal slow
+        if slow is not None and stopwatch() - t > SLOW_RECORDER_S:
             slow()
+            slow = None  # said once
         if interrupted():
             raise KeyboardInterrupt
         if watch is not None:
             watch()
 
     try:
-        realtime.serve(NodeDriver(node, EventQueue(), send=None, log_net=None), rt,
-                       lambda: node.recorded or stopwatch() - t >= timeout, idle=timers)
+        realtime.serve(realtime.served(node), rt, lambda: node.recorded or stopwatch() - t >= timeout, idle=timers)
     finally:
         if serving is not None:
             serving.close()

@@ -2,6 +2,7 @@
 identity cannot connect, another vehicle's key expressions are denied) and checked by
 every node (a message whose sender does not own its topic is dropped and counted)."""
 
+import itertools
 import json
 import os
 import subprocess
@@ -84,17 +85,19 @@ def _session(port, keys, name, mode="client", link="tcp"):
     return zenoh.open(conf)
 
 
+_HELLO_SEQ = itertools.count()  # every hello a new number: a node's gate drops a repeat
+
+
 def _through(s, who, heard, timeout=10.0):
     """Put a hello of `who` on `s` until the subscriber has one more of them (`heard()`:
     how many it has): the route is there, and everything `s` put before has arrived or
     been denied (one session's puts arrive in order)."""
-    before, n = heard(), 0
+    before = heard()
     deadline = time.monotonic() + timeout
     while heard() == before:
         assert time.monotonic() < deadline, f"no hello of {who} got through"
-        h = Header(run_id=RUN, sender=who, seq=n, step=0, t=0.0)
-        s.put(topics.hello(RUN, who), json.dumps({"header": h.model_dump()}))
-        n += 1
+        h = Header(run_id=RUN, sender=who, seq=next(_HELLO_SEQ), step=0, t=0.0)
+        s.put(topics.hello(RUN, who), Hello(header=h, heard=[], pid=1).model_dump_json())
         pause = time.monotonic() + 0.2
         while heard() == before and time.monotonic() < pause:
             time.sleep(0.005)
@@ -154,21 +157,7 @@ def test_a_node_drops_and_counts_a_message_whose_sender_does_not_own_its_topic()
                     read.append(inc)
             return sum(isinstance(i.msg, Hello) for i in read)
 
-        hellos = iter(range(1000))
-
-        def through() -> None:
-            """A hello of agent 1 from b until the node has one more: b's puts reach it, and
-            everything b put before has been read (one session's puts arrive in order)."""
-            before, deadline = heard(), time.monotonic() + 10
-            while heard() == before:
-                assert time.monotonic() < deadline, "no hello got through"
-                h = Header(run_id=RUN, sender="agent/1", seq=next(hellos), step=0, t=0.0)
-                b.put(topics.hello(RUN, "agent/1"), Hello(header=h, heard=[], pid=1).model_dump_json())
-                pause = time.monotonic() + 0.2
-                while heard() == before and time.monotonic() < pause:
-                    time.sleep(0.005)
-
-        through()  # b's puts reach the node
+        _through(b, "agent/1", heard)  # b's puts reach the node
         state = PlantState(header=Header(run_id=RUN, sender="plant", seq=0, step=0, t=0.0), vehicle=1, x=(0.0, 0.0),
                            u_applied=0.0, speed=25.0, gap=20.0)
         bad = [(topics.command(RUN, 1), _command(1, "agent/2")),  # agent 2 speaking for vehicle 1
@@ -180,7 +169,7 @@ def test_a_node_drops_and_counts_a_message_whose_sender_does_not_own_its_topic()
         for topic, msg in bad + good:
             b.put(topic, msg.model_dump_json())
         read.clear()
-        through()  # and everything b put before
+        _through(b, "agent/1", heard)  # and everything b put before
         assert [(i.topic, i.msg) for i in read if not isinstance(i.msg, Hello)] == good
         counts = {"sender does not own the topic": 2, "vehicle does not match the topic": 1, "another run": 1}
         assert rt.reporter.rejected == counts

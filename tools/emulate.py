@@ -138,24 +138,25 @@ class _Children:
         agent with none left behind (the plant goes on without it); otherwise raise
         `error` naming the first child that exited with a non-zero status."""
         bad = self.failed()
-        while bad and (_restartable(bad[0]) and self.restarted.get(bad[0], 0) < self.restarts_left
-                       or bad[0].startswith("agent/") and self.left_behind is not None):
+        while bad:
             name, rc = bad
-            if self.restarted.get(name, 0) >= self.restarts_left:  # (faults.lockstep_dead_s)
+            if _restartable(name) and self.restarted.get(name, 0) < self.restarts_left:
+                self.restarted[name] = self.restarted.get(name, 0) + 1
+                said = f"{name} exited with status {rc}; restarting it ({self.restarted[name]} of {self.restarts_left})"
+                if name == "recorder":  # it sees its file holds the run's beginning and goes on in a new segment
+                    self.say(f"{said}: it continues the log in a new segment")
+                    self.start(name, self.argv[name], nice=self.nice.get(name, 0), cpus=self.cpus.get(name))
+                else:
+                    self.say(f"{said}: it rejoins the run")
+                    self.start(name, [*self.argv[name], "--rejoin"] if "--rejoin" not in self.argv[name]
+                               else self.argv[name], cpus=self.cpus.get(name),
+                               solvers=self.left_behind is None)  # real time: the solvers at once
+            elif name.startswith("agent/") and self.left_behind is not None:  # (faults.lockstep_dead_s)
                 self.say(f"{name} exited with status {rc}; the run goes on without it")
                 self.left_behind.append(name)
                 del self.procs[name]
-            elif name == "recorder":  # it sees its file holds the run's beginning and goes on in a new segment
-                self.restarted[name] = self.restarted.get(name, 0) + 1
-                self.say(f"recorder exited with status {rc}; restarting it "
-                         f"({self.restarted[name]} of {self.restarts_left}): it continues the log in a new segment")
-                self.start(name, self.argv[name], nice=self.nice.get(name, 0), cpus=self.cpus.get(name))
             else:
-                self.restarted[name] = self.restarted.get(name, 0) + 1
-                self.say(f"{name} exited with status {rc}; restarting it "
-                         f"({self.restarted[name]} of {self.restarts_left}): it rejoins the run")
-                self.start(name, [*self.argv[name], "--rejoin"] if "--rejoin" not in self.argv[name] else self.argv[name],
-                           cpus=self.cpus.get(name), solvers=self.left_behind is None)  # real time: solvers at once
+                break
             bad = self.failed()
         if bad:
             last = self.tail(bad[0], 1)
@@ -207,10 +208,9 @@ def emulate(scenario: Scenario, clock: str = "realtime", out: str | Path | None 
     those; False, none (any process on the bus may join and publish). `restart`: how many
     times an agent that dies is started again (it rejoins the running run; in lockstep at
     the next window, and one whose restarts are spent is left behind: the plant goes on
-    without it). `progress(k, n)` is called on
-    every tick (the coordinator then reads them all); `deadline()` at least every 0.2 s
-    while the launch and the run go, without the ticks: an exception it raises stops the
-    run (a sweep's wall-time limit)."""
+    without it). `progress(k, n)` is called on every tick (the coordinator then reads them
+    all); `deadline()` at least every 0.2 s while the launch and the run go, without the
+    ticks: an exception it raises stops the run (a sweep's wall-time limit)."""
     run_id = run_id or new_run_id()
     out = Path(out or default_log(scenario, run_id)).resolve()
     out.parent.mkdir(parents=True, exist_ok=True)

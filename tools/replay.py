@@ -18,6 +18,7 @@ have commanded".
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 
@@ -128,12 +129,13 @@ def check(scenario: Scenario, run_id: str, messages, vehicle: int | None = None,
             if k < from_step:
                 continue
             used = {(r.topic, r.seq) for r in p.used}
+            logged = partial(_used_on, by_ref, used)
             heard: list[tuple[str, object]] = []  # what the node is handed: (topic, message)
             for j in reads:
                 topic = topics.plan(run_id, j)
-                hit = [by_ref[u] for u in used if u[0] == topic and u in by_ref]
-                if hit:
-                    heard.append((topic, hit[0]))
+                hit = logged(topic)
+                if hit is not None:
+                    heard.append((topic, hit))
                 elif counterfactual:  # a vehicle the run did not read: its latest earlier plan
                     older = [q for q in plans_of[j] if q.header.step < k]
                     if older:
@@ -141,14 +143,12 @@ def check(scenario: Scenario, run_id: str, messages, vehicle: int | None = None,
             if central:
                 for j in reads:
                     topic = topics.state(run_id, j)
-                    hit = [by_ref[u] for u in used if u[0] == topic and u in by_ref]
-                    st = hit[0] if hit else (states_at.get((j, k)) if counterfactual else None)
+                    st = logged(topic) or (states_at.get((j, k)) if counterfactual else None)
                     if st is not None:
                         heard.append((topic, st))
             if not counterfactual:
                 before = recorded[n - 1] if n > 0 else None
-            mine = topics.state(run_id, i)  # its measurement, as logged (or as its plan restates it)
-            own = next((by_ref[u] for u in used if u[0] == mine and u in by_ref), None) or PlantState(
+            own = logged(topics.state(run_id, i)) or PlantState(  # its measurement (or as its plan restates it)
                 header=p.header.model_copy(update={"sender": topics.PLANT}), vehicle=i, x=p.x_measured,
                 u_applied=0.0, speed=0.0)
             cmd, plan = _decide_again(sc, platoon, ctrl, i, run_id, before, own, heard)
@@ -171,6 +171,11 @@ def check(scenario: Scenario, run_id: str, messages, vehicle: int | None = None,
     return report
 
 
+def _used_on(by_ref: dict, used: set, topic: str):
+    """The message on `topic` that a decision used (`used`: its refs), as logged; None: none."""
+    return next((by_ref[u] for u in used if u[0] == topic and u in by_ref), None)
+
+
 def _decide_again(sc: Scenario, platoon, ctrl, i: int, run_id: str, before: Plan | None, own: PlantState,
                   heard: list[tuple[str, object]]) -> tuple[Command, Plan]:
     """One decision of vehicle i again: a fresh agent node around `ctrl`, its memory that
@@ -186,8 +191,8 @@ def _decide_again(sc: Scenario, platoon, ctrl, i: int, run_id: str, before: Plan
     k, dt = own.header.step, sc.dt
     newest = max((m.header.t for _, m in heard), default=None)
     T = step_instant(k, dt) if newest is None else max(step_instant(k, dt), step_instant(window(newest, dt) + 1, dt))
-    for topic, msg in heard:
-        driver.deliver(topic, msg, min(msg.header.t, T))
+    for topic, msg in heard:  # (each sent before T)
+        driver.deliver(topic, msg, msg.header.t)
     driver.deliver(topics.state(run_id, i), own, T)
     driver.run(lambda t: t <= T)
     cmd = next(m for m in sent if isinstance(m, Command))

@@ -35,8 +35,6 @@ from ..engine.clock import RunClock, sleep, stopwatch, utc_stamp
 from ..wire.messages import Bye, RunEnd, RunMeta
 from .recorder import McapRecorder, finish_torn, log_topics, read_segments, segment, segments
 from .sequences import EveryOnce
-from ..engine.driver import NodeDriver
-from ..engine.events import EventQueue
 from ..zenoh import realtime
 from ..zenoh.presence import Presence, publishers_on_bus
 from ..zenoh.runtime import COORDINATOR_AWAY_S, Incoming, NodeRuntime, RunAborted
@@ -334,9 +332,6 @@ class RecorderNode:
         elif isinstance(msg, Bye):
             self.byes[msg.header.sender] = msg
 
-    def step(self, send_time=None) -> list:
-        return []
-
     def heard_all(self, coordinator: Presence) -> str | None:
         """COMPLETE once every node has said bye, ORPHANED once every other node has while
         the coordinator has been away from the bus for COORDINATOR_AWAY_S (it was killed, and
@@ -355,7 +350,7 @@ def _record(rt: NodeRuntime, node: RecorderNode, lost: set, start, coordinator: 
     launcher stops the others; its bye, which says why, is the log's last message), or until
     every other node has said bye while the coordinator is away from the bus for
     COORDINATOR_AWAY_S (ORPHANED: it was killed, and will say no bye)."""
-    driver = NodeDriver(node, EventQueue(), send=None, log_net=None)
+    driver = realtime.served(node)
     take = realtime.hand_to(driver)
     start(take)  # hands it what it reads as it goes, run/meta included
     node.expect_byes(rt.meta, lost)

@@ -199,7 +199,7 @@ class ZenohBus:
     def declare(self, topics: list[str]) -> None:
         """Declare the publishers of `topics` now, rather than at their first put: a
         declaration costs round trips on every link, which a real-time plant's first tick
-        must not wait for (N = 16: 0.7 s late)."""
+        must not wait for."""
         if self.history:
             for topic in topics:
                 self._publisher(topic)

@@ -13,8 +13,8 @@ go, marked final, goes out alone.
 An agent declared dead in window k may come back at window k+1: the plant waits
 `faults.lockstep_dead_s` once more for a restarted agent (`emulate --restart`) to say it
 is back, a done of its own that lists nothing sent (`_come_back`); its vehicle had no
-command for the windows it missed. The window it comes back at depends on the virtual time it died at alone, so two
-runs whose agent dies at the same window give the same log.
+command for the windows it missed. The window it comes back at depends on the virtual
+time it died at alone, so two runs whose agent dies at the same window give the same log.
 """
 
 from __future__ import annotations

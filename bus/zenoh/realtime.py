@@ -17,18 +17,28 @@ from __future__ import annotations
 
 from ..engine.clock import RunClock
 from ..engine.driver import NodeDriver
+from ..engine.events import EventQueue
 from ..wire.messages import PlantState, RunEnd, Tick
 from ...scenarios.instants import step_instant
 from ...scenarios.schema import Scenario
 from .runtime import NodeRuntime, NodeTimeout
 
 
+def served(node) -> NodeDriver:
+    """The driver of a node that is served: no network model at its end, and nothing sent
+    through it (it asks for no step)."""
+    return NodeDriver(node, EventQueue(), send=None, log_net=None)
+
+
 def hand_to(driver: NodeDriver):
     """A sink that gives the node each message at its receipt, whole (the recorder logs the
     bytes that crossed the bus), and runs what it asks for at once."""
+    def every(t: float) -> bool:
+        return True
+
     def take(inc) -> None:
         driver.deliver(inc.topic, inc, inc.wall)
-        driver.run(lambda t: True)
+        driver.run(every)
     return take
 
 
